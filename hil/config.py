@@ -1,0 +1,280 @@
+"""Typed parameters: one pydantic model per ``params.yaml`` section, validated once at the CLI edge.
+
+Unknown keys fail, and every error names the field and the offending value, e.g.
+``train.epochs: Input should be greater than 0 (got -3)``. Components own their defaults; a missing
+section or key takes the default below, so ``params.yaml`` only needs what differs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from hil import paths
+
+Vec3 = tuple[float, float, float]
+TileName = Literal["1x1", "2x2"]
+BagFormat = Literal["ros1", "ros2", "mcap"]
+
+
+class ConfigError(ValueError):
+    """A params file or override that does not validate; the message names field and value."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class TrackerNoise(_Section):
+    """Simulated VIVE-style tracker: jitter, smooth distortion over the room, dropouts, glitches."""
+
+    rate_hz: float = Field(90.0, gt=0)
+    jitter_m: float = Field(0.0005, ge=0)
+    jitter_rad: float = Field(0.002, ge=0)
+    distortion_m: float = Field(0.003, ge=0)
+    distortion_length_m: float = Field(1.5, gt=0)
+    dropout_rate: float = Field(0.002, ge=0, le=1)
+    glitch_rate: float = Field(0.001, ge=0, le=1)
+    glitch_m: float = Field(0.05, ge=0)
+
+
+class DtecFrame(_Section):
+    """Where the training environment's (Unity) origin sits in the world: unknown to calibration."""
+
+    origin: Vec3 = (1.2, -0.4, 0.0)
+    yaw_deg: float = 12.0
+
+
+class DemoSet(_Section):
+    """A batch of simulated demonstrations of one task."""
+
+    name: str
+    location: Vec3
+    tile: TileName = "2x2"
+    count: int = Field(5, ge=1)
+    n_cells: int = Field(1, ge=1)
+    seed: int = 0
+    site: str = "site-a"
+    demonstrator: str = "worker-1"
+
+
+class CalibrationRecording(_Section):
+    location: Vec3 = (2.95, 1.5, 2.0)
+    tile: TileName = "2x2"
+    readings: int = Field(728, ge=5)
+    seed: int = 7
+    outlier_rate: float = Field(0.01, ge=0, le=0.5)
+
+
+class DemosParams(_Section):
+    """``demos`` stage: fill the lake with the paper's demonstration sets."""
+
+    format: BagFormat = "ros1"
+    poor_share: float = Field(0.2, ge=0, le=1)
+    noise: TrackerNoise = TrackerNoise()
+    dtec: DtecFrame = DtecFrame()
+    sets: list[DemoSet] = [
+        DemoSet(name="d1", location=(2.95, 1.5, 2.0), tile="2x2", seed=1),
+        DemoSet(name="d2", location=(2.95, 1.5, 2.0), tile="1x1", seed=2),
+        DemoSet(name="d3", location=(3.5, 1.5, 2.0), tile="2x2", seed=3),
+    ]
+    calibration: CalibrationRecording = CalibrationRecording()
+
+
+class LakeParams(_Section):
+    """The demonstration lake: a directory (default) or ``s3://bucket/prefix``."""
+
+    url: str = "data/lake"
+    endpoint_url: str | None = None
+    min_demos: int = Field(5, ge=1)
+    near_radius_m: float = Field(0.8, gt=0)
+    retries: int = Field(3, ge=0)
+
+
+class IngestParams(_Section):
+    topic: str | None = None
+    field: str | None = None
+    child_frame: str | None = None
+
+
+class CalibrateParams(_Section):
+    method: Literal["robust", "paper"] = "robust"
+    outlier_threshold_m: float = Field(0.01, gt=0)
+    correction: bool = False
+
+
+class TrajectoryParams(_Section):
+    filter: Literal["adaptive", "savgol", "none"] = "adaptive"
+    window: float = Field(0.1, gt=0)
+    threshold_m: float = Field(0.002, gt=0)
+    steps_per_primitive: int = Field(32, ge=4)
+
+
+class DatasetSpec(_Section):
+    """A federated dataset: demo sets (by name) and/or a lake query, moved to a target task."""
+
+    sets: list[str] = []
+    tile: TileName | None = None
+    near: Vec3 | None = None
+    radius_m: float | None = None
+    site: str | None = None
+    demonstrator: str | None = None
+    demo_ids: list[str] = []
+    target: Vec3 = (2.95, 1.5, 2.0)
+    target_tile: TileName = "2x2"
+
+
+class AssembleParams(_Section):
+    transform: Literal["eq1", "se3"] = "se3"
+    datasets: dict[str, DatasetSpec] = {
+        "D1": DatasetSpec(sets=["d1"]),
+        "D2": DatasetSpec(sets=["d1", "d2"]),
+        "D3": DatasetSpec(sets=["d1", "d2", "d3"]),
+    }
+
+
+class TrainParams(_Section):
+    datasets: list[str] = ["D1", "D2", "D3"]
+    epochs: int = Field(500, ge=1)
+    latent_dim: int = Field(4, ge=1)
+    hidden: int = Field(128, ge=1)
+    lr: float = Field(3e-3, gt=0)
+    beta: float = Field(1e-3, ge=0)
+    batch_size: int = Field(64, ge=1)
+    folds: int = Field(5, ge=2)
+    seed: int = 0
+    gru_hidden: int = Field(32, ge=1)
+    gru_epochs: int = Field(200, ge=1)
+    samples: int = Field(16, ge=1)
+
+
+class RobotParams(_Section):
+    """The arm: URDF (default: the shipped KR120), base pose in the world, tool (TCP) offset."""
+
+    urdf: str | None = None
+    base: Vec3 = (3.2, 0.7, 0.0)
+    base_yaw_deg: float = 0.0
+    tool_frame: str = "tool0"
+    tcp_offset_m: float = Field(0.2, ge=0)
+    seed_deg: tuple[float, float, float, float, float, float] = (-107.0, -16.0, -114.0, 0.0, 40.0, 107.0)
+
+
+class ExecuteParams(_Section):
+    datasets: list[str] = ["D1", "D3"]
+    trials: int = Field(50, ge=1)
+    seed: int = 0
+    workers: int = Field(2, ge=1)
+    locations: dict[str, Vec3] = {"original": (2.95, 1.5, 2.0), "new": (3.5, 1.5, 2.0)}
+    tile: TileName = "2x2"
+    pickup_noise_m: float = Field(0.01, ge=0)
+    calibration_noise_m: float = Field(0.0005, ge=0)
+    success_tolerance_m: float = Field(0.005, gt=0)
+    level_tolerance_deg: float = Field(1.0, gt=0)
+    robot: RobotParams = RobotParams()
+
+
+class Params(_Section):
+    """All of ``params.yaml``."""
+
+    demos: DemosParams = DemosParams()
+    lake: LakeParams = LakeParams()
+    ingest: IngestParams = IngestParams()
+    calibrate: CalibrateParams = CalibrateParams()
+    trajectory: TrajectoryParams = TrajectoryParams()
+    assemble: AssembleParams = AssembleParams()
+    train: TrainParams = TrainParams()
+    execute: ExecuteParams = ExecuteParams()
+
+    @model_validator(mode="after")
+    def _names_resolve(self) -> Params:
+        known = {s.name for s in self.demos.sets}
+        for name, spec in self.assemble.datasets.items():
+            missing = [s for s in spec.sets if s not in known]
+            if missing:
+                raise ValueError(f"assemble.datasets.{name}.sets names unknown demo sets {missing}; known: {sorted(known)}")
+        for section in ("train", "execute"):
+            unknown = [d for d in getattr(self, section).datasets if d not in self.assemble.datasets]
+            if unknown:
+                raise ValueError(f"{section}.datasets names undeclared datasets {unknown}; declared: {sorted(self.assemble.datasets)}")
+        return self
+
+
+def _format_error(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"])
+        got = e.get("input")
+        shown = "" if isinstance(got, (dict, list)) and not loc else f" (got {got!r})"
+        lines.append(f"{loc or 'params'}: {e['msg']}{shown}")
+    return "; ".join(lines)
+
+
+def _set_dotted(d: dict[str, Any], dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    cur = d
+    for k in keys[:-1]:
+        nxt = cur.setdefault(k, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"{dotted}: {k!r} is not a section")
+        cur = nxt
+    cur[keys[-1]] = value
+
+
+def parse_overrides(overrides: list[str] | None) -> dict[str, Any]:
+    """``["train.epochs=100", "execute.trials=5"]`` -> nested dict; values parsed as YAML."""
+    out: dict[str, Any] = {}
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"override must look like section.key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        _set_dotted(out, key.strip(), yaml.safe_load(raw))
+    return out
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def params_from_dict(raw: dict[str, Any], source: str = "params") -> Params:
+    try:
+        return Params.model_validate(raw)
+    except ValidationError as e:
+        raise ConfigError(f"{source}: {_format_error(e)}") from None
+
+
+def load_params(path: str | Path | None = None, overrides: list[str] | None = None) -> Params:
+    """Read and validate ``params.yaml`` (default: the project's), applying ``key=value`` overrides."""
+    p = Path(path) if path is not None else paths.params_file()
+    raw: dict[str, Any] = {}
+    if p.exists():
+        try:
+            loaded = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{p}: not valid YAML: {e}") from None
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ConfigError(f"{p}: top level must be a mapping of sections")
+        raw = loaded or {}
+    raw = _merge(raw, parse_overrides(overrides))
+    return params_from_dict(raw, source=str(p))
+
+
+def flatten(params: BaseModel | dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Dotted ``{"train.epochs": 500, ...}`` for MLflow and reports; lists stay as short strings."""
+    d = params.model_dump(mode="json") if isinstance(params, BaseModel) else params
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out

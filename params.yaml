@@ -1,0 +1,91 @@
+# Every tunable of the pipeline, one section per stage (validated by hil/config.py: unknown keys fail).
+demos:
+  format: ros1
+  poor_share: 0.2          # extra poor demonstrations (touching the grid) per set, as a share of count
+  noise:
+    rate_hz: 90.0
+    jitter_m: 0.0005       # VIVE static jitter
+    jitter_rad: 0.002
+    distortion_m: 0.003    # smooth systematic distortion over the room
+    distortion_length_m: 1.5
+    dropout_rate: 0.002
+    glitch_rate: 0.001
+    glitch_m: 0.05
+  dtec:
+    origin: [1.2, -0.4, 0.0]
+    yaw_deg: 12.0
+  sets:
+    - {name: d1, location: [2.95, 1.5, 2.0], tile: 2x2, count: 5, seed: 1, site: site-a, demonstrator: worker-1}
+    - {name: d2, location: [2.95, 1.5, 2.0], tile: 1x1, count: 5, seed: 2, site: site-a, demonstrator: worker-2}
+    - {name: d3, location: [3.5, 1.5, 2.0], tile: 2x2, count: 5, seed: 3, site: site-b, demonstrator: worker-3}
+  calibration:
+    location: [2.95, 1.5, 2.0]
+    tile: 2x2
+    readings: 728
+    seed: 7
+    outlier_rate: 0.01
+
+lake:
+  url: data/lake           # or s3://bucket/prefix (HIL_LAKE_URL overrides)
+  endpoint_url: null       # AWS_ENDPOINT_URL overrides
+  min_demos: 5
+  near_radius_m: 0.8
+  retries: 3
+
+ingest:
+  topic: null
+  field: null
+  child_frame: null
+
+calibrate:
+  method: robust
+  outlier_threshold_m: 0.01
+  correction: false
+
+trajectory:
+  filter: adaptive
+  window: 0.1
+  threshold_m: 0.002
+  steps_per_primitive: 32
+
+assemble:
+  transform: se3
+  datasets:
+    D1: {sets: [d1], target: [2.95, 1.5, 2.0], target_tile: 2x2}
+    D2: {sets: [d1, d2], target: [2.95, 1.5, 2.0], target_tile: 2x2}
+    D3: {sets: [d1, d2, d3], target: [2.95, 1.5, 2.0], target_tile: 2x2}
+
+train:
+  datasets: [D1, D2, D3]
+  epochs: 500
+  latent_dim: 4
+  hidden: 128
+  lr: 0.003
+  beta: 0.001
+  batch_size: 64
+  folds: 5
+  seed: 0
+  gru_hidden: 32
+  gru_epochs: 200
+  samples: 16
+
+execute:
+  datasets: [D1, D3]
+  trials: 50
+  seed: 0
+  workers: 2
+  locations:
+    original: [2.95, 1.5, 2.0]
+    new: [3.5, 1.5, 2.0]
+  tile: 2x2
+  pickup_noise_m: 0.01
+  calibration_noise_m: 0.0005
+  success_tolerance_m: 0.005
+  level_tolerance_deg: 1.0
+  robot:
+    urdf: null             # null = the shipped KUKA KR120 R2500 PRO
+    base: [3.2, 0.7, 0.0]
+    base_yaw_deg: 0.0
+    tool_frame: tool0
+    tcp_offset_m: 0.2
+    seed_deg: [-107.0, -16.0, -114.0, 0.0, 40.0, 107.0]
