@@ -240,3 +240,21 @@ def tile_hits_grid(pose: Array, task: Task, inflate: float = 0.0, boxes: list[Bo
         if box_box_overlap(c1, R1, h1, c2, rot_z(b.yaw), h2):
             return True
     return False
+
+
+def calibration_points(task: Task, i: int = 0) -> dict[str, Array]:
+    """Reference points for calibration, world frame ``(3,)`` each: cell ``i``'s 4 corners and centre.
+
+    The points lie on the flange plane at the cell's corners (the T-bar crossings) and its centre, as
+    in the paper's Table 1 (4 corners + centre of the ceiling grid).
+    """
+    p = task.spec.pitch
+    T = task.T_world_cell(i)
+    local = {
+        "corner_ul": (-p / 2, p / 2),
+        "corner_ur": (p / 2, p / 2),
+        "corner_ll": (-p / 2, -p / 2),
+        "corner_lr": (p / 2, -p / 2),
+        "center": (0.0, 0.0),
+    }
+    return {k: T[:3, :3] @ np.array([x, y, 0.0]) + T[:3, 3] for k, (x, y) in local.items()}
