@@ -24,6 +24,7 @@ demos:
     readings: 728
     seed: 7
     outlier_rate: 0.01
+    hold_rotation_deg: 0.15  # jig orientation error per calibration hold
 
 lake:
   url: data/lake           # or s3://bucket/prefix (HIL_LAKE_URL overrides)
@@ -31,6 +32,8 @@ lake:
   min_demos: 5
   near_radius_m: 0.8
   retries: 3
+  workers: 8              # threads reading demos/*.json when listing
+  cache_dir: .cache/lake  # local copies of S3 metadata, keyed by ETag (null = off)
 
 ingest:
   topic: null
@@ -40,16 +43,23 @@ ingest:
 calibrate:
   method: robust
   outlier_threshold_m: 0.01
-  correction: false
+  correction: false          # GP correction of the rigid fit's residuals (smooth tracker distortion)
+  correction_length_m: 1.5
+  correction_amplitude_m: 0.003
+  correction_noise_m: 0.0005
 
 trajectory:
   filter: adaptive
   window: 0.1
   threshold_m: 0.002
   steps_per_primitive: 32
+  spike_m: 0.01            # tracker glitches (far from the running median) are re-interpolated
+  interp: linear           # segment resampling of positions: linear | cubic (orientations: slerp)
 
 assemble:
-  transform: se3
+  transform: se3            # eq1 (paper: translate by new - old location) | se3 (rotated grids too)
+  set_radius_m: 0.05       # a named demo set resolves to demos within this radius of its location
+  contact_tol_m: 0.003     # lower/release rest on the flanges: measured poses may penetrate this much
   datasets:
     D1: {sets: [d1], target: [2.95, 1.5, 2.0], target_tile: 2x2}
     D2: {sets: [d1, d2], target: [2.95, 1.5, 2.0], target_tile: 2x2}
@@ -67,7 +77,8 @@ train:
   seed: 0
   gru_hidden: 32
   gru_epochs: 200
-  samples: 16
+  samples: 16             # K samples per primitive for the rollout's uncertainty
+  gmr_components: 6        # Gaussians of the GMR baseline
 
 execute:
   datasets: [D1, D3]

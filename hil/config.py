@@ -67,6 +67,7 @@ class CalibrationRecording(_Section):
     readings: int = Field(728, ge=5)
     seed: int = 7
     outlier_rate: float = Field(0.01, ge=0, le=0.5)
+    hold_rotation_deg: float = Field(0.15, ge=0, le=5)  # jig orientation error per hold (std per axis)
 
 
 class DemosParams(_Section):
@@ -92,25 +93,38 @@ class LakeParams(_Section):
     min_demos: int = Field(5, ge=1)
     near_radius_m: float = Field(0.8, gt=0)
     retries: int = Field(3, ge=0)
+    workers: int = Field(8, ge=1)  # threads reading demo metadata when listing the lake
+    cache_dir: str | None = ".cache/lake"  # local copies of S3 demo metadata (keyed by ETag); null = off
 
 
 class IngestParams(_Section):
+    """``ingest`` stage: which pose stream to read (None = found automatically; see hil/ingest.py)."""
+
     topic: str | None = None
     field: str | None = None
     child_frame: str | None = None
 
 
 class CalibrateParams(_Section):
+    """``calibrate`` stage: DTEC -> world fit (see hil/calibration.py)."""
+
     method: Literal["robust", "paper"] = "robust"
     outlier_threshold_m: float = Field(0.01, gt=0)
     correction: bool = False
+    correction_length_m: float = Field(1.5, gt=0)  # GP length scale of the residual field
+    correction_amplitude_m: float = Field(0.003, gt=0)  # GP prior amplitude (expected distortion)
+    correction_noise_m: float = Field(0.0005, gt=0)  # noise of a location's mean residual
 
 
 class TrajectoryParams(_Section):
+    """Smoothing, segmentation and resampling (see hil/trajectory.py)."""
+
     filter: Literal["adaptive", "savgol", "none"] = "adaptive"
-    window: float = Field(0.1, gt=0)
+    window: float = Field(0.1, gt=0)  # seconds: the adaptive filter's longest window / savgol's length
     threshold_m: float = Field(0.002, gt=0)
     steps_per_primitive: int = Field(32, ge=4)
+    spike_m: float = Field(0.01, gt=0)  # a sample this far from its running median is a tracker glitch
+    interp: Literal["linear", "cubic"] = "linear"
 
 
 class DatasetSpec(_Section):
@@ -125,10 +139,13 @@ class DatasetSpec(_Section):
     demo_ids: list[str] = []
     target: Vec3 = (2.95, 1.5, 2.0)
     target_tile: TileName = "2x2"
+    target_yaw_deg: float = 0.0  # yaw of the target grid (rotated grids: assemble.transform se3)
 
 
 class AssembleParams(_Section):
     transform: Literal["eq1", "se3"] = "se3"
+    set_radius_m: float = Field(0.05, gt=0)  # a demo set's demos lie within this of its declared location
+    contact_tol_m: float = Field(0.003, ge=0)  # allowed flange penetration while lower/release (noise)
     datasets: dict[str, DatasetSpec] = {
         "D1": DatasetSpec(sets=["d1"]),
         "D2": DatasetSpec(sets=["d1", "d2"]),
@@ -149,6 +166,7 @@ class TrainParams(_Section):
     gru_hidden: int = Field(32, ge=1)
     gru_epochs: int = Field(200, ge=1)
     samples: int = Field(16, ge=1)
+    gmr_components: int = Field(6, ge=1)
 
 
 class RobotParams(_Section):
@@ -160,6 +178,13 @@ class RobotParams(_Section):
     tool_frame: str = "tool0"
     tcp_offset_m: float = Field(0.2, ge=0)
     seed_deg: tuple[float, float, float, float, float, float] = (-107.0, -16.0, -114.0, 0.0, 40.0, 107.0)
+    wrist_joint: int | None = Field(4, ge=0)  # index of the wrist-bend joint (A5) for singularity checks
+    wrist_singular_deg: float = Field(2.0, ge=0)
+    limit_margin_deg: float = Field(1.0, ge=0)
+    max_jump_deg: float = Field(15.0, gt=0)  # a larger joint step between waypoints is a branch switch
+    ik_tolerance_m: float = Field(1e-5, gt=0)
+    velocity_scale: float = Field(0.9, gt=0, le=1)  # share of the URDF joint velocity limits used
+    joint_force_nm: float = Field(20000.0, gt=0)  # motor force for position control (URDF effort is 0)
 
 
 class ExecuteParams(_Section):
@@ -173,6 +198,12 @@ class ExecuteParams(_Section):
     calibration_noise_m: float = Field(0.0005, ge=0)
     success_tolerance_m: float = Field(0.005, gt=0)
     level_tolerance_deg: float = Field(1.0, gt=0)
+    # The robot's pick-up stand (tile centre, world, m). Not the DTEC worker's stand at (2.0, 0.4, 1.0):
+    # the KR120 cannot hold a tile tool-z-up that low (A5 would pass 130 deg), see hil/robot/execute.py.
+    stand: Vec3 = (2.3, 1.7, 1.5)
+    control_rate_hz: float = Field(20.0, gt=0)  # IK waypoints per second of the object path
+    approach_m: float = Field(0.12, gt=0)  # the tool comes up to the tile (and retracts) this far, along z
+    approach_s: float = Field(1.0, gt=0)
     robot: RobotParams = RobotParams()
 
 

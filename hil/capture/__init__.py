@@ -1,0 +1,1 @@
+"""Where demonstrations come from: the simulated training environment and ROS bag writing."""

@@ -1,0 +1,250 @@
+"""Write DTEC recordings as ROS bags through ``rosbags`` (no ROS install): ROS1, ROS2 sqlite3, ROS2 mcap.
+
+Topics (the contract, see ARCHITECTURE.md "Data contracts"):
+- ``/dtec/tile/pose`` geometry_msgs/PoseStamped: the tracked tile pose in the ROS-mapped DTEC frame,
+  ``header.frame_id = "dtec"``, ``header.stamp = start + t``; one message per *recorded* sample
+  (dropouts are simply absent). ROS1 ``header.seq`` is the sample index, so gaps are visible.
+- ``/dtec/primitive`` std_msgs/String: the name of the primitive that starts at this stamp.
+- ``/dtec/collision`` std_msgs/Bool: published at *every* sample of the simulation clock, including
+  the tracker's dropouts (the signal comes from the DTEC's physics, not from the tracker); its stamps
+  are a superset of the pose stamps, so readers may join on stamp or forward-fill.
+- ``/dtec/task`` std_msgs/String JSON, once at the start stamp: ``task.as_dict()`` + demonstrator, site,
+  tile, recorded_at (ISO 8601 UTC), software_version, kind.
+- calibration bags: ``/dtec/tile/pose`` (the held tracker), ``/dtec/calibration/point`` std_msgs/String
+  JSON ``{"name": ..., "world": [x, y, z]}`` when each hold starts, and ``/dtec/task``.
+
+Bag times (the log time of every message) equal the header stamps (ns since the Unix epoch). The
+ROS2 bags are rosbag2 version 8 (readable by rosbags and by rosbag2 from ROS 2 Iron on).
+Writing goes to a temporary sibling and is renamed into place, so a crash never leaves a half bag
+under the final name, and an existing bag is never replaced unless ``overwrite=True``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from hil.capture.demonstrator import CalibrationRecording, Demonstration
+
+BagFormat = Literal["ros1", "ros2", "mcap"]
+FORMATS: tuple[str, ...] = ("ros1", "ros2", "mcap")
+
+TOPIC_POSE = "/dtec/tile/pose"
+TOPIC_PRIMITIVE = "/dtec/primitive"
+TOPIC_COLLISION = "/dtec/collision"
+TOPIC_TASK = "/dtec/task"
+TOPIC_CALIBRATION_POINT = "/dtec/calibration/point"
+FRAME_ID = "dtec"
+
+_POSE_T = "geometry_msgs/msg/PoseStamped"
+_STRING_T = "std_msgs/msg/String"
+_BOOL_T = "std_msgs/msg/Bool"
+_ROS2_VERSION: Literal[8, 9] = 8
+
+
+def bag_path(path: str | Path, fmt: BagFormat) -> Path:
+    """The path a bag of format ``fmt`` gets: ``x.bag`` (a file) for ros1, a directory for ros2/mcap."""
+    if fmt not in FORMATS:
+        raise ValueError(f"format must be one of {list(FORMATS)}, got {fmt!r}")
+    p = Path(path)
+    if fmt == "ros1":
+        return p if p.suffix == ".bag" else p.with_name(p.name + ".bag")
+    return p.with_suffix("") if p.suffix == ".bag" else p
+
+
+@dataclass(frozen=True)
+class _Msg:
+    stamp_ns: int
+    topic: str
+    kind: str  # "pose" | "string" | "bool"
+    value: Any
+    seq: int = 0
+
+
+class _BagSink:
+    """One open bag of any of the three formats; serialises plain values into typed messages."""
+
+    def __init__(self, path: Path, fmt: BagFormat) -> None:
+        from rosbags.typesys import Stores, get_typestore
+
+        self.fmt = fmt
+        self.ros1 = fmt == "ros1"
+        self.ts = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
+        if self.ros1:
+            from rosbags.rosbag1 import Writer as Writer1
+
+            self.writer: Any = Writer1(path)
+        else:
+            from rosbags.rosbag2 import StoragePlugin
+            from rosbags.rosbag2 import Writer as Writer2
+
+            plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
+            self.writer = Writer2(path, version=_ROS2_VERSION, storage_plugin=plugin)
+        self.conns: dict[str, Any] = {}
+
+    def __enter__(self) -> _BagSink:
+        self.writer.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.writer.close()
+
+    def connect(self, topic: str, msgtype: str, latched: bool = False) -> None:
+        if self.ros1:
+            self.conns[topic] = self.writer.add_connection(
+                topic, msgtype, typestore=self.ts, latching=1 if latched else None
+            )
+        else:
+            self.conns[topic] = self.writer.add_connection(topic, msgtype, typestore=self.ts)
+
+    def _build(self, m: _Msg) -> tuple[object, str]:
+        T = self.ts.types
+        if m.kind == "string":
+            return T[_STRING_T](data=str(m.value)), _STRING_T
+        if m.kind == "bool":
+            return T[_BOOL_T](data=bool(m.value)), _BOOL_T
+        p = m.value
+        stamp = T["builtin_interfaces/msg/Time"](
+            sec=m.stamp_ns // 1_000_000_000, nanosec=m.stamp_ns % 1_000_000_000
+        )
+        if self.ros1:
+            header = T["std_msgs/msg/Header"](seq=m.seq, stamp=stamp, frame_id=FRAME_ID)
+        else:
+            header = T["std_msgs/msg/Header"](stamp=stamp, frame_id=FRAME_ID)
+        pose = T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
+            orientation=T["geometry_msgs/msg/Quaternion"](
+                x=float(p[3]), y=float(p[4]), z=float(p[5]), w=float(p[6])
+            ),
+        )
+        return T[_POSE_T](header=header, pose=pose), _POSE_T
+
+    def write(self, m: _Msg) -> None:
+        msg, typename = self._build(m)
+        data = self.ts.serialize_ros1(msg, typename) if self.ros1 else self.ts.serialize_cdr(msg, typename)
+        self.writer.write(self.conns[m.topic], m.stamp_ns, data)
+
+
+def _write_atomic(
+    path: str | Path, fmt: BagFormat, topics: list[tuple[str, str, bool]], msgs: list[_Msg], overwrite: bool
+) -> Path:
+    """Write ``msgs`` (sorted by stamp) to a temporary sibling, then rename it to the final bag path."""
+    final = bag_path(path, fmt)
+    if final.exists() and not overwrite:
+        raise FileExistsError(f"{final}: a bag already exists there (pass overwrite=True to replace it)")
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
+    try:
+        # The bag keeps its final name inside the temp dir: rosbag2 names its storage file after the
+        # directory, and metadata.yaml records that name.
+        inner = tmp / final.name
+        with _BagSink(inner, fmt) as sink:
+            for topic, msgtype, latched in topics:
+                sink.connect(topic, msgtype, latched)
+            for m in sorted(msgs, key=lambda m: m.stamp_ns):  # stable: same-stamp order is kept
+                sink.write(m)
+        if final.exists():  # overwrite=True: move the old bag aside only once the new one is complete
+            os.replace(final, tmp / (final.name + ".old"))
+        os.replace(inner, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+def _stamps(start_ns: int, t: np.ndarray) -> np.ndarray:
+    return start_ns + np.round(np.asarray(t) * 1e9).astype(np.int64)
+
+
+def demo_task_json(demo: Demonstration) -> str:
+    """The ``/dtec/task`` JSON of a demonstration (keys sorted, so bags are byte-reproducible)."""
+    m = demo.meta
+    d = {
+        **demo.task.as_dict(),
+        "kind": "demonstration",
+        "demonstrator": m.get("demonstrator"),
+        "site": m.get("site"),
+        "tile": demo.task.tile,
+        "recorded_at": m.get("recorded_at"),
+        "software_version": m.get("software_version"),
+        "rate_hz": m.get("rate_hz"),
+    }
+    return json.dumps(d, sort_keys=True)
+
+
+def write_demo_bag(
+    demo: Demonstration,
+    path: str | Path,
+    fmt: BagFormat = "ros1",
+    start_ns: int | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write ``demo`` as a bag of format ``fmt``; returns the bag path (``.bag`` file or a directory).
+
+    ``start_ns`` (ns since the epoch) defaults to ``demo.meta["start_ns"]``. Raises FileExistsError if
+    the bag exists and ``overwrite`` is False.
+    """
+    start = int(demo.meta["start_ns"]) if start_ns is None else int(start_ns)  # type: ignore[call-overload]
+    stamps = _stamps(start, demo.t)
+    msgs = [_Msg(start, TOPIC_TASK, "string", demo_task_json(demo))]
+    msgs += [
+        _Msg(int(s), TOPIC_PRIMITIVE, "string", name)
+        for s, (_, name) in zip(
+            _stamps(start, np.array([p[0] for p in demo.primitives])), demo.primitives, strict=True
+        )
+    ]
+    for k in range(len(demo.t)):
+        if demo.recorded[k]:
+            msgs.append(_Msg(int(stamps[k]), TOPIC_POSE, "pose", demo.pose_dtec[k], seq=k))
+        msgs.append(_Msg(int(stamps[k]), TOPIC_COLLISION, "bool", bool(demo.collision[k])))
+    topics = [
+        (TOPIC_TASK, _STRING_T, True),
+        (TOPIC_PRIMITIVE, _STRING_T, False),
+        (TOPIC_POSE, _POSE_T, False),
+        (TOPIC_COLLISION, _BOOL_T, False),
+    ]
+    return _write_atomic(path, fmt, topics, msgs, overwrite)
+
+
+def calibration_task_json(rec: CalibrationRecording) -> str:
+    """The ``/dtec/task`` JSON of a calibration recording."""
+    m = rec.meta
+    d = {
+        **rec.task.as_dict(),
+        "kind": "calibration",
+        "site": m.get("site"),
+        "tile": rec.task.tile,
+        "recorded_at": m.get("recorded_at"),
+        "software_version": m.get("software_version"),
+        "rate_hz": m.get("rate_hz"),
+    }
+    return json.dumps(d, sort_keys=True)
+
+
+def write_calibration_bag(
+    rec: CalibrationRecording,
+    path: str | Path,
+    fmt: BagFormat = "ros1",
+    start_ns: int | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Write a calibration recording as a bag; returns the bag path (see module docstring for topics)."""
+    start = int(rec.meta["start_ns"]) if start_ns is None else int(start_ns)  # type: ignore[call-overload]
+    stamps = _stamps(start, rec.t)
+    msgs = [_Msg(start, TOPIC_TASK, "string", calibration_task_json(rec))]
+    for t0, name in rec.holds:
+        point = json.dumps({"name": name, "world": [float(v) for v in rec.reference[name]]})
+        msgs.append(_Msg(int(_stamps(start, np.array([t0]))[0]), TOPIC_CALIBRATION_POINT, "string", point))
+    msgs += [_Msg(int(s), TOPIC_POSE, "pose", rec.pose_dtec[k], seq=k) for k, s in enumerate(stamps)]
+    topics = [
+        (TOPIC_TASK, _STRING_T, True),
+        (TOPIC_CALIBRATION_POINT, _STRING_T, False),
+        (TOPIC_POSE, _POSE_T, False),
+    ]
+    return _write_atomic(path, fmt, topics, msgs, overwrite)

@@ -1,0 +1,94 @@
+"""The ``demos`` stage: record the demonstration sets declared in ``params.yaml`` and push them to the lake.
+
+This is the embedded stand-in for workers demonstrating in the training environment: each declared
+set (``demos.sets``) is simulated, written as bags under ``incoming/<set>/`` and pushed to the lake
+(write-once, content-addressed, so re-running pushes nothing new). The calibration recording goes to
+``incoming/calibration/``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from hil.config import DemoSet, Params
+from hil.task import Task
+
+Progress = Callable[[str], None]
+
+
+def _set_task(s: DemoSet) -> Task:
+    return Task(location=s.location, tile=s.tile, n_cells=s.n_cells)
+
+
+def record_set(params: Params, s: DemoSet, out_dir: Path, count: int | None = None) -> list[Path]:
+    """Simulate one demo set and write its bags to ``out_dir``; returns the bag paths, in order."""
+    from hil.capture.bags import write_demo_bag
+    from hil.capture.demonstrator import simulate_set
+
+    d = params.demos
+    demos = simulate_set(
+        _set_task(s),
+        count=count if count is not None else s.count,
+        seed=s.seed,
+        poor_share=d.poor_share,
+        noise=d.noise,
+        dtec=d.dtec,
+        demonstrator=s.demonstrator,
+        site=s.site,
+    )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    suffix = {"ros1": ".bag", "ros2": "", "mcap": ""}[d.format]
+    paths = []
+    for k, demo in enumerate(demos):
+        tag = "poor" if demo.poor else "good"
+        paths.append(write_demo_bag(demo, out_dir / f"{s.name}-{k:03d}-{tag}{suffix}", d.format))
+    return paths
+
+
+def record_calibration(params: Params, out_dir: Path) -> Path:
+    """Simulate the calibration recording (4 corners + centre) and write it as one bag."""
+    from hil.capture.bags import write_calibration_bag
+    from hil.capture.demonstrator import simulate_calibration
+
+    d = params.demos
+    c = d.calibration
+    rec = simulate_calibration(
+        Task(location=c.location, tile=c.tile),
+        readings=c.readings,
+        seed=c.seed,
+        noise=d.noise,
+        dtec=d.dtec,
+        outlier_rate=c.outlier_rate,
+    )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    suffix = ".bag" if d.format == "ros1" else ""
+    return write_calibration_bag(rec, out_dir / f"calibration{suffix}", d.format)
+
+
+def run_demos(
+    params: Params, incoming: Path, lake_url: str | None = None, progress: Progress | None = None
+) -> dict[str, Any]:
+    """Record every declared set + the calibration recording and push the demos to the lake.
+
+    Returns ``{"sets": {name: {"bags": n, "pushed": n_new, "existing": n_old}}, "calibration": path}``.
+    """
+    from hil.lake.catalog import push_bag
+    from hil.lake.store import open_store
+
+    say = progress or (lambda _m: None)
+    store = open_store(lake_url or params.lake.url, params.lake.endpoint_url)
+    summary: dict[str, Any] = {"lake": store.url, "sets": {}}
+    for s in params.demos.sets:
+        bags = record_set(params, s, incoming / s.name)
+        created = 0
+        for bag in bags:
+            res = push_bag(store, bag, site=s.site, demonstrator=s.demonstrator)
+            created += int(res.created)
+        summary["sets"][s.name] = {"bags": len(bags), "pushed": created, "existing": len(bags) - created}
+        say(f"{s.name}: {len(bags)} demonstrations ({created} new in the lake)")
+    cal = record_calibration(params, incoming / "calibration")
+    summary["calibration"] = str(cal)
+    say(f"calibration recording: {cal}")
+    return summary

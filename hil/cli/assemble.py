@@ -1,0 +1,49 @@
+"""``hil assemble --dataset NAME --out DIR``: build federated datasets from the lake."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from hil.cli._common import ParamsOpt, SetOpt, get_params, user_errors
+
+
+def assemble(
+    dataset: list[str] | None = typer.Option(None, "--dataset", help="dataset name from assemble.datasets (repeatable; default: all)"),
+    out: Path | None = typer.Option(
+        None, "--out", help="with one --dataset: its directory; else the parent of <out>/<name> (default: data/datasets)"
+    ),
+    ingested: Path | None = typer.Option(None, "--ingested", help="ingested tables dir (default: data/ingested)"),
+    calibration: Path | None = typer.Option(
+        None, "--calibration", help="calibration artifact (default: data/calibration/calibration.json)"
+    ),
+    lake: str | None = typer.Option(None, "--lake", help="lake URL (default: $HIL_LAKE_URL or lake.url)"),
+    params_path: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """Select, calibrate, smooth, segment, resample and transform demos into datasets; print the summary."""
+    params = get_params(params_path, overrides)
+    unknown = [d for d in dataset or [] if d not in params.assemble.datasets]
+    if unknown:
+        from hil.cli._common import fail
+
+        fail(f"--dataset {unknown} not declared in assemble.datasets {sorted(params.assemble.datasets)}", code=2)
+    with user_errors():
+        from flows.assemble import assemble_flow
+
+        summary = assemble_flow(
+                params_path=str(params_path) if params_path else None,
+                overrides=list(overrides or []),
+                datasets=list(dataset) if dataset else None,
+                out=str(out) if out else None,
+                ingested=str(ingested) if ingested else None,
+                calibration=str(calibration) if calibration else None,
+                lake_url=lake,
+            )
+    typer.echo(json.dumps(summary, indent=2))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("assemble")(assemble)

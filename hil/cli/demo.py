@@ -1,0 +1,143 @@
+"""``hil demo``: record simulated demonstrations and calibration recordings as ROS bags."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from hil.cli._common import ParamsOpt, SetOpt, fail, get_params, user_errors
+
+demo_app = typer.Typer(
+    help="Simulated digital training environment: demonstrations and calibrations as bags."
+)
+
+_FORMAT_HELP = "bag format: ros1 (.bag file), ros2 (sqlite3 directory) or mcap (directory)"
+
+
+def _refuse_existing(paths: list[Path], overwrite: bool) -> None:
+    """Fail before simulating anything if a target bag exists (write-once unless --overwrite)."""
+    existing = [str(q) for q in paths if q.exists()]
+    if existing and not overwrite:
+        fail(f"{len(existing)} bag(s) already exist, e.g. {existing[0]}; pass --overwrite to replace them")
+
+
+def _check_format(fmt: str) -> str:
+    from hil.capture.bags import FORMATS
+
+    if fmt not in FORMATS:
+        raise ValueError(f"--format must be one of {list(FORMATS)}, got {fmt!r}")
+    return fmt
+
+
+@demo_app.command("simulate")
+def simulate(
+    location: tuple[float, float, float] = typer.Option(
+        ..., "--location", help="upper-left corner X Y Z of the first cell, world frame (m)"
+    ),
+    tile: str = typer.Option("2x2", "--tile", help="tile size: 2x2 or 1x1"),
+    count: int = typer.Option(5, "--count", help="number of good demonstrations"),
+    seed: int = typer.Option(0, "--seed", help="set seed (each demo derives its own)"),
+    fmt: str | None = typer.Option(None, "--format", help=_FORMAT_HELP + " (default: demos.format)"),
+    out: Path = typer.Option(..., "--out", help="directory to write the bags to"),
+    cells: int = typer.Option(1, "--cells", help="cells in a row to fill (multi-tile task)"),
+    poor_share: float | None = typer.Option(
+        None, "--poor-share", help="extra poor demos as a share of --count (default: demos.poor_share)"
+    ),
+    site: str = typer.Option(
+        "site-a", "--site", help="site name (also selects the room's tracker distortion)"
+    ),
+    demonstrator: str = typer.Option("worker-1", "--demonstrator", help="demonstrator name"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace bags that already exist"),
+    params: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """Simulate demonstrations of one task and write one bag each (noise/dtec from params ``demos``)."""
+    p = get_params(params, overrides)
+    with user_errors():
+        from hil.capture.bags import bag_path, write_demo_bag
+        from hil.capture.demonstrator import simulate_set
+        from hil.task import Task
+
+        bag_fmt = _check_format(fmt or p.demos.format)
+        share = p.demos.poor_share if poor_share is None else poor_share
+        task = Task(location=location, tile=tile, n_cells=cells)
+        if count < 1 or not 0.0 <= share <= 1.0:
+            raise ValueError(f"--count must be >= 1 and --poor-share in [0, 1], got {count} and {share}")
+        n_total = count + round(share * count)
+        targets = [
+            bag_path(out / f"{site}_{demonstrator}_{tile}_s{seed}_{k:03d}", bag_fmt) for k in range(n_total)
+        ]  # type: ignore[arg-type]
+        _refuse_existing(targets, overwrite)
+        demos = simulate_set(
+            task, count, seed, share, p.demos.noise, p.demos.dtec, demonstrator=demonstrator, site=site
+        )
+        n_samples = 0
+        for d, target in zip(demos, targets, strict=True):
+            path = write_demo_bag(d, target, bag_fmt, overwrite=overwrite)  # type: ignore[arg-type]
+            n_samples += int(d.recorded.sum())
+            seq = " ".join(n for _, n in d.primitives)
+            typer.echo(
+                f"{path}  {d.duration:5.1f} s  {int(d.recorded.sum())} poses  "
+                f"collision={'yes' if d.collision.any() else 'no'}  [{seq}]"
+            )
+        n_poor = sum(d.poor for d in demos)
+        typer.echo(
+            f"wrote {len(demos)} {bag_fmt} bags ({len(demos) - n_poor} good, {n_poor} poor, "
+            f"{n_samples} pose samples) to {out}"
+        )
+
+
+@demo_app.command("calibration")
+def calibration(
+    location: tuple[float, float, float] | None = typer.Option(
+        None,
+        "--location",
+        help="upper-left corner X Y Z of the calibration cell (default: demos.calibration)",
+    ),
+    seed: int | None = typer.Option(None, "--seed", help="seed (default: demos.calibration.seed)"),
+    out: Path = typer.Option(..., "--out", help="directory to write the bag to"),
+    readings: int | None = typer.Option(None, "--readings", help="readings over the 5 holds"),
+    fmt: str | None = typer.Option(None, "--format", help=_FORMAT_HELP + " (default: demos.format)"),
+    tile: str | None = typer.Option(
+        None, "--tile", help="grid of this tile size (default: demos.calibration)"
+    ),
+    site: str = typer.Option("site-a", "--site", help="site name (selects the room's tracker distortion)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a bag that already exists"),
+    params: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """Simulate a calibration recording (tracker in a jig at 4 corners + centre) and write it as a bag."""
+    p = get_params(params, overrides)
+    c = p.demos.calibration
+    with user_errors():
+        from hil.capture.bags import bag_path, write_calibration_bag
+        from hil.capture.demonstrator import room_seed_for, simulate_calibration
+        from hil.task import Task
+
+        bag_fmt = _check_format(fmt or p.demos.format)
+        task = Task(location=location or c.location, tile=tile or c.tile)
+        s = c.seed if seed is None else seed
+        rec = simulate_calibration(
+            task,
+            readings=c.readings if readings is None else readings,
+            seed=s,
+            noise=p.demos.noise,
+            dtec=p.demos.dtec,
+            outlier_rate=c.outlier_rate,
+            room_seed=room_seed_for(site),
+            hold_rotation_deg=c.hold_rotation_deg,
+            site=site,
+        )
+        target = bag_path(out / f"calibration_{site}_{task.tile}_s{s}", bag_fmt)  # type: ignore[arg-type]
+        _refuse_existing([target], overwrite)
+        path = write_calibration_bag(rec, target, bag_fmt, overwrite=overwrite)  # type: ignore[arg-type]
+        typer.echo(
+            f"{path}  {len(rec.t)} readings over {len(rec.holds)} holds, {int(rec.outlier.sum())} outliers"
+        )
+        typer.echo(f"wrote 1 {bag_fmt} calibration bag to {out}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``demo`` command group to the ``hil`` app."""
+    app.add_typer(demo_app, name="demo")

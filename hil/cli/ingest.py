@@ -1,0 +1,66 @@
+"""``hil ingest BAG... --out DIR``: bags -> canonical trajectory table, demo metadata, quality report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from hil.cli._common import ParamsOpt, SetOpt, echo_err, get_params, user_errors
+
+
+def ingest(
+    bags: list[Path] = typer.Argument(..., help="ROS1 .bag files, ROS2 bag directories, .db3 or .mcap files"),
+    out: Path | None = typer.Option(None, "--out", help="output directory (default: data/ingested)"),
+    topic: str | None = typer.Option(
+        None, "--topic", help="pose topic (default: /dtec/tile/pose, else the busiest)"
+    ),
+    field: str | None = typer.Option(None, "--field", help="dotted path to the pose in a custom message"),
+    child_frame: str | None = typer.Option(
+        None, "--child-frame", help="TF child frame (default: the most frequent)"
+    ),
+    as_json: bool = typer.Option(False, "--json", help="print the quality report as JSON on stdout"),
+    params_path: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """Ingest pose bags; one line per file; exit 1 if any file failed (the good ones are still written)."""
+    from hil import paths
+    from hil.ingest import ingest_many, quality_dict
+
+    params = get_params(params_path, overrides).ingest
+    out_dir = out if out is not None else paths.ingested_dir()
+    with user_errors():
+        summary = ingest_many(
+            list(bags),
+            out_dir,
+            topic=topic if topic is not None else params.topic,
+            field=field if field is not None else params.field,
+            child_frame=child_frame if child_frame is not None else params.child_frame,
+        )
+    # With --json stdout carries only the JSON document; the per-file lines go to stderr.
+    say = echo_err if as_json else typer.echo
+    for rep in summary.reports:
+        if rep["ok"]:
+            rate = f"{rep['rate_hz']:.1f} Hz" if rep["rate_hz"] else "unknown rate"
+            extra = f", child frame {rep['child_frame']}" if rep.get("child_frame") else ""
+            extra += ", position only" if rep["position_only"] else ""
+            say(
+                f"ok: {rep['source']}: {rep['n_samples']} samples from {rep['topic']} at {rate} "
+                f"({rep['time_source']} time{extra})"
+            )
+        else:
+            say(f"error: {rep['error']}")
+    if summary.outputs:
+        say(f"wrote {', '.join(str(p) for p in summary.outputs.values())}")
+    else:
+        say(f"nothing written to {out_dir}: no file ingested")
+    if as_json:
+        typer.echo(json.dumps(quality_dict(summary), indent=2))
+    if not summary.ok:
+        raise typer.Exit(1)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``ingest`` command to the ``hil`` app."""
+    app.command("ingest")(ingest)

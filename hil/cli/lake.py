@@ -1,0 +1,209 @@
+"""``hil lake push|ls|pull|check``: the demonstration lake from the command line.
+
+Every command takes ``--lake URL`` (default ``$HIL_LAKE_URL``, else params ``lake.url``), ``--params``
+and ``--set``. The S3 endpoint comes from ``$AWS_ENDPOINT_URL`` or ``lake.endpoint_url``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import typer
+
+from hil.cli._common import ParamsOpt, SetOpt, echo_err, get_params, user_errors
+
+if TYPE_CHECKING:
+    from hil.config import LakeParams
+    from hil.lake.catalog import DemoRecord
+    from hil.lake.store import ObjectStore
+
+lake_app = typer.Typer(help="The demonstration lake: push bags, list, pull, check data sufficiency.", no_args_is_help=True)
+
+LakeOpt = typer.Option(None, "--lake", help="lake URL: s3://bucket/prefix, file:///dir or a path (default: $HIL_LAKE_URL or lake.url)")
+TileOpt = typer.Option(None, "--tile", help="only demos of this tile size (1x1, 2x2)")
+NearOpt = typer.Option(None, "--near", help="only demos whose task location is near X Y Z (world, m)")
+RadiusOpt = typer.Option(None, "--radius", help="radius for --near in metres (default: lake.near_radius_m)")
+SiteOpt = typer.Option(None, "--site", help="only demos from this site")
+DemonstratorOpt = typer.Option(None, "--demonstrator", help="only demos by this demonstrator")
+
+
+@contextmanager
+def _errors() -> Iterator[None]:
+    """``user_errors`` plus lake/storage failures: one line naming the cause, exit 1."""
+    from hil.lake.store import LakeError
+
+    with user_errors():
+        try:
+            yield
+        except LakeError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(1) from None
+
+
+def _open(params_path: Path | None, overrides: list[str] | None, lake: str | None) -> tuple[LakeParams, ObjectStore]:
+    from hil.lake.store import store_from_params
+
+    params = get_params(params_path, overrides).lake
+    with _errors():
+        store = store_from_params(params, lake)
+    return params, store
+
+
+def _near(near: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+    return None if near is None else (float(near[0]), float(near[1]), float(near[2]))
+
+
+def _fmt_loc(rec: DemoRecord) -> str:
+    return "-" if rec.location is None else "({:.3f}, {:.3f}, {:.3f})".format(*rec.location)
+
+
+def _print_table(records: list[DemoRecord]) -> None:
+    header = f"{'demo_id':<14}{'kind':<6}{'tile':<6}{'location (m)':<26}{'site':<12}{'demonstrator':<14}{'MB':>8}  source"
+    typer.echo(header)
+    for r in records:
+        typer.echo(
+            f"{r.demo_id[:12]:<14}{r.kind:<6}{r.tile or '-':<6}{_fmt_loc(r):<26}{r.site or '-':<12}"
+            f"{r.demonstrator or '-':<14}{r.size / 1e6:>8.2f}  {r.source}"
+        )
+
+
+@lake_app.command("push")
+def push(
+    bags: list[Path] = typer.Argument(..., help="ROS1 .bag files, ROS2 bag directories, .db3 or .mcap files"),
+    site: str | None = typer.Option(None, "--site", help="site name (default: from the bag's /dtec/task)"),
+    demonstrator: str | None = typer.Option(None, "--demonstrator", help="demonstrator (default: from the bag)"),
+    lake: str | None = LakeOpt,
+    params_path: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """Upload bags (write-once, by content hash); exit 1 if any bag failed (the others are still pushed)."""
+    from hil.lake.catalog import push_bags
+
+    _, store = _open(params_path, overrides, lake)
+    with _errors():
+        done, errors = push_bags(store, bags, site=site, demonstrator=demonstrator)
+    for path, res in done:
+        state = "pushed" if res.created else "already in lake"
+        typer.echo(f"{state}: {path} -> {res.demo_id[:12]}")
+    for path, msg in errors:
+        echo_err(f"error: {path}: {msg}" if str(path) not in msg else f"error: {msg}")
+    typer.echo(f"{sum(r.created for _, r in done)} pushed, {sum(not r.created for _, r in done)} already in lake, "
+               f"{len(errors)} failed -> {store.url}")
+    if errors:
+        raise typer.Exit(1)
+
+
+@lake_app.command("ls")
+def ls(
+    tile: str | None = TileOpt,
+    near: tuple[float, float, float] | None = NearOpt,
+    radius: float | None = RadiusOpt,
+    site: str | None = SiteOpt,
+    demonstrator: str | None = DemonstratorOpt,
+    as_json: bool = typer.Option(False, "--json", help="print the metadata records as a JSON list"),
+    lake: str | None = LakeOpt,
+    params_path: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """List demos (optionally only those similar to a task: same tile, location within a radius)."""
+    from hil.lake.catalog import list_demos
+
+    params, store = _open(params_path, overrides, lake)
+    with _errors():
+        recs = list_demos(
+            store,
+            tile=tile,
+            near=_near(near),
+            radius=radius if radius is not None else params.near_radius_m,
+            site=site,
+            demonstrator=demonstrator,
+            workers=params.workers,
+        )
+    if as_json:
+        typer.echo(json.dumps([r.to_json() for r in recs], indent=1))
+        return
+    _print_table(recs)
+    typer.echo(f"{len(recs)} demos in {store.url}")
+
+
+@lake_app.command("pull")
+def pull_cmd(
+    out: Path = typer.Option(..., "--out", help="directory to write <demo_id>.bag | <demo_id>/ and <demo_id>.json"),
+    tile: str | None = TileOpt,
+    near: tuple[float, float, float] | None = NearOpt,
+    radius: float | None = RadiusOpt,
+    site: str | None = SiteOpt,
+    demonstrator: str | None = DemonstratorOpt,
+    ids: list[str] | None = typer.Option(None, "--id", help="only this demo id (or id prefix); repeatable"),
+    lake: str | None = LakeOpt,
+    params_path: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """Download matching demos, verifying every file's sha256; exit 1 if any object was corrupt or missing."""
+    from hil.lake.catalog import DemoQuery, PullError, pull
+
+    params, store = _open(params_path, overrides, lake)
+    with _errors():
+        q = DemoQuery(
+            tile=tile,
+            near=_near(near),
+            radius=radius if radius is not None else params.near_radius_m,
+            site=site,
+            demonstrator=demonstrator,
+            demo_ids=tuple(ids or ()),
+        )
+        try:
+            got = pull(store, out, q, workers=params.workers)
+        except PullError as e:
+            for p in e.pulled:
+                typer.echo(f"pulled: {p}")
+            for msg in e.errors:
+                echo_err(f"error: {msg}")
+            typer.echo(f"{len(e.pulled)} pulled, {len(e.errors)} refused -> {out}")
+            raise typer.Exit(1) from None
+    for p in got:
+        typer.echo(f"pulled: {p}")
+    typer.echo(f"{len(got)} demos pulled from {store.url} -> {out}")
+
+
+@lake_app.command("check")
+def check(
+    location: tuple[float, float, float] = typer.Option(..., "--location", help="task cell location X Y Z (world, m)"),
+    tile: str = typer.Option(..., "--tile", help="tile size of the task (1x1, 2x2)"),
+    min_demos: int | None = typer.Option(None, "--min-demos", help="demos needed (default: lake.min_demos)"),
+    radius: float | None = RadiusOpt,
+    as_json: bool = typer.Option(False, "--json", help="print the answer as JSON"),
+    lake: str | None = LakeOpt,
+    params_path: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """Is there enough related data in the lake for this task? If not, how many more demos are needed (exit 0)."""
+    from hil.lake.catalog import check_sufficiency
+    from hil.task import tile_spec
+
+    params, store = _open(params_path, overrides, lake)
+    with _errors():
+        tile_spec(tile)
+        need = min_demos if min_demos is not None else params.min_demos
+        r = radius if radius is not None else params.near_radius_m
+        s = check_sufficiency(store, _near(location) or location, tile, need, r, workers=params.workers)
+    if as_json:
+        typer.echo(json.dumps({"lake": store.url, "location": list(location), "tile": tile, **s.to_json()}, indent=1))
+        return
+    where = "({:.3f}, {:.3f}, {:.3f})".format(*location)
+    if s.enough:
+        typer.echo(f"ENOUGH: {s.have} related demos ({tile} within {r} m of {where}), {need} needed")
+    else:
+        typer.echo(
+            f"NOT ENOUGH: {s.have} related demos ({tile} within {r} m of {where}), {need} needed: "
+            f"record {s.need_more} more"
+        )
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``lake`` command group to the ``hil`` app."""
+    app.add_typer(lake_app, name="lake")

@@ -1,0 +1,640 @@
+"""Object trajectory -> tool poses -> joint trajectory -> simulated execution -> the 5 mm criterion.
+
+Frames and units: world frame (z up), metres, radians, seconds; poses ``(n, 7)`` scalar-last. An
+*object path* is the tile's pose over time (robot independent: from a demonstration or a learned
+policy's rollout). The robot holds the tile at its centre with tool z up (the TCP frame = the tile
+frame; :mod:`hil.robot.kinematics` adds the TCP offset), so the path is the TCP path.
+
+A trial: take an object path, vary what varies on site (the tile's pick-up pose, the policy's latent
+sample, a small calibration offset between the robot and the grid), smooth it (the paper's adaptive
+window filter, :func:`hil.trajectory.smooth`), add the robot's own approach from below and retract,
+solve IK along it (one branch, warm started), re-time within the joint velocity limits, execute in
+the pybullet scene and score. Failure reasons are the exact strings of :mod:`hil.robot.sim`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil.config import ExecuteParams, Params, TrajectoryParams
+from hil.geometry import Array, matrix_to_quat, quat_mul, quat_to_matrix, rot_z
+from hil.robot.sim import (
+    JOINT_LIMIT,
+    UNREACHABLE,
+    FAILURE_REASONS,
+    CeilingScene,
+    failure_reason,
+    score_placement,
+)
+from hil.task import Task
+
+EXECUTION_FILE = "execution.json"
+# The paper's Table 3 (5 trials per cell): success rate at the original and the new location.
+PAPER_TABLE3: dict[str, dict[str, float]] = {
+    "D1": {"original": 0.8, "new": 0.0},
+    "D3": {"original": 1.0, "new": 0.8},
+}
+PAPER_TRIALS = 5
+# Primitives during which the tracked pose is the empty hand, not the tile: the robot skips them.
+_HAND_ONLY = frozenset({"approach"})
+
+
+@dataclass
+class ObjectPath:
+    """A tile trajectory: ``t (n,)`` s, ``pose_world (n, 7)``, ``primitive (n,)`` names."""
+
+    t: Array
+    pose_world: Array
+    primitive: NDArray[np.str_]
+
+    def __post_init__(self) -> None:
+        self.t = np.asarray(self.t, dtype=float)
+        self.pose_world = np.asarray(self.pose_world, dtype=float)
+        self.primitive = np.asarray(self.primitive).astype(str)
+        n = len(self.t)
+        if self.pose_world.shape != (n, 7) or self.primitive.shape != (n,):
+            raise ValueError(
+                f"object path: t {self.t.shape}, pose_world {self.pose_world.shape}, primitive "
+                f"{self.primitive.shape} do not agree (need (n,), (n, 7), (n,))"
+            )
+        if n < 2 or np.any(np.diff(self.t) <= 0):
+            raise ValueError("object path: need >= 2 samples with strictly increasing t")
+
+    def first(self, name: str) -> int | None:
+        """Index of the first sample of primitive ``name`` (None if absent)."""
+        idx = np.flatnonzero(self.primitive == name)
+        return int(idx[0]) if len(idx) else None
+
+    def held(self) -> ObjectPath:
+        """The part where the tile is in the hand (drops the empty-hand ``approach``)."""
+        keep = ~np.isin(self.primitive, list(_HAND_ONLY))
+        if keep.sum() < 2:
+            raise ValueError("object path has no tile-held samples (only 'approach')")
+        return ObjectPath(self.t[keep] - self.t[keep][0], self.pose_world[keep], self.primitive[keep])
+
+    def resample(self, rate_hz: float) -> ObjectPath:
+        """Resample at ``rate_hz`` (linear positions, slerp orientations, labels by nearest-earlier)."""
+        from hil.trajectory import interpolate_poses
+
+        tn = np.arange(self.t[0], self.t[-1], 1.0 / rate_hz)
+        if tn[-1] < self.t[-1] - 1e-9:
+            tn = np.append(tn, self.t[-1])
+        idx = np.clip(np.searchsorted(self.t, tn + 1e-9, side="right") - 1, 0, len(self.t) - 1)
+        return ObjectPath(tn, interpolate_poses(self.t, self.pose_world, tn), self.primitive[idx])
+
+
+def demo_path(demo: Any) -> ObjectPath:
+    """The noise-free object path of a :class:`hil.capture.demonstrator.Demonstration`."""
+    return ObjectPath(demo.t, demo.pose_world, demo.primitive_labels())
+
+
+def rollout_path(rollout: Any) -> ObjectPath:
+    """The object path of a policy :class:`hil.skills.policy.Rollout`."""
+    return ObjectPath(rollout.t, rollout.pose_world, rollout.primitive)
+
+
+def stand_pose(ep: ExecuteParams, task: Task, offset: Array | None = None, yaw: float = 0.0) -> Array:
+    """The tile's pose ``(7,)`` on the robot's pick-up stand (``execute.stand``, level), world.
+
+    ``offset`` ``(3,)`` m and ``yaw`` rad perturb it (the on-site pick-up variation).
+    """
+    p = np.asarray(ep.stand, dtype=float).copy()
+    if offset is not None:
+        p = p + np.asarray(offset, dtype=float)
+    return np.concatenate([p, matrix_to_quat(rot_z(task.yaw + yaw))])
+
+
+# ---------------------------------------------------------------------------------- trial variations
+def _blend_weight(path: ObjectPath) -> Array:
+    """1 at the pick-up, falling smoothly to 0 at the end of ``transport`` (before the grid)."""
+    end = path.first("tilt")
+    if end is None:
+        end = path.first("insert")
+    if end is None or end == 0:
+        end = max(1, len(path.t) // 3)
+    s = np.clip(np.arange(len(path.t)) / end, 0.0, 1.0)
+    return 1.0 - (3 * s**2 - 2 * s**3)
+
+
+def retarget_start(path: ObjectPath, start_pose: Array) -> ObjectPath:
+    """Move a path's pick-up to ``start_pose (7,)``; the difference fades out before the grid.
+
+    Position and yaw differences are blended with a smooth weight (1 at the pick-up, 0 from the start
+    of ``tilt``), so the installation part of the path is untouched. Used for replays; a policy
+    rollout takes the pick-up pose as its input instead.
+    """
+    w = _blend_weight(path)
+    start_pose = np.asarray(start_pose, dtype=float)
+    dp = start_pose[:3] - path.pose_world[0, :3]
+    R0, R1 = quat_to_matrix(path.pose_world[0, 3:7]), quat_to_matrix(start_pose[3:7])
+    dyaw = math.atan2(R1[1, 0], R1[0, 0]) - math.atan2(R0[1, 0], R0[0, 0])
+    dyaw = (dyaw + math.pi) % (2 * math.pi) - math.pi
+    out = path.pose_world.copy()
+    out[:, :3] += w[:, None] * dp
+    qz = np.stack([np.zeros_like(w), np.zeros_like(w), np.sin(w * dyaw / 2), np.cos(w * dyaw / 2)], axis=1)
+    out[:, 3:7] = quat_mul(qz, out[:, 3:7])
+    return ObjectPath(path.t, out, path.primitive)
+
+
+def offset_after_pickup(path: ObjectPath, delta: Array) -> ObjectPath:
+    """Shift the grid-side part of a path by ``delta (3,)`` m: a robot-to-grid calibration error.
+
+    The pick-up (seen by the robot directly) is not shifted; the shift fades in until ``tilt``.
+    """
+    w = 1.0 - _blend_weight(path)
+    out = path.pose_world.copy()
+    out[:, :3] += w[:, None] * np.asarray(delta, dtype=float)
+    return ObjectPath(path.t, out, path.primitive)
+
+
+def smooth_path(path: ObjectPath, cfg: TrajectoryParams) -> ObjectPath:
+    """The paper's adaptive smoothing before execution (:func:`hil.trajectory.smooth`)."""
+    from hil.trajectory import smooth
+
+    return ObjectPath(path.t, smooth(path.t, path.pose_world, cfg), path.primitive)
+
+
+# ---------------------------------------------------------------------------------- planning
+@dataclass
+class Plan:
+    """A joint trajectory ready to execute: ``q (m, nq)`` rad at ``t (m,)`` s, plus diagnostics.
+
+    Index ``grasp`` is where the tool reaches the tile on the stand, ``transit_end`` the first
+    ``lower`` sample, ``release`` the last tile-held sample (then the retract). ``reason`` is a
+    failure reason (``unreachable`` / ``joint_limit``) when no executable plan exists.
+    """
+
+    q: Array
+    t: Array
+    grasp: int
+    transit_end: int
+    release: int
+    reason: str | None = None
+    detail: str = ""
+    jumps: int = 0
+    limit_hits: int = 0
+    singular: int = 0
+    stretched: int = 0
+    ik_residual_max: float = 0.0
+
+
+def _linear_tcp(T_from: Array, dz: float, n: int) -> Array:
+    """``n`` TCP poses ``(n, 4, 4)`` moving ``dz`` m along world z from ``T_from``."""
+    out = np.repeat(T_from[None], n, axis=0)
+    out[:, 2, 3] += np.linspace(0.0, dz, n)
+    return out
+
+
+def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Generator | None = None) -> Plan:
+    """IK along approach (from below) + object path + retract (down); time-parameterised.
+
+    ``kin`` is a :class:`hil.robot.kinematics.Kinematics`. Failed waypoints are diagnosed: if the same
+    pose is solvable with the joint limits lifted, the reason is ``joint_limit``, else ``unreachable``;
+    a branch jump (no continuous motion on one branch) is ``unreachable`` too.
+    """
+    from hil.geometry import pose_to_matrix
+
+    robot = ep.robot
+    T_obj = pose_to_matrix(path.pose_world)
+    rate = ep.control_rate_hz
+    n_app = max(2, int(round(ep.approach_s * rate)))
+    approach = _linear_tcp(T_obj[0], -ep.approach_m, n_app)[::-1]
+    retract = _linear_tcp(T_obj[-1], -ep.approach_m, n_app)
+    T_all = np.concatenate([approach, T_obj[1:], retract[1:]])
+    t_all = np.concatenate(
+        [
+            np.linspace(0.0, ep.approach_s, n_app),
+            ep.approach_s + path.t[1:],
+            ep.approach_s + path.t[-1] + np.linspace(0.0, ep.approach_s, n_app)[1:],
+        ]
+    )
+    grasp = n_app - 1
+    lower = path.first("lower")
+    transit_end = grasp + (lower if lower is not None else len(path.t) - 1)
+    release = grasp + len(path.t) - 1
+    traj = kin.ik_path(T_all, tol=robot.ik_tolerance_m, max_jump_rad=math.radians(robot.max_jump_deg), rng=rng)
+    plan = Plan(
+        q=traj.q,
+        t=t_all,
+        grasp=grasp,
+        transit_end=transit_end,
+        release=release,
+        jumps=len(traj.jumps),
+        limit_hits=len(traj.limit_hits),
+        singular=len(traj.singular),
+        ik_residual_max=float(np.max(traj.residual)),
+    )
+    if traj.failed:
+        i = traj.failed[0]
+        seed = traj.q[i - 1] if i else kin.seed
+        free = kin.ik(T_all[i], seed, tol=robot.ik_tolerance_m, respect_limits=False, restarts=6, rng=rng)
+        plan.reason = JOINT_LIMIT if free.success else UNREACHABLE
+        where = "approach" if i < grasp else ("retract" if i > release else str(path.primitive[i - grasp]))
+        plan.detail = f"{len(traj.failed)} waypoints without IK solution, first at {where} (t={t_all[i]:.2f} s)"
+        return plan
+    if traj.jumps:
+        plan.reason = UNREACHABLE
+        plan.detail = f"branch jump at {len(traj.jumps)} waypoints (first t={t_all[traj.jumps[0]]:.2f} s)"
+        return plan
+    plan.t, plan.stretched = kin.time_parameterize(traj.q, t_all, robot.velocity_scale)
+    return plan
+
+
+# ---------------------------------------------------------------------------------- one trial
+@dataclass
+class TrialSpec:
+    """Everything a worker needs for one trial (plain data, so it crosses process boundaries)."""
+
+    trial: int
+    seed: int
+    task: dict[str, Any]
+    path_t: Array
+    path_pose: Array
+    path_primitive: list[str]
+    pickup_pose: Array
+    params: dict[str, Any]
+    render_dir: str | None = None
+
+
+@dataclass
+class TrialRecord:
+    """The outcome of one trial (JSON-ready)."""
+
+    trial: int
+    seed: int
+    success: bool
+    reason: str | None
+    detail: str = ""
+    placement_error_m: float | None = None
+    horizontal_error_m: float | None = None
+    height_error_m: float | None = None
+    tilt_deg: float | None = None
+    robot_grid_contacts: int = 0
+    robot_contact_links: list[str] = field(default_factory=list)
+    robot_stand_contacts: int = 0
+    tile_grid_transit_contacts: int = 0
+    jerk_rms: float = 0.0
+    jerk_max: float = 0.0
+    duration_s: float = 0.0
+    stretched_segments: int = 0
+    wrist_singular_waypoints: int = 0
+    limit_margin_waypoints: int = 0
+    max_tracking_error_rad: float = 0.0
+    wall_s: float = 0.0
+    final_tile_pose: list[float] | None = None
+
+
+# One kinematic model per worker process: loading the URDF costs more than a trial's IK.
+_KIN_CACHE: dict[str, Any] = {}
+
+
+def _kinematics(params: Params) -> Any:
+    from hil.robot.kinematics import Kinematics
+
+    key = params.execute.robot.model_dump_json()
+    if key not in _KIN_CACHE:
+        _KIN_CACHE[key] = Kinematics.from_params(params.execute.robot)
+    return _KIN_CACHE[key]
+
+
+def run_trial(spec: TrialSpec) -> TrialRecord:
+    """Plan and simulate one trial; never raises for a failed execution (it is a record)."""
+    from hil.robot.kinematics import joint_jerk
+
+    wall0 = time.perf_counter()
+    params = Params.model_validate(spec.params)
+    ep = params.execute
+    task = Task.from_dict(spec.task)
+    path = ObjectPath(spec.path_t, spec.path_pose, np.asarray(spec.path_primitive))
+    kin = _kinematics(params)
+    rng = np.random.default_rng(spec.seed)
+    plan = plan_path(kin, path, ep, rng)
+    rec = TrialRecord(trial=spec.trial, seed=spec.seed, success=False, reason=plan.reason, detail=plan.detail)
+    rec.wrist_singular_waypoints, rec.limit_margin_waypoints = plan.singular, plan.limit_hits
+    if plan.reason is not None:
+        rec.wall_s = time.perf_counter() - wall0
+        return rec
+    jerk = joint_jerk(plan.q, plan.t)
+    rec.jerk_rms, rec.jerk_max, rec.stretched_segments = jerk["rms"], jerk["max"], plan.stretched
+    rec.duration_s = float(plan.t[-1] - plan.t[0])
+    snapshots: dict[int, Path] = {}
+    if spec.render_dir:
+        d = Path(spec.render_dir)
+        ins = path.first("insert")
+        lvl = path.first("level")
+        snapshots = {plan.grasp: d / f"trial{spec.trial:03d}_0_grasp.png"}
+        if ins is not None:
+            snapshots[plan.grasp + ins] = d / f"trial{spec.trial:03d}_1_insert.png"
+        if lvl is not None:
+            snapshots[plan.grasp + lvl] = d / f"trial{spec.trial:03d}_2_level.png"
+        snapshots[plan.release] = d / f"trial{spec.trial:03d}_3_release.png"
+    with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
+        res = scene.execute(
+            plan.q,
+            plan.t,
+            grasp_index=plan.grasp,
+            transit_end=plan.transit_end,
+            release_index=plan.release,
+            snapshots=snapshots,
+        )
+        if spec.render_dir:
+            scene.render(Path(spec.render_dir) / f"trial{spec.trial:03d}_4_final.png")
+    pl = score_placement(res.final_tile_pose, task, 0, ep.success_tolerance_m, ep.level_tolerance_deg)
+    rec.reason = failure_reason(res, pl)
+    rec.success = rec.reason is None
+    rec.placement_error_m = pl.position_error_m
+    rec.horizontal_error_m = pl.horizontal_error_m
+    rec.height_error_m = pl.height_error_m
+    rec.tilt_deg = pl.tilt_deg
+    rec.robot_grid_contacts = len(res.robot_grid_contacts)
+    rec.robot_contact_links = sorted({c.link for c in res.robot_grid_contacts})
+    rec.robot_stand_contacts = len(res.robot_stand_contacts)
+    rec.tile_grid_transit_contacts = len(res.tile_grid_transit_contacts)
+    rec.max_tracking_error_rad = res.max_tracking_error_rad
+    rec.final_tile_pose = [float(v) for v in res.final_tile_pose]
+    if rec.reason is not None and not rec.detail:
+        rec.detail = _describe(rec)
+    rec.wall_s = time.perf_counter() - wall0
+    return rec
+
+
+def _describe(rec: TrialRecord) -> str:
+    if rec.robot_grid_contacts:
+        return f"robot touched the grid ({', '.join(rec.robot_contact_links)})"
+    return (
+        f"tile at {1000 * (rec.placement_error_m or 0):.1f} mm, tilt {rec.tilt_deg or 0:.2f} deg, "
+        f"height {1000 * (rec.height_error_m or 0):+.1f} mm"
+    )
+
+
+# ---------------------------------------------------------------------------------- many trials
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a success proportion ``k / n`` (95 % for ``z = 1.96``)."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def summarize(records: Sequence[TrialRecord]) -> dict[str, Any]:
+    """Success rate, Wilson 95 % CI, failures by reason, placement error (median, max), timing."""
+    n = len(records)
+    k = sum(r.success for r in records)
+    errs = [r.placement_error_m for r in records if r.placement_error_m is not None]
+    failures = {reason: sum(r.reason == reason for r in records) for reason in FAILURE_REASONS}
+    lo, hi = wilson_interval(k, n)
+    return {
+        "trials": n,
+        "successes": k,
+        "success_rate": k / n if n else 0.0,
+        "ci95": [lo, hi],
+        "failures": failures,
+        "placement_error_m": {
+            "median": float(np.median(errs)) if errs else None,
+            "max": float(np.max(errs)) if errs else None,
+        },
+        "jerk_rms": float(np.median([r.jerk_rms for r in records if r.duration_s > 0] or [0.0])),
+        "wall_s_per_trial": float(np.median([r.wall_s for r in records])) if records else 0.0,
+    }
+
+
+def trial_specs(
+    params: Params,
+    task: Task,
+    make_path: Any,
+    trials: int,
+    seed: int,
+    render_dir: Path | None = None,
+) -> list[TrialSpec]:
+    """Draw the per-trial variations and build the object path of each trial.
+
+    ``make_path(pickup_pose (7,), trial_seed) -> ObjectPath`` gives the tile path for a pick-up pose
+    (a policy rollout with ``sample=True``, or a retargeted replay). Per trial, from
+    ``numpy.random.default_rng([seed, trial])``: the pick-up offset (``pickup_noise_m``, horizontal,
+    plus up to 2 deg of yaw) and a calibration offset (``calibration_noise_m`` per axis).
+    """
+    ep = params.execute
+    specs = []
+    for i in range(trials):
+        rng = np.random.default_rng([seed, i])
+        off = np.array([*rng.normal(0.0, ep.pickup_noise_m, 2), 0.0])
+        pickup = stand_pose(ep, task, off, yaw=math.radians(float(rng.normal(0.0, 1.0))))
+        trial_seed = int(rng.integers(0, 2**31 - 1))
+        path = make_path(pickup, trial_seed).held()
+        path = offset_after_pickup(path, rng.normal(0.0, ep.calibration_noise_m, 3))
+        if params.trajectory.filter != "none":
+            path = smooth_path(path, params.trajectory)
+        path = path.resample(ep.control_rate_hz)
+        specs.append(
+            TrialSpec(
+                trial=i,
+                seed=trial_seed,
+                task=task.as_dict(),
+                path_t=path.t,
+                path_pose=path.pose_world,
+                path_primitive=[str(s) for s in path.primitive],
+                pickup_pose=pickup,
+                params=params.model_dump(mode="json"),
+                render_dir=str(render_dir) if render_dir is not None and i == 0 else None,
+            )
+        )
+    return specs
+
+
+def run_trials(specs: Sequence[TrialSpec], workers: int) -> list[TrialRecord]:
+    """Run trials, in ``workers`` processes when > 1 (each its own pybullet DIRECT client)."""
+    if workers <= 1 or len(specs) <= 1:
+        return [run_trial(s) for s in specs]
+    import multiprocessing as mp
+
+    # spawn: the parent may hold torch threads (policy rollouts), which fork would copy mid-state.
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(specs)), mp_context=ctx) as pool:
+        return list(pool.map(run_trial, specs, chunksize=max(1, len(specs) // (4 * workers))))
+
+
+# ---------------------------------------------------------------------------------- path sources
+def replay_source(params: Params, task: Task, demo: str) -> Any:
+    """``make_path`` for a demonstration replay: ``demo`` = ``sim[:SEED]`` or a bag file.
+
+    ``sim[:SEED]`` simulates a clean demonstration of ``task`` (:func:`simulate_demo`); a bag is
+    ingested (:mod:`hil.ingest`) and its world-frame path used as recorded (it must already be in the
+    world frame at ``task``). Each trial retargets the pick-up (:func:`retarget_start`).
+    """
+    if demo == "sim" or demo.startswith("sim:"):
+        from hil.capture.demonstrator import simulate_demo
+
+        seed = int(demo.split(":", 1)[1]) if ":" in demo else params.execute.seed
+        base = demo_path(simulate_demo(task, seed))
+    else:
+        base = _bag_path(Path(demo))
+
+    def make(pickup: Array, trial_seed: int) -> ObjectPath:
+        held = base.held()
+        return retarget_start(held, pickup)
+
+    return make
+
+
+def _bag_path(bag: Path) -> ObjectPath:
+    if not bag.exists():
+        raise FileNotFoundError(f"--demo: no such bag {bag}")
+    from hil import ingest
+
+    table = ingest.read_bag(bag) if hasattr(ingest, "read_bag") else None
+    if table is None:
+        raise ValueError(f"--demo {bag}: hil.ingest has no read_bag(); replay a simulated demo (--demo sim)")
+    df = table[0] if isinstance(table, tuple) else table
+    cols = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    return ObjectPath(df["t"].to_numpy(float), df[cols].to_numpy(float), df["primitive"].astype(str).to_numpy())
+
+
+def policy_source(model_dir: Path) -> Any:
+    """``make_path`` rolling a saved :class:`HILPolicy` out with a fresh latent sample per trial."""
+    from hil.skills.policy import HILPolicy
+
+    policy = HILPolicy.load(model_dir)
+
+    def make_for(task: Task) -> Any:
+        def make(pickup: Array, trial_seed: int) -> ObjectPath:
+            return rollout_path(policy.rollout(task, pickup, seed=trial_seed, sample=True))
+
+        return make
+
+    return make_for
+
+
+# ---------------------------------------------------------------------------------- entry points
+def execute_run(
+    params: Params,
+    task: Task,
+    make_path: Any,
+    out: Path,
+    *,
+    trials: int | None = None,
+    seed: int | None = None,
+    render: bool = False,
+    source: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run ``trials`` trials of one task and write ``out/execution.json``; returns the summary.
+
+    ``make_path(pickup_pose, seed) -> ObjectPath`` supplies each trial's object path. The file holds
+    the summary (success_rate, ci95, failures by reason, placement error), the task, the source and
+    every per-trial record. It is written atomically (a failed run leaves the previous file).
+    """
+    ep = params.execute
+    n = trials if trials is not None else ep.trials
+    s = seed if seed is not None else ep.seed
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    specs = trial_specs(params, task, make_path, n, s, out / "frames" if render else None)
+    records = run_trials(specs, ep.workers)
+    summary = summarize(records)
+    summary["wall_s"] = time.perf_counter() - t0
+    doc = {
+        **summary,
+        "task": task.as_dict(),
+        "seed": s,
+        "source": source or {},
+        "records": [asdict(r) for r in records],
+    }
+    _write_json(out / EXECUTION_FILE, doc)
+    return summary
+
+
+def _write_json(path: Path, doc: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(doc, indent=2, default=_json_default))
+    tmp.replace(path)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def run_execute(
+    params: Params,
+    models: Path,
+    out: Path,
+    *,
+    metrics: Path | None = None,
+    replay_fallback: bool = True,
+) -> dict[str, Any]:
+    """The DVC stage: Table-3 equivalent over ``execute.datasets`` x ``execute.locations``.
+
+    For each dataset, the policy in ``models/<name>/`` is executed ``execute.trials`` times at each
+    location; ``out/<name>/<location>/execution.json`` holds the trials and ``metrics`` (default
+    ``data/metrics/execution.json``) the table with the paper's numbers beside ours. A dataset
+    without a model is replayed from a clean simulated demonstration when ``replay_fallback`` (and
+    marked ``source: replay``), else it is an error.
+    """
+    from hil import paths
+
+    ep = params.execute
+    metrics = metrics or paths.metrics_dir() / "execution.json"
+    table: dict[str, Any] = {}
+    for name in ep.datasets:
+        model_dir = Path(models) / name
+        has_model = (model_dir / "policy.json").exists()
+        if not has_model and not replay_fallback:
+            raise FileNotFoundError(f"execute.datasets: no trained model for {name} at {model_dir}")
+        make_for = policy_source(model_dir) if has_model else None
+        table[name] = {}
+        for loc_name, loc in ep.locations.items():
+            task = Task(location=tuple(loc), tile=ep.tile)  # type: ignore[arg-type]
+            if make_for is not None:
+                make, source = make_for(task), {"kind": "policy", "model": str(model_dir)}
+            else:
+                make, source = replay_source(params, task, "sim"), {"kind": "replay", "demo": "sim"}
+            summary = execute_run(params, task, make, Path(out) / name / loc_name, source=source)
+            paper = PAPER_TABLE3.get(name, {}).get(loc_name)
+            table[name][loc_name] = {
+                "success_rate": summary["success_rate"],
+                "ci95": summary["ci95"],
+                "trials": summary["trials"],
+                "failures": summary["failures"],
+                "placement_error_m": summary["placement_error_m"],
+                "source": source["kind"],
+                "paper_success_rate": paper,
+                "paper_trials": PAPER_TRIALS if paper is not None else None,
+            }
+    metrics.parent.mkdir(parents=True, exist_ok=True)
+    _write_json(metrics, {"table3": table})
+    return {"table3": table, "metrics": str(metrics)}
+
+
+def replay_admissible(demo_world_poses: Array, task: Task, params: Params | None = None) -> bool:
+    """Whether the robot can execute this (transformed) demonstration at ``task``.
+
+    ``demo_world_poses (n, 7)`` is the tile path in the world (tile held: no ``approach`` samples).
+    Admissible = every pose has an IK solution within the joint limits on one continuous branch
+    (from the robot's approach from below to its retract). Kinematic only (no physics), so dataset
+    assembly can call it per demo: about 10-30 ms for a resampled demonstration.
+    """
+    params = params or Params()
+    poses = np.asarray(demo_world_poses, dtype=float)
+    if poses.ndim != 2 or poses.shape[1] != 7 or len(poses) < 2:
+        raise ValueError(f"demo_world_poses must be (n >= 2, 7), got {poses.shape}")
+    n = len(poses)
+    path = ObjectPath(np.arange(n) / params.execute.control_rate_hz, poses, np.full(n, "transport"))
+    plan = plan_path(_kinematics(params), path, params.execute)
+    return plan.reason is None

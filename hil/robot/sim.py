@@ -1,0 +1,446 @@
+"""The pybullet ceiling scene: the arm, the T-bar grid, the pick-up stand, the tile, the grasp.
+
+Frames and units: world frame (z up), metres, radians, seconds, kg; poses ``(7,)`` with scalar-last
+quaternions (pybullet's own order). Joint trajectories are ``q (n, nq)`` at times ``t (n,)``.
+
+The grid is one static body (a compound of the task's flange and web boxes, :meth:`Task.tbars`), so a
+single contact query covers it. The tile is a rigid box (``TileSpec`` side, thickness, mass) with
+friction; the grasp is a fixed constraint between the tool frame and the tile, made at the tile's
+actual pose relative to the tool (an off-centre grasp stays off-centre, as on site). The arm runs in
+position control with explicit motor forces (the URDF efforts are 0). pybullet runs DIRECT unless a
+GUI is asked for; each :class:`CeilingScene` owns its own physics client.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.geometry import Array, quat_angle, quat_to_matrix, tilt_angle
+from hil.task import Task
+
+# Failure reasons: exact strings, used in reports and metrics.
+UNREACHABLE = "unreachable"
+JOINT_LIMIT = "joint_limit"
+ROBOT_COLLISION = "robot_collision"
+TILE_JAMMED = "tile_jammed"
+MISPLACED = "misplaced"
+FAILURE_REASONS = (UNREACHABLE, JOINT_LIMIT, ROBOT_COLLISION, TILE_JAMMED, MISPLACED)
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence pybullet's C-level URDF warnings (they go straight to fd 1)."""
+    try:
+        fd = os.dup(1)
+    except OSError:
+        yield
+        return
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            yield
+    finally:
+        os.dup2(fd, 1)
+        os.close(fd)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Physics settings of the scene (SI units)."""
+
+    timestep: float = 1.0 / 240.0
+    joint_force_nm: float = 20000.0
+    position_gain: float = 0.3
+    velocity_gain: float = 1.0
+    tile_friction: float = 0.5
+    grid_friction: float = 0.5
+    grasp_force_n: float = 20000.0
+    settle_s: float = 0.6
+    contact_every: int = 2  # contact queries every k physics steps (contacts last longer than that)
+    penetration_m: float = 1e-4  # a contact this deep (or deeper) counts; grazing manifolds do not
+
+
+@dataclass
+class Contact:
+    """One recorded contact: simulation time (s), the robot (or tile) link name, depth (m, > 0)."""
+
+    t: float
+    link: str
+    depth: float
+
+
+@dataclass
+class SimResult:
+    """What happened in one execution: final tile pose ``(7,)``, contacts, tracking, timing."""
+
+    final_tile_pose: Array
+    robot_grid_contacts: list[Contact] = field(default_factory=list)
+    robot_stand_contacts: list[Contact] = field(default_factory=list)
+    tile_grid_transit_contacts: list[Contact] = field(default_factory=list)
+    max_tracking_error_rad: float = 0.0
+    sim_time_s: float = 0.0
+    steps: int = 0
+    wall_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class Placement:
+    """The 5 mm criterion applied to a final tile pose: errors (m, deg) and verdict."""
+
+    position_error_m: float
+    horizontal_error_m: float
+    height_error_m: float
+    tilt_deg: float
+    yaw_error_deg: float
+    seated: bool
+    level: bool
+    within_tolerance: bool
+
+
+def score_placement(
+    tile_pose: Array, task: Task, cell: int = 0, tolerance_m: float = 0.005, level_deg: float = 1.0
+) -> Placement:
+    """Compare a world tile pose ``(7,)`` with the cell's target pose (:meth:`Task.target_pose`).
+
+    Seated means resting on the flanges: centre height within 2 mm of the target (a tile on the web
+    tops sits 38 mm higher). Level means tilt <= ``level_deg``. Within tolerance means the centre is
+    within ``tolerance_m`` of the target centre (3-D distance).
+    """
+    target = task.target_pose(cell)
+    pose = np.asarray(tile_pose, dtype=float)
+    d = pose[:3] - target[:3]
+    tilt = math.degrees(float(tilt_angle(pose[3:7])))
+    # A square tile is symmetric under 90 deg yaw: report the smallest equivalent yaw error.
+    R = quat_to_matrix(pose[3:7])
+    Rt = quat_to_matrix(target[3:7])
+    yaw = math.degrees(math.atan2(R[1, 0], R[0, 0]) - math.atan2(Rt[1, 0], Rt[0, 0]))
+    yaw = (yaw + 45.0) % 90.0 - 45.0
+    seated = abs(float(d[2])) <= 0.002
+    level = tilt <= level_deg
+    return Placement(
+        position_error_m=float(np.linalg.norm(d)),
+        horizontal_error_m=float(np.linalg.norm(d[:2])),
+        height_error_m=float(d[2]),
+        tilt_deg=tilt,
+        yaw_error_deg=float(yaw),
+        seated=seated,
+        level=level,
+        within_tolerance=float(np.linalg.norm(d)) <= tolerance_m,
+    )
+
+
+def failure_reason(result: SimResult, placement: Placement) -> str | None:
+    """The failure reason of a simulated execution (None = success), in report order."""
+    if result.robot_grid_contacts:
+        return ROBOT_COLLISION
+    if not (placement.level and placement.seated):
+        return TILE_JAMMED
+    if not placement.within_tolerance:
+        return MISPLACED
+    return None
+
+
+class CeilingScene:
+    """A pybullet world with the arm at its base, the task's T-bar grid, a stand and a tile.
+
+    ``stand_pose`` ``(7,)`` is the tile's nominal pose on the stand (the stand is built under it);
+    ``robot`` is a :class:`hil.config.RobotParams`. Use as a context manager or call :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        task: Task,
+        robot: Any,
+        stand_pose: Array,
+        *,
+        config: SceneConfig | None = None,
+        gui: bool = False,
+    ) -> None:
+        import pybullet as p
+
+        from hil import paths
+
+        self.p = p
+        self.task = task
+        self.cfg = config or SceneConfig(joint_force_nm=float(robot.joint_force_nm))
+        self.client = p.connect(p.GUI if gui else p.DIRECT)
+        if self.client < 0:
+            raise RuntimeError("pybullet could not connect (GUI needs a display)")
+        c = self.client
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setTimeStep(self.cfg.timestep, physicsClientId=c)
+        urdf = Path(robot.urdf) if robot.urdf else paths.kr120_urdf()
+        yaw = math.radians(robot.base_yaw_deg)
+        with _quiet_stdout():
+            self.robot = p.loadURDF(
+                str(urdf),
+                basePosition=list(robot.base),
+                baseOrientation=[0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)],
+                useFixedBase=True,
+                physicsClientId=c,
+            )
+        self.link_index = {
+            p.getJointInfo(self.robot, i, physicsClientId=c)[12].decode(): i
+            for i in range(p.getNumJoints(self.robot, physicsClientId=c))
+        }
+        self.link_name = {v: k for k, v in self.link_index.items()}
+        self.link_name[-1] = "base_link"
+        self.arm = [
+            i
+            for i in range(p.getNumJoints(self.robot, physicsClientId=c))
+            if p.getJointInfo(self.robot, i, physicsClientId=c)[2] == p.JOINT_REVOLUTE
+        ]
+        if robot.tool_frame not in self.link_index:
+            raise ValueError(f"robot.tool_frame: {robot.tool_frame!r} is not a link of {urdf.name}")
+        self.tool = self.link_index[robot.tool_frame]
+        self.tcp_offset = float(robot.tcp_offset_m)
+        self.grid = self._build_grid()
+        self.stand = self._build_stand(np.asarray(stand_pose, dtype=float))
+        self.tile = self._build_tile()
+        self.grasp: int | None = None
+        self.place_tile(np.asarray(stand_pose, dtype=float))
+
+    # ------------------------------------------------------------------ building
+    def _build_grid(self) -> int:
+        p, c = self.p, self.client
+        boxes = self.task.tbars()
+        shape = p.createCollisionShapeArray(
+            shapeTypes=[p.GEOM_BOX] * len(boxes),
+            halfExtents=[list(b.half_extents) for b in boxes],
+            collisionFramePositions=[list(b.center) for b in boxes],
+            collisionFrameOrientations=[[0.0, 0.0, math.sin(b.yaw / 2), math.cos(b.yaw / 2)] for b in boxes],
+            physicsClientId=c,
+        )
+        visual = p.createVisualShapeArray(
+            shapeTypes=[p.GEOM_BOX] * len(boxes),
+            halfExtents=[list(b.half_extents) for b in boxes],
+            visualFramePositions=[list(b.center) for b in boxes],
+            visualFrameOrientations=[[0.0, 0.0, math.sin(b.yaw / 2), math.cos(b.yaw / 2)] for b in boxes],
+            rgbaColors=[[0.85, 0.85, 0.85, 1.0]] * len(boxes),
+            physicsClientId=c,
+        )
+        body = p.createMultiBody(0.0, shape, visual, physicsClientId=c)
+        p.changeDynamics(body, -1, lateralFriction=self.cfg.grid_friction, physicsClientId=c)
+        return int(body)
+
+    def _build_stand(self, stand_pose: Array) -> int:
+        """Two rails under opposite tile edges, leaving the centre free for the tool from below."""
+        p, c = self.p, self.client
+        spec = self.task.spec
+        R = quat_to_matrix(stand_pose[3:7])
+        top = float(stand_pose[2]) - spec.thickness / 2
+        rail_h = 0.04
+        half = [0.03, spec.side / 2 - 0.02, rail_h / 2]
+        yaw = math.atan2(R[1, 0], R[0, 0])
+        q = [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+        offs = [R[:, 0] * s * (spec.side / 2 - 0.04) for s in (-1.0, 1.0)]
+        pos = [[float(stand_pose[0] + o[0]), float(stand_pose[1] + o[1]), top - rail_h / 2] for o in offs]
+        shape = p.createCollisionShapeArray(
+            shapeTypes=[p.GEOM_BOX] * 2,
+            halfExtents=[half, half],
+            collisionFramePositions=pos,
+            collisionFrameOrientations=[q, q],
+            physicsClientId=c,
+        )
+        visual = p.createVisualShapeArray(
+            shapeTypes=[p.GEOM_BOX] * 2,
+            halfExtents=[half, half],
+            visualFramePositions=pos,
+            visualFrameOrientations=[q, q],
+            rgbaColors=[[0.3, 0.3, 0.6, 1.0]] * 2,
+            physicsClientId=c,
+        )
+        body = p.createMultiBody(0.0, shape, visual, physicsClientId=c)
+        p.changeDynamics(body, -1, lateralFriction=self.cfg.grid_friction, physicsClientId=c)
+        return int(body)
+
+    def _build_tile(self) -> int:
+        p, c = self.p, self.client
+        spec = self.task.spec
+        half = [spec.side / 2, spec.side / 2, spec.thickness / 2]
+        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.95, 0.93, 0.85, 1.0], physicsClientId=c)
+        body = p.createMultiBody(spec.mass, shape, visual, physicsClientId=c)
+        p.changeDynamics(body, -1, lateralFriction=self.cfg.tile_friction, physicsClientId=c)
+        return int(body)
+
+    # ------------------------------------------------------------------ state
+    def place_tile(self, pose: Array) -> None:
+        """Put the tile at world ``pose`` ``(7,)``, at rest."""
+        pose = np.asarray(pose, dtype=float)
+        self.p.resetBasePositionAndOrientation(self.tile, pose[:3].tolist(), pose[3:7].tolist(), physicsClientId=self.client)
+        self.p.resetBaseVelocity(self.tile, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
+
+    def set_robot(self, q: Array) -> None:
+        """Reset the arm's joints to ``q (nq,)`` (kinematic, zero velocity)."""
+        for j, v in zip(self.arm, np.asarray(q, dtype=float), strict=True):
+            self.p.resetJointState(self.robot, j, float(v), 0.0, physicsClientId=self.client)
+
+    def joints(self) -> Array:
+        """Current arm joints ``(nq,)``."""
+        states = self.p.getJointStates(self.robot, self.arm, physicsClientId=self.client)
+        return np.array([s[0] for s in states])
+
+    def tile_pose(self) -> Array:
+        """Current world tile pose ``(7,)``."""
+        pos, orn = self.p.getBasePositionAndOrientation(self.tile, physicsClientId=self.client)
+        return np.array([*pos, *orn], dtype=float)
+
+    def link_pose(self, name: str) -> Array:
+        """World pose ``(7,)`` of robot link ``name`` (pybullet FK of the current state)."""
+        st = self.p.getLinkState(self.robot, self.link_index[name], computeForwardKinematics=True, physicsClientId=self.client)
+        return np.array([*st[4], *st[5]], dtype=float)
+
+    def attach(self) -> None:
+        """Grasp: a fixed constraint tool -> tile at their current relative pose."""
+        p, c = self.p, self.client
+        tool = self.link_pose(self.p.getJointInfo(self.robot, self.tool, physicsClientId=c)[12].decode())
+        tile = self.tile_pose()
+        inv_pos, inv_orn = p.invertTransform(tool[:3].tolist(), tool[3:7].tolist())
+        rel_pos, rel_orn = p.multiplyTransforms(inv_pos, inv_orn, tile[:3].tolist(), tile[3:7].tolist())
+        self.grasp = p.createConstraint(
+            self.robot, self.tool, self.tile, -1, p.JOINT_FIXED, [0, 0, 0],
+            parentFramePosition=rel_pos, childFramePosition=[0, 0, 0],
+            parentFrameOrientation=rel_orn, childFrameOrientation=[0, 0, 0, 1],
+            physicsClientId=c,
+        )  # fmt: skip
+        p.changeConstraint(self.grasp, maxForce=self.cfg.grasp_force_n, physicsClientId=c)
+
+    def release(self) -> None:
+        """Let go of the tile (remove the grasp constraint)."""
+        if self.grasp is not None:
+            self.p.removeConstraint(self.grasp, physicsClientId=self.client)
+            self.grasp = None
+
+    # ------------------------------------------------------------------ running
+    def _contacts(self, a: int, b: int, t: float, names: dict[int, str] | None) -> list[Contact]:
+        out = []
+        for cp in self.p.getContactPoints(bodyA=a, bodyB=b, physicsClientId=self.client):
+            depth = -float(cp[8])
+            if depth >= self.cfg.penetration_m:
+                link = names.get(cp[3], str(cp[3])) if names else "tile"
+                out.append(Contact(t=t, link=link, depth=depth))
+        return out
+
+    def execute(
+        self,
+        q: Array,
+        t: Array,
+        *,
+        grasp_index: int,
+        transit_end: int,
+        release_index: int,
+        max_contacts: int = 50,
+        snapshots: dict[int, Path] | None = None,
+    ) -> SimResult:
+        """Run joint trajectory ``q (n, nq)`` at times ``t (n,)`` in position control, then settle.
+
+        The robot starts at ``q[0]``. The grasp is made on reaching waypoint ``grasp_index``, tile-grid
+        contacts count as *transit* contacts before ``transit_end`` (the start of ``lower``), and the
+        tile is released on reaching ``release_index`` (the rest of ``q`` is the retract). Robot-grid
+        contacts count everywhere. After the last waypoint, physics runs ``settle_s`` more.
+        """
+        p, c, cfg = self.p, self.client, self.cfg
+        q = np.asarray(q, dtype=float)
+        t = np.asarray(t, dtype=float) - float(t[0])
+        wall0 = time.perf_counter()
+        self.set_robot(q[0])
+        qd = np.gradient(q, t, axis=0) if len(t) > 1 else np.zeros_like(q)
+        res = SimResult(final_tile_pose=self.tile_pose())
+        dt = cfg.timestep
+        n_steps = int(math.ceil(t[-1] / dt)) + 1
+        settle_steps = int(math.ceil(cfg.settle_s / dt))
+        forces = [cfg.joint_force_nm] * len(self.arm)
+        kp = [cfg.position_gain] * len(self.arm)
+        kd = [cfg.velocity_gain] * len(self.arm)
+        k = 0  # index of the waypoint at or before the current time
+        pending = dict(snapshots or {})
+        grasped = released = False
+        for step in range(n_steps + settle_steps):
+            now = step * dt
+            while k + 1 < len(t) and t[k + 1] <= now:
+                k += 1
+            for idx in [i for i in pending if i <= k]:
+                self.render(pending.pop(idx))
+            if not grasped and k >= grasp_index:
+                self.attach()
+                grasped = True
+            if grasped and not released and k >= release_index:
+                self.release()
+                released = True
+            if k + 1 < len(t):
+                a = (now - t[k]) / max(t[k + 1] - t[k], 1e-12)
+                target = q[k] + a * (q[k + 1] - q[k])
+                vel = qd[k] + a * (qd[k + 1] - qd[k])
+            else:
+                target, vel = q[-1], np.zeros(q.shape[1])
+            p.setJointMotorControlArray(
+                self.robot, self.arm, p.POSITION_CONTROL,
+                targetPositions=target.tolist(), targetVelocities=vel.tolist(),
+                forces=forces, positionGains=kp, velocityGains=kd, physicsClientId=c,
+            )  # fmt: skip
+            p.stepSimulation(physicsClientId=c)
+            if step % cfg.contact_every == 0:
+                if len(res.robot_grid_contacts) < max_contacts:
+                    res.robot_grid_contacts += self._contacts(self.robot, self.grid, now, self.link_name)
+                if len(res.robot_stand_contacts) < max_contacts:
+                    res.robot_stand_contacts += self._contacts(self.robot, self.stand, now, self.link_name)
+                if k < transit_end and len(res.tile_grid_transit_contacts) < max_contacts:
+                    res.tile_grid_transit_contacts += self._contacts(self.tile, self.grid, now, None)
+                if step < n_steps:
+                    res.max_tracking_error_rad = max(
+                        res.max_tracking_error_rad, float(np.max(np.abs(self.joints() - target)))
+                    )
+        if not released:
+            self.release()
+        res.final_tile_pose = self.tile_pose()
+        res.sim_time_s = (n_steps + settle_steps) * dt
+        res.steps = n_steps + settle_steps
+        res.wall_s = time.perf_counter() - wall0
+        return res
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, path: str | Path, *, width: int = 480, height: int = 360, target: Array | None = None) -> Path:
+        """Render the scene with pybullet's TinyRenderer to a PNG, looking up at the cell from below."""
+        import matplotlib.image as mpimg
+
+        p, c = self.p, self.client
+        look = np.asarray(target if target is not None else self.task.cell_center(0), dtype=float)
+        view = p.computeViewMatrixFromYawPitchRoll(
+            cameraTargetPosition=look.tolist(), distance=3.2, yaw=-60.0, pitch=12.0, roll=0.0, upAxisIndex=2,
+            physicsClientId=c,
+        )  # fmt: skip
+        proj = p.computeProjectionMatrixFOV(fov=55.0, aspect=width / height, nearVal=0.05, farVal=20.0, physicsClientId=c)
+        _, _, rgba, _, _ = p.getCameraImage(
+            width, height, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=c
+        )
+        img = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        mpimg.imsave(path, img)
+        return path
+
+    def close(self) -> None:
+        """Disconnect this scene's physics client."""
+        with contextlib.suppress(Exception):
+            self.p.disconnect(physicsClientId=self.client)
+
+    def __enter__(self) -> CeilingScene:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def angle_between(a: Array, b: Array) -> float:
+    """Rotation angle (rad) between world orientations ``a`` and ``b`` ``(4,)`` (xyzw)."""
+    return float(quat_angle(a, b))

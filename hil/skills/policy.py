@@ -1,0 +1,345 @@
+"""HILPolicy: the sequencer + one reactive model per primitive, rolled out on a task; dual storage.
+
+Frames: each primitive's trajectory lives in its target cell frame (``hil.task.Task.T_world_cell``),
+poses ``(x, y, z, qx, qy, qz, qw)`` in metres, quaternions scalar-last. A primitive's context is
+:func:`primitive_context` = ``[tile_side_m, start pose in the cell frame (7)]``; the sequencer's
+observation row is :func:`observation` = ``[n_cells, log10(xy offset of the tile from its cell centre
++ 1e-4 m)]`` (log scale: the offsets that call for an ``adjust`` are millimetres, those in transit
+metres).
+
+Storage (the paper's "dual storage", pickle-free): ``policy.safetensors`` (every array of every
+model), ``policy.json`` (configs, durations), ``trajectories.csv`` (the learned mean trajectory of
+each primitive, human- and robot-readable), ``metrics.json`` and ``MANIFEST.sha256`` (sha256 of every
+other file, ``sha256sum`` format). :meth:`HILPolicy.load` verifies the manifest before reading.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hil.geometry import normalize_quat, transform_poses
+from hil.skills.reactive import prefixed, unprefixed
+from hil.skills.sequential import END, SEQUENCERS
+from hil.task import Task
+
+Array = NDArray[np.float64]
+
+FORMAT = "hil-policy/1"
+POLICY_FILES = ("policy.safetensors", "policy.json", "trajectories.csv", "metrics.json")
+MANIFEST = "MANIFEST.sha256"
+PICKLE_SUFFIXES = (".pkl", ".pickle", ".pt", ".pth", ".ckpt", ".joblib")
+START_COLS = tuple(range(1, 8))  # context columns holding the start pose (the trajectory's dims 0..6)
+QUAT_SLICE = (3, 7)
+OFFSET_FLOOR_M = 1e-4
+
+
+class ManifestError(ValueError):
+    """A stored policy whose files do not match its manifest (tampered, truncated or incomplete)."""
+
+
+def primitive_context(tile_side: float, start_pose_cell: ArrayLike) -> Array:
+    """Context ``(8,)`` of a primitive: tile side (m) and the start pose ``(7,)`` in the cell frame."""
+    p = np.asarray(start_pose_cell, dtype=float).reshape(7)
+    return np.concatenate([[float(tile_side)], p])
+
+
+def observation(n_cells: int, pose_cell: ArrayLike) -> Array:
+    """Sequencer observation ``(2,)``: task cell count and log10 of the tile's xy offset (m) from the
+    cell centre (``pose_cell (7,)`` in the cell frame)."""
+    p = np.asarray(pose_cell, dtype=float)
+    return np.array([float(n_cells), np.log10(np.hypot(p[0], p[1]) + OFFSET_FLOOR_M)])
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def write_manifest(directory: Path, files: tuple[str, ...] = POLICY_FILES) -> str:
+    """Write ``MANIFEST.sha256`` over ``files``; returns the manifest's own sha256."""
+    lines = [f"{_sha256(directory / f)}  {f}\n" for f in files]
+    (directory / MANIFEST).write_text("".join(lines))
+    return _sha256(directory / MANIFEST)
+
+
+def verify_manifest(directory: Path) -> dict[str, str]:
+    """Check every file named in ``MANIFEST.sha256`` (and that the required ones are named and no
+    pickle sits beside them); returns ``{file: sha256}``. Raises :class:`ManifestError` naming the file."""
+    d = Path(directory)
+    mf = d / MANIFEST
+    if not mf.is_file():
+        raise ManifestError(f"{mf}: missing manifest; refusing to load an unverified policy")
+    pickles = sorted(p.name for p in d.iterdir() if p.suffix.lower() in PICKLE_SUFFIXES)
+    if pickles:
+        raise ManifestError(f"{d}: refusing a policy directory holding pickle-format files {pickles}")
+    listed: dict[str, str] = {}
+    for i, line in enumerate(mf.read_text().splitlines(), 1):
+        parts = line.split()
+        if len(parts) != 2 or len(parts[0]) != 64:
+            raise ManifestError(f"{mf}:{i}: malformed manifest line {line!r}")
+        digest, name = parts
+        if "/" in name or name.startswith("."):
+            raise ManifestError(f"{mf}:{i}: file name {name!r} must be a plain name in the policy directory")
+        listed[name] = digest
+    for name in POLICY_FILES:
+        if name not in listed:
+            raise ManifestError(f"{mf}: does not list {name}")
+    for name, digest in listed.items():
+        p = d / name
+        if not p.is_file():
+            raise ManifestError(f"{p}: listed in the manifest but missing")
+        got = _sha256(p)
+        if got != digest:
+            raise ManifestError(f"{p}: sha256 {got[:12]}... does not match the manifest ({digest[:12]}...): tampered or corrupt")
+    return listed
+
+
+@dataclass
+class Rollout:
+    """One rolled-out task (see docs/contracts.md).
+
+    ``t (n,)`` s; ``pose_world (n, 7)`` tile pose in the world; ``pose_cell (n, 7)`` the same in the
+    frame of the cell being worked on; ``primitive (n,)`` names; ``cell (n,)`` ints;
+    ``uncertainty``: per primitive, metres (RMS position spread of K samples about their mean).
+    """
+
+    t: Array
+    pose_world: Array
+    pose_cell: Array
+    primitive: NDArray[np.str_]
+    cell: NDArray[np.int64]
+    uncertainty: dict[str, float] = field(default_factory=dict)
+    segments: list[tuple[str, int, int]] = field(default_factory=list)
+
+    @property
+    def sequence(self) -> list[str]:
+        """Primitive names in order, one per executed primitive (``segments``: name, first, end index)."""
+        return [name for name, _, _ in self.segments]
+
+
+class HILPolicy:
+    """Composes a sequencer (``gru`` or ``hmm``) and one trajectory model per primitive."""
+
+    def __init__(
+        self,
+        sequencer: Any,
+        primitives: Mapping[str, Any],
+        durations: Mapping[str, float],
+        config: dict[str, Any] | None = None,
+        metrics: dict[str, Any] | None = None,
+    ) -> None:
+        self.sequencer = sequencer
+        self.primitives = dict(primitives)
+        self.durations = {k: float(v) for k, v in durations.items()}
+        self.config = {"max_len": 40, "samples": 16, "mean_context": {}, **(config or {})}
+        self.metrics = dict(metrics or {})
+        missing = [p for p in self.primitives if p not in self.durations]
+        if missing:
+            raise ValueError(f"no duration for primitives {missing}")
+
+    # -- rollout ----------------------------------------------------------------------------
+    def rollout(
+        self, task: Task, start_pose_world: ArrayLike, seed: int | None = None, sample: bool = False
+    ) -> Rollout:
+        """Roll the hierarchy out on ``task`` from the tile's pick-up pose ``start_pose_world (7,)``.
+
+        The sequencer picks each next primitive (bounded by ``config["max_len"]``); the primitive's
+        model generates its trajectory from the current state (its prior mean, or one sample when
+        ``sample``); the start mismatch is faded out over the segment so the chain is continuous and
+        the segment's end is kept. After a ``release`` an ``approach`` starts the next tile (next
+        cell) from ``start_pose_world`` again.
+        """
+        rng = np.random.default_rng(seed)
+        start = np.asarray(start_pose_world, dtype=float).reshape(7)
+        start = np.concatenate([start[:3], normalize_quat(start[3:])])
+        side = task.spec.side
+        cell = 0
+        pose = transform_poses(task.T_cell_world(cell), start[None])[0]
+        history: list[str] = []
+        feats: list[Array] = []
+        t_all, cell_poses, world_poses, names, cells = [], [], [], [], []
+        uncertainty: dict[str, float] = {}
+        segments: list[tuple[str, int, int]] = []
+        t0 = 0.0
+        for _ in range(int(self.config["max_len"])):
+            feats.append(observation(task.n_cells, pose))
+            nxt = self.sequencer.predict_next(history, np.array(feats))
+            if nxt == END:
+                break
+            if nxt == "approach" and history and history[-1] == "release":
+                cell += 1
+                if cell >= task.n_cells:
+                    break  # the sequencer asks for more tiles than the task has cells
+                pose = transform_poses(task.T_cell_world(cell), start[None])[0]
+                feats[-1] = observation(task.n_cells, pose)
+            model = self.primitives.get(nxt)
+            if model is None:
+                raise ValueError(f"the sequencer chose {nxt!r} but the policy has no model for it; have {sorted(self.primitives)}")
+            ctx = primitive_context(side, pose)
+            traj = model.sample(ctx, n=1, seed=int(rng.integers(2**31 - 1)))[0] if sample else model.generate(ctx)
+            traj = _join(traj, pose)
+            spread = model.sample(ctx, n=int(self.config["samples"]), seed=int(rng.integers(2**31 - 1)))
+            u = float(np.sqrt(np.mean(np.sum((spread[..., :3] - spread[..., :3].mean(axis=0)) ** 2, axis=-1))))
+            uncertainty[nxt] = max(uncertainty.get(nxt, 0.0), u)
+            n = traj.shape[0]
+            tt = t0 + self.durations[nxt] * np.linspace(0.0, 1.0, n)
+            keep = slice(0, n) if not t_all else slice(1, n)  # the first step repeats the previous end
+            t_all.append(tt[keep])
+            cell_poses.append(traj[keep])
+            world_poses.append(transform_poses(task.T_world_cell(cell), traj[keep]))
+            first = len(names)
+            names.extend([nxt] * len(tt[keep]))
+            segments.append((nxt, first, len(names)))
+            cells.extend([cell] * len(tt[keep]))
+            t0 = float(tt[-1])
+            pose = traj[-1]
+            history.append(nxt)
+        if not t_all:
+            raise ValueError("the sequencer ended the task before any primitive")
+        return Rollout(
+            t=np.concatenate(t_all),
+            pose_world=np.concatenate(world_poses),
+            pose_cell=np.concatenate(cell_poses),
+            primitive=np.array(names),
+            cell=np.array(cells, dtype=np.int64),
+            uncertainty=uncertainty,
+            segments=segments,
+        )
+
+    def mean_trajectories(self) -> dict[str, Array]:
+        """Each primitive's mean trajectory ``(n_steps, 7)`` at its mean training context (cell frame)."""
+        out = {}
+        for name, model in self.primitives.items():
+            ctx = self.config["mean_context"].get(name)
+            out[name] = model.generate(None if ctx is None else np.asarray(ctx, dtype=float))
+        return out
+
+    # -- storage ----------------------------------------------------------------------------
+    def save(self, directory: str | Path) -> dict[str, str]:
+        """Write the five policy files into ``directory``; returns ``{file: sha256}``.
+
+        Files are written to a sibling temp directory and moved into place only when complete, so a
+        failed save never leaves a half-written policy over a good one.
+        """
+        import os
+        import shutil
+        import tempfile
+
+        from safetensors.numpy import save_file
+
+        d = Path(directory)
+        d.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{d.name}-", dir=d.parent))
+        try:
+            tensors, seq_cfg = self.sequencer.state()
+            arrays = prefixed(tensors, "seq")
+            prim_cfg = {}
+            for name, model in self.primitives.items():
+                t, c = model.state()
+                arrays.update(prefixed(t, f"prim.{name}"))
+                prim_cfg[name] = c
+            save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp / "policy.safetensors"))
+            doc = {"format": FORMAT, "sequencer": seq_cfg, "primitives": prim_cfg, "durations": self.durations, "config": self.config}
+            (tmp / "policy.json").write_text(json.dumps(doc, indent=1, sort_keys=True))
+            self._write_csv(tmp / "trajectories.csv")
+            (tmp / "metrics.json").write_text(json.dumps(self.metrics, indent=1, sort_keys=True))
+            write_manifest(tmp)
+            if d.exists():
+                old = d.with_name(f".{d.name}-old-{os.getpid()}")
+                os.replace(d, old)
+                os.replace(tmp, d)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(tmp, d)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return verify_manifest(d)
+
+    def _write_csv(self, path: Path) -> None:
+        import pandas as pd
+
+        rows = []
+        for name, traj in self.mean_trajectories().items():
+            t = self.durations[name] * np.linspace(0.0, 1.0, len(traj))
+            for k, (ti, p) in enumerate(zip(t, traj, strict=True)):
+                rows.append({"primitive": name, "step": k, "t_s": float(ti), **dict(zip(["x", "y", "z", "qx", "qy", "qz", "qw"], map(float, p), strict=True))})
+        pd.DataFrame(rows).to_csv(path, index=False, float_format="%.9g")
+
+    @classmethod
+    def load(cls, directory: str | Path) -> HILPolicy:
+        """Verify ``MANIFEST.sha256`` and load (safetensors + JSON only; pickle is refused)."""
+        from safetensors import SafetensorError
+        from safetensors.numpy import load_file
+
+        from hil.skills.baselines import model_class
+
+        d = Path(directory)
+        verify_manifest(d)
+        try:
+            doc = json.loads((d / "policy.json").read_text())
+        except json.JSONDecodeError as e:
+            raise ManifestError(f"{d / 'policy.json'}: not valid JSON: {e}") from None
+        if doc.get("format") != FORMAT:
+            raise ManifestError(f"{d / 'policy.json'}: format {doc.get('format')!r}, expected {FORMAT!r}")
+        try:
+            arrays = load_file(str(d / "policy.safetensors"))
+        except (SafetensorError, OSError) as e:
+            raise ManifestError(f"{d / 'policy.safetensors'}: not a safetensors file: {e}") from None
+        seq_kind = doc["sequencer"].get("kind")
+        if seq_kind not in SEQUENCERS:
+            raise ManifestError(f"{d / 'policy.json'}: unknown sequencer kind {seq_kind!r}")
+        seq = SEQUENCERS[seq_kind].from_state(unprefixed(arrays, "seq"), doc["sequencer"])
+        prims = {
+            name: model_class(cfg.get("kind", "")).from_state(unprefixed(arrays, f"prim.{name}"), cfg)
+            for name, cfg in doc["primitives"].items()
+        }
+        metrics = json.loads((d / "metrics.json").read_text())
+        return cls(seq, prims, doc["durations"], doc.get("config"), metrics)
+
+    # -- the lake ---------------------------------------------------------------------------
+    @staticmethod
+    def push(directory: str | Path, store: Any, model_id: str) -> list[str]:
+        """Upload a saved policy to ``knowledge/<model_id>/`` (write-once; re-pushing identical bytes
+        is a no-op, different bytes under the same id are an error). Returns the keys."""
+        d = Path(directory)
+        verify_manifest(d)
+        keys = []
+        for name in (*POLICY_FILES, MANIFEST):
+            key = f"knowledge/{model_id}/{name}"
+            if not store.put_file(key, d / name) and store.get_bytes(key) != (d / name).read_bytes():
+                raise ValueError(f"{store.url}: {key} already holds different bytes; pick a new model id")
+            keys.append(key)
+        return keys
+
+    @classmethod
+    def pull(cls, store: Any, model_id: str, dest: str | Path) -> HILPolicy:
+        """Download ``knowledge/<model_id>/`` to ``dest`` and load it (manifest verified)."""
+        d = Path(dest)
+        d.mkdir(parents=True, exist_ok=True)
+        for name in (*POLICY_FILES, MANIFEST):
+            store.get_file(f"knowledge/{model_id}/{name}", d / name)
+        return cls.load(d)
+
+
+def _join(traj: Array, start: Array) -> Array:
+    """Shift ``traj (n, 7)`` so it starts exactly at ``start (7,)``; the shift fades linearly to zero
+    at the last step (the segment's learned end is kept). Quaternions renormalised."""
+    out = np.array(traj, dtype=float)
+    w = np.linspace(1.0, 0.0, len(out))[:, None]
+    q0 = out[0, 3:]
+    sq = start[3:] if np.dot(start[3:], q0) >= 0 else -start[3:]
+    out[:, :3] += w * (start[:3] - out[0, :3])
+    out[:, 3:] += w * (sq - q0)
+    out[:, 3:] = normalize_quat(out[:, 3:])
+    return out

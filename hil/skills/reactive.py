@@ -1,0 +1,548 @@
+"""Reactive skill: one conditional VAE per motion primitive (torch, CPU).
+
+A primitive's trajectory is a fixed-length array ``traj: (n_steps, dim)``; for the ceiling task
+``dim = 7`` = position (m) + scalar-last quaternion ``(x, y, z, qx, qy, qz, qw)`` in the target cell
+frame. The context ``(n_ctx,)`` holds the task parameters (tile side, m) and the object's state at the
+primitive's start (its pose in the cell frame). The model is generic over ``dim`` and ``n_ctx`` (2-D
+handwriting, 3-D positions, 7-D poses, with or without context).
+
+Normalisation lives outside the network (:class:`TrajectoryCodec`): optionally the trajectory is
+expressed relative to its start state (taken from context columns ``start_cols``), then standardised
+per (step, dim) with stats stored with the model. Generation decodes the prior mean ``z = 0``;
+sampling draws ``z ~ N(0, I)`` from a seeded ``numpy.random.Generator``.
+
+Files: ``model.safetensors`` (float32/float64 arrays) + ``model.json`` (config); never pickle.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hil.geometry import normalize_quat
+
+Array = NDArray[np.float64]
+
+MODEL_FILE = "model.safetensors"
+CONFIG_FILE = "model.json"
+
+
+# ----------------------------------------------------------------------------------------------
+# Storage helpers shared by every model: safetensors for arrays, JSON for config.
+# ----------------------------------------------------------------------------------------------
+
+
+def save_state(directory: str | Path, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> None:
+    """Write ``model.safetensors`` + ``model.json`` into ``directory`` (created if needed)."""
+    from safetensors.numpy import save_file
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, str(d / MODEL_FILE))
+    (d / CONFIG_FILE).write_text(json.dumps(config, indent=1, sort_keys=True))
+
+
+def load_state(directory: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Read what :func:`save_state` wrote; clear errors naming the missing or bad file."""
+    from safetensors.numpy import load_file
+
+    d = Path(directory)
+    for name in (MODEL_FILE, CONFIG_FILE):
+        if not (d / name).is_file():
+            raise FileNotFoundError(f"{d / name}: missing model file")
+    try:
+        config = json.loads((d / CONFIG_FILE).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{d / CONFIG_FILE}: not valid JSON: {e}") from None
+    return load_file(str(d / MODEL_FILE)), config
+
+
+def prefixed(tensors: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
+    """``{"w": a}`` -> ``{"<prefix>.w": a}`` (to pack several models into one safetensors file)."""
+    return {f"{prefix}.{k}": v for k, v in tensors.items()}
+
+
+def unprefixed(tensors: dict[str, np.ndarray], prefix: str) -> dict[str, np.ndarray]:
+    """Inverse of :func:`prefixed`: the entries under ``prefix.``, prefix stripped."""
+    p = prefix + "."
+    return {k[len(p) :]: v for k, v in tensors.items() if k.startswith(p)}
+
+
+def position_rmse(pred: ArrayLike, true: ArrayLike, dims: int = 3) -> float:
+    """RMSE (m) of the Euclidean position error over all steps: arrays ``(..., n_steps, dim)``.
+
+    ``sqrt(mean ||p_pred - p_true||^2)`` over the first ``dims`` columns.
+    """
+    a = np.asarray(pred, dtype=float)[..., :dims]
+    b = np.asarray(true, dtype=float)[..., :dims]
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1))))
+
+
+# ----------------------------------------------------------------------------------------------
+# Normalisation outside the network.
+# ----------------------------------------------------------------------------------------------
+
+
+class TrajectoryCodec:
+    """Maps trajectories ``(n, n_steps, dim)`` to standardised network targets and back.
+
+    - ``start_cols``: context columns holding the start values of trajectory dims ``0..k-1``; the
+      trajectory is represented relative to that start, so a skill generalises to new start states.
+    - Standardisation per (step, dim): ``y = (rel - mean[s, d]) / std[s, d]``; std is floored at a
+      tenth of the dim's typical spread (and 1e-9) so steps with no variation (e.g. the start of a
+      relative trajectory) do not blow up.
+    - ``quat_slice``: columns holding a scalar-last quaternion, renormalised on decode.
+    - Context is standardised per column (floored std), or left empty when there is no context.
+    """
+
+    def __init__(
+        self,
+        mean: Array,
+        std: Array,
+        ctx_mean: Array,
+        ctx_std: Array,
+        start_cols: Sequence[int] = (),
+        quat_slice: tuple[int, int] | None = None,
+    ) -> None:
+        self.mean = np.asarray(mean, dtype=float)
+        self.std = np.asarray(std, dtype=float)
+        self.ctx_mean = np.asarray(ctx_mean, dtype=float)
+        self.ctx_std = np.asarray(ctx_std, dtype=float)
+        self.start_cols = [int(c) for c in start_cols]
+        self.quat_slice = None if quat_slice is None else (int(quat_slice[0]), int(quat_slice[1]))
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.mean.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.mean.shape[1])
+
+    @property
+    def n_ctx(self) -> int:
+        return int(self.ctx_mean.shape[0])
+
+    @classmethod
+    def fit(
+        cls,
+        trajs: ArrayLike,
+        context: ArrayLike | None = None,
+        start_cols: Sequence[int] | None = None,
+        quat_slice: tuple[int, int] | None = None,
+        context_stats: dict[str, ArrayLike] | None = None,
+    ) -> TrajectoryCodec:
+        """Stats from ``trajs (n, n_steps, dim)`` and ``context (n, n_ctx)``; context stats may come
+        from the dataset's ``stats.json`` (``{"mean": (n_ctx,), "std": (n_ctx,)}``)."""
+        x = check_trajs(trajs)
+        c = check_context(context, x.shape[0])
+        start_cols = list(start_cols or [])
+        if start_cols and c.shape[1] == 0:
+            raise ValueError("start_cols given but there is no context to take the start state from")
+        if len(start_cols) > x.shape[2] or any(not 0 <= i < c.shape[1] for i in start_cols):
+            raise ValueError(f"start_cols {start_cols} do not fit dim={x.shape[2]}, n_ctx={c.shape[1]}")
+        probe = cls(np.zeros(x.shape[1:]), np.ones(x.shape[1:]), np.zeros(c.shape[1]), np.ones(c.shape[1]), start_cols, quat_slice)
+        rel = probe._relative(x, c)
+        mean = rel.mean(axis=0)
+        std = rel.std(axis=0)
+        typical = np.sqrt(np.mean(std**2, axis=0, keepdims=True))
+        std = np.maximum(std, np.maximum(0.1 * typical, 1e-9))
+        if context_stats is not None:
+            ctx_mean = np.asarray(context_stats["mean"], dtype=float).reshape(-1)
+            ctx_std = np.asarray(context_stats["std"], dtype=float).reshape(-1)
+            if ctx_mean.shape != (c.shape[1],) or ctx_std.shape != (c.shape[1],):
+                raise ValueError(f"context_stats shapes {ctx_mean.shape}/{ctx_std.shape} != ({c.shape[1]},)")
+        else:
+            ctx_mean = c.mean(axis=0) if c.shape[0] else np.zeros(c.shape[1])
+            ctx_std = c.std(axis=0) if c.shape[0] else np.ones(c.shape[1])
+        ctx_std = np.maximum(ctx_std, 1e-6)
+        return cls(mean, std, ctx_mean, ctx_std, start_cols, quat_slice)
+
+    def _start(self, c: Array) -> Array:
+        return c[:, self.start_cols][:, None, :]
+
+    def _relative(self, x: Array, c: Array) -> Array:
+        rel = x.copy()
+        if self.start_cols:
+            k = len(self.start_cols)
+            rel[..., :k] -= self._start(c)
+        return rel
+
+    def encode(self, trajs: ArrayLike, context: ArrayLike | None) -> Array:
+        """Standardised targets ``(n, n_steps, dim)``."""
+        x = check_trajs(trajs, self.n_steps, self.dim)
+        c = check_context(context, x.shape[0], self.n_ctx)
+        return (self._relative(x, c) - self.mean) / self.std
+
+    def decode(self, y: ArrayLike, context: ArrayLike | None) -> Array:
+        """Trajectories ``(n, n_steps, dim)`` from standardised ``y (n, n_steps, dim)``."""
+        y = np.asarray(y, dtype=float)
+        c = check_context(context, y.shape[0], self.n_ctx)
+        x = y * self.std + self.mean
+        if self.start_cols:
+            k = len(self.start_cols)
+            x[..., :k] += self._start(c)
+        if self.quat_slice is not None:
+            a, b = self.quat_slice
+            x[..., a:b] = normalize_quat(x[..., a:b])
+        return x
+
+    def encode_context(self, context: ArrayLike | None, n: int) -> Array:
+        """Standardised context ``(n, n_ctx)`` (``(n, 0)`` without context)."""
+        c = check_context(context, n, self.n_ctx)
+        return (c - self.ctx_mean) / self.ctx_std
+
+    def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        tensors = {"mean": self.mean, "std": self.std, "ctx_mean": self.ctx_mean, "ctx_std": self.ctx_std}
+        config = {"start_cols": self.start_cols, "quat_slice": self.quat_slice}
+        return tensors, config
+
+    @classmethod
+    def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> TrajectoryCodec:
+        qs = config.get("quat_slice")
+        return cls(
+            tensors["mean"],
+            tensors["std"],
+            tensors["ctx_mean"],
+            tensors["ctx_std"],
+            config.get("start_cols", []),
+            None if qs is None else (int(qs[0]), int(qs[1])),
+        )
+
+
+def check_trajs(trajs: ArrayLike, n_steps: int | None = None, dim: int | None = None) -> Array:
+    """``trajs`` as a finite float array ``(n, n_steps, dim)``; a clear error otherwise."""
+    x = np.asarray(trajs, dtype=float)
+    if x.ndim != 3:
+        raise ValueError(f"trajs must have shape (n_demos, n_steps, dim), got {x.shape}")
+    if n_steps is not None and x.shape[1:] != (n_steps, dim):
+        raise ValueError(f"trajs must have shape (n, {n_steps}, {dim}), got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("trajs contain NaN or inf")
+    return x
+
+
+def check_context(context: ArrayLike | None, n: int, n_ctx: int | None = None) -> Array:
+    """``context`` as ``(n, n_ctx)``: ``None`` -> ``(n, 0)``; a single ``(n_ctx,)`` row is broadcast."""
+    if context is None:
+        if n_ctx:
+            raise ValueError(f"this model needs a context of {n_ctx} values")
+        return np.zeros((n, 0))
+    c = np.asarray(context, dtype=float)
+    if c.ndim == 1:
+        c = np.broadcast_to(c, (n, c.shape[0])).copy()
+    if c.ndim != 2 or c.shape[0] != n:
+        raise ValueError(f"context must have shape ({n}, n_ctx), got {c.shape}")
+    if n_ctx is not None and c.shape[1] != n_ctx:
+        raise ValueError(f"context must have {n_ctx} columns, got {c.shape[1]}")
+    if not np.all(np.isfinite(c)):
+        raise ValueError("context contains NaN or inf")
+    return c
+
+
+def ridge_fit(c: Array, y: Array, ridge: float) -> Array:
+    """Ridge regression ``y ~ [c, 1] @ B``: ``c (n, n_ctx)``, ``y (n, k)`` -> ``B (n_ctx + 1, k)``.
+
+    Penalty ``ridge * n`` on the slopes (not the intercept): few demos, many context columns.
+    """
+    n = c.shape[0]
+    X = np.concatenate([c, np.ones((n, 1))], axis=1)
+    reg = ridge * n * np.eye(X.shape[1])
+    reg[-1, -1] = 0.0
+    return np.linalg.solve(X.T @ X + reg, X.T @ y)
+
+
+def context_batch(context: ArrayLike | None) -> tuple[Array | None, bool]:
+    """Split a generate/sample ``context`` into rows ``(m, n_ctx)`` and whether it was a batch."""
+    if context is None:
+        return None, False
+    c = np.asarray(context, dtype=float)
+    if c.ndim == 1:
+        return c[None, :], False
+    return c, True
+
+
+# ----------------------------------------------------------------------------------------------
+# The conditional VAE.
+# ----------------------------------------------------------------------------------------------
+
+
+def _build_net(flat: int, n_ctx: int, latent: int, hidden: int, ctx_in_mlp: bool = True) -> Any:
+    import torch
+    from torch import nn
+
+    class CVAE(nn.Module):
+        """Encoder q(z | y, c), decoder p(y | z, c) with a linear context path (why: most of a
+        primitive's dependence on its start state is an affine shift, which extrapolates)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.enc = nn.Sequential(
+                nn.Linear(flat + n_ctx, hidden), nn.ELU(), nn.Linear(hidden, hidden), nn.ELU(), nn.Linear(hidden, 2 * latent)
+            )
+            self.dec_ctx = n_ctx if ctx_in_mlp else 0
+            self.dec = nn.Sequential(
+                nn.Linear(latent + self.dec_ctx, hidden), nn.ELU(), nn.Linear(hidden, hidden), nn.ELU(), nn.Linear(hidden, flat)
+            )
+            self.skip = nn.Linear(n_ctx, flat) if n_ctx > 0 else None
+            self.latent = latent
+
+        def encode(self, y: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            h = self.enc(torch.cat([y, c], dim=1))
+            return h[:, : self.latent], h[:, self.latent :].clamp(-12.0, 6.0)
+
+        def decode(self, z: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+            out = self.dec(torch.cat([z, c], dim=1) if self.dec_ctx else z)
+            if self.skip is not None:
+                out = out + self.skip(c)
+            return out
+
+    return CVAE()
+
+
+class ReactiveSkill:
+    """Conditional VAE over one primitive's trajectories ``(n_steps, dim)`` given a context.
+
+    Use :meth:`fit`, then :meth:`generate` (prior mean), :meth:`sample` (K draws), :meth:`reconstruct`
+    (posterior mean, the paper's training error), :meth:`save` / :meth:`load`.
+    """
+
+    kind = "vae"
+
+    def __init__(self, codec: TrajectoryCodec, net: Any, config: dict[str, Any], trend: Array | None = None) -> None:
+        self.codec = codec
+        self.net = net
+        self.config = config
+        self.trend = None if trend is None else np.asarray(trend, dtype=float)
+        self.history: dict[str, list[float]] = {}
+
+    def _trend(self, c_std: Array) -> Array:
+        """Linear context trend ``(m, n_steps * dim)`` in standardised space (0 without one)."""
+        if self.trend is None:
+            return np.zeros((c_std.shape[0], self.codec.n_steps * self.codec.dim))
+        return np.concatenate([c_std, np.ones((c_std.shape[0], 1))], axis=1) @ self.trend
+
+    def _targets(self, x: Array, context: ArrayLike | None) -> tuple[Any, Any]:
+        """Network targets ``(n, n_steps * dim)`` (standardised, trend removed) and context ``(n, n_ctx)``."""
+        import torch
+
+        n = x.shape[0]
+        c = self.codec.encode_context(context, n)
+        y = self.codec.encode(x, context).reshape(n, -1) - self._trend(c)
+        return torch.as_tensor(y, dtype=torch.float32), torch.as_tensor(c, dtype=torch.float32)
+
+    # -- training ---------------------------------------------------------------------------
+    @classmethod
+    def fit(
+        cls,
+        trajs: ArrayLike,
+        context: ArrayLike | None = None,
+        epochs: int = 500,
+        seed: int = 0,
+        *,
+        latent_dim: int = 4,
+        hidden: int = 128,
+        lr: float = 3e-3,
+        beta: float = 1e-3,
+        batch_size: int = 64,
+        mean_weight: float = 1.0,
+        weight_decay: float = 0.0,
+        ridge: float | None = 1e-2,
+        ctx_in_mlp: bool = True,
+        start_cols: Sequence[int] | None = None,
+        quat_slice: tuple[int, int] | None = None,
+        context_stats: dict[str, ArrayLike] | None = None,
+        val: tuple[ArrayLike, ArrayLike | None] | None = None,
+        eval_epochs: Sequence[int] = (),
+        pos_dims: int | None = None,
+        on_epoch: Callable[[int, dict[str, float]], None] | None = None,
+    ) -> ReactiveSkill:
+        """Train on ``trajs (n_demos, n_steps, dim)`` and ``context (n_demos, n_ctx)`` or ``None``.
+
+        Full-batch Adam when ``n_demos <= batch_size`` (minibatches otherwise), cosine-decayed
+        learning rate, KL weight ``beta``. ``val`` (trajs, context) adds a per-epoch validation loss;
+        ``eval_epochs`` records the reconstruction RMSE over ``pos_dims`` columns (default: 3 when
+        ``quat_slice`` is set, else all) in ``history["train_rmse"]`` at those epochs.
+        Same ``seed`` -> identical weights and outputs (torch RNG forked, nothing global touched).
+        """
+        import torch
+
+        x = check_trajs(trajs)
+        n, s, d = x.shape
+        codec = TrajectoryCodec.fit(x, context, start_cols, quat_slice, context_stats)
+        trend = None
+        if ridge is not None and codec.n_ctx > 0:
+            trend = ridge_fit(codec.encode_context(context, n), codec.encode(x, context).reshape(n, s * d), ridge)
+        pos_dims = pos_dims if pos_dims is not None else (3 if quat_slice is not None else d)
+        config = {
+            "kind": cls.kind,
+            "n_steps": s,
+            "dim": d,
+            "n_ctx": codec.n_ctx,
+            "latent_dim": int(latent_dim),
+            "hidden": int(hidden),
+            "epochs": int(epochs),
+            "seed": int(seed),
+            "lr": float(lr),
+            "beta": float(beta),
+            "batch_size": int(batch_size),
+            "mean_weight": float(mean_weight),
+            "weight_decay": float(weight_decay),
+            "ridge": None if ridge is None else float(ridge),
+            "ctx_in_mlp": bool(ctx_in_mlp),
+            "pos_dims": int(pos_dims),
+            "n_train": int(n),
+        }
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            net = _build_net(s * d, codec.n_ctx, latent_dim, hidden, ctx_in_mlp)
+        skill = cls(codec, net, config, trend)
+        y, c = skill._targets(x, context)
+        gen = torch.Generator().manual_seed(seed + 1)
+        val_t = skill._targets(check_trajs(val[0], s, d), val[1]) if val is not None else None
+        skill._train(y, c, gen, val_t, set(int(e) for e in eval_epochs), x, context, on_epoch)
+        return skill
+
+    def _loss(self, y: Any, c: Any, gen: Any | None) -> Any:
+        import torch
+
+        mu, logvar = self.net.encode(y, c)
+        z = mu if gen is None else mu + torch.exp(0.5 * logvar) * torch.randn(mu.shape, generator=gen)
+        recon = ((self.net.decode(z, c) - y) ** 2).sum(dim=1).mean()
+        kl = (-0.5 * (1 + logvar - mu**2 - logvar.exp()).sum(dim=1)).mean()
+        loss = recon + self.config["beta"] * kl
+        if self.config["mean_weight"] > 0:
+            # The prior mean (z = 0) must decode to the conditional mean E[y | c]: generation uses it.
+            prior = self.net.decode(torch.zeros_like(mu), c)
+            loss = loss + self.config["mean_weight"] * ((prior - y) ** 2).sum(dim=1).mean()
+        # Scaled per element so the learning rate does not depend on the trajectory size.
+        return loss / y.shape[1]
+
+    def _train(
+        self,
+        y: Any,
+        c: Any,
+        gen: Any,
+        val: tuple[Any, Any] | None,
+        eval_epochs: set[int],
+        x: Array,
+        context: ArrayLike | None,
+        on_epoch: Callable[[int, dict[str, float]], None] | None,
+    ) -> None:
+        import torch
+
+        cfg = self.config
+        epochs, bs = cfg["epochs"], cfg["batch_size"]
+        opt = torch.optim.AdamW(self.net.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=0.05 * cfg["lr"])
+        n = y.shape[0]
+        hist: dict[str, list[float]] = {"loss": [], "val_loss": [], "train_rmse": [], "rmse_epoch": []}
+        t0 = time.perf_counter()
+        for epoch in range(1, epochs + 1):
+            self.net.train()
+            order = torch.randperm(n, generator=gen) if n > bs else torch.arange(n)
+            total = 0.0
+            for i in range(0, n, bs):
+                idx = order[i : i + bs]
+                loss = self._loss(y[idx], c[idx], gen)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * len(idx)
+            sched.step()
+            logs = {"loss": total / n}
+            hist["loss"].append(logs["loss"])
+            if val is not None:
+                with torch.no_grad():
+                    logs["val_loss"] = float(self._loss(val[0], val[1], None))
+                hist["val_loss"].append(logs["val_loss"])
+            if epoch in eval_epochs:
+                logs["train_rmse"] = position_rmse(self.reconstruct(x, context), x, cfg["pos_dims"])
+                hist["train_rmse"].append(logs["train_rmse"])
+                hist["rmse_epoch"].append(float(epoch))
+            if on_epoch is not None:
+                on_epoch(epoch, logs)
+        self.net.eval()
+        self.config["train_time_s"] = time.perf_counter() - t0
+        self.history = hist
+
+    # -- inference --------------------------------------------------------------------------
+    def _decode(self, z: Array, context: Array | None) -> Array:
+        import torch
+
+        m = z.shape[0]
+        c_std = self.codec.encode_context(context, m)
+        c = torch.as_tensor(c_std, dtype=torch.float32)
+        with torch.no_grad():
+            y = self.net.decode(torch.as_tensor(z, dtype=torch.float32), c).double().numpy()
+        y = y + self._trend(c_std)
+        return self.codec.decode(y.reshape(m, self.codec.n_steps, self.codec.dim), context)
+
+    def generate(self, context: ArrayLike | None = None) -> Array:
+        """Prior-mean trajectory: ``(n_steps, dim)``, or ``(m, n_steps, dim)`` for context ``(m, n_ctx)``."""
+        rows, batched = context_batch(context)
+        m = 1 if rows is None else rows.shape[0]
+        out = self._decode(np.zeros((m, self.config["latent_dim"])), rows)
+        return out if batched else out[0]
+
+    def sample(self, context: ArrayLike | None = None, n: int = 16, seed: int | None = 0) -> Array:
+        """``n`` draws with ``z ~ N(0, I)``: ``(n, n_steps, dim)``; ``(m, n, n_steps, dim)`` for ``(m, n_ctx)``."""
+        rng = np.random.default_rng(seed)
+        rows, batched = context_batch(context)
+        m = 1 if rows is None else rows.shape[0]
+        z = rng.standard_normal((m * n, self.config["latent_dim"]))
+        ctx = None if rows is None else np.repeat(rows, n, axis=0)
+        out = self._decode(z, ctx).reshape(m, n, self.codec.n_steps, self.codec.dim)
+        return out if batched else out[0]
+
+    def reconstruct(self, trajs: ArrayLike, context: ArrayLike | None = None) -> Array:
+        """Posterior-mean reconstruction ``(n, n_steps, dim)`` of ``trajs (n, n_steps, dim)``."""
+        import torch
+
+        x = check_trajs(trajs, self.codec.n_steps, self.codec.dim)
+        n = x.shape[0]
+        y, c = self._targets(x, context)
+        with torch.no_grad():
+            mu, _ = self.net.encode(y, c)
+        return self._decode(mu.double().numpy(), None if context is None else check_context(context, n))
+
+    # -- storage ----------------------------------------------------------------------------
+    def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """All arrays (network weights as float32, codec stats) and the JSON config."""
+        tensors, codec_cfg = self.codec.state()
+        out = prefixed(tensors, "codec")
+        for k, v in self.net.state_dict().items():
+            out[f"net.{k}"] = v.detach().cpu().numpy().copy()
+        if self.trend is not None:
+            out["trend"] = self.trend
+        return out, {**self.config, "codec": codec_cfg}
+
+    @classmethod
+    def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> ReactiveSkill:
+        import torch
+
+        if config.get("kind") != cls.kind:
+            raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
+        codec = TrajectoryCodec.from_state(unprefixed(tensors, "codec"), config["codec"])
+        net = _build_net(config["n_steps"] * config["dim"], config["n_ctx"], config["latent_dim"], config["hidden"], config.get("ctx_in_mlp", True))
+        weights = {k: torch.from_numpy(np.array(v)) for k, v in unprefixed(tensors, "net").items()}
+        trend = tensors.get("trend")
+        net.load_state_dict(weights, strict=True)
+        net.eval()
+        cfg = {k: v for k, v in config.items() if k != "codec"}
+        return cls(codec, net, cfg, trend)
+
+    def save(self, directory: str | Path) -> None:
+        """Write ``model.safetensors`` + ``model.json`` to ``directory``."""
+        save_state(directory, *self.state())
+
+    @classmethod
+    def load(cls, directory: str | Path) -> ReactiveSkill:
+        """Inverse of :meth:`save` (no pickle involved)."""
+        return cls.from_state(*load_state(directory))

@@ -1,0 +1,319 @@
+"""Sequential skill: which primitive comes next, given the primitives so far (GRU; HMM baseline).
+
+A sequence is a list of primitive names (``approach, grasp, ...``, optional ``adjust``/``release``,
+repeats for multi-tile tasks). The models predict the next token, including :data:`END` after the
+last primitive. Optional observation features ``(len(seq) + 1, n_feat)`` per sequence (or one static
+``(n_feat,)`` row, broadcast): row ``k`` is what is observed when choosing token ``k`` (e.g. the task's
+``n_cells`` and the tile's offset from its cell centre at the end of primitive ``k - 1``), row
+``len(seq)`` is what is observed when deciding to end. The GRU sees the token history and features;
+the HMM sees tokens only (it cannot use the observation that explains an optional ``adjust``).
+
+Files: ``model.safetensors`` + ``model.json``; never pickle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hil.skills.reactive import load_state, save_state
+
+Array = NDArray[np.float64]
+
+PRIMITIVES = ("approach", "grasp", "lift", "transport", "tilt", "insert", "level", "lower")
+OPTIONAL = ("adjust", "release")
+START = "<start>"
+END = "<end>"
+
+
+def build_vocab(sequences: Sequence[Sequence[str]]) -> list[str]:
+    """Output vocabulary: the known primitives in order, then unseen names sorted, then :data:`END`."""
+    known = [*PRIMITIVES, *OPTIONAL]
+    seen = {p for s in sequences for p in s}
+    for bad in (START, END):
+        if bad in seen:
+            raise ValueError(f"sequences must not contain the reserved token {bad!r}")
+    return known + sorted(seen - set(known)) + [END]
+
+
+def _features_for(
+    sequences: Sequence[Sequence[str]], features: Sequence[ArrayLike] | ArrayLike | None
+) -> list[Array]:
+    """Per sequence ``(len + 1, n_feat)`` (``n_feat = 0`` without features)."""
+    if features is None:
+        return [np.zeros((len(s) + 1, 0)) for s in sequences]
+    if len(features) != len(sequences):  # type: ignore[arg-type]
+        raise ValueError(f"features: {len(features)} entries for {len(sequences)} sequences")  # type: ignore[arg-type]
+    out = []
+    for i, (s, f) in enumerate(zip(sequences, features, strict=True)):  # type: ignore[arg-type]
+        a = np.asarray(f, dtype=float)
+        if a.ndim == 1:
+            a = np.broadcast_to(a, (len(s) + 1, a.shape[0])).copy()
+        if a.ndim != 2 or a.shape[0] != len(s) + 1:
+            raise ValueError(f"features[{i}] must have shape ({len(s) + 1}, n_feat) or (n_feat,), got {a.shape}")
+        out.append(a)
+    widths = {a.shape[1] for a in out}
+    if len(widths) > 1:
+        raise ValueError(f"features have differing widths {sorted(widths)}")
+    return out
+
+
+def _targets(seq: Sequence[str], vocab: list[str]) -> list[int]:
+    index = {p: i for i, p in enumerate(vocab)}
+    try:
+        return [index[p] for p in seq] + [index[END]]
+    except KeyError as e:
+        raise ValueError(f"primitive {e.args[0]!r} not in the model's vocabulary {vocab}") from None
+
+
+def _build_gru(n_in: int, hidden: int, n_out: int) -> Any:
+    import torch
+    from torch import nn
+
+    class GRUSeq(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.gru = nn.GRU(n_in, hidden, batch_first=True)
+            self.head = nn.Linear(hidden, n_out)
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            h, _ = self.gru(x)
+            return self.head(h)
+
+    return GRUSeq()
+
+
+class SequentialSkill:
+    """GRU over (previous token one-hot, observation features) -> logits of the next token."""
+
+    kind = "gru"
+
+    def __init__(self, net: Any, vocab: list[str], feat_mean: Array, feat_std: Array, config: dict[str, Any]) -> None:
+        self.net = net
+        self.vocab = vocab
+        self.feat_mean = np.asarray(feat_mean, dtype=float)
+        self.feat_std = np.asarray(feat_std, dtype=float)
+        self.config = config
+        self.history: dict[str, list[float]] = {}
+
+    @property
+    def n_in_tokens(self) -> int:
+        return len(self.vocab)  # START takes the slot of END (END is never an input)
+
+    def _inputs(self, seq: Sequence[str], feats: Array) -> Array:
+        """``(len(seq) + 1, n_tokens + n_feat)``: row k = one-hot of token k-1 (START for k=0) + feats[k]."""
+        index = {p: i for i, p in enumerate(self.vocab)}
+        oh = np.zeros((len(seq) + 1, self.n_in_tokens))
+        oh[0, index[END]] = 1.0  # the END slot doubles as START
+        for k, p in enumerate(seq):
+            if p not in index:
+                raise ValueError(f"primitive {p!r} not in the model's vocabulary {self.vocab}")
+            oh[k + 1, index[p]] = 1.0
+        f = (feats - self.feat_mean) / self.feat_std if feats.shape[1] else feats
+        return np.concatenate([oh, f], axis=1)
+
+    @classmethod
+    def fit(
+        cls,
+        sequences: Sequence[Sequence[str]],
+        features: Sequence[ArrayLike] | None = None,
+        epochs: int = 300,
+        seed: int = 0,
+        *,
+        hidden: int = 32,
+        lr: float = 1e-2,
+    ) -> SequentialSkill:
+        """Train by teacher forcing (cross-entropy over every next-token position incl. END).
+
+        ``sequences``: lists of primitive names; ``features``: per sequence ``(len + 1, n_feat)`` or
+        ``(n_feat,)``, or ``None``. Full-batch Adam; seeded (torch RNG forked, nothing global).
+        """
+        import torch
+
+        if not sequences:
+            raise ValueError("no sequences to fit")
+        feats = _features_for(sequences, features)
+        allf = np.concatenate(feats, axis=0)
+        mean = allf.mean(axis=0)
+        std = np.maximum(allf.std(axis=0), 1e-6)
+        vocab = build_vocab(sequences)
+        config = {"kind": cls.kind, "hidden": int(hidden), "epochs": int(epochs), "seed": int(seed), "lr": float(lr), "n_feat": int(allf.shape[1])}
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            net = _build_gru(len(vocab) + allf.shape[1], hidden, len(vocab))
+        model = cls(net, vocab, mean, std, config)
+        x, y, mask = model._batch(sequences, feats)
+        opt = torch.optim.Adam(net.parameters(), lr=lr)
+        losses = []
+        for _ in range(epochs):
+            logits = net(x)
+            loss = torch.nn.functional.cross_entropy(logits[mask], y[mask])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+        net.eval()
+        model.history = {"loss": losses}
+        return model
+
+    def _batch(self, sequences: Sequence[Sequence[str]], feats: list[Array]) -> tuple[Any, Any, Any]:
+        import torch
+
+        L = max(len(s) for s in sequences) + 1
+        width = self.n_in_tokens + self.config["n_feat"]
+        x = np.zeros((len(sequences), L, width))
+        y = np.zeros((len(sequences), L), dtype=np.int64)
+        mask = np.zeros((len(sequences), L), dtype=bool)
+        for i, (s, f) in enumerate(zip(sequences, feats, strict=True)):
+            x[i, : len(s) + 1] = self._inputs(s, f)
+            y[i, : len(s) + 1] = _targets(s, self.vocab)
+            mask[i, : len(s) + 1] = True
+        return torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(y), torch.as_tensor(mask)
+
+    def predict_proba(self, history: Sequence[str], features: ArrayLike | None = None) -> dict[str, float]:
+        """Probabilities of the next token after ``history`` (features ``(len(history) + 1, n_feat)``
+        or ``(n_feat,)``: the observations up to now)."""
+        import torch
+
+        f = _features_for([list(history)], None if features is None else [features])[0]
+        if f.shape[1] != self.config["n_feat"]:
+            raise ValueError(f"features must have {self.config['n_feat']} columns, got {f.shape[1]}")
+        x = torch.as_tensor(self._inputs(history, f)[None], dtype=torch.float32)
+        with torch.no_grad():
+            p = torch.softmax(self.net(x)[0, -1], dim=0).double().numpy()
+        return dict(zip(self.vocab, p.tolist(), strict=True))
+
+    def predict_next(self, history: Sequence[str], features: ArrayLike | None = None) -> str:
+        """The most likely next primitive name, or :data:`END`."""
+        p = self.predict_proba(history, features)
+        return max(p, key=lambda k: p[k])
+
+    def accuracy(self, sequences: Sequence[Sequence[str]], features: Sequence[ArrayLike] | None = None) -> float:
+        """Share of next-token positions (incl. END) predicted right by teacher forcing, in [0, 1]."""
+        import torch
+
+        feats = _features_for(sequences, features)
+        x, y, mask = self._batch(sequences, feats)
+        with torch.no_grad():
+            pred = self.net(x).argmax(dim=-1)
+        return float((pred[mask] == y[mask]).double().mean())
+
+    def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        out = {f"net.{k}": v.detach().cpu().numpy().copy() for k, v in self.net.state_dict().items()}
+        out["feat_mean"] = self.feat_mean
+        out["feat_std"] = self.feat_std
+        return out, {**self.config, "vocab": self.vocab}
+
+    @classmethod
+    def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> SequentialSkill:
+        import torch
+
+        if config.get("kind") != cls.kind:
+            raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
+        vocab = list(config["vocab"])
+        net = _build_gru(len(vocab) + config["n_feat"], config["hidden"], len(vocab))
+        net.load_state_dict({k[4:]: torch.from_numpy(np.array(v)) for k, v in tensors.items() if k.startswith("net.")})
+        net.eval()
+        cfg = {k: v for k, v in config.items() if k != "vocab"}
+        return cls(net, vocab, tensors["feat_mean"], tensors["feat_std"], cfg)
+
+    def save(self, directory: str | Path) -> None:
+        save_state(directory, *self.state())
+
+    @classmethod
+    def load(cls, directory: str | Path) -> SequentialSkill:
+        return cls.from_state(*load_state(directory))
+
+
+class HMMSequencer:
+    """Discrete HMM over token sequences (each ending in END), fitted by hmmlearn's EM.
+
+    Prediction: forward-filter the history, then ``p(next) = alpha @ A @ B``. Features are accepted
+    for interface parity and ignored: an HMM over tokens cannot see observations.
+    """
+
+    kind = "hmm"
+
+    def __init__(self, startprob: Array, transmat: Array, emission: Array, vocab: list[str], config: dict[str, Any]) -> None:
+        self.startprob = np.asarray(startprob, dtype=float)
+        self.transmat = np.asarray(transmat, dtype=float)
+        self.emission = np.asarray(emission, dtype=float)
+        self.vocab = vocab
+        self.config = config
+
+    @classmethod
+    def fit(
+        cls,
+        sequences: Sequence[Sequence[str]],
+        features: Sequence[ArrayLike] | None = None,
+        epochs: int = 100,
+        seed: int = 0,
+        *,
+        n_states: int | None = None,
+    ) -> HMMSequencer:
+        """EM for ``epochs`` iterations; ``n_states`` defaults to the number of distinct tokens + 1."""
+        from hmmlearn.hmm import CategoricalHMM
+
+        if not sequences:
+            raise ValueError("no sequences to fit")
+        vocab = build_vocab(sequences)
+        ids = [_targets(s, vocab) for s in sequences]
+        distinct = len({i for s in ids for i in s})
+        k = int(n_states or distinct + 1)
+        X = np.concatenate(ids).reshape(-1, 1)
+        hmm = CategoricalHMM(n_components=k, n_features=len(vocab), n_iter=int(epochs), random_state=int(seed), tol=1e-4)
+        hmm.fit(X, lengths=[len(s) for s in ids])
+        cfg = {"kind": cls.kind, "n_states": k, "epochs": int(epochs), "seed": int(seed)}
+        return cls(hmm.startprob_, hmm.transmat_, hmm.emissionprob_, vocab, cfg)
+
+    def predict_proba(self, history: Sequence[str], features: ArrayLike | None = None) -> dict[str, float]:
+        """Next-token probabilities after ``history`` (scaled forward algorithm)."""
+        index = {p: i for i, p in enumerate(self.vocab)}
+        alpha = self.startprob.copy()
+        for p in history:
+            if p not in index:
+                raise ValueError(f"primitive {p!r} not in the model's vocabulary {self.vocab}")
+            alpha = alpha * self.emission[:, index[p]]
+            s = alpha.sum()
+            alpha = alpha / s if s > 0 else np.full_like(alpha, 1.0 / len(alpha))
+            alpha = alpha @ self.transmat
+        probs = alpha @ self.emission
+        return dict(zip(self.vocab, (probs / probs.sum()).tolist(), strict=True))
+
+    def predict_next(self, history: Sequence[str], features: ArrayLike | None = None) -> str:
+        p = self.predict_proba(history)
+        return max(p, key=lambda k: p[k])
+
+    def accuracy(self, sequences: Sequence[Sequence[str]], features: Sequence[ArrayLike] | None = None) -> float:
+        """Share of next-token positions (incl. END) predicted right, in [0, 1]."""
+        hits = total = 0
+        for s in sequences:
+            for k, want in enumerate([*s, END]):
+                hits += self.predict_next(s[:k]) == want
+                total += 1
+        return hits / max(total, 1)
+
+    def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        t = {"startprob": self.startprob, "transmat": self.transmat, "emission": self.emission}
+        return t, {**self.config, "vocab": self.vocab}
+
+    @classmethod
+    def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> HMMSequencer:
+        if config.get("kind") != cls.kind:
+            raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
+        cfg = {k: v for k, v in config.items() if k != "vocab"}
+        return cls(tensors["startprob"], tensors["transmat"], tensors["emission"], list(config["vocab"]), cfg)
+
+    def save(self, directory: str | Path) -> None:
+        save_state(directory, *self.state())
+
+    @classmethod
+    def load(cls, directory: str | Path) -> HMMSequencer:
+        return cls.from_state(*load_state(directory))
+
+
+SEQUENCERS = {"gru": SequentialSkill, "hmm": HMMSequencer}

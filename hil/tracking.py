@@ -1,0 +1,159 @@
+"""MLflow, and only here: runs, params, per-epoch metrics, tags, plain-file artifacts, the registry.
+
+MLflow is imported lazily (never at ``hil`` import time). Tracking URI: ``$MLFLOW_TRACKING_URI`` or
+``sqlite:///<project root>/mlflow.db`` (:func:`hil.paths.mlflow_uri`; MLflow 3.18 refuses a plain file
+store). With a sqlite store, artifacts go to ``mlartifacts/`` beside the database. Models are logged
+as plain files (safetensors + JSON), never through ``mlflow.pytorch`` (which pickles).
+"""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+from typing import Any
+
+from hil import paths
+from hil.config import Params, flatten
+
+REGISTERED_MODEL = "hil-ceiling"
+EXPERIMENT = "hil-train"
+MAX_PARAM_CHARS = 500
+
+
+def git_commit(cwd: Path | None = None) -> str:
+    """``git rev-parse HEAD`` of the project, or ``"unknown"`` (no git, not a repository)."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd or paths.root(), capture_output=True, text=True, timeout=10, check=False
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+
+
+def _artifact_root(uri: str) -> str | None:
+    if uri.startswith("sqlite:///"):
+        db = Path(uri[len("sqlite:///") :])
+        return (db.parent / "mlartifacts").resolve().as_uri()
+    return None
+
+
+class Tracker:
+    """A thin MLflow wrapper; with ``enabled=False`` every call is a no-op (returns ``None``)."""
+
+    def __init__(self, enabled: bool = True, uri: str | None = None, experiment: str = EXPERIMENT) -> None:
+        self.enabled = enabled
+        self.uri = uri or paths.mlflow_uri()
+        self.experiment = experiment
+        self._client: Any = None
+        self._exp_id: str | None = None
+
+    def _setup(self) -> Any:
+        if self._client is None:
+            import mlflow
+            from mlflow.tracking import MlflowClient
+
+            mlflow.set_tracking_uri(self.uri)
+            client = MlflowClient(self.uri)
+            exp = client.get_experiment_by_name(self.experiment)
+            if exp is None:
+                self._exp_id = client.create_experiment(self.experiment, artifact_location=_artifact_root(self.uri))
+            else:
+                self._exp_id = exp.experiment_id
+            self._client = client
+        return self._client
+
+    def start(self, name: str, tags: dict[str, str] | None = None, parent: str | None = None) -> str | None:
+        """Open a run (nested under ``parent`` run id if given); returns its id."""
+        if not self.enabled:
+            return None
+        client = self._setup()
+        t = {k: str(v) for k, v in (tags or {}).items()}
+        if parent is not None:
+            t["mlflow.parentRunId"] = parent
+        t["mlflow.runName"] = name
+        return str(client.create_run(self._exp_id, tags=t, run_name=name).info.run_id)
+
+    def end(self, run_id: str | None, failed: bool = False) -> None:
+        if run_id is not None:
+            self._setup().set_terminated(run_id, status="FAILED" if failed else "FINISHED")
+
+    def log_params(self, run_id: str | None, params: dict[str, Any]) -> None:
+        """Log flat params; long values are cut (MLflow rejects long param strings)."""
+        if run_id is None:
+            return
+        from mlflow.entities import Param
+
+        items = [Param(k, str(v)[:MAX_PARAM_CHARS]) for k, v in params.items()]
+        for i in range(0, len(items), 100):
+            self._setup().log_batch(run_id, params=items[i : i + 100])
+
+    def log_metrics(self, run_id: str | None, metrics: dict[str, float], step: int = 0) -> None:
+        if run_id is None:
+            return
+        self.log_series(run_id, {k: [float(v)] for k, v in metrics.items() if v is not None}, first_step=step)
+
+    def log_series(self, run_id: str | None, series: dict[str, list[float]], first_step: int = 1) -> None:
+        """Log per-step values (e.g. per-epoch losses) in batches: ``{key: [v_step1, v_step2, ...]}``."""
+        if run_id is None:
+            return
+        import time
+
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        items = [Metric(k, float(v), now, first_step + i) for k, vs in series.items() for i, v in enumerate(vs)]
+        for i in range(0, len(items), 1000):
+            self._setup().log_batch(run_id, metrics=items[i : i + 1000])
+
+    def log_artifacts(self, run_id: str | None, local_dir: Path, artifact_path: str | None = None) -> None:
+        if run_id is not None:
+            self._setup().log_artifacts(run_id, str(local_dir), artifact_path)
+
+    def log_artifact(self, run_id: str | None, local_file: Path, artifact_path: str | None = None) -> None:
+        if run_id is not None:
+            self._setup().log_artifact(run_id, str(local_file), artifact_path)
+
+    def register(self, run_id: str | None, artifact_path: str, name: str = REGISTERED_MODEL) -> int | None:
+        """Register ``runs:/<run>/<artifact_path>`` as a new version of ``name``; returns the version."""
+        if run_id is None:
+            return None
+        import mlflow
+
+        self._setup()
+        mv = mlflow.register_model(f"runs:/{run_id}/{artifact_path}", name)
+        return int(mv.version)
+
+    def log_training(self, dataset: str, params: Params, result: dict[str, Any], policy_dir: Path, tags: dict[str, str]) -> int | None:
+        """The ``train`` stage's MLflow record for one dataset; returns the registry version.
+
+        One run per dataset (flattened params, tags incl. git commit, overall metrics, the policy
+        directory and params.yaml as artifacts, the registry version) with a nested run per primitive
+        (per-epoch train loss, fold-0 per-epoch validation loss, train/held-out RMSE, train time).
+        """
+        if not self.enabled:
+            return None
+        metrics, details = result["metrics"], result["details"]
+        run = self.start(f"train-{dataset}", {**tags, "git_commit": git_commit(), "stage": "train"})
+        try:
+            self.log_params(run, flatten(params))
+            flat = {k: v for k, v in flatten({"reactive": metrics["reactive"], "sequential": metrics["sequential"], "baselines": metrics["baselines"]}).items() if isinstance(v, (int, float))}
+            self.log_metrics(run, flat)
+            self.log_series(run, {"train_rmse_m_vs_epoch": details["fit"]["train_rmse_vs_epoch_m"]})
+            for name, rep in details["fit"]["primitives"].items():
+                child = self.start(f"{dataset}-{name}", {**tags, "primitive": name}, parent=run)
+                self.log_series(child, {"train_loss": rep["loss"], "val_loss": details["heldout"]["val_loss"].get(name, [])})
+                per = metrics["reactive"]["per_primitive"][name]
+                self.log_metrics(child, {"train_rmse_m": per["train_rmse_m"], "heldout_rmse_m": per["heldout_rmse_m"], "nearest_demo_rmse_m": per["nearest_demo_rmse_m"], "train_time_s": rep["train_time_s"]})
+                self.end(child)
+            self.log_artifacts(run, policy_dir, "policy")
+            pfile = paths.params_file()
+            if pfile.is_file():
+                self.log_artifact(run, pfile)
+            version = self.register(run, "policy")
+            self._setup().set_tag(run, "registry_version", str(version))
+        except Exception:
+            self.end(run, failed=True)
+            raise
+        self.end(run)
+        return version

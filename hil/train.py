@@ -1,0 +1,420 @@
+"""The ``train`` stage: learn the hierarchy per dataset, measure it, store it, track it.
+
+Per dataset (``data/datasets/<name>/``, docs/contracts.md) and per primitive:
+
+- the reactive VAE on all demos; its training (reconstruction) position RMSE in metres, as the
+  paper reports it, and the same RMSE against epochs (the paper's Fig. 9 / Table 2);
+- held-out RMSE by k-fold over demos (a demo's segments never sit on both sides), for the VAE and
+  every baseline in :data:`hil.skills.MODELS`, beside the nearest-demonstration reference (each
+  held-out segment against the closest training segment of the same primitive, both already in the
+  target cell frame, i.e. after the task transform);
+- the GRU sequencer's next-primitive accuracy on held-out demos, beside the HMM's.
+
+Outputs: the policy under ``<out>/<name>/`` (:class:`hil.skills.HILPolicy` files), pushed to the
+lake under ``knowledge/<model_id>/``; ``data/metrics/train.json``; ``data/plots/train_error_vs_epochs.csv``;
+one MLflow run per dataset with nested runs per primitive (through :mod:`hil.tracking`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil import paths
+from hil.config import Params, TrainParams
+from hil.skills.policy import QUAT_SLICE, START_COLS, HILPolicy, observation, primitive_context
+from hil.skills.reactive import position_rmse
+
+Array = NDArray[np.float64]
+POSE_COLS = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+SEGMENT_COLS = ["demo_id", "seg", "primitive", "cell", "step", "duration_s", "tile_side", *POSE_COLS]
+EPOCH_GRID = (10, 20, 50, 100, 150, 200, 250, 300, 350, 400, 450, 500)
+Progress = Callable[[str], None]
+
+
+@dataclass
+class PrimitiveData:
+    """All segments of one primitive: ``trajs (n, n_steps, 7)`` cell frame, ``context (n, 8)``,
+    ``demo_ids (n,)``, ``durations (n,)`` s."""
+
+    name: str
+    trajs: Array
+    context: Array
+    demo_ids: NDArray[np.str_]
+    durations: Array
+
+
+@dataclass
+class Dataset:
+    """A federated dataset as assembled by ``hil.federated`` (see docs/contracts.md)."""
+
+    name: str
+    path: Path
+    primitives: dict[str, PrimitiveData]
+    demo_ids: list[str]
+    sequences: list[list[str]]
+    features: list[Array]  # per demo (len(sequence) + 1, 2): see hil.skills.policy.observation
+    manifest: dict[str, Any]
+    stats: dict[str, Any]
+
+    @property
+    def content_hash(self) -> str:
+        return str(self.manifest.get("content_hash", "unknown"))
+
+    @property
+    def calibration_id(self) -> str:
+        return str(self.manifest.get("calibration_id", "unknown"))
+
+
+def load_dataset(directory: str | Path, name: str | None = None) -> Dataset:
+    """Read ``segments.parquet``, ``demos.parquet``, ``stats.json``, ``manifest.json`` from ``directory``.
+
+    Errors name the file and the problem (missing file or columns, ragged segments, a demo whose
+    ``sequence`` disagrees with its segments).
+    """
+    import pandas as pd
+
+    d = Path(directory)
+    for f in ("segments.parquet", "demos.parquet", "manifest.json"):
+        if not (d / f).is_file():
+            raise FileNotFoundError(f"{d / f}: missing dataset file (run `hil assemble` first)")
+    seg = pd.read_parquet(d / "segments.parquet")
+    missing = [c for c in SEGMENT_COLS if c not in seg.columns]
+    if missing:
+        raise ValueError(f"{d / 'segments.parquet'}: missing columns {missing}")
+    if seg.empty:
+        raise ValueError(f"{d / 'segments.parquet'}: no rows")
+    demos = pd.read_parquet(d / "demos.parquet")
+    if "demo_id" not in demos.columns:
+        raise ValueError(f"{d / 'demos.parquet'}: missing column 'demo_id'")
+    manifest = _read_json(d / "manifest.json")
+    stats = _read_json(d / "stats.json") if (d / "stats.json").is_file() else {}
+    seg = seg.sort_values(["demo_id", "seg", "step"], kind="stable")
+    steps = seg.groupby(["demo_id", "seg"]).size()
+    if steps.nunique() != 1:
+        raise ValueError(f"{d / 'segments.parquet'}: segments have differing step counts {sorted(steps.unique())}")
+    n_steps = int(steps.iloc[0])
+    prim_rows: dict[str, list[tuple[Array, Array, str, float]]] = {}
+    sequences, features, demo_ids = [], [], []
+    order = [i for i in demos["demo_id"].astype(str) if i in set(seg["demo_id"].astype(str))]
+    by_demo = {str(k): g for k, g in seg.groupby("demo_id", sort=False)}
+    for demo_id in order:
+        g = by_demo[demo_id]
+        poses = g[POSE_COLS].to_numpy(float).reshape(-1, n_steps, 7)
+        names = g["primitive"].to_numpy()[::n_steps].astype(str).tolist()
+        side = float(g["tile_side"].iloc[0])
+        durs = g["duration_s"].to_numpy(float)[::n_steps]
+        row = demos.loc[demos["demo_id"].astype(str) == demo_id].iloc[0]
+        declared = json.loads(row["sequence"]) if "sequence" in demos.columns and isinstance(row["sequence"], str) else names
+        if list(declared) != names:
+            raise ValueError(f"{d / 'demos.parquet'}: demo {demo_id[:12]} sequence {declared} != its segments {names}")
+        n_cells = int(row["n_cells"]) if "n_cells" in demos.columns else int(g["cell"].max()) + 1
+        obs = [observation(n_cells, poses[0, 0])] + [observation(n_cells, p[-1]) for p in poses]
+        sequences.append(names)
+        features.append(np.stack(obs))
+        demo_ids.append(demo_id)
+        for name, traj, dur in zip(names, poses, durs, strict=True):
+            prim_rows.setdefault(name, []).append((traj, primitive_context(side, traj[0]), demo_id, float(dur)))
+    prims = {
+        name: PrimitiveData(
+            name,
+            np.stack([r[0] for r in rows]),
+            np.stack([r[1] for r in rows]),
+            np.array([r[2] for r in rows]),
+            np.array([r[3] for r in rows]),
+        )
+        for name, rows in prim_rows.items()
+    }
+    return Dataset(name or d.name, d, prims, demo_ids, sequences, features, manifest, stats)
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON: {e}") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: expected a JSON object")
+    return doc
+
+
+# ----------------------------------------------------------------------------------------------
+# Model construction from params.
+# ----------------------------------------------------------------------------------------------
+
+
+def model_kwargs(kind: str, tp: TrainParams) -> dict[str, Any]:
+    """Keyword arguments for ``MODELS[kind].fit`` from the ``train`` params section."""
+    common: dict[str, Any] = {"start_cols": START_COLS, "quat_slice": QUAT_SLICE}
+    if kind == "vae":
+        return {**common, "epochs": tp.epochs, "latent_dim": tp.latent_dim, "hidden": tp.hidden, "lr": tp.lr, "beta": tp.beta, "batch_size": tp.batch_size}
+    if kind == "ppca":
+        return {**common, "latent_dim": tp.latent_dim}
+    if kind == "gmr":
+        return {**common, "n_components": tp.gmr_components}
+    return common
+
+
+def fit_model(kind: str, data: PrimitiveData, idx: Array, tp: TrainParams, **extra: Any) -> Any:
+    """Fit ``MODELS[kind]`` on the segments ``idx`` of ``data``."""
+    from hil.skills.baselines import model_class
+
+    return model_class(kind).fit(data.trajs[idx], data.context[idx], seed=tp.seed, **{**model_kwargs(kind, tp), **extra})
+
+
+def demo_folds(demo_ids: Sequence[str], k: int, seed: int) -> list[list[str]]:
+    """Split demo ids into ``min(k, n)`` shuffled folds (seeded), sizes differing by at most one."""
+    ids = list(demo_ids)
+    if len(ids) < 2:
+        raise ValueError(f"held-out evaluation needs at least 2 demos, got {len(ids)}")
+    rng = np.random.default_rng(seed)
+    perm = [ids[i] for i in rng.permutation(len(ids))]
+    k = min(k, len(ids))
+    return [perm[i::k] for i in range(k)]
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation.
+# ----------------------------------------------------------------------------------------------
+
+
+class _SqErr:
+    """Accumulates squared position errors (sum over steps, count of points) per key."""
+
+    def __init__(self) -> None:
+        self.sum: dict[str, float] = {}
+        self.n: dict[str, int] = {}
+
+    def add(self, key: str, pred: Array, true: Array) -> None:
+        e = np.sum((np.asarray(pred)[..., :3] - np.asarray(true)[..., :3]) ** 2, axis=-1)
+        self.sum[key] = self.sum.get(key, 0.0) + float(e.sum())
+        self.n[key] = self.n.get(key, 0) + int(e.size)
+
+    def rmse(self, key: str) -> float:
+        return float(np.sqrt(self.sum[key] / self.n[key]))
+
+    def total(self, keys: Sequence[str]) -> float:
+        return float(np.sqrt(sum(self.sum[k] for k in keys) / sum(self.n[k] for k in keys)))
+
+
+def heldout_reactive(ds: Dataset, tp: TrainParams, kinds: Sequence[str], progress: Progress | None = None) -> dict[str, Any]:
+    """k-fold (over demos) held-out position RMSE (m) per model kind and primitive, plus the
+    nearest-demo reference; also the VAE's per-epoch validation loss of the first fold."""
+    folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
+    err = {k: _SqErr() for k in [*kinds, "nearest_demo"]}
+    val_curves: dict[str, list[float]] = {}
+    for fi, held in enumerate(folds):
+        for name, data in ds.primitives.items():
+            test = np.isin(data.demo_ids, held)
+            train = ~test
+            if not test.any() or train.sum() < 2:
+                continue  # this primitive has no held-out segment here, or too few to train on
+            xt, ct = data.trajs[test], data.context[test]
+            d = np.sqrt(np.mean(np.sum((xt[:, None, :, :3] - data.trajs[train][None, :, :, :3]) ** 2, -1), -1))
+            err["nearest_demo"].add(name, data.trajs[train][np.argmin(d, axis=1)], xt)
+            for kind in kinds:
+                extra = {"val": (xt, ct)} if kind == "vae" else {}
+                model = fit_model(kind, data, np.flatnonzero(train), tp, **extra)
+                err[kind].add(name, model.generate(ct), xt)
+                if kind == "vae" and name not in val_curves:
+                    val_curves[name] = list(model.history.get("val_loss", []))
+        if progress:
+            progress(f"{ds.name}: fold {fi + 1}/{len(folds)} done")
+    names = [n for n in ds.primitives if n in err["nearest_demo"].n]
+    if not names:
+        raise ValueError(f"{ds.name}: no primitive had both training and held-out segments")
+    return {
+        "folds": len(folds),
+        "rmse_m": {k: e.total(names) for k, e in err.items()},
+        "per_primitive_m": {k: {n: e.rmse(n) for n in names} for k, e in err.items()},
+        "val_loss": val_curves,
+    }
+
+
+def heldout_sequential(ds: Dataset, tp: TrainParams) -> dict[str, float]:
+    """k-fold (over demos) next-primitive accuracy (incl. end-of-task) of the GRU and the HMM."""
+    from hil.skills.sequential import HMMSequencer, SequentialSkill
+
+    folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
+    idx = {d: i for i, d in enumerate(ds.demo_ids)}
+    hits = {"gru": 0.0, "hmm": 0.0}
+    total = 0
+    for held in folds:
+        te = [idx[d] for d in held]
+        tr = [i for i in range(len(ds.demo_ids)) if i not in set(te)]
+        seq_tr = [ds.sequences[i] for i in tr]
+        seq_te = [ds.sequences[i] for i in te]
+        n_pos = sum(len(s) + 1 for s in seq_te)
+        gru = SequentialSkill.fit(seq_tr, [ds.features[i] for i in tr], epochs=tp.gru_epochs, seed=tp.seed, hidden=tp.gru_hidden)
+        hmm = HMMSequencer.fit(seq_tr, seed=tp.seed)
+        hits["gru"] += gru.accuracy(seq_te, [ds.features[i] for i in te]) * n_pos
+        hits["hmm"] += hmm.accuracy(seq_te) * n_pos
+        total += n_pos
+    return {"accuracy": hits["gru"] / total, "hmm_accuracy": hits["hmm"] / total, "folds": float(len(folds))}
+
+
+def train_policy(ds: Dataset, tp: TrainParams, eval_epochs: Sequence[int] = EPOCH_GRID) -> tuple[HILPolicy, dict[str, Any]]:
+    """Fit the final VAE per primitive and the GRU on all demos; returns the policy and a report
+    (train RMSE per primitive and overall, RMSE against epochs, train time, per-epoch losses)."""
+    from hil.skills.sequential import SequentialSkill
+
+    grid = sorted({e for e in eval_epochs if e <= tp.epochs} | {tp.epochs})
+    models, report_prims = {}, {}
+    sq = _SqErr()
+    curve_sum = np.zeros(len(grid))
+    curve_n = 0
+    t0 = time.perf_counter()
+    for name, data in ds.primitives.items():
+        model = fit_model("vae", data, np.arange(len(data.trajs)), tp, eval_epochs=grid)
+        models[name] = model
+        sq.add(name, model.reconstruct(data.trajs, data.context), data.trajs)
+        n_pts = data.trajs.shape[0] * data.trajs.shape[1]
+        curve_sum += np.asarray(model.history["train_rmse"]) ** 2 * n_pts
+        curve_n += n_pts
+        report_prims[name] = {
+            "train_rmse_m": sq.rmse(name),
+            "n_segments": len(data.trajs),
+            "train_time_s": model.config["train_time_s"],
+            "loss": model.history["loss"],
+        }
+    train_time = time.perf_counter() - t0
+    gru = SequentialSkill.fit(ds.sequences, ds.features, epochs=tp.gru_epochs, seed=tp.seed, hidden=tp.gru_hidden)
+    durations = {n: float(np.mean(d.durations)) for n, d in ds.primitives.items()}
+    mean_ctx = {n: d.context.mean(axis=0).tolist() for n, d in ds.primitives.items()}
+    max_len = 2 * max(len(s) for s in ds.sequences) + 2
+    policy = HILPolicy(gru, models, durations, {"max_len": max_len, "samples": tp.samples, "mean_context": mean_ctx, "dataset": ds.name})
+    report = {
+        "train_rmse_m": sq.total(list(ds.primitives)),
+        "train_time_s": train_time,
+        "gru_train_accuracy": gru.accuracy(ds.sequences, ds.features),
+        "epochs": grid,
+        "train_rmse_vs_epoch_m": np.sqrt(curve_sum / curve_n).tolist(),
+        "primitives": report_prims,
+    }
+    return policy, report
+
+
+def train_dataset(ds: Dataset, tp: TrainParams, kinds: Sequence[str] | None = None, progress: Progress | None = None) -> tuple[HILPolicy, dict[str, Any]]:
+    """Everything for one dataset: final policy + held-out comparison; returns (policy, metrics)."""
+    from hil.skills.baselines import MODELS
+
+    kinds = list(kinds or MODELS)
+    policy, fit = train_policy(ds, tp)
+    if progress:
+        progress(f"{ds.name}: trained {len(ds.primitives)} primitives in {fit['train_time_s']:.1f} s")
+    ho = heldout_reactive(ds, tp, kinds, progress)
+    seq = heldout_sequential(ds, tp)
+    curve = np.asarray(fit["train_rmse_vs_epoch_m"])
+    metrics = {
+        "n_demos": len(ds.demo_ids),
+        "content_hash": ds.content_hash,
+        "reactive": {
+            "train_rmse_m": fit["train_rmse_m"],
+            "heldout_rmse_m": ho["rmse_m"]["vae"],
+            "nearest_demo_rmse_m": ho["rmse_m"]["nearest_demo"],
+            "train_time_s": fit["train_time_s"],
+            "train_rmse_epoch_mean_m": float(curve.mean()),
+            "train_rmse_epoch_var_m2": float(curve.var()),
+            "per_primitive": {
+                n: {"train_rmse_m": fit["primitives"][n]["train_rmse_m"], "heldout_rmse_m": ho["per_primitive_m"]["vae"].get(n), "nearest_demo_rmse_m": ho["per_primitive_m"]["nearest_demo"].get(n)}
+                for n in ds.primitives
+            },
+        },
+        "sequential": {"accuracy": seq["accuracy"], "hmm_accuracy": seq["hmm_accuracy"], "train_accuracy": fit["gru_train_accuracy"]},
+        "baselines": {k: {"heldout_rmse_m": ho["rmse_m"][k]} for k in kinds if k != "vae"},
+        "folds": ho["folds"],
+    }
+    policy.metrics = metrics
+    details = {"fit": fit, "heldout": ho}
+    return policy, {"metrics": metrics, "details": details}
+
+
+# ----------------------------------------------------------------------------------------------
+# The stage.
+# ----------------------------------------------------------------------------------------------
+
+
+def _model_id(name: str, policy_dir: Path) -> str:
+    from hil.skills.policy import _sha256
+
+    return f"{name.lower()}-{_sha256(policy_dir / 'policy.safetensors')[:16]}"
+
+
+def run_train(
+    params: Params,
+    datasets: Sequence[str] | None = None,
+    datasets_dir: str | Path | None = None,
+    out: str | Path | None = None,
+    metrics_path: str | Path | None = None,
+    plots_path: str | Path | None = None,
+    lake_url: str | None = None,
+    push: bool = True,
+    track: bool = True,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """Train every dataset named (default ``params.train.datasets``) from ``datasets_dir/<name>/``.
+
+    Writes ``out/<name>/`` policies, ``metrics_path`` (default ``data/metrics/train.json``) and
+    ``plots_path`` (default ``data/plots/train_error_vs_epochs.csv``), pushes each policy to the lake
+    (``push``) and logs to MLflow (``track``). Metrics of datasets not trained this time are kept.
+    Returns ``{name: {model_id, policy_dir, metrics}}``.
+    """
+    import pandas as pd
+
+    from hil.tracking import Tracker
+
+    tp = params.train
+    names = list(datasets or tp.datasets)
+    undeclared = [n for n in names if n not in params.assemble.datasets]
+    if undeclared:
+        raise ValueError(f"train: datasets {undeclared} are not declared in assemble.datasets {sorted(params.assemble.datasets)}")
+    ddir = Path(datasets_dir) if datasets_dir is not None else paths.datasets_dir()
+    out_dir = Path(out) if out is not None else paths.models_dir()
+    mpath = Path(metrics_path) if metrics_path is not None else paths.metrics_dir() / "train.json"
+    ppath = Path(plots_path) if plots_path is not None else paths.plots_dir() / "train_error_vs_epochs.csv"
+    loaded = [load_dataset(ddir / n, n) for n in names]  # fail before any training if one is bad
+    tracker = Tracker(enabled=track)
+    summary: dict[str, Any] = {}
+    all_metrics: dict[str, Any] = _read_json(mpath) if mpath.is_file() else {}
+    curves: list[dict[str, Any]] = []
+    for ds in loaded:
+        policy, res = train_dataset(ds, tp, progress=progress)
+        pdir = out_dir / ds.name
+        policy.save(pdir)
+        model_id = _model_id(ds.name, pdir)
+        keys = []
+        if push:
+            from hil.lake.store import store_from_params
+
+            keys = HILPolicy.push(pdir, store_from_params(params.lake, lake_url), model_id)
+        version = tracker.log_training(ds.name, params, res, pdir, tags={
+            "dataset": ds.name,
+            "dataset_hash": ds.content_hash,
+            "calibration_id": ds.calibration_id,
+            "model_id": model_id,
+        })
+        all_metrics[ds.name] = res["metrics"]
+        fit = res["details"]["fit"]
+        curves += [{"dataset": ds.name, "epoch": e, "train_rmse_m": r} for e, r in zip(fit["epochs"], fit["train_rmse_vs_epoch_m"], strict=True)]
+        summary[ds.name] = {"model_id": model_id, "policy_dir": str(pdir), "lake_keys": len(keys), "registry_version": version, "metrics": res["metrics"]}
+    mpath.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_write(mpath, json.dumps(all_metrics, indent=1, sort_keys=True))
+    old = pd.read_csv(ppath) if ppath.is_file() else pd.DataFrame(columns=["dataset", "epoch", "train_rmse_m"])
+    old = old[~old["dataset"].isin(names)]
+    ppath.parent.mkdir(parents=True, exist_ok=True)
+    plot = pd.concat([old, pd.DataFrame(curves)], ignore_index=True) if len(old) else pd.DataFrame(curves)
+    _atomic_write(ppath, plot.sort_values(["dataset", "epoch"]).to_csv(index=False, float_format="%.9g"))
+    return summary
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)

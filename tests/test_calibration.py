@@ -1,0 +1,212 @@
+"""Calibration: Kabsch, both methods on simulated readings, failure modes, bags, lake, CLI + flow."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.calibration import (
+    CalibrationError,
+    CalibrationReadings,
+    apply_calibration,
+    average_quaternions,
+    calibrate,
+    kabsch,
+    load_calibration,
+    read_calibration_bags,
+    readings_from_recording,
+    run_calibrate,
+)
+from hil.capture.demonstrator import T_world_dtec, room_seed_for, simulate_calibration
+from hil.config import CalibrateParams, DtecFrame, Params, TrackerNoise
+from hil.geometry import axis_angle_to_quat, make_transform, matrix_to_quat, quat_angle, rot_z, transform_points
+from hil.task import ORIGINAL_LOCATION, Task
+
+TASK = Task(ORIGINAL_LOCATION)
+ROOM = room_seed_for("site-a")
+
+
+def _readings(seed: int = 7, **noise: float) -> tuple[CalibrationReadings, object]:
+    rec = simulate_calibration(TASK, seed=seed, noise=TrackerNoise(**noise), room_seed=ROOM)
+    return readings_from_recording(rec, TASK), rec
+
+
+def test_kabsch_recovers_a_known_transform_exactly() -> None:
+    rng = np.random.default_rng(0)
+    R = rot_z(0.7) @ np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    R *= np.sign(np.linalg.det(R))
+    T = make_transform(R, [1.0, -2.0, 0.5])
+    p = rng.normal(size=(20, 3))
+    got = kabsch(p, transform_points(T, p), w=rng.uniform(0.5, 2.0, 20))
+    np.testing.assert_allclose(got, T, atol=1e-12)
+    assert np.linalg.det(got[:3, :3]) == pytest.approx(1.0)
+
+
+def test_average_quaternions_is_sign_invariant() -> None:
+    q = axis_angle_to_quat([0.0, 0.0, 1.0], np.array([0.1, 0.2, 0.3]))
+    q[1] *= -1  # same rotation, other sign
+    avg = average_quaternions(q)
+    assert quat_angle(avg, axis_angle_to_quat([0.0, 0.0, 1.0], 0.2)) < 1e-3
+
+
+def test_robust_fit_meets_the_target_and_beats_the_paper_method() -> None:
+    readings, _ = _readings()
+    art = calibrate(readings, CalibrateParams())
+    paper = art["comparison"]["paper_table1"]
+    assert art["method"] == "robust"
+    assert art["mean_error_m"] < 1.0e-3  # paper: 1.9 mm
+    assert art["mean_error_m"] < paper["mean_error_m"]
+    assert art["heldout_mean_error_m"] < paper["heldout_mean_error_m"]
+    assert set(art["residuals"]) == {"corner_ul", "corner_ur", "corner_ll", "corner_lr", "center"}
+    assert art["n_used"] + art["n_rejected"] == len(readings.pose_dtec)
+    # The recovered frame is the simulator's up to what the room distortion shifts (a few mm).
+    T_true = T_world_dtec(DtecFrame())
+    T = np.asarray(art["T_world_dtec"])
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.015
+    assert quat_angle(matrix_to_quat(T[:3, :3]), matrix_to_quat(T_true[:3, :3])) < np.deg2rad(0.5)
+
+
+def test_without_distortion_the_fit_is_at_the_jitter_level() -> None:
+    readings, _ = _readings(distortion_m=0.0, jitter_m=0.0005)
+    art = calibrate(readings, CalibrateParams())
+    # ~145 readings per location with 0.5 mm jitter: the mean is good to ~0.1 mm.
+    assert art["mean_error_m"] < 2e-4
+    T = np.asarray(art["T_world_dtec"])
+    np.testing.assert_allclose(T, T_world_dtec(DtecFrame()), atol=2e-3)
+
+
+def test_simulated_glitches_are_rejected() -> None:
+    readings, rec = _readings()
+    art = calibrate(readings, CalibrateParams())
+    big = np.linalg.norm(rec.pose_dtec[:, :3] - transform_points(np.linalg.inv(T_world_dtec(DtecFrame())),
+                                                               rec.pose_world[:, :3]), axis=1) > 0.01
+    assert big.sum() > 0
+    assert art["n_rejected"] >= big.sum()
+    assert art["n_rejected"] < 0.1 * len(readings.pose_dtec)
+
+
+def test_correction_reduces_the_error_at_the_points() -> None:
+    readings, _ = _readings()
+    rigid = calibrate(readings, CalibrateParams())
+    corr = calibrate(readings, CalibrateParams(correction=True))
+    assert corr["correction"] is not None and rigid["correction"] is None
+    assert corr["mean_error_m"] < rigid["mean_error_m"]
+    assert corr["id"] != rigid["id"]
+
+
+def test_content_id_is_deterministic_and_depends_on_method() -> None:
+    readings, _ = _readings()
+    a = calibrate(readings, CalibrateParams())
+    b = calibrate(readings, CalibrateParams())
+    c = calibrate(readings, CalibrateParams(method="paper"))
+    assert a["id"] == b["id"] != c["id"]
+    assert c["method"] == "paper"
+    assert c["mean_error_m"] == pytest.approx(a["comparison"]["paper_table1"]["mean_error_m"])
+
+
+def _subset(readings: CalibrationReadings, names: list[str]) -> CalibrationReadings:
+    sel = np.isin(readings.point_name, names)
+    return CalibrationReadings(readings.pose_dtec[sel], readings.point_name[sel], readings.ref_points,
+                               readings.q_world_jig)
+
+
+def test_too_few_or_collinear_locations_fail_clearly() -> None:
+    readings, _ = _readings()
+    with pytest.raises(CalibrationError, match=">= 3 reference locations"):
+        calibrate(_subset(readings, ["corner_ul", "corner_lr"]), CalibrateParams())
+    with pytest.raises(CalibrationError, match="collinear"):
+        calibrate(_subset(readings, ["corner_ul", "center", "corner_lr"]), CalibrateParams())
+    # Three non-collinear locations are enough.
+    art = calibrate(_subset(readings, ["corner_ul", "corner_ur", "corner_ll"]), CalibrateParams())
+    assert art["n_locations"] == 3
+
+
+def _swap(readings: CalibrationReadings, a: str, b: str) -> CalibrationReadings:
+    names = readings.point_name.copy()
+    names[readings.point_name == a] = b
+    names[readings.point_name == b] = a
+    return CalibrationReadings(readings.pose_dtec, names, readings.ref_points, readings.q_world_jig)
+
+
+def test_mislabelled_readings_fit_no_rigid_transform() -> None:
+    readings, _ = _readings()
+    with pytest.raises(CalibrationError, match="rigid transform"):
+        calibrate(_swap(readings, "corner_ul", "center"), CalibrateParams())
+
+
+def test_swapped_corners_are_caught_by_the_orientation_readings() -> None:
+    # Swapping two corners of a square is a mirror image: a proper rotation flipping the frame upside
+    # down fits the positions exactly, so only the orientations can reveal it.
+    readings, _ = _readings()
+    with pytest.raises(CalibrationError, match="swapped reference points"):
+        calibrate(_swap(readings, "corner_ul", "corner_lr"), CalibrateParams())
+
+
+def test_apply_calibration_maps_tracker_poses_to_the_world() -> None:
+    readings, rec = _readings(distortion_m=0.0)
+    art = calibrate(readings, CalibrateParams())
+    keep = ~rec.outlier
+    world = apply_calibration(art, rec.pose_dtec[keep])
+    err = np.linalg.norm(world[:, :3] - rec.pose_world[keep, :3], axis=1)
+    assert np.median(err) < 1.5e-3
+    assert np.median(quat_angle(world[:, 3:], rec.pose_world[keep, 3:])) < 0.01
+
+
+def test_bag_round_trip_and_lake_copy(tmp_path: Path) -> None:
+    from hil.capture.bags import write_calibration_bag
+    from hil.lake import LocalStore, get_json
+
+    rec = simulate_calibration(TASK, readings=100, seed=3, room_seed=ROOM)
+    bag = write_calibration_bag(rec, tmp_path / "cal.bag")
+    got = read_calibration_bags([bag], TASK)
+    assert len(got.pose_dtec) == 100
+    assert (got.point_name == rec.point_name).all()
+    np.testing.assert_allclose(got.pose_dtec, rec.pose_dtec, atol=1e-9)
+
+    store = LocalStore(tmp_path / "lake")
+    out = tmp_path / "calibration" / "calibration.json"
+    summary = run_calibrate(Params(), [bag], ORIGINAL_LOCATION, out, store=store)
+    art = load_calibration(out)
+    assert summary["id"] == art["id"] and summary["lake"]["written"]
+    assert get_json(store, f"calibrations/{art['id']}.json") == json.loads(out.read_text())
+
+
+def test_wrong_location_is_named_and_leaves_the_old_artifact(tmp_path: Path) -> None:
+    from hil.capture.bags import write_calibration_bag
+
+    rec = simulate_calibration(TASK, readings=60, seed=4, room_seed=ROOM)
+    bag = write_calibration_bag(rec, tmp_path / "cal.bag")
+    out = tmp_path / "calibration.json"
+    out.write_text('{"keep": "me"}')
+    with pytest.raises(CalibrationError, match="wrong --location"):
+        run_calibrate(Params(), [bag], (3.5, 1.5, 2.0), out)
+    assert out.read_text() == '{"keep": "me"}'
+
+
+@pytest.mark.flow
+def test_cli_runs_the_calibrate_flow(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from typer.testing import CliRunner
+
+    from hil.capture.bags import write_calibration_bag
+    from hil.cli import app
+
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+    monkeypatch.setenv("PREFECT_API_URL", "")
+    rec = simulate_calibration(TASK, readings=200, seed=5, room_seed=ROOM)
+    bag = write_calibration_bag(rec, tmp_path / "cal.bag")
+    out = tmp_path / "cal.json"
+    lake = tmp_path / "lake"
+    res = CliRunner().invoke(
+        app, ["calibrate", str(bag), "--location", "2.95", "1.5", "2.0", "--out", str(out), "--lake", str(lake)]
+    )
+    assert res.exit_code == 0, res.output
+    art = load_calibration(out)
+    assert (lake / "calibrations" / f"{art['id']}.json").exists()
+    assert json.loads(res.output[res.output.index("{") :])["id"] == art["id"]
+    bad = CliRunner().invoke(app, ["calibrate", str(tmp_path / "missing.bag"), "--out", str(out)])
+    assert bad.exit_code != 0 and "missing.bag" in bad.output
+    assert os.path.exists(out)
