@@ -25,6 +25,7 @@ demos:
     seed: 7
     outlier_rate: 0.01
     hold_rotation_deg: 0.15  # jig orientation error per calibration hold
+    site: site-a             # the room it is recorded in (same tracker distortion as that site's demos)
 
 lake:
   url: data/lake           # or s3://bucket/prefix (HIL_LAKE_URL overrides)

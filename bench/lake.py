@@ -57,12 +57,14 @@ def start_moto() -> tuple[subprocess.Popen[bytes], str]:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = int(s.getsockname()[1])
-    proc = subprocess.Popen([exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline:
         try:
-            urllib.request.urlopen(url, timeout=1)  # noqa: S310 - loopback only
+            urllib.request.urlopen(url, timeout=1)  # loopback only
             return proc, url
         except Exception:
             time.sleep(0.1)
@@ -79,8 +81,10 @@ def write_bag(path: Path, target_bytes: int, seed: int) -> Path:
     m = ts.types
     rng = np.random.default_rng(seed)
     n = max(10, target_bytes // 128)  # ~128 bytes per PoseStamped record incl. index (measured)
-    xyz = np.cumsum(rng.normal(scale=1e-3, size=(n, 3)), axis=0) + [2.95, 1.5, 2.0]
-    task = json.dumps({"location": [2.95, 1.5, 2.0], "tile": "2x2", "n_cells": 1, "site": "bench", "seed": seed})
+    xyz = np.cumsum(rng.normal(scale=1e-3, size=(n, 3)), axis=0) + np.array([2.95, 1.5, 2.0])
+    task = json.dumps(
+        {"location": [2.95, 1.5, 2.0], "tile": "2x2", "n_cells": 1, "site": "bench", "seed": seed}
+    )
     with Writer(path) as w:
         c_task = w.add_connection("/dtec/task", "std_msgs/msg/String", typestore=ts)
         c_pose = w.add_connection("/dtec/tile/pose", "geometry_msgs/msg/PoseStamped", typestore=ts)
@@ -105,7 +109,9 @@ def timed(fn: Callable[[], Any]) -> float:
     return time.perf_counter() - t
 
 
-def bench_case(name: str, bags: list[Path], endpoint: str, bucket: str, repeats: int, work: Path) -> dict[str, Any]:
+def bench_case(
+    name: str, bags: list[Path], endpoint: str, bucket: str, repeats: int, work: Path
+) -> dict[str, Any]:
     """Median push/pull seconds for ``bags`` through the lake and through bare boto3."""
     import boto3
 
@@ -223,7 +229,9 @@ def main() -> None:
         cases = {
             "1 MB bag": [write_bag(work / "one-mb.bag", 1_000_000, seed=1)],
             "20 MB bag": [write_bag(work / "twenty-mb.bag", 20_000_000, seed=2)],
-            "100 small bags": [write_bag(work / f"small-{i:03d}.bag", 20_000, seed=100 + i) for i in range(100)],
+            "100 small bags": [
+                write_bag(work / f"small-{i:03d}.bag", 20_000, seed=100 + i) for i in range(100)
+            ],
         }
         rows = [bench_case(name, bags, endpoint, bucket, args.repeats, work) for name, bags in cases.items()]
         listing = bench_listing(endpoint, bucket, args.list_n, args.repeats, work)
@@ -232,22 +240,51 @@ def main() -> None:
         proc.wait(timeout=10)
         shutil.rmtree(work, ignore_errors=True)
 
-    cols = ["case", "bags", "total_mb", "lake_push_mb_s", "boto3_put_mb_s", "push_ratio", "lake_pull_mb_s", "boto3_get_mb_s", "pull_ratio"]
+    cols = [
+        "case",
+        "bags",
+        "total_mb",
+        "lake_push_mb_s",
+        "boto3_put_mb_s",
+        "push_ratio",
+        "lake_pull_mb_s",
+        "boto3_get_mb_s",
+        "pull_ratio",
+    ]
     widths = [16, 5, 9, 15, 15, 11, 15, 15, 11]
     print(f"S3Store (push_bag/pull) vs bare boto3 put_object/get_object on moto, median of {args.repeats}")
-    print("".join(f"{c:>{w}}" if i else f"{c:<{w}}" for i, (c, w) in enumerate(zip(cols, widths, strict=True))))
+    print(
+        "".join(f"{c:>{w}}" if i else f"{c:<{w}}" for i, (c, w) in enumerate(zip(cols, widths, strict=True)))
+    )
     for row in rows:
-        print("".join(f"{row[c]!s:>{w}}" if i else f"{row[c]!s:<{w}}" for i, (c, w) in enumerate(zip(cols, widths, strict=True))))
+        print(
+            "".join(
+                f"{row[c]!s:>{w}}" if i else f"{row[c]!s:<{w}}"
+                for i, (c, w) in enumerate(zip(cols, widths, strict=True))
+            )
+        )
     print()
     print(f"list_demos over {listing['metadata_objects']} metadata objects (S3Store on moto):")
-    print(f"  cold, 8 threads : {listing['cold_s_8_threads']:.3f} s ({listing['cold_records_per_s_8_threads']:.0f} records/s)")
+    print(
+        f"  cold, 8 threads : {listing['cold_s_8_threads']:.3f} s ({listing['cold_records_per_s_8_threads']:.0f} records/s)"
+    )
     print(f"  cold, 1 thread  : {listing['cold_s_1_thread']:.3f} s")
     print(f"  cache fill      : {listing['cache_fill_s']:.3f} s")
-    print(f"  warm ETag cache : {listing['warm_cache_s']:.3f} s (filtered tile=2x2 near (2.95, 1.5, 2.0) r=0.8 m: "
-          f"{listing['warm_filtered_query_s']:.3f} s)")
+    print(
+        f"  warm ETag cache : {listing['warm_cache_s']:.3f} s (filtered tile=2x2 near (2.95, 1.5, 2.0) r=0.8 m: "
+        f"{listing['warm_filtered_query_s']:.3f} s)"
+    )
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(
-        json.dumps({"server": "moto_server (loopback)", "repeats": args.repeats, "throughput": rows, "listing": listing}, indent=1)
+        json.dumps(
+            {
+                "server": "moto_server (loopback)",
+                "repeats": args.repeats,
+                "throughput": rows,
+                "listing": listing,
+            },
+            indent=1,
+        )
         + "\n"
     )
     print(f"\nwrote {RESULTS.relative_to(ROOT)}")

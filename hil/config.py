@@ -29,7 +29,11 @@ class _Section(BaseModel):
 
 
 class TrackerNoise(_Section):
-    """Simulated VIVE-style tracker: jitter, smooth distortion over the room, dropouts, glitches."""
+    """Simulated VIVE-style tracker: jitter, smooth distortion over the room, dropouts, glitches.
+
+    ``jitter_m`` / ``distortion_m`` are per-axis standard deviations (m); ``distortion_length_m`` the
+    field's length scale; rates are per sample. Used by ``hil.capture.demonstrator.track``.
+    """
 
     rate_hz: float = Field(90.0, gt=0)
     jitter_m: float = Field(0.0005, ge=0)
@@ -68,6 +72,7 @@ class CalibrationRecording(_Section):
     seed: int = 7
     outlier_rate: float = Field(0.01, ge=0, le=0.5)
     hold_rotation_deg: float = Field(0.15, ge=0, le=5)  # jig orientation error per hold (std per axis)
+    site: str = "site-a"  # whose room (tracker distortion) the calibration is recorded in
 
 
 class DemosParams(_Section):

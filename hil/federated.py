@@ -90,14 +90,20 @@ def transform_record(kind: str, source: Task, target: Task) -> dict[str, Any]:
     }
 
 
-def apply_transform(T: Array, pose: Array) -> Array:
-    """Poses ``(n, 7)`` mapped by ``T (4, 4)`` or per-row ``T (n, 4, 4)`` -> ``(n, 7)``."""
+def apply_transform(T: Array, pose: Array, index: NDArray[np.intp] | None = None) -> Array:
+    """Poses ``(n, 7)`` mapped by one ``T (4, 4)``, or by ``T[index[i]]`` for ``T (k, 4, 4)``, ``index (n,)``.
+
+    With ``index`` the rotation's quaternion is computed once per distinct transform, not per row.
+    """
     T = np.asarray(T, dtype=float)
     pose = np.asarray(pose, dtype=float)
     if T.ndim == 2:
-        T = np.broadcast_to(T, (len(pose), 4, 4))
-    p = np.einsum("nij,nj->ni", T[:, :3, :3], pose[:, :3]) + T[:, :3, 3]
-    q = quat_mul(matrix_to_quat(T[:, :3, :3]), pose[:, 3:7])
+        T, index = T[None], np.zeros(len(pose), dtype=np.intp)
+    elif index is None:
+        index = np.arange(len(pose))
+    qT = matrix_to_quat(T[:, :3, :3])
+    p = np.einsum("nij,nj->ni", T[index, :3, :3], pose[:, :3]) + T[index, :3, 3]
+    q = quat_mul(qT[index], pose[:, 3:7])
     return np.concatenate([p, normalize_quat(q)], axis=1)
 
 
@@ -276,7 +282,12 @@ def _read_ingested(ingested_dir: Path, ids: list[str]) -> tuple[pd.DataFrame, pd
     lacking = [d for d in ids if d not in have]
     if lacking:
         raise AssemblyError(f"{traj_p}: no ingested samples for demos {lacking} (ingest their bags first)")
-    traj = traj.sort_values(["demo_id", "t"], kind="stable").reset_index(drop=True)
+    # Ingest writes demos contiguously and in time order; sorting is only paid when it did not.
+    d = traj["demo_id"].to_numpy()
+    t = traj["t"].to_numpy()
+    ordered = bool(np.all(d[1:] >= d[:-1])) and bool(np.all((d[1:] != d[:-1]) | (t[1:] > t[:-1])))
+    if not ordered:
+        traj = traj.sort_values(["demo_id", "t"], kind="stable").reset_index(drop=True)
     return traj, demos.set_index("demo_id")
 
 
@@ -309,12 +320,14 @@ def segment_table(df: pd.DataFrame) -> pd.DataFrame:
 def assign_cells(seg: pd.DataFrame, end_xy_grid: Array, tasks: dict[str, Task]) -> NDArray[np.intp]:
     """Cell index per segment: a tile cycle starts at each ``approach``; its cell is the one nearest
     (in plan, grid frame) to where the cycle's last segment ends. ``end_xy_grid (n_seg, 2)``."""
-    cycle = seg.groupby("demo_id")["primitive"].transform(lambda s: (s == "approach").cumsum().clip(lower=1) - 1)
+    starts_cycle = (seg["primitive"] == "approach").astype(int)
+    cycle = (starts_cycle.groupby(seg["demo_id"]).cumsum().clip(lower=1) - 1).astype(int)
     pitch = np.array([tasks[d].spec.pitch for d in seg["demo_id"]])
     n_cells = np.array([tasks[d].n_cells for d in seg["demo_id"]])
     cell_of_seg = np.clip(np.floor(end_xy_grid[:, 0] / pitch).astype(int), 0, n_cells - 1)
-    key = seg["demo_id"].astype(str) + "#" + cycle.astype(str)
-    last = pd.Series(cell_of_seg).groupby(key.to_numpy()).transform("last").to_numpy()
+    demo_code = pd.factorize(seg["demo_id"])[0]
+    key = demo_code.astype(np.int64) * 1_000_000 + cycle.to_numpy()
+    last = pd.Series(cell_of_seg).groupby(key).transform("last").to_numpy()
     return last.astype(np.intp)
 
 
@@ -358,8 +371,6 @@ def assemble_dataset(
     ``records`` are the lake's demo records (:func:`hil.lake.all_demos`), ``calibration`` a
     calibration artifact (:mod:`hil.calibration`). Nothing is written here.
     """
-    from hil.calibration import apply_calibration
-
     spec = params.assemble.datasets[name]
     kind = params.assemble.transform
     cfg = params.trajectory
@@ -373,48 +384,30 @@ def assemble_dataset(
     poor_ids = sorted(traj.loc[traj["collision"].astype(bool), "demo_id"].unique().tolist())
     traj = traj[~traj["demo_id"].isin(poor_ids)].reset_index(drop=True)
     by_id = {r.demo_id: r for r in chosen}
-    good_ids = [d for d in ids if d not in set(poor_ids)]
+    good_ids = sorted(set(ids) - set(poor_ids))
     src = {d: source_task(by_id[d], ing_demos.loc[d] if d in ing_demos.index else None) for d in good_ids}
     tgt = {d: target_task_for(src[d], spec) for d in good_ids}
     M = {d: task_transform(kind, src[d], tgt[d]) for d in good_ids}
+    hmm = _hmm_if_needed(traj, src, calibration, params, name)
 
-    # DTEC -> world (one rigid map for all rows), then smoothing per demo.
-    pose_world = apply_calibration(calibration, traj[POSE_COLUMNS].to_numpy(dtype=float))
-    traj[POSE_COLUMNS] = pose_world
-    traj = smooth_table(traj, cfg)
-    auto_labelled = _label_unlabelled(traj, src, name)
-
-    # Admission: the transformed tile must clear the target grid (inflated before lower).
-    demo_codes, demo_uniques = pd.factorize(traj["demo_id"], sort=False)
-    M_stack = np.stack([M[d] for d in demo_uniques]) if len(demo_uniques) else np.zeros((0, 4, 4))
-    pose_all = traj[POSE_COLUMNS].to_numpy(dtype=float)
-    pose_target = apply_transform(M_stack[demo_codes], pose_all) if len(traj) else pose_all
-    resting = traj["primitive"].isin(UNINFLATED).to_numpy()
-    inflate = np.where(resting, 0.0, INFLATE_M)
-    # Resting on the flanges is the goal of lower/release; measured poses sit ~1-3 mm off the truth
-    # (tracker distortion left after calibration), so contact there is allowed that much penetration.
-    tol = np.where(resting, params.assemble.contact_tol_m, 1e-6)
-    hit = np.zeros(len(traj), dtype=bool)
-    task_key = np.array([json.dumps(tgt[d].as_dict(), sort_keys=True) for d in demo_uniques])
-    for key in np.unique(task_key):
-        rows = np.isin(demo_codes, np.flatnonzero(task_key == key))
-        hit[rows] = tiles_hit_grid(pose_target[rows], inflate[rows], Task.from_dict(json.loads(key)), tol[rows])
-    hit_ids = set(traj.loc[hit, "demo_id"].unique().tolist())
-    rejected: dict[str, str] = {d: "touches the target grid" for d in good_ids if d in hit_ids}
-    if admit is not None:
-        for d in good_ids:
-            if d in rejected:
-                continue
-            rows = (traj["demo_id"] == d).to_numpy()
-            sub = pd.DataFrame(pose_target[rows], columns=POSE_COLUMNS)
-            sub.insert(0, "t", traj.loc[rows, "t"].to_numpy())
-            sub["primitive"] = traj.loc[rows, "primitive"].to_numpy()
-            if not admit(d, sub, tgt[d]):
-                rejected[d] = "refused by the admit check"
+    # Demos are processed in batches of contiguous rows (the table is sorted by demo id), which
+    # bounds memory for big lakes while every step inside a batch stays vectorised.
+    demo_col = traj["demo_id"].to_numpy()
+    bounds = np.flatnonzero(np.r_[True, demo_col[1:] != demo_col[:-1], True])
+    seg_parts: list[pd.DataFrame] = []
+    rejected: dict[str, str] = {}
+    auto_labelled: list[str] = []
+    for b0 in range(0, len(bounds) - 1, _BATCH_DEMOS):
+        b1 = min(b0 + _BATCH_DEMOS, len(bounds) - 1)
+        part = traj.iloc[bounds[b0] : bounds[b1]].reset_index(drop=True)
+        segs_b, rej_b, auto_b = _process_batch(part, src, tgt, M, calibration, params, hmm, admit)
+        seg_parts.append(segs_b)
+        rejected.update(rej_b)
+        auto_labelled += auto_b
     admitted = [d for d in good_ids if d not in rejected]
-    traj = traj[traj["demo_id"].isin(admitted)].reset_index(drop=True)
-
-    segs = _resampled_segments(traj, src, tgt, M, cfg.steps_per_primitive, cfg.interp)
+    segs = pd.concat(seg_parts, ignore_index=True) if seg_parts else _resampled_segments(
+        traj.iloc[:0], src, tgt, M, cfg.steps_per_primitive, cfg.interp
+    )
     demos_df = _demo_rows(admitted, by_id, src, tgt, kind, calibration, segs, ing_demos)
     stats = _stats(segs)
     files = {
@@ -451,32 +444,98 @@ def assemble_dataset(
     return files, manifest
 
 
-def _label_unlabelled(traj: pd.DataFrame, src: dict[str, Task], name: str) -> list[str]:
-    """Give demos without primitive labels HMM labels learned from the labelled ones (in place).
+_BATCH_DEMOS = 1000
+_HMM_TRAIN_DEMOS = 50
 
-    Features are computed in each demo's own cell-0 frame (:func:`hil.trajectory.motion_features`).
-    Returns the ids that were labelled automatically; none labelled at all is an error.
+
+def _world_smoothed(traj: pd.DataFrame, calibration: dict[str, Any], params: Params) -> pd.DataFrame:
+    """DTEC rows -> world (the calibration's map) -> smoothed per demo (``trajectory.filter``)."""
+    from hil.calibration import apply_calibration
+
+    out = traj.copy()
+    out[POSE_COLUMNS] = apply_calibration(calibration, traj[POSE_COLUMNS].to_numpy(dtype=float))
+    return smooth_table(out, params.trajectory)
+
+
+def _cell_view(traj: pd.DataFrame, d: str, task: Task) -> tuple[Array, Array, NDArray[np.str_]]:
+    rows = (traj["demo_id"] == d).to_numpy()
+    pose = apply_transform(task.T_cell_world(0), traj.loc[rows, POSE_COLUMNS].to_numpy(dtype=float))
+    return traj.loc[rows, "t"].to_numpy(dtype=float), pose, traj.loc[rows, "primitive"].astype(str).to_numpy()
+
+
+def _hmm_if_needed(
+    traj: pd.DataFrame, src: dict[str, Task], calibration: dict[str, Any], params: Params, name: str
+) -> Any | None:
+    """A :class:`hil.trajectory.PrimitiveHMM` fitted on up to 50 labelled demos, if any demo lacks labels.
+
+    Features are computed in each demo's own cell-0 frame (:func:`hil.trajectory.motion_features`);
+    a dataset where no demo carries labels cannot be segmented: :class:`AssemblyError`.
     """
     from hil.trajectory import PrimitiveHMM
 
     labelled = traj["primitive"].astype(str).ne("").groupby(traj["demo_id"]).any()
-    missing = labelled.index[~labelled].tolist()
-    if not missing:
-        return []
-    have = labelled.index[labelled].tolist()
+    if labelled.all():
+        return None
+    have = labelled.index[labelled].tolist()[:_HMM_TRAIN_DEMOS]
     if not have:
         raise AssemblyError(f"dataset {name}: no demo carries primitive labels, so none can be segmented")
+    world = _world_smoothed(traj[traj["demo_id"].isin(have)].reset_index(drop=True), calibration, params)
+    return PrimitiveHMM.fit([_cell_view(world, d, src[d]) for d in have])
 
-    def cell_view(d: str) -> tuple[Array, Array, NDArray[np.str_]]:
-        rows = (traj["demo_id"] == d).to_numpy()
-        pose = apply_transform(src[d].T_cell_world(0), traj.loc[rows, POSE_COLUMNS].to_numpy(dtype=float))
-        return traj.loc[rows, "t"].to_numpy(dtype=float), pose, traj.loc[rows, "primitive"].astype(str).to_numpy()
 
-    hmm = PrimitiveHMM.fit([cell_view(d) for d in have])
-    for d in missing:
-        t, pose, _ = cell_view(d)
-        traj.loc[(traj["demo_id"] == d).to_numpy(), "primitive"] = hmm.predict(t, pose)
-    return [str(d) for d in missing]
+def _process_batch(
+    part: pd.DataFrame,
+    src: dict[str, Task],
+    tgt: dict[str, Task],
+    M: dict[str, Array],
+    calibration: dict[str, Any],
+    params: Params,
+    hmm: Any | None,
+    admit: AdmitFn | None,
+) -> tuple[pd.DataFrame, dict[str, str], list[str]]:
+    """One batch of good demos: world, smoothing, labels, clearance + admit, segments in the cell frame.
+
+    Returns ``(segments, rejected {id: reason}, auto-labelled ids)``.
+    """
+    cfg = params.trajectory
+    traj = _world_smoothed(part, calibration, params)
+    auto: list[str] = []
+    if hmm is not None:
+        labelled = traj["primitive"].astype(str).ne("").groupby(traj["demo_id"]).any()
+        for d in labelled.index[~labelled]:
+            t, pose, _ = _cell_view(traj, d, src[d])
+            traj.loc[(traj["demo_id"] == d).to_numpy(), "primitive"] = hmm.predict(t, pose)
+            auto.append(str(d))
+
+    # Admission: the transformed tile must clear the target grid (inflated before lower).
+    demo_codes, demo_uniques = pd.factorize(traj["demo_id"], sort=False)
+    M_stack = np.stack([M[d] for d in demo_uniques])
+    pose_target = apply_transform(M_stack, traj[POSE_COLUMNS].to_numpy(dtype=float), demo_codes)
+    resting = traj["primitive"].isin(UNINFLATED).to_numpy()
+    inflate = np.where(resting, 0.0, INFLATE_M)
+    # Resting on the flanges is the goal of lower/release; measured poses sit ~1-3 mm off the truth
+    # (tracker distortion left after calibration), so contact there is allowed that much penetration.
+    tol = np.where(resting, params.assemble.contact_tol_m, 1e-6)
+    hit = np.zeros(len(traj), dtype=bool)
+    task_key = np.array([json.dumps(tgt[d].as_dict(), sort_keys=True) for d in demo_uniques])
+    for key in np.unique(task_key):
+        rows = np.isin(demo_codes, np.flatnonzero(task_key == key))
+        hit[rows] = tiles_hit_grid(pose_target[rows], inflate[rows], Task.from_dict(json.loads(key)), tol[rows])
+    hit_ids = set(traj.loc[hit, "demo_id"].unique().tolist())
+    rejected = {str(d): "touches the target grid" for d in demo_uniques if d in hit_ids}
+    if admit is not None:
+        for d in demo_uniques:
+            if d in rejected:
+                continue
+            rows = demo_codes == demo_uniques.get_loc(d)
+            sub = pd.DataFrame(pose_target[rows], columns=POSE_COLUMNS)
+            sub.insert(0, "t", traj.loc[rows, "t"].to_numpy())
+            sub["primitive"] = traj.loc[rows, "primitive"].to_numpy()
+            if not admit(str(d), sub, tgt[d]):
+                rejected[str(d)] = "refused by the admit check"
+    keep = ~traj["demo_id"].isin(list(rejected)).to_numpy()
+    traj = traj[keep].reset_index(drop=True)
+    return _resampled_segments(traj, src, tgt, M, cfg.steps_per_primitive, cfg.interp), rejected, auto
 
 
 def _resampled_segments(
@@ -505,11 +564,14 @@ def _resampled_segments(
     # target cell frame: T_cell_world(target, cell) @ M(demo).
     end = res[steps - 1 :: steps, :3]
     ids = seg["demo_id"].to_numpy()
-    T_grid_world = np.stack([np.linalg.inv(src[d].T_world_grid) for d in ids])
+    demo_codes, demo_uniques = pd.factorize(pd.Series(ids))
+    T_grid_world = np.stack([np.linalg.inv(src[d].T_world_grid) for d in demo_uniques])[demo_codes]
     end_grid = np.einsum("nij,nj->ni", T_grid_world[:, :3, :3], end) + T_grid_world[:, :3, 3]
     cell = assign_cells(seg, end_grid[:, :2], src)
-    T_seg = np.stack([tgt[d].T_cell_world(int(c)) @ M[d] for d, c in zip(ids, cell, strict=True)])
-    pose_cell = apply_transform(np.repeat(T_seg, steps, axis=0), res)
+    # One transform per distinct (demo, cell), applied by index.
+    pair_codes, pairs = pd.factorize(pd.Series(ids).astype(str) + "#" + pd.Series(cell).astype(str))
+    T_pair = np.stack([tgt[p.split("#")[0]].T_cell_world(int(p.split("#")[1])) @ M[p.split("#")[0]] for p in pairs])
+    pose_cell = apply_transform(T_pair, res, np.repeat(pair_codes, steps))
     n_seg = len(seg)
     out = pd.DataFrame(
         {

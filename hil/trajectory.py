@@ -96,24 +96,54 @@ def despike(pose: Array, spike_m: float, half_window: int = 3) -> tuple[Array, N
     """Replace tracker glitches in ``pose (n, 7)``: samples farther than ``spike_m`` from the running median.
 
     The median over ``2 * half_window + 1`` samples ignores isolated jumps (a glitch is one or a
-    few samples); flagged samples are re-interpolated from their good neighbours (by index, since
-    stamps are near-uniform). Returns ``(clean (n, 7), spike (n,) bool)``. Smoothing needs this
-    first: a 5 cm glitch would otherwise become its own keyframe / bend a polynomial fit.
+    few samples); at the ends the window slides inward rather than repeating the end sample, so a
+    glitch on the first or last sample is caught too. Flagged samples are re-interpolated from their
+    good neighbours. Returns ``(clean (n, 7), spike (n,) bool)``. Smoothing needs this first: a 5 cm
+    glitch would otherwise become its own keyframe / bend a polynomial fit.
     """
-    from scipy.ndimage import median_filter
+    pose = np.asarray(pose, dtype=float)
+    return despike_table(pose, np.array([0]), np.array([len(pose)]), spike_m, half_window)
 
+
+def despike_table(
+    pose: Array, starts: NDArray[np.intp], ends: NDArray[np.intp], spike_m: float, half_window: int = 3
+) -> tuple[Array, NDArray[np.bool_]]:
+    """:func:`despike` for many demos back to back (rows ``[starts[i], ends[i])``), all at once.
+
+    The running median's window stays inside each demo's rows (sliding inward at the ends), so
+    demos never see each other; flagged samples are re-interpolated from the
+    good samples of their own demo. Returns ``(clean (n, 7), spike (n,))``.
+    """
     pose = np.asarray(pose, dtype=float)
     n = len(pose)
-    if n < 3:
-        return pose.copy(), np.zeros(n, dtype=bool)
-    med = median_filter(pose[:, :3], size=(2 * half_window + 1, 1), mode="nearest")
+    if n == 0:
+        return pose.copy(), np.zeros(0, dtype=bool)
+    lengths = ends - starts
+    demo = np.repeat(np.arange(len(starts)), lengths)
+    lo, hi = starts[demo], ends[demo] - 1
+    first = np.clip(np.arange(n) - half_window, lo, np.maximum(hi - 2 * half_window, lo))
+    idx = np.minimum(first[:, None] + np.arange(2 * half_window + 1)[None, :], hi[:, None])
+    med = np.median(pose[idx, :3], axis=1)
     spike = np.linalg.norm(pose[:, :3] - med, axis=1) > spike_m
-    if not spike.any() or spike.all():
-        return pose.copy(), spike
-    good = np.flatnonzero(~spike)
+    spike &= lengths[demo] >= 3
     out = pose.copy()
-    idx = np.flatnonzero(spike)
-    out[idx] = interpolate_poses(good.astype(float), pose[good], idx.astype(float))
+    if not spike.any():
+        return out, spike
+    # Per-demo good-sample search on a demo-major key, as in resample_table.
+    good = np.flatnonzero(~spike)
+    key = demo * (2.0 * (lengths.max() + 1)) + (np.arange(n) - starts[demo])
+    bad = np.flatnonzero(spike)
+    j = np.searchsorted(key[good], key[bad]) - 1  # last good at or before (within the demo or before it)
+    prev_ok = (j >= 0) & (demo[good[np.clip(j, 0, None)]] == demo[bad])
+    nxt = np.clip(j + 1, 0, len(good) - 1)
+    next_ok = (j + 1 < len(good)) & (demo[good[nxt]] == demo[bad])
+    gp, gn = good[np.clip(j, 0, None)], good[nxt]
+    gp = np.where(prev_ok, gp, np.where(next_ok, gn, bad))
+    gn = np.where(next_ok, gn, gp)
+    s = np.where(gn > gp, (bad - gp) / np.maximum(gn - gp, 1), 0.0)
+    out[bad, :3] = pose[gp, :3] + s[:, None] * (pose[gn, :3] - pose[gp, :3])
+    out[bad, 3:7] = slerp_pairs(pose[gp, 3:7], pose[gn, 3:7], s)
+    # A demo that is all spikes keeps its samples (nothing to interpolate from), like despike().
     return out, spike
 
 
@@ -232,9 +262,7 @@ def smooth_table(df: pd.DataFrame, cfg: TrajectoryParams, chunk: int = 512) -> p
     ends = np.r_[starts[1:], len(df)]
     t_all = df["t"].to_numpy(dtype=float)
     pose_all = df[POSE_COLUMNS].to_numpy(dtype=float)
-    res = np.empty_like(pose_all)
-    for a, b in zip(starts, ends, strict=True):
-        res[a:b], _ = despike(pose_all[a:b], cfg.spike_m)
+    res, _ = despike_table(pose_all, starts, ends, cfg.spike_m)
     if cfg.filter == "savgol":
         for a, b in zip(starts, ends, strict=True):
             res[a:b] = savgol_smooth(t_all[a:b], res[a:b], cfg.window)

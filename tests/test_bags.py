@@ -122,16 +122,18 @@ def test_calibration_bag_round_trip(fmt: str, tmp_path: Path) -> None:
     assert info["kind"] == "calibration" and Task.from_dict(info) == rec.task
 
 
-def test_existing_bag_is_never_destroyed(demo: Demonstration, tmp_path: Path) -> None:
-    path = write_demo_bag(demo, tmp_path / "a.bag", "ros1")
-    before = path.read_bytes()
-    with pytest.raises(FileExistsError, match=r"a\.bag"):
-        write_demo_bag(demo, path, "ros1")
-    assert path.read_bytes() == before
+@pytest.mark.parametrize("fmt", ["ros1", "ros2"])
+def test_existing_bag_is_never_destroyed(demo: Demonstration, fmt: str, tmp_path: Path) -> None:
+    path = write_demo_bag(demo, tmp_path / "a", fmt)  # type: ignore[arg-type]
+    before = _digest(path)
+    assert write_demo_bag(demo, path, fmt) == path  # same recording again: an idempotent no-op  # type: ignore[arg-type]
     other = simulate_demo(Task(LOC), 22, noise=TrackerNoise(rate_hz=30.0), time_scale=0.5)
-    write_demo_bag(other, path, "ros1", overwrite=True)
-    assert path.read_bytes() != before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bag"]  # no temp leftovers
+    with pytest.raises(FileExistsError, match="different bag already exists"):
+        write_demo_bag(other, path, fmt)  # type: ignore[arg-type]
+    assert _digest(path) == before
+    write_demo_bag(other, path, fmt, overwrite=True)  # type: ignore[arg-type]
+    assert _digest(path) != before
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temp leftovers
 
 
 @pytest.mark.parametrize("fmt", ["ros1", "mcap"])
@@ -153,11 +155,20 @@ def test_crash_mid_write_leaves_no_bag(
     assert list(tmp_path.iterdir()) == []
 
 
-def test_same_demo_same_bag_bytes(demo: Demonstration, tmp_path: Path) -> None:
-    """Content-addressed lake keys rely on reproducible bags."""
-    a = write_demo_bag(demo, tmp_path / "a", "ros1")
-    b = write_demo_bag(demo, tmp_path / "b", "ros1")
-    assert hashlib.sha256(a.read_bytes()).digest() == hashlib.sha256(b.read_bytes()).digest()
+def _digest(path: Path) -> str:
+    """sha256 over a bag file, or over the sorted files of a bag directory."""
+    h = hashlib.sha256()
+    for f in [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file()):
+        h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_same_demo_same_bag_bytes(demo: Demonstration, fmt: str, tmp_path: Path) -> None:
+    """Content-addressed lake keys (and idempotent re-runs) rely on byte-reproducible bags."""
+    a = write_demo_bag(demo, tmp_path / "a" / "x", fmt)  # type: ignore[arg-type]
+    b = write_demo_bag(demo, tmp_path / "b" / "x", fmt)  # type: ignore[arg-type]
+    assert _digest(a) == _digest(b)
 
 
 def test_bag_path_rules(tmp_path: Path) -> None:
@@ -185,8 +196,11 @@ def test_cli_simulate_and_calibration(tmp_path: Path) -> None:
     written = sorted(p for p in out.iterdir())
     assert len(written) == 2 and all(p.is_dir() for p in written)
     assert len(_read(written[0])[TOPIC_TASK]) == 1
-    again = runner.invoke(app, args)  # write-once: refuses, names the bag, writes nothing
-    assert again.exit_code == 1 and "already exist" in again.output
+    again = runner.invoke(app, args)  # a re-run is a no-op
+    assert again.exit_code == 0 and again.output.count("unchanged") == 2, again.output
+    changed = runner.invoke(app, [*args, "--set", "demos.noise.jitter_m=0.001"])  # different bags: refused
+    assert changed.exit_code == 1 and "different bag already exists" in changed.output
+    assert "--overwrite" in changed.output
     res = runner.invoke(app, ["demo", "calibration", "--out", str(out), "--readings", "25", "--format", "mcap",
                               "--params", str(tmp_path / "none.yaml")])  # fmt: skip
     assert res.exit_code == 0, res.output

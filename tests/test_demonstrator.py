@@ -225,6 +225,20 @@ def test_room_distortion_is_smooth_seeded_and_shared() -> None:
         np.testing.assert_allclose(seen, expect, atol=1e-5)
 
 
+def test_site_selects_the_room_by_default() -> None:
+    task = Task(LOC)
+    noise = TrackerNoise(jitter_m=0.0, jitter_rad=0.0, glitch_rate=0.0, dropout_rate=0.0)
+    a = simulate_calibration(task, readings=10, seed=1, noise=noise, outlier_rate=0.0, site="site-q")
+    b = simulate_calibration(
+        task, readings=10, seed=1, noise=noise, outlier_rate=0.0, room_seed=dm.room_seed_for("site-q")
+    )
+    c = simulate_calibration(task, readings=10, seed=1, noise=noise, outlier_rate=0.0, site="site-r")
+    np.testing.assert_array_equal(a.pose_dtec, b.pose_dtec)
+    assert np.max(np.abs(a.pose_dtec[:, :3] - c.pose_dtec[:, :3])) > 1e-4
+    d = _demo("2x2", 0, site="site-q")
+    assert d.meta["room_seed"] == a.meta["room_seed"] == dm.room_seed_for("site-q")
+
+
 def test_calibration_recording_layout() -> None:
     task = Task(LOC)
     rec = simulate_calibration(task, readings=728, seed=7, outlier_rate=0.02)

@@ -48,7 +48,14 @@ T0_NS = 1_700_000_000_000_000_000
 
 def _task_json(location: tuple[float, float, float], tile: str, site: str, demonstrator: str) -> str:
     return json.dumps(
-        {"location": list(location), "tile": tile, "n_cells": 1, "yaw": 0.0, "site": site, "demonstrator": demonstrator}
+        {
+            "location": list(location),
+            "tile": tile,
+            "n_cells": 1,
+            "yaw": 0.0,
+            "site": site,
+            "demonstrator": demonstrator,
+        }
     )
 
 
@@ -78,7 +85,9 @@ def write_ros1_bag(
             xyz = rng.normal(size=3) * 0.01 + np.array(location)
             msg = m["geometry_msgs/msg/PoseStamped"](
                 header=m["std_msgs/msg/Header"](
-                    seq=i, stamp=m["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9), frame_id="dtec"
+                    seq=i,
+                    stamp=m["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9),
+                    frame_id="dtec",
                 ),
                 pose=m["geometry_msgs/msg/Pose"](
                     position=m["geometry_msgs/msg/Point"](x=xyz[0], y=xyz[1], z=xyz[2]),
@@ -89,7 +98,9 @@ def write_ros1_bag(
     return path
 
 
-def write_ros2_bag(path: Path, location: tuple[float, float, float] = (3.5, 1.5, 2.0), tile: str = "2x2") -> Path:
+def write_ros2_bag(
+    path: Path, location: tuple[float, float, float] = (3.5, 1.5, 2.0), tile: str = "2x2"
+) -> Path:
     """A tiny ROS2 sqlite3 bag directory with the same topics as :func:`write_ros1_bag`."""
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_typestore
@@ -144,7 +155,9 @@ class LakeSpec:
             import boto3
 
             bucket, _, prefix = self.url.removeprefix("s3://").partition("/")
-            boto3.client("s3", endpoint_url=self.endpoint).put_object(Bucket=bucket, Key=f"{prefix}/{key}", Body=data)
+            boto3.client("s3", endpoint_url=self.endpoint).put_object(
+                Bucket=bucket, Key=f"{prefix}/{key}", Body=data
+            )
 
 
 @pytest.fixture(params=["local", "s3"])
@@ -211,6 +224,7 @@ def test_open_store_urls(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Non
     s3 = open_store("s3://bucket/some/prefix/", endpoint_url="http://127.0.0.1:9")
     assert isinstance(s3, S3Store) and s3.bucket == "bucket" and s3.prefix == "some/prefix"
     assert s3.url == "s3://bucket/some/prefix"
+    assert s3.client.meta.config.retries == {"total_max_attempts": 4, "mode": "standard"}  # 3 retries
     assert isinstance(open_store(f"file://{tmp_path}/l"), LocalStore)
     assert open_store(f"file://{tmp_path}/l").url == (tmp_path / "l").as_uri()
     monkeypatch.setenv("HIL_ROOT", str(tmp_path))
@@ -222,6 +236,32 @@ def test_open_store_urls(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Non
         open_store("ftp://host/x")
     with pytest.raises(ValueError, match="needs a bucket"):
         open_store("s3:///prefix")
+
+
+def test_store_from_params_precedence(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from hil.config import LakeParams
+    from hil.lake import store_from_params
+
+    lp = LakeParams(url="s3://from-params/p", endpoint_url="http://127.0.0.1:1", retries=0, cache_dir=None)
+    s = store_from_params(lp)
+    assert isinstance(s, S3Store) and s.url == "s3://from-params/p" and s.endpoint_url == "http://127.0.0.1:1"
+    assert s.client.meta.config.retries["total_max_attempts"] == 1
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:2")
+    monkeypatch.setenv("HIL_LAKE_URL", "s3://from-env/q")
+    s = store_from_params(lp)
+    assert isinstance(s, S3Store) and s.url == "s3://from-env/q" and s.endpoint_url == "http://127.0.0.1:2"
+    assert store_from_params(lp, str(tmp_path / "flag")).url == (tmp_path / "flag").as_uri()  # --lake wins
+
+
+def test_pull_replaces_a_damaged_local_copy(
+    store: ObjectStore, bags: dict[str, Path], tmp_path: Path
+) -> None:
+    demo_id = push_bag(store, bags["a"]).demo_id
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / f"{demo_id}.bag").write_bytes(b"left over from an interrupted copy")
+    (path,) = pull(store, out)
+    assert sha(path) == demo_id
 
 
 def test_s3_prefixes_are_isolated(s3_endpoint: str, s3_bucket: str) -> None:
@@ -244,7 +284,12 @@ def test_push_writes_bag_and_metadata(store: ObjectStore, bags: dict[str, Path])
     assert meta["demo_id"] == res.demo_id and meta["kind"] == "ros1" and meta["layout"] == "file"
     assert meta["source"] == "a.bag" and meta["size"] == bags["a"].stat().st_size
     assert meta["files"] == [
-        {"key": f"demos/{res.demo_id}.bag", "path": "", "size": bags["a"].stat().st_size, "sha256": res.demo_id}
+        {
+            "key": f"demos/{res.demo_id}.bag",
+            "path": "",
+            "size": bags["a"].stat().st_size,
+            "sha256": res.demo_id,
+        }
     ]
     assert (meta["tile"], meta["location"], meta["n_cells"]) == ("2x2", [2.95, 1.5, 2.0], 1)
     assert (meta["site"], meta["demonstrator"]) == ("site-a", "worker-1")
@@ -314,7 +359,9 @@ def test_metadata_with_path_traversal_is_refused() -> None:
         "kind": "ros2",
         "layout": "dir",
         "size": 1,
-        "files": [{"key": "demos/" + "a" * 64 + "/x.db3", "path": "../../etc/passwd", "size": 1, "sha256": "0"}],
+        "files": [
+            {"key": "demos/" + "a" * 64 + "/x.db3", "path": "../../etc/passwd", "size": 1, "sha256": "0"}
+        ],
     }
     with pytest.raises(ValueError, match="unsafe file path"):
         DemoRecord.from_json(d, "demos/aaa.json")
@@ -341,6 +388,31 @@ def test_s3_metadata_cache_is_keyed_by_etag(
     meta["site"] = "rewritten"
     spec.tamper(f"demos/{ids[0]}.json", json.dumps(meta).encode())
     assert {r.demo_id: r.site for r in list_demos(store)}[ids[0]] == "rewritten"
+
+
+def test_simulated_demo_and_calibration_bags(store: ObjectStore, tmp_path: Path) -> None:
+    """Bags from the project's own writer (hil.capture.bags) carry provenance the catalog picks up."""
+    from hil.capture.bags import write_calibration_bag, write_demo_bag
+    from hil.capture.demonstrator import simulate_calibration, simulate_demo
+    from hil.task import Task
+
+    task = Task(location=(3.5, 1.5, 2.0), tile="2x2")
+    demo = simulate_demo(task, seed=3, site="site-b", demonstrator="worker-3")
+    bag = write_demo_bag(demo, tmp_path / "d.bag")
+    cal = write_calibration_bag(simulate_calibration(task, readings=20), tmp_path / "cal.bag")
+    push_bag(store, bag)
+    push_bag(store, cal)
+    (rec,) = list_demos(store, demonstrator="worker-3")
+    assert (rec.tile, rec.location, rec.site, rec.purpose) == (
+        "2x2",
+        (3.5, 1.5, 2.0),
+        "site-b",
+        "demonstration",
+    )
+    assert rec.recorded_at == demo.meta["recorded_at"]
+    assert len(list_demos(store, tile="2x2", near=(3.5, 1.5, 2.0), radius=0.1)) == 2
+    s = check_sufficiency(store, (3.5, 1.5, 2.0), "2x2", min_demos=2, radius=0.1)
+    assert (s.have, s.need_more) == (1, 1)  # the calibration recording is not a demonstration
 
 
 # ---------------------------------------------------------------------------------------------- pull
@@ -421,7 +493,9 @@ class FlakyStore:
         return getattr(self.inner, name)
 
 
-def test_failed_upload_leaves_nothing_visible(store: ObjectStore, bags: dict[str, Path], tmp_path: Path) -> None:
+def test_failed_upload_leaves_nothing_visible(
+    store: ObjectStore, bags: dict[str, Path], tmp_path: Path
+) -> None:
     # ROS1: the bag object lands, then the metadata put fails.
     with pytest.raises(LakeError, match=r"a\.bag.*nothing published.*injected"):
         push_bag(FlakyStore(store, fail_on=2), bags["a"])  # type: ignore[arg-type]
@@ -470,7 +544,9 @@ def _run_pushers(spec: LakeSpec, jobs: list[list[Path]]) -> list[tuple[str, bool
 
 
 def test_four_processes_push_distinct_and_overlapping_bags(lake: LakeSpec, tmp_path: Path) -> None:
-    paths = [write_ros1_bag(tmp_path / f"p{i}.bag", (2.95 + 0.1 * i, 1.5, 2.0), seed=10 + i) for i in range(8)]
+    paths = [
+        write_ros1_bag(tmp_path / f"p{i}.bag", (2.95 + 0.1 * i, 1.5, 2.0), seed=10 + i) for i in range(8)
+    ]
     jobs = [paths[0:4], paths[2:6], paths[4:8], [paths[0], paths[3], paths[5], paths[7]]]
     results = _run_pushers(lake, jobs)
     ids = {sha(p) for p in paths}
@@ -501,7 +577,7 @@ def test_json_and_tree_helpers(store: ObjectStore, tmp_path: Path) -> None:
     assert put_json(store, "calibrations/cal-1.json", {"other": 1}) is False
     assert get_json(store, "calibrations/cal-1.json") == cal
     store.put_bytes("calibrations/broken.json", b"{")
-    with pytest.raises(ValueError, match="broken.json"):
+    with pytest.raises(ValueError, match=r"broken\.json"):
         get_json(store, "calibrations/broken.json")
     model = tmp_path / "model"
     (model / "sub").mkdir(parents=True)
@@ -510,7 +586,10 @@ def test_json_and_tree_helpers(store: ObjectStore, tmp_path: Path) -> None:
     keys = put_tree(store, "knowledge/m-1", model)
     assert keys == ["knowledge/m-1/policy.json", "knowledge/m-1/sub/metrics.json"]
     got = get_tree(store, "knowledge/m-1", tmp_path / "back")
-    assert sorted(p.relative_to(tmp_path / "back").as_posix() for p in got) == ["policy.json", "sub/metrics.json"]
+    assert sorted(p.relative_to(tmp_path / "back").as_posix() for p in got) == [
+        "policy.json",
+        "sub/metrics.json",
+    ]
     assert (tmp_path / "back" / "policy.json").read_text() == '{"a": 1}'
 
 
@@ -534,20 +613,37 @@ def test_cli_push_ls_check_pull(
     assert r.output.count("pushed: ") == 2
     r = runner.invoke(app, ["lake", "push", str(bags["a"]), "--lake", lake.url, "--site", "s"])
     assert r.exit_code == 0 and "already in lake" in r.output
-    r = runner.invoke(app, ["lake", "ls", "--lake", lake.url, "--json", "--tile", "2x2", "--near", "3.5", "1.5", "2"])
+    r = runner.invoke(
+        app, ["lake", "ls", "--lake", lake.url, "--json", "--tile", "2x2", "--near", "3.5", "1.5", "2"]
+    )
     assert r.exit_code == 0, r.output
     assert [d["source"] for d in json.loads(r.output)] == ["c.bag", "a.bag"]
-    r = runner.invoke(app, ["lake", "check", "--lake", lake.url, "--location", "3.5", "1.5", "2", "--tile", "2x2"])
-    assert r.exit_code == 0 and "NOT ENOUGH: 2 related" in r.output and "record 3 more" in r.output
     r = runner.invoke(
-        app,
-        ["lake", "check", "--lake", lake.url, "--location", "3.5", "1.5", "2", "--tile", "2x2", "--json"]
-        + ["--set", "lake.min_demos=2"],
+        app, ["lake", "check", "--lake", lake.url, "--location", "3.5", "1.5", "2", "--tile", "2x2"]
     )
+    assert r.exit_code == 0 and "NOT ENOUGH: 2 related" in r.output and "record 3 more" in r.output
+    check_json = [
+        "lake",
+        "check",
+        "--lake",
+        lake.url,
+        "--location",
+        "3.5",
+        "1.5",
+        "2",
+        "--tile",
+        "2x2",
+        "--json",
+    ]
+    r = runner.invoke(app, [*check_json, "--set", "lake.min_demos=2"])
     assert r.exit_code == 0 and json.loads(r.output)["enough"] is True
-    r = runner.invoke(app, ["lake", "check", "--lake", lake.url, "--location", "0", "0", "0", "--tile", "3x3"])
+    r = runner.invoke(
+        app, ["lake", "check", "--lake", lake.url, "--location", "0", "0", "0", "--tile", "3x3"]
+    )
     assert r.exit_code == 1 and "3x3" in r.output
-    r = runner.invoke(app, ["lake", "pull", "--lake", lake.url, "--out", str(tmp_path / "o"), "--site", "site-b"])
+    r = runner.invoke(
+        app, ["lake", "pull", "--lake", lake.url, "--out", str(tmp_path / "o"), "--site", "site-b"]
+    )
     assert r.exit_code == 0, r.output
     assert sorted(p.name for p in (tmp_path / "o").glob("*.bag")) == [f"{sha(bags['c'])}.bag"]
 
@@ -576,6 +672,10 @@ def test_real_bags_roundtrip(real_bags: Path, tmp_path: Path) -> None:
 
     from hil.lake.catalog import _bag_start_ns
 
-    for p, kind in [(real_bags / "evo_pose_bags" / "ROS_example.bag", "ros1"), (sources[0], "ros1"), (sources[1], "ros2")]:
+    for p, kind in [
+        (real_bags / "evo_pose_bags" / "ROS_example.bag", "ros1"),
+        (sources[0], "ros1"),
+        (sources[1], "ros2"),
+    ]:
         with AnyReader([p]) as r:
             assert _bag_start_ns(p, kind) == r.start_time, p

@@ -208,3 +208,20 @@ def test_corner_boundaries_on_a_synthetic_square() -> None:
     pos = np.c_[square * 0.3, np.zeros(len(square))]
     b = corner_boundaries(pos)
     assert list(b) == pytest.approx([100, 200, 300], abs=3)
+
+
+def test_table_despike_equals_per_demo_despike() -> None:
+    from hil.trajectory import despike_table
+
+    parts, singles = [], []
+    for k, n in enumerate([120, 2, 90]):
+        _, _, noisy = _still(n, seed=10 + k)
+        if n > 10:
+            noisy[[0, 5, n - 1]] += [0.04, 0.0, 0.0, 0, 0, 0, 0]
+        parts.append(noisy)
+        singles.append(despike(noisy, 0.01)[0])
+    pose = np.concatenate(parts)
+    starts = np.array([0, 120, 122])
+    got, spike = despike_table(pose, starts, np.r_[starts[1:], len(pose)], 0.01)
+    np.testing.assert_allclose(got, np.concatenate(singles), atol=1e-12)
+    assert spike.sum() == 6

@@ -14,9 +14,11 @@ Topics (the contract, see ARCHITECTURE.md "Data contracts"):
   JSON ``{"name": ..., "world": [x, y, z]}`` when each hold starts, and ``/dtec/task``.
 
 Bag times (the log time of every message) equal the header stamps (ns since the Unix epoch). The
-ROS2 bags are rosbag2 version 8 (readable by rosbags and by rosbag2 from ROS 2 Iron on).
+ROS2 bags are rosbag2 metadata version 8 (rosbags writes only 8 or 9), typed with the Humble typestore.
 Writing goes to a temporary sibling and is renamed into place, so a crash never leaves a half bag
-under the final name, and an existing bag is never replaced unless ``overwrite=True``.
+under the final name. Bags are byte-reproducible (same recording = same bytes), so writing is
+idempotent: an existing bag with identical content is left as it is; a *different* existing bag is
+never replaced unless ``overwrite=True`` (FileExistsError otherwise).
 """
 
 from __future__ import annotations
@@ -137,8 +139,6 @@ def _write_atomic(
 ) -> Path:
     """Write ``msgs`` (sorted by stamp) to a temporary sibling, then rename it to the final bag path."""
     final = bag_path(path, fmt)
-    if final.exists() and not overwrite:
-        raise FileExistsError(f"{final}: a bag already exists there (pass overwrite=True to replace it)")
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
     try:
@@ -150,12 +150,28 @@ def _write_atomic(
                 sink.connect(topic, msgtype, latched)
             for m in sorted(msgs, key=lambda m: m.stamp_ns):  # stable: same-stamp order is kept
                 sink.write(m)
-        if final.exists():  # overwrite=True: move the old bag aside only once the new one is complete
+        if final.exists():
+            if _same_content(inner, final):  # a re-run of the same recording: nothing to do
+                return final
+            if not overwrite:
+                raise FileExistsError(
+                    f"{final}: a different bag already exists there (pass overwrite=True to replace it)"
+                )
+            # Move the old bag aside only now that the new one is complete.
             os.replace(final, tmp / (final.name + ".old"))
         os.replace(inner, final)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return final
+
+
+def _same_content(a: Path, b: Path) -> bool:
+    """Whether two bags (files, or directories of files) hold identical bytes."""
+    if a.is_file() or b.is_file():
+        return a.is_file() and b.is_file() and a.read_bytes() == b.read_bytes()
+    fa = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    fb = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    return fa == fb and all((a / f).read_bytes() == (b / f).read_bytes() for f in fa)
 
 
 def _stamps(start_ns: int, t: np.ndarray) -> np.ndarray:
@@ -187,8 +203,8 @@ def write_demo_bag(
 ) -> Path:
     """Write ``demo`` as a bag of format ``fmt``; returns the bag path (``.bag`` file or a directory).
 
-    ``start_ns`` (ns since the epoch) defaults to ``demo.meta["start_ns"]``. Raises FileExistsError if
-    the bag exists and ``overwrite`` is False.
+    ``start_ns`` (ns since the epoch) defaults to ``demo.meta["start_ns"]``. An identical existing bag is
+    kept (no-op); a different one raises FileExistsError unless ``overwrite`` is True.
     """
     start = int(demo.meta["start_ns"]) if start_ns is None else int(start_ns)  # type: ignore[call-overload]
     stamps = _stamps(start, demo.t)

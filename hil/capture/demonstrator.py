@@ -488,7 +488,7 @@ class _CellBuilder:
         self.segments: list[_Segment] = []
 
     def _dur(self, name: str, distance: float = 0.0) -> float:
-        """Duration (s): the nominal one, longer for long moves (a hand averages <= ~0.8 m/s)."""
+        """Duration (s): the nominal one, stretched for moves longer than ``_REF_DISTANCE[name]``."""
         stretch = max(1.0, distance / _REF_DISTANCE.get(name, np.inf))
         d = _BASE_DURATION[name] * stretch * self.style.speed * float(np.exp(self.rng.normal(0.0, 0.12)))
         return max(d * self.scale, 2.0 / self.rate)
@@ -500,8 +500,9 @@ class _CellBuilder:
         if duration is None:
             ends = fn(np.array([0.0, 1.0]))
             duration = self._dur(name, float(np.linalg.norm(ends[1, :3] - ends[0, :3])))
-        d = duration
-        self.segments.append(_Segment(name=name, cell=self.cell, n=max(2, round(d * self.rate)), fn=fn))
+        self.segments.append(
+            _Segment(name=name, cell=self.cell, n=max(2, round(duration * self.rate)), fn=fn)
+        )
 
     def _cell_p(self, p_cell: Array) -> Array:
         return self.R @ p_cell + self.T[:3, 3]
@@ -698,7 +699,7 @@ def simulate_demo(
     poor: bool = False,
     demonstrator: str = "worker-1",
     site: str = "site-a",
-    room_seed: int = 0,
+    room_seed: int | None = None,
     time_scale: float = 1.0,
 ) -> Demonstration:
     """Simulate one demonstration of ``task`` (all cells in order), seeded.
@@ -706,7 +707,8 @@ def simulate_demo(
     A good demonstration never trips the collision signal; a poor one (``poor=True``: too shallow a
     tilt or an insert path off the opening's diagonal) always does. ``time_scale`` (> 0) scales every
     primitive's duration (tests use < 1 for fewer samples). ``room_seed`` selects the room's tracker
-    distortion (use :func:`room_seed_for` to derive it from the site).
+    distortion; None (default) means :func:`room_seed_for` ``(site)``, so demos and calibrations of one
+    site share it unless told otherwise.
     """
     if time_scale <= 0:
         raise ValueError(f"time_scale must be > 0, got {time_scale}")
@@ -729,7 +731,8 @@ def simulate_demo(
             break
     else:
         raise RuntimeError(f"could not draw a {'poor' if poor else 'good'} demonstration in 50 attempts")
-    pose_dtec, recorded, glitch = track(pose_world, rng_noise, noise, dtec, room_seed)
+    room = room_seed_for(site) if room_seed is None else int(room_seed)
+    pose_dtec, recorded, glitch = track(pose_world, rng_noise, noise, dtec, room)
     started = _start_time(rng_clock)
     meta: dict[str, object] = {
         "demonstrator": demonstrator,
@@ -739,7 +742,7 @@ def simulate_demo(
         "location": [float(v) for v in task.location],
         "n_cells": task.n_cells,
         "software_version": hil.__version__,
-        "room_seed": int(room_seed),
+        "room_seed": room,
         "poor_kind": poor_kind,
         "rate_hz": float(rate),
         "recorded_at": started.isoformat().replace("+00:00", "Z"),
@@ -805,7 +808,7 @@ def simulate_calibration(
     noise: TrackerNoise = TrackerNoise(),
     dtec: DtecFrame = DtecFrame(),
     outlier_rate: float = 0.01,
-    room_seed: int = 0,
+    room_seed: int | None = None,
     hold_rotation_deg: float = 0.15,
     site: str = "site-a",
 ) -> CalibrationRecording:
@@ -815,7 +818,8 @@ def simulate_calibration(
     orientation error (rotation vector std ``hold_rotation_deg`` per axis). ``readings`` samples are
     split as evenly as possible over the 5 holds; holds are 4-8 s apart. Readings carry jitter, the
     room's distortion (same ``room_seed`` = same field as the demos) and ``outlier_rate`` occlusion
-    glitches of ~``noise.glitch_m``; there are no dropouts (every reading is kept).
+    glitches of ~``noise.glitch_m``; there are no dropouts (every reading is kept). ``room_seed`` None
+    (default) means :func:`room_seed_for` ``(site)``, the same room as that site's demos.
     """
     if readings < 5:
         raise ValueError(f"readings must be >= 5 (one per reference point), got {readings}")
@@ -839,14 +843,15 @@ def simulate_calibration(
         name_parts.append(np.full(m, name))
         t0 = t0 + m * dt + float(rng_motion.uniform(4.0, 8.0))
     pose_world = np.vstack(pose_parts)
+    room = room_seed_for(site) if room_seed is None else int(room_seed)
     pose_dtec, _, outlier = track(
-        pose_world, rng_noise, noise, dtec, room_seed, glitch_rate=outlier_rate, dropout_rate=0.0
+        pose_world, rng_noise, noise, dtec, room, glitch_rate=outlier_rate, dropout_rate=0.0
     )
     started = _start_time(rng_clock)
     meta: dict[str, object] = {
         "site": site,
         "seed": seed if isinstance(seed, int) else None,
-        "room_seed": int(room_seed),
+        "room_seed": room,
         "tile": task.tile,
         "location": [float(v) for v in task.location],
         "software_version": hil.__version__,

@@ -41,9 +41,9 @@ def record_set(params: Params, s: DemoSet, out_dir: Path, count: int | None = No
     out_dir.mkdir(parents=True, exist_ok=True)
     suffix = {"ros1": ".bag", "ros2": "", "mcap": ""}[d.format]
     paths = []
+    # Names carry no quality tag: quality is judged from the bag's own /dtec/collision signal.
     for k, demo in enumerate(demos):
-        tag = "poor" if demo.poor else "good"
-        paths.append(write_demo_bag(demo, out_dir / f"{s.name}-{k:03d}-{tag}{suffix}", d.format))
+        paths.append(write_demo_bag(demo, out_dir / f"{s.name}-{k:03d}{suffix}", d.format, overwrite=True))
     return paths
 
 
@@ -61,10 +61,12 @@ def record_calibration(params: Params, out_dir: Path) -> Path:
         noise=d.noise,
         dtec=d.dtec,
         outlier_rate=c.outlier_rate,
+        hold_rotation_deg=c.hold_rotation_deg,
+        site=c.site,
     )
     out_dir.mkdir(parents=True, exist_ok=True)
     suffix = ".bag" if d.format == "ros1" else ""
-    return write_calibration_bag(rec, out_dir / f"calibration{suffix}", d.format)
+    return write_calibration_bag(rec, out_dir / f"calibration{suffix}", d.format, overwrite=True)
 
 
 def run_demos(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import typer
@@ -15,19 +16,27 @@ demo_app = typer.Typer(
 _FORMAT_HELP = "bag format: ros1 (.bag file), ros2 (sqlite3 directory) or mcap (directory)"
 
 
-def _refuse_existing(paths: list[Path], overwrite: bool) -> None:
-    """Fail before simulating anything if a target bag exists (write-once unless --overwrite)."""
-    existing = [str(q) for q in paths if q.exists()]
-    if existing and not overwrite:
-        fail(f"{len(existing)} bag(s) already exist, e.g. {existing[0]}; pass --overwrite to replace them")
-
-
 def _check_format(fmt: str) -> str:
     from hil.capture.bags import FORMATS
 
     if fmt not in FORMATS:
         raise ValueError(f"--format must be one of {list(FORMATS)}, got {fmt!r}")
     return fmt
+
+
+def _write(write: Callable[[], Path]) -> Path:
+    """Run one bag write; a *different* bag already at the target is a user error (exit 1)."""
+    try:
+        return write()
+    except FileExistsError as e:
+        fail(f"{e}; pass --overwrite to replace it")
+        raise  # unreachable: fail() exits
+
+
+def _state(existed: bool, overwrite: bool) -> str:
+    if not existed:
+        return ""
+    return "  (replaced)" if overwrite else "  (unchanged: identical bag already there)"
 
 
 @demo_app.command("simulate")
@@ -48,7 +57,9 @@ def simulate(
         "site-a", "--site", help="site name (also selects the room's tracker distortion)"
     ),
     demonstrator: str = typer.Option("worker-1", "--demonstrator", help="demonstrator name"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace bags that already exist"),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="replace bags that exist with different content"
+    ),
     params: Path | None = ParamsOpt,
     overrides: list[str] | None = SetOpt,
 ) -> None:
@@ -62,24 +73,21 @@ def simulate(
         bag_fmt = _check_format(fmt or p.demos.format)
         share = p.demos.poor_share if poor_share is None else poor_share
         task = Task(location=location, tile=tile, n_cells=cells)
-        if count < 1 or not 0.0 <= share <= 1.0:
-            raise ValueError(f"--count must be >= 1 and --poor-share in [0, 1], got {count} and {share}")
-        n_total = count + round(share * count)
-        targets = [
-            bag_path(out / f"{site}_{demonstrator}_{tile}_s{seed}_{k:03d}", bag_fmt) for k in range(n_total)
-        ]  # type: ignore[arg-type]
-        _refuse_existing(targets, overwrite)
         demos = simulate_set(
             task, count, seed, share, p.demos.noise, p.demos.dtec, demonstrator=demonstrator, site=site
         )
         n_samples = 0
-        for d, target in zip(demos, targets, strict=True):
-            path = write_demo_bag(d, target, bag_fmt, overwrite=overwrite)  # type: ignore[arg-type]
+        for d in demos:
+            target = bag_path(
+                out / f"{site}_{demonstrator}_{tile}_s{seed}_{int(d.meta['index']):03d}", bag_fmt
+            )  # type: ignore[arg-type, call-overload]
+            existed = target.exists()
+            path = _write(lambda d=d, target=target: write_demo_bag(d, target, bag_fmt, overwrite=overwrite))  # type: ignore[misc, arg-type]
             n_samples += int(d.recorded.sum())
             seq = " ".join(n for _, n in d.primitives)
             typer.echo(
                 f"{path}  {d.duration:5.1f} s  {int(d.recorded.sum())} poses  "
-                f"collision={'yes' if d.collision.any() else 'no'}  [{seq}]"
+                f"collision={'yes' if d.collision.any() else 'no'}  [{seq}]{_state(existed, overwrite)}"
             )
         n_poor = sum(d.poor for d in demos)
         typer.echo(
@@ -102,8 +110,14 @@ def calibration(
     tile: str | None = typer.Option(
         None, "--tile", help="grid of this tile size (default: demos.calibration)"
     ),
-    site: str = typer.Option("site-a", "--site", help="site name (selects the room's tracker distortion)"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace a bag that already exists"),
+    site: str | None = typer.Option(
+        None,
+        "--site",
+        help="site name, selects the room's tracker distortion (default: demos.calibration.site)",
+    ),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="replace a bag that exists with different content"
+    ),
     params: Path | None = ParamsOpt,
     overrides: list[str] | None = SetOpt,
 ) -> None:
@@ -112,12 +126,13 @@ def calibration(
     c = p.demos.calibration
     with user_errors():
         from hil.capture.bags import bag_path, write_calibration_bag
-        from hil.capture.demonstrator import room_seed_for, simulate_calibration
+        from hil.capture.demonstrator import simulate_calibration
         from hil.task import Task
 
         bag_fmt = _check_format(fmt or p.demos.format)
         task = Task(location=location or c.location, tile=tile or c.tile)
         s = c.seed if seed is None else seed
+        where = site or c.site
         rec = simulate_calibration(
             task,
             readings=c.readings if readings is None else readings,
@@ -125,15 +140,15 @@ def calibration(
             noise=p.demos.noise,
             dtec=p.demos.dtec,
             outlier_rate=c.outlier_rate,
-            room_seed=room_seed_for(site),
             hold_rotation_deg=c.hold_rotation_deg,
-            site=site,
+            site=where,
         )
-        target = bag_path(out / f"calibration_{site}_{task.tile}_s{s}", bag_fmt)  # type: ignore[arg-type]
-        _refuse_existing([target], overwrite)
-        path = write_calibration_bag(rec, target, bag_fmt, overwrite=overwrite)  # type: ignore[arg-type]
+        target = bag_path(out / f"calibration_{where}_{task.tile}_s{s}", bag_fmt)  # type: ignore[arg-type]
+        existed = target.exists()
+        path = _write(lambda: write_calibration_bag(rec, target, bag_fmt, overwrite=overwrite))  # type: ignore[arg-type]
         typer.echo(
             f"{path}  {len(rec.t)} readings over {len(rec.holds)} holds, {int(rec.outlier.sum())} outliers"
+            f"{_state(existed, overwrite)}"
         )
         typer.echo(f"wrote 1 {bag_fmt} calibration bag to {out}")
 

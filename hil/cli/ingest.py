@@ -11,7 +11,14 @@ from hil.cli._common import ParamsOpt, SetOpt, echo_err, get_params, user_errors
 
 
 def ingest(
-    bags: list[Path] = typer.Argument(..., help="ROS1 .bag files, ROS2 bag directories, .db3 or .mcap files"),
+    bags: list[Path] | None = typer.Argument(
+        None, help="ROS1 .bag files, ROS2 bag directories, .db3 or .mcap files"
+    ),
+    from_lake: bool = typer.Option(
+        False, "--from-lake", help="pull the demos the declared datasets need from the lake, then ingest them"
+    ),
+    dataset: list[str] | None = typer.Option(None, "--dataset", help="with --from-lake: only these datasets"),
+    lake: str | None = typer.Option(None, "--lake", help="with --from-lake: lake URL (default lake.url)"),
     out: Path | None = typer.Option(None, "--out", help="output directory (default: data/ingested)"),
     topic: str | None = typer.Option(
         None, "--topic", help="pose topic (default: /dtec/tile/pose, else the busiest)"
@@ -30,6 +37,12 @@ def ingest(
 
     params = get_params(params_path, overrides).ingest
     out_dir = out if out is not None else paths.ingested_dir()
+    if from_lake:
+        _ingest_from_lake(params_path, overrides, dataset, out_dir, lake)
+        return
+    if not bags:
+        typer.echo("error: give BAG paths, or --from-lake", err=True)
+        raise typer.Exit(2)
     with user_errors():
         summary = ingest_many(
             list(bags),
@@ -59,6 +72,23 @@ def ingest(
         typer.echo(json.dumps(quality_dict(summary), indent=2))
     if not summary.ok:
         raise typer.Exit(1)
+
+
+def _ingest_from_lake(
+    params_path: Path | None, overrides: list[str] | None, datasets: list[str] | None, out_dir: Path, lake: str | None
+) -> None:
+    """The DVC/pipeline ``ingest`` stage: the Prefect flow pulls (verified) and ingests."""
+    from flows.ingest import ingest_flow
+
+    with user_errors():
+        summary = ingest_flow(
+            params_path=str(params_path) if params_path else None,
+            overrides=overrides,
+            datasets=datasets,
+            out=str(out_dir),
+            lake_url=lake,
+        )
+    typer.echo(json.dumps(summary, indent=2))
 
 
 def register(app: typer.Typer) -> None:

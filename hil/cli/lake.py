@@ -21,9 +21,15 @@ if TYPE_CHECKING:
     from hil.lake.catalog import DemoRecord
     from hil.lake.store import ObjectStore
 
-lake_app = typer.Typer(help="The demonstration lake: push bags, list, pull, check data sufficiency.", no_args_is_help=True)
+lake_app = typer.Typer(
+    help="The demonstration lake: push bags, list, pull, check data sufficiency.", no_args_is_help=True
+)
 
-LakeOpt = typer.Option(None, "--lake", help="lake URL: s3://bucket/prefix, file:///dir or a path (default: $HIL_LAKE_URL or lake.url)")
+LakeOpt = typer.Option(
+    None,
+    "--lake",
+    help="lake URL: s3://bucket/prefix, file:///dir or a path (default: $HIL_LAKE_URL or lake.url)",
+)
 TileOpt = typer.Option(None, "--tile", help="only demos of this tile size (1x1, 2x2)")
 NearOpt = typer.Option(None, "--near", help="only demos whose task location is near X Y Z (world, m)")
 RadiusOpt = typer.Option(None, "--radius", help="radius for --near in metres (default: lake.near_radius_m)")
@@ -44,7 +50,9 @@ def _errors() -> Iterator[None]:
             raise typer.Exit(1) from None
 
 
-def _open(params_path: Path | None, overrides: list[str] | None, lake: str | None) -> tuple[LakeParams, ObjectStore]:
+def _open(
+    params_path: Path | None, overrides: list[str] | None, lake: str | None
+) -> tuple[LakeParams, ObjectStore]:
     from hil.lake.store import store_from_params
 
     params = get_params(params_path, overrides).lake
@@ -75,7 +83,9 @@ def _print_table(records: list[DemoRecord]) -> None:
 def push(
     bags: list[Path] = typer.Argument(..., help="ROS1 .bag files, ROS2 bag directories, .db3 or .mcap files"),
     site: str | None = typer.Option(None, "--site", help="site name (default: from the bag's /dtec/task)"),
-    demonstrator: str | None = typer.Option(None, "--demonstrator", help="demonstrator (default: from the bag)"),
+    demonstrator: str | None = typer.Option(
+        None, "--demonstrator", help="demonstrator (default: from the bag)"
+    ),
     lake: str | None = LakeOpt,
     params_path: Path | None = ParamsOpt,
     overrides: list[str] | None = SetOpt,
@@ -91,8 +101,10 @@ def push(
         typer.echo(f"{state}: {path} -> {res.demo_id[:12]}")
     for path, msg in errors:
         echo_err(f"error: {path}: {msg}" if str(path) not in msg else f"error: {msg}")
-    typer.echo(f"{sum(r.created for _, r in done)} pushed, {sum(not r.created for _, r in done)} already in lake, "
-               f"{len(errors)} failed -> {store.url}")
+    typer.echo(
+        f"{sum(r.created for _, r in done)} pushed, {sum(not r.created for _, r in done)} already in lake, "
+        f"{len(errors)} failed -> {store.url}"
+    )
     if errors:
         raise typer.Exit(1)
 
@@ -132,7 +144,9 @@ def ls(
 
 @lake_app.command("pull")
 def pull_cmd(
-    out: Path = typer.Option(..., "--out", help="directory to write <demo_id>.bag | <demo_id>/ and <demo_id>.json"),
+    out: Path = typer.Option(
+        ..., "--out", help="directory to write <demo_id>.bag | <demo_id>/ and <demo_id>.json"
+    ),
     tile: str | None = TileOpt,
     near: tuple[float, float, float] | None = NearOpt,
     radius: float | None = RadiusOpt,
@@ -172,7 +186,9 @@ def pull_cmd(
 
 @lake_app.command("check")
 def check(
-    location: tuple[float, float, float] = typer.Option(..., "--location", help="task cell location X Y Z (world, m)"),
+    location: tuple[float, float, float] = typer.Option(
+        ..., "--location", help="task cell location X Y Z (world, m)"
+    ),
     tile: str = typer.Option(..., "--tile", help="tile size of the task (1x1, 2x2)"),
     min_demos: int | None = typer.Option(None, "--min-demos", help="demos needed (default: lake.min_demos)"),
     radius: float | None = RadiusOpt,
@@ -190,9 +206,11 @@ def check(
         tile_spec(tile)
         need = min_demos if min_demos is not None else params.min_demos
         r = radius if radius is not None else params.near_radius_m
-        s = check_sufficiency(store, _near(location) or location, tile, need, r, workers=params.workers)
+        s = check_sufficiency(store, [float(v) for v in location], tile, need, r, workers=params.workers)
     if as_json:
-        typer.echo(json.dumps({"lake": store.url, "location": list(location), "tile": tile, **s.to_json()}, indent=1))
+        typer.echo(
+            json.dumps({"lake": store.url, "location": list(location), "tile": tile, **s.to_json()}, indent=1)
+        )
         return
     where = "({:.3f}, {:.3f}, {:.3f})".format(*location)
     if s.enough:

@@ -10,6 +10,17 @@ Layout (see ``docs/contracts.md`` / ARCHITECTURE "Lake"):
   ``demos/*.json`` objects (concurrently, with a small thread pool).
 - ``calibrations/<id>.json`` and ``knowledge/<model_id>/...``: generic JSON / file helpers below.
 
+Metadata JSON (``schema`` 1; :meth:`DemoRecord.to_json`)::
+
+    {"schema": 1, "demo_id": "<sha256>", "kind": "ros1" | "ros2", "layout": "file" | "dir",
+     "source": "<original file or directory name>", "size": <total bytes>,
+     "files": [{"key": "demos/<sha256>.bag", "path": "" | "<path inside the bag dir>",
+                "size": <bytes>, "sha256": "<hex>"}, ...],
+     "site": str | null, "demonstrator": str | null, "tile": "2x2" | "1x1" | null,
+     "location": [x, y, z] | null, "n_cells": int | null, "purpose": "demonstration" | ... | null,
+     "recorded_at": ISO-8601 | null, "pushed_at": ISO-8601 UTC, "software_version": hil.__version__,
+     "task": {the bag's /dtec/task JSON} | null}
+
 Task parameters: ``location`` is the upper-left corner of the task's first grid cell in the world
 frame (metres, see :mod:`hil.task`), ``tile`` a tile size name (``"2x2"``, ``"1x1"``). "Similar" demos
 have the same tile and a location within ``radius`` metres (Euclidean, world frame).
@@ -65,7 +76,8 @@ class DemoRecord:
     """A demo's metadata + provenance, as stored in ``demos/<demo_id>.json``.
 
     ``location``: upper-left corner of the first cell, world frame, metres (``None`` for bags without a
-    ``/dtec/task``); ``recorded_at`` / ``pushed_at``: ISO-8601 UTC strings; ``size``: total bytes.
+    ``/dtec/task``); ``recorded_at`` / ``pushed_at``: ISO-8601 UTC strings; ``size``: total bytes;
+    ``purpose``: the task JSON's ``kind`` (``"demonstration"``, ``"calibration"``; ``None`` if absent).
     """
 
     demo_id: str
@@ -83,6 +95,7 @@ class DemoRecord:
     software_version: str = ""
     pushed_at: str = ""
     task: dict[str, Any] | None = None
+    purpose: str | None = None
     schema: int = SCHEMA_VERSION
 
     @property
@@ -145,6 +158,7 @@ class DemoRecord:
                 software_version=str(d.get("software_version", "")),
                 pushed_at=str(d.get("pushed_at", "")),
                 task=task if isinstance(task, dict) else None,
+                purpose=_opt_str(d.get("purpose")),
                 schema=int(d.get("schema", SCHEMA_VERSION)),
             )
         except KeyError as e:
@@ -227,7 +241,9 @@ def _sha256_file(path: Path) -> str:
 def _bag_objects(bag: Path, kind: str, demo_id: str) -> tuple[str, list[tuple[str, str, Path]]]:
     """Layout and ``(key, path inside bag, local file)`` triples for a bag file or ROS2 directory."""
     if bag.is_dir():
-        files = sorted((p for p in bag.rglob("*") if p.is_file()), key=lambda p: p.relative_to(bag).as_posix())
+        files = sorted(
+            (p for p in bag.rglob("*") if p.is_file()), key=lambda p: p.relative_to(bag).as_posix()
+        )
         if not files:
             raise ValueError(f"{bag}: bag directory holds no files")
         objs = []
@@ -240,7 +256,9 @@ def _bag_objects(bag: Path, kind: str, demo_id: str) -> tuple[str, list[tuple[st
                 raise ValueError(f"{bag}: file name {rel!r} cannot be stored in the lake") from None
             objs.append((key, rel, p))
         return "dir", objs
-    suffix = ".bag" if kind == "ros1" else (bag.suffix.lower() if bag.suffix.lower() in (".mcap", ".db3") else "")
+    suffix = (
+        ".bag" if kind == "ros1" else (bag.suffix.lower() if bag.suffix.lower() in (".mcap", ".db3") else "")
+    )
     if kind != "ros1" and not suffix:
         # A bare ROS2 storage file: keep its format visible in the key (readers choose by suffix).
         from hil.ingest import storage_of
@@ -261,7 +279,11 @@ def _ros1_start_ns(bag: Path) -> int | None:
         if f.readline() != b"#ROSBAG V2.0\n":
             return None
         head = Header.read(f, RecordType.BAGHEADER)
-        index_pos, n_conn, n_chunks = head.get_uint64("index_pos"), head.get_uint32("conn_count"), head.get_uint32("chunk_count")
+        index_pos, n_conn, n_chunks = (
+            head.get_uint64("index_pos"),
+            head.get_uint32("conn_count"),
+            head.get_uint32("chunk_count"),
+        )
         if index_pos == 0 or n_chunks == 0:
             return None
         f.seek(index_pos)
@@ -322,13 +344,13 @@ def _task_fields(task: dict[str, Any] | None) -> dict[str, Any]:
     out: dict[str, Any] = {}
     loc = merged.get("location")
     if isinstance(loc, (list, tuple)) and len(loc) == 3:
-        try:
+        with contextlib.suppress(TypeError, ValueError):
             out["location"] = (float(loc[0]), float(loc[1]), float(loc[2]))
-        except (TypeError, ValueError):
-            pass
     for k in ("tile", "site", "demonstrator"):
         if merged.get(k) is not None:
             out[k] = str(merged[k])
+    if task.get("kind") is not None:  # top level only: "demonstration" | "calibration"
+        out["purpose"] = str(task["kind"])
     if merged.get("n_cells") is not None:
         with contextlib.suppress(TypeError, ValueError):
             out["n_cells"] = int(merged["n_cells"])
@@ -363,7 +385,9 @@ def push_bag(
     layout, objs = _bag_objects(bag, kind, demo_id)
     # A single-file bag's demo id already is the sha256 of its bytes (hil.ingest.sha256_of_bag).
     files = [
-        DemoFile(key=k, path=rel, size=p.stat().st_size, sha256=demo_id if layout == "file" else _sha256_file(p))
+        DemoFile(
+            key=k, path=rel, size=p.stat().st_size, sha256=demo_id if layout == "file" else _sha256_file(p)
+        )
         for k, rel, p in objs
     ]
     fields = _task_fields(task)
@@ -383,6 +407,7 @@ def push_bag(
         software_version=hil.__version__,
         pushed_at=_now(),
         task=task,
+        purpose=fields.get("purpose"),
     )
     created: list[str] = []
     try:
@@ -399,9 +424,11 @@ def push_bag(
     except BaseException as e:
         _cleanup(store, created, mkey)
         if isinstance(e, Exception) and not isinstance(e, LakeError):
-            raise LakeError(f"{bag}: push to {store.url} failed, nothing published ({type(e).__name__}: {e})") from e
+            raise LakeError(
+                f"{bag}: push to {store.url} failed, nothing published ({type(e).__name__}: {e})"
+            ) from e
         raise
-    return PushResult(demo_id, created=wrote_meta, keys=tuple(k for k, _r, _p in objs) + (mkey,))
+    return PushResult(demo_id, created=wrote_meta, keys=(*(k for k, _r, _p in objs), mkey))
 
 
 def _cleanup(store: ObjectStore, created: list[str], mkey: str) -> None:
@@ -410,7 +437,9 @@ def _cleanup(store: ObjectStore, created: list[str], mkey: str) -> None:
         if store.exists(mkey):
             return
     except Exception:
-        log.warning("lake %s: cannot tell whether %s exists; leaving %d objects", store.url, mkey, len(created))
+        log.warning(
+            "lake %s: cannot tell whether %s exists; leaving %d objects", store.url, mkey, len(created)
+        )
         return
     for key in created:
         try:
@@ -552,10 +581,17 @@ def check_sufficiency(
     radius: float = DEFAULT_RADIUS_M,
     workers: int = 8,
 ) -> Sufficiency:
-    """Count demos of ``tile`` within ``radius`` m of ``location`` (world, m) against ``min_demos``."""
+    """Count demos of ``tile`` within ``radius`` m of ``location`` (world, m) against ``min_demos``.
+
+    Calibration recordings (or any bag whose task ``kind`` is not ``"demonstration"``) do not count.
+    """
     if min_demos < 1:
         raise ValueError(f"min_demos must be >= 1, got {min_demos}")
-    related = list_demos(store, tile=tile, near=location, radius=radius, workers=workers)
+    related = [
+        r
+        for r in list_demos(store, tile=tile, near=location, radius=radius, workers=workers)
+        if r.purpose in (None, "demonstration")
+    ]
     have = len(related)
     return Sufficiency(
         enough=have >= min_demos,
@@ -590,7 +626,16 @@ def _pull_file(store: ObjectStore, f: DemoFile, dest: Path, tmp: Path) -> None:
 def _already_good(dest: Path, files: Sequence[DemoFile], layout: str) -> bool:
     if layout == "file":
         return dest.is_file() and _sha256_file(dest) == files[0].sha256
-    return dest.is_dir() and all((dest / f.path).is_file() and _sha256_file(dest / f.path) == f.sha256 for f in files)
+    return dest.is_dir() and all(
+        (dest / f.path).is_file() and _sha256_file(dest / f.path) == f.sha256 for f in files
+    )
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
 
 
 def pull_demo(store: ObjectStore, rec: DemoRecord, out_dir: Path) -> Path:
@@ -604,18 +649,16 @@ def pull_demo(store: ObjectStore, rec: DemoRecord, out_dir: Path) -> Path:
     if rec.layout == "file":
         dest = out_dir / PurePosixPath(rec.files[0].key).name
         if not _already_good(dest, rec.files, rec.layout):
+            _remove(dest)  # a stale or damaged local copy must not survive a failed download
             _pull_file(store, rec.files[0], dest, out_dir / f"{TMP_PREFIX}{uuid.uuid4().hex}")
     else:
         dest = out_dir / rec.demo_id
         if not _already_good(dest, rec.files, rec.layout):
+            _remove(dest)
             stage = out_dir / f"{TMP_PREFIX}{uuid.uuid4().hex}"
             try:
                 for f in rec.files:
                     _pull_file(store, f, stage / f.path, stage / f"{TMP_PREFIX}{uuid.uuid4().hex}")
-                if dest.is_dir():
-                    shutil.rmtree(dest)
-                elif dest.exists():
-                    dest.unlink()
                 os.replace(stage, dest)
             finally:
                 shutil.rmtree(stage, ignore_errors=True)
@@ -634,7 +677,9 @@ class PullError(LakeError, ValueError):
         self.errors = errors
 
 
-def pull(store: ObjectStore, out_dir: str | Path, filters: DemoQuery | None = None, workers: int = 8) -> list[Path]:
+def pull(
+    store: ObjectStore, out_dir: str | Path, filters: DemoQuery | None = None, workers: int = 8
+) -> list[Path]:
     """Download every demo matching ``filters`` into ``out_dir``; returns the bag paths (files or dirs).
 
     Verified demos are kept even when others fail; then :class:`PullError` (a ``ValueError``) lists the
@@ -649,7 +694,9 @@ def pull(store: ObjectStore, out_dir: str | Path, filters: DemoQuery | None = No
         except (LakeError, OSError) as e:
             errors.append(str(e))
     if errors:
-        raise PullError(f"{len(errors)} of {len(recs)} demos not pulled: " + "; ".join(errors), pulled, errors)
+        raise PullError(
+            f"{len(errors)} of {len(recs)} demos not pulled: " + "; ".join(errors), pulled, errors
+        )
     return pulled
 
 

@@ -24,7 +24,7 @@ import os
 import re
 import shutil
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 from urllib.parse import unquote, urlparse
@@ -116,7 +116,7 @@ class LocalStore:
     def _path(self, key: str) -> Path:
         return self.root.joinpath(*validate_key(key).split("/"))
 
-    def _write_once(self, key: str, fill: Any) -> bool:
+    def _write_once(self, key: str, fill: Callable[[Path], None]) -> bool:
         """Write through a temp file in the target directory, then link it into place atomically."""
         target = self._path(key)
         if target.exists():
@@ -130,7 +130,8 @@ class LocalStore:
             except FileExistsError:
                 return False
             except OSError:
-                # Filesystems without hard links: best effort (a racing writer holds the same bytes).
+                # Filesystems without hard links: check-then-replace. Only a racing writer of the same
+                # key can interleave; bag keys are content hashes, so it writes identical bytes.
                 if target.exists():
                     return False
                 os.replace(tmp, target)
@@ -152,7 +153,15 @@ class LocalStore:
         src = Path(path)
         if not src.is_file():
             raise FileNotFoundError(f"{src}: not a file, cannot store it as {key!r}")
-        return self._write_once(key, lambda tmp: shutil.copyfile(src, tmp))
+
+        def fill(tmp: Path) -> None:
+            # fsync before the link: metadata is written after the bag, so the bag must be durable first.
+            with open(src, "rb") as fin, open(tmp, "wb") as fout:
+                shutil.copyfileobj(fin, fout, 1 << 20)
+                fout.flush()
+                os.fsync(fout.fileno())
+
+        return self._write_once(key, fill)
 
     def get_bytes(self, key: str) -> bytes:
         p = self._path(key)
@@ -289,7 +298,13 @@ class S3Store:
 
         try:
             self._call(
-                "put", key, self.client.put_object, Bucket=self.bucket, Key=self._key(key), Body=body, IfNoneMatch="*"
+                "put",
+                key,
+                self.client.put_object,
+                Bucket=self.bucket,
+                Key=self._key(key),
+                Body=body,
+                IfNoneMatch="*",
             )
         except ClientError as e:
             # 412: the key exists; 409: a concurrent conditional write to the same key is in flight.
@@ -312,7 +327,9 @@ class S3Store:
         # writer uploads the very same bytes and the check-then-upload race is harmless.
         if self.exists(key):
             return False
-        self._call("upload", key, self.client.upload_file, Filename=str(src), Bucket=self.bucket, Key=self._key(key))
+        self._call(
+            "upload", key, self.client.upload_file, Filename=str(src), Bucket=self.bucket, Key=self._key(key)
+        )
         return True
 
     def get_bytes(self, key: str) -> bytes:
@@ -338,7 +355,12 @@ class S3Store:
                 # Large objects: boto3's managed transfer fetches byte ranges in parallel.
                 body.close()
                 self._call(
-                    "download", key, self.client.download_file, Bucket=self.bucket, Key=self._key(key), Filename=str(dest)
+                    "download",
+                    key,
+                    self.client.download_file,
+                    Bucket=self.bucket,
+                    Key=self._key(key),
+                    Filename=str(dest),
                 )
                 return dest
             # Small objects: one streamed GET; the managed transfer's thread pool costs more than it saves.
@@ -388,7 +410,10 @@ class S3Store:
             with self._translate("list", prefix):
                 pages = self.client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=full)
                 for page in pages:
-                    out.update((o["Key"][strip:], str(o.get("ETag", "")).strip('"')) for o in page.get("Contents", []))
+                    out.update(
+                        (o["Key"][strip:], str(o.get("ETag", "")).strip('"'))
+                        for o in page.get("Contents", [])
+                    )
         except ClientError as e:
             raise LakeError(f"{self.url}: list {prefix!r} failed: {e}") from e
         return out
@@ -396,7 +421,9 @@ class S3Store:
     def _cache_path(self, key: str, etag: str) -> Path | None:
         if self.cache_dir is None or not re.fullmatch(r"[0-9A-Za-z-]+", etag):
             return None
-        return self.cache_dir.joinpath(*validate_key(key).split("/")).with_name(f"{key.rsplit('/', 1)[-1]}.{etag}")
+        return self.cache_dir.joinpath(*validate_key(key).split("/")).with_name(
+            f"{key.rsplit('/', 1)[-1]}.{etag}"
+        )
 
     def get_cached(self, key: str, etag: str) -> bytes:
         """The object's bytes, from the local cache when a copy with this ``etag`` exists."""
@@ -441,13 +468,17 @@ def open_store(
         if cache_dir is not None:
             tag = hashlib.sha256(f"{endpoint_url or ''} {url.rstrip('/')}".encode()).hexdigest()[:16]
             cache = Path(cache_dir) / tag
-        return S3Store(parsed.netloc, parsed.path, endpoint_url=endpoint_url, retries=retries, cache_dir=cache)
+        return S3Store(
+            parsed.netloc, parsed.path, endpoint_url=endpoint_url, retries=retries, cache_dir=cache
+        )
     if parsed.scheme == "file":
         if parsed.netloc not in ("", "localhost"):
             raise ValueError(f"lake URL {url!r}: file:// URLs must be local (file:///abs/path)")
         return LocalStore(unquote(parsed.path))
     if parsed.scheme and len(parsed.scheme) > 1:  # one letter = a Windows drive, i.e. a path
-        raise ValueError(f"lake URL {url!r}: unsupported scheme {parsed.scheme!r} (use s3://, file:// or a path)")
+        raise ValueError(
+            f"lake URL {url!r}: unsupported scheme {parsed.scheme!r} (use s3://, file:// or a path)"
+        )
     p = Path(url).expanduser()
     return LocalStore(p if p.is_absolute() else paths.root() / p)
 
@@ -462,4 +493,6 @@ def store_from_params(lake: LakeParams, url: str | None = None) -> ObjectStore:
     if lake.cache_dir is not None:
         cache = Path(lake.cache_dir).expanduser()
         cache = cache if cache.is_absolute() else paths.root() / cache
-    return open_store(url or default_lake_url(lake.url), endpoint_url=endpoint, retries=lake.retries, cache_dir=cache)
+    return open_store(
+        url or default_lake_url(lake.url), endpoint_url=endpoint, retries=lake.retries, cache_dir=cache
+    )

@@ -131,6 +131,9 @@ class Kinematics:
         self.wrist_joint = wrist_joint
         self.wrist_singular_rad = float(wrist_singular_rad)
         self.limit_margin_rad = float(limit_margin_rad)
+        from scipy.linalg import lapack
+
+        self._dgesv = lapack.dgesv
 
     @classmethod
     def from_params(cls, robot: RobotParams) -> Kinematics:
@@ -215,40 +218,49 @@ class Kinematics:
         respect_limits: bool,
         restarts: int,
     ) -> IKResult:
+        # This loop is the IK hot path: LAPACK directly and scalar maths, since numpy's per-call
+        # overhead (not Pinocchio) dominates a 6x6 solve.
         pin, model, data, fid = self._pin, self.model, self.data, self.tcp_id
+        dgesv = self._dgesv
         q = q.copy()
-        eye6 = np.eye(6)
         err = np.zeros(6)
-        pinned: np.ndarray = np.zeros(self.nq, dtype=bool)
+        tol2 = tol * tol
+        mid, half = 0.5 * (self.upper + self.lower), 0.5 * (self.upper - self.lower)
         for it in range(max_iter + 1):
             pin.computeJointJacobians(model, data, q)
             M = pin.updateFramePlacement(model, data, fid)
             dM = M.actInv(target)
             err = pin.log6(dM).vector
-            pe, re = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
-            if pe <= tol and re <= tol:
-                return IKResult(q, True, float(np.linalg.norm(err)), pe, re, it, restarts, self._limit_set(q))
+            ep, er = err[:3], err[3:]
+            pe2, re2 = float(ep @ ep), float(er @ er)
+            if pe2 <= tol2 and re2 <= tol2:
+                return self._result(q, err, True, it, restarts)
             if it == max_iter:
                 break
             # Error Jacobian d(log6(M^-1 T))/dq = -Jlog6(dM^-1) J_local; Newton step on it.
             J = pin.Jlog6(dM.inverse()) @ pin.getFrameJacobian(model, data, fid, pin.LOCAL)
             # Levenberg-Marquardt-style damping grows with the error: big steps near the answer only.
-            lam = damping + 1e-3 * float(err @ err)
-            dq = J.T @ np.linalg.solve(J @ J.T + lam * eye6, err)
-            step = float(np.max(np.abs(dq)))
-            if step > 0.5:  # long steps far from the answer leave the branch: cap them
-                dq *= 0.5 / step
-            if respect_limits:
-                dq, pinned = self._limit_aware(q, dq, J, err, lam)
-            q = q + dq
-            if respect_limits:
-                q = np.clip(q, self.lower, self.upper)
+            lam = damping + 1e-3 * (pe2 + re2)
+            A = J @ J.T
+            A.flat[::7] += lam
+            dq = J.T @ dgesv(A, err)[2]
+            step2 = float(dq @ dq)
+            if step2 > 0.25:  # long steps far from the answer leave the branch: cap them at 0.5 rad
+                dq *= 0.5 / math.sqrt(step2)
+            qn = q + dq
+            if respect_limits and float(np.max(np.abs(qn - mid) - half)) > 0.0:
+                qn = q + self._limit_aware(q, dq, J, err, lam)
+                qn = np.clip(qn, self.lower, self.upper)
+            q = qn
+        return self._result(q, err, False, max_iter, restarts)
+
+    def _result(self, q: Array, err: Array, ok: bool, it: int, restarts: int) -> IKResult:
         pe, re = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
-        return IKResult(q, False, float(np.linalg.norm(err)), pe, re, max_iter, restarts, self._limit_set(q))
+        return IKResult(q, ok, float(np.linalg.norm(err)), pe, re, it, restarts, self._limit_set(q))
 
     def _limit_aware(
         self, q: Array, dq: Array, J: Array, err: Array, lam: float
-    ) -> tuple[Array, np.ndarray]:
+    ) -> Array:
         """Pin joints that ``dq`` pushes past a limit and re-solve the step with the free joints."""
         pinned = np.zeros(self.nq, dtype=bool)
         for _ in range(self.nq):
@@ -269,7 +281,7 @@ class Kinematics:
             step = float(np.max(np.abs(dq[free])))
             if step > 0.5:
                 dq[free] *= 0.5 / step
-        return dq, pinned
+        return dq
 
     def _limit_set(self, q: Array) -> tuple[int, ...]:
         m = self.limit_margin_rad

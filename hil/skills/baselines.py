@@ -44,7 +44,7 @@ class _CodecModel:
 
     def __init__(self, codec: TrajectoryCodec, arrays: dict[str, Array], config: dict[str, Any]) -> None:
         self.codec = codec
-        self.arrays = {k: np.asarray(v, dtype=float) for k, v in arrays.items()}
+        self.arrays = {k: np.array(v, dtype=float) for k, v in arrays.items()}  # own aligned copies
         self.config = config
         self.history: dict[str, list[float]] = {}
 

@@ -110,10 +110,10 @@ class TrajectoryCodec:
         start_cols: Sequence[int] = (),
         quat_slice: tuple[int, int] | None = None,
     ) -> None:
-        self.mean = np.asarray(mean, dtype=float)
-        self.std = np.asarray(std, dtype=float)
-        self.ctx_mean = np.asarray(ctx_mean, dtype=float)
-        self.ctx_std = np.asarray(ctx_std, dtype=float)
+        self.mean = np.array(mean, dtype=float)
+        self.std = np.array(std, dtype=float)
+        self.ctx_mean = np.array(ctx_mean, dtype=float)
+        self.ctx_std = np.array(ctx_std, dtype=float)
         self.start_cols = [int(c) for c in start_cols]
         self.quat_slice = None if quat_slice is None else (int(quat_slice[0]), int(quat_slice[1]))
 
@@ -319,7 +319,7 @@ class ReactiveSkill:
         self.codec = codec
         self.net = net
         self.config = config
-        self.trend = None if trend is None else np.asarray(trend, dtype=float)
+        self.trend = None if trend is None else np.array(trend, dtype=float)
         self.history: dict[str, list[float]] = {}
 
     def _trend(self, c_std: Array) -> Array:
@@ -354,7 +354,7 @@ class ReactiveSkill:
         mean_weight: float = 1.0,
         weight_decay: float = 0.0,
         ridge: float | None = 1e-2,
-        ctx_in_mlp: bool = True,
+        ctx_in_mlp: bool = False,
         start_cols: Sequence[int] | None = None,
         quat_slice: tuple[int, int] | None = None,
         context_stats: dict[str, ArrayLike] | None = None,

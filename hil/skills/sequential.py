@@ -13,6 +13,7 @@ Files: ``model.safetensors`` + ``model.json``; never pickle.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -266,7 +267,13 @@ class HMMSequencer:
         k = int(n_states or distinct + 1)
         X = np.concatenate(ids).reshape(-1, 1)
         hmm = CategoricalHMM(n_components=k, n_features=len(vocab), n_iter=int(epochs), random_state=int(seed), tol=1e-4)
-        hmm.fit(X, lengths=[len(s) for s in ids])
+        log = logging.getLogger("hmmlearn")
+        level = log.level
+        log.setLevel(logging.ERROR)  # its "degenerate solution" warning is expected on few demos
+        try:
+            hmm.fit(X, lengths=[len(s) for s in ids])
+        finally:
+            log.setLevel(level)
         cfg = {"kind": cls.kind, "n_states": k, "epochs": int(epochs), "seed": int(seed)}
         return cls(hmm.startprob_, hmm.transmat_, hmm.emissionprob_, vocab, cfg)
 

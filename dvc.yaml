@@ -1,0 +1,90 @@
+# Every stage is a `hil` command (each runs its Prefect flow); `dvc repro` caches them and
+# `dvc exp run -S train.epochs=50` runs an experiment. Lake outputs persist: the lake is write-once.
+stages:
+  demos:
+    cmd: hil demos
+    deps:
+      - hil/capture/demonstrator.py
+      - hil/capture/bags.py
+      - hil/capture/record.py
+      - hil/task.py
+      - hil/geometry.py
+      - flows/demos.py
+    params:
+      - demos.format
+      - demos.poor_share
+      - demos.noise.rate_hz
+      - demos.noise.jitter_m
+      - demos.noise.jitter_rad
+      - demos.noise.distortion_m
+      - demos.noise.distortion_length_m
+      - demos.noise.dropout_rate
+      - demos.noise.glitch_rate
+      - demos.noise.glitch_m
+      - demos.dtec.origin
+      - demos.dtec.yaw_deg
+      - demos.sets
+      - demos.calibration.location
+      - demos.calibration.tile
+      - demos.calibration.readings
+      - demos.calibration.seed
+      - demos.calibration.outlier_rate
+    outs:
+      - data/incoming
+      - data/lake/demos:
+          persist: true
+
+  ingest:
+    cmd: hil ingest --from-lake --out data/ingested
+    deps:
+      - hil/ingest.py
+      - hil/lake/catalog.py
+      - hil/lake/store.py
+      - hil/federated.py
+      - flows/ingest.py
+      - data/lake/demos
+    params:
+      - assemble.datasets
+      - ingest.topic
+      - ingest.field
+      - ingest.child_frame
+    outs:
+      - data/ingested
+
+  calibrate:
+    cmd: hil calibrate data/incoming/calibration/calibration.bag --out data/calibration/calibration.json
+    deps:
+      - hil/calibration.py
+      - hil/ingest.py
+      - hil/task.py
+      - flows/calibrate.py
+      - data/incoming/calibration
+    params:
+      - demos.calibration.location
+      - demos.calibration.tile
+      - calibrate.method
+      - calibrate.outlier_threshold_m
+      - calibrate.correction
+    outs:
+      - data/calibration
+      - data/lake/calibrations:
+          persist: true
+
+  assemble:
+    cmd: hil assemble --out data/datasets
+    deps:
+      - hil/federated.py
+      - hil/trajectory.py
+      - hil/calibration.py
+      - hil/task.py
+      - flows/assemble.py
+      - data/ingested
+      - data/calibration
+    params:
+      - assemble
+      - trajectory.filter
+      - trajectory.window
+      - trajectory.threshold_m
+      - trajectory.steps_per_primitive
+    outs:
+      - data/datasets

@@ -1,0 +1,189 @@
+"""Contract tests over every registered trajectory model, and the sequencers (GRU vs HMM)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+torch.set_num_threads(1)
+
+from hil.skills import END, MODELS, HMMSequencer, ReactiveSkill, SequentialSkill, position_rmse  # noqa: E402
+from hil.skills.policy import QUAT_SLICE, START_COLS, primitive_context  # noqa: E402
+
+FAST = {"vae": {"epochs": 60, "hidden": 32}, "gmr": {"epochs": 20, "n_components": 3}}
+N_STEPS = 12
+
+
+def handwriting(n: int, rng: np.random.Generator) -> np.ndarray:
+    """2-D letter-like strokes ``(n, N_STEPS, 2)``: a loop with per-demo scale and wobble."""
+    s = np.linspace(0, 2 * np.pi, N_STEPS)
+    a = 1 + 0.1 * rng.standard_normal((n, 1))
+    return np.stack([a * np.sin(s) + 0.02 * rng.standard_normal((n, N_STEPS)), a * np.sin(2 * s)], axis=-1)
+
+
+def pose_demos(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """7-D pose trajectories from varying starts to a fixed end, plus their contexts ``(n, 8)``."""
+    s = np.linspace(0, 1, N_STEPS)[:, None]
+    starts = np.array([0.4, -0.3, -0.5]) + 0.05 * rng.standard_normal((n, 3))
+    end = np.array([0.0, 0.0, 0.008])
+    trajs = np.zeros((n, N_STEPS, 7))
+    for i in range(n):
+        trajs[i, :, :3] = starts[i] + (end - starts[i]) * (3 * s**2 - 2 * s**3)
+        trajs[i, :, 2] += 0.1 * np.sin(np.pi * s[:, 0]) + 0.003 * rng.standard_normal() * np.sin(np.pi * s[:, 0])
+        ang = 0.2 * s[:, 0] + 0.01 * rng.standard_normal()
+        trajs[i, :, 3] = np.sin(ang / 2)
+        trajs[i, :, 6] = np.cos(ang / 2)
+    ctx = np.stack([primitive_context(0.603, t[0]) for t in trajs])
+    return trajs, ctx
+
+
+@pytest.fixture(scope="module")
+def data() -> dict[str, tuple[np.ndarray, np.ndarray | None, dict]]:
+    rng = np.random.default_rng(0)
+    trajs, ctx = pose_demos(10, rng)
+    return {
+        "hand2d": (handwriting(8, rng), None, {}),
+        "pose7d": (trajs, ctx, {"start_cols": START_COLS, "quat_slice": QUAT_SLICE}),
+    }
+
+
+def _fit(kind: str, x: np.ndarray, c: np.ndarray | None, kw: dict, seed: int = 0):
+    return MODELS[kind].fit(x, c, seed=seed, **{**FAST.get(kind, {}), **kw})
+
+
+@pytest.mark.parametrize("kind", sorted(MODELS))
+@pytest.mark.parametrize("case", ["hand2d", "pose7d"])
+def test_model_contract(kind: str, case: str, data: dict, tmp_path: Path) -> None:
+    x, c, kw = data[case]
+    n, s, d = x.shape
+    m = _fit(kind, x, c, kw)
+    one = None if c is None else c[0]
+    g = m.generate(one)
+    assert g.shape == (s, d) and np.all(np.isfinite(g))
+    smp = m.sample(one, n=16, seed=3)
+    assert smp.shape == (16, s, d)
+    assert not np.allclose(smp[0], smp[1])  # samples spread
+    if c is not None:
+        assert m.generate(c[:3]).shape == (3, s, d)
+        assert m.sample(c[:2], n=4, seed=0).shape == (2, 4, s, d)
+        np.testing.assert_allclose(np.linalg.norm(g[:, 3:7], axis=-1), 1.0, atol=1e-9)
+    # Exact save/load round trip of every output.
+    m.save(tmp_path / kind)
+    assert sorted(p.name for p in (tmp_path / kind).iterdir()) == ["model.json", "model.safetensors"]
+    m2 = MODELS[kind].load(tmp_path / kind)
+    np.testing.assert_array_equal(m2.generate(one), g)
+    np.testing.assert_array_equal(m2.sample(one, n=16, seed=3), smp)
+    np.testing.assert_array_equal(m2.reconstruct(x, c), m.reconstruct(x, c))
+    # Seeded determinism: same seed -> identical state and outputs.
+    m3 = _fit(kind, x, c, kw)
+    t1, cfg1 = m.state()
+    t3, _ = m3.state()
+    assert sorted(t1) == sorted(t3)
+    for k in t1:
+        np.testing.assert_array_equal(t1[k], t3[k], err_msg=f"{kind}: {k} differs between seeded fits")
+    np.testing.assert_array_equal(m3.sample(one, n=4, seed=1), m.sample(one, n=4, seed=1))
+    assert cfg1["kind"] == kind
+
+
+def test_vae_seed_matters_and_wrong_kind_refused(data: dict, tmp_path: Path) -> None:
+    x, c, kw = data["pose7d"]
+    a = _fit("vae", x, c, kw, seed=0)
+    b = _fit("vae", x, c, kw, seed=1)
+    assert not np.array_equal(a.state()[0]["net.dec.0.weight"], b.state()[0]["net.dec.0.weight"])
+    a.save(tmp_path / "vae")
+    with pytest.raises(ValueError, match="kind"):
+        MODELS["ppca"].load(tmp_path / "vae")
+
+
+def test_vae_fits_and_generalises_to_new_starts() -> None:
+    rng = np.random.default_rng(1)
+    x, c = pose_demos(14, rng)
+    train, test = slice(0, 10), slice(10, 14)
+    m = ReactiveSkill.fit(x[train], c[train], epochs=300, seed=0, start_cols=START_COLS, quat_slice=QUAT_SLICE, hidden=64)
+    assert position_rmse(m.reconstruct(x[train], c[train]), x[train]) < 0.001  # sub-mm training error
+    held = position_rmse(m.generate(c[test]), x[test])
+    spread = position_rmse(np.broadcast_to(x[train].mean(axis=0), x[test].shape), x[test])
+    assert held < 0.004 < spread  # new start states: within the demos' own wobble, far below the mean's error
+    np.testing.assert_allclose(m.generate(c[test])[:, -1, :3], x[test][:, -1, :3], atol=0.003)
+
+
+def test_bad_inputs_name_the_problem(data: dict) -> None:
+    x, c, kw = data["pose7d"]
+    with pytest.raises(ValueError, match="n_demos, n_steps, dim"):
+        ReactiveSkill.fit(x[0], c, epochs=1)
+    m = _fit("mean", x, c, kw)
+    with pytest.raises(ValueError, match="needs a context"):
+        m.generate(None)
+    with pytest.raises(ValueError, match="columns"):
+        m.generate(np.zeros(3))
+
+
+# ----------------------------------------------------------------------------------------------
+# Sequencers
+# ----------------------------------------------------------------------------------------------
+
+BASE = ["approach", "grasp", "lift", "transport", "tilt", "insert", "level", "lower"]
+
+
+def task_sequence(n_cells: int, adjust: list[bool]) -> tuple[list[str], np.ndarray]:
+    """A multi-tile sequence and its observation rows ``(len + 1, 2)``: [n_cells, offset feature];
+    the offset is large at the end of ``level`` exactly when an ``adjust`` follows."""
+    seq: list[str] = []
+    feats = [[n_cells, -4.0]]
+    for k in range(n_cells):
+        for p in BASE:
+            seq.append(p)
+            feats.append([n_cells, -1.7 if (p == "level" and adjust[k]) else -4.0 + 0.1 * (len(seq) % 3)])
+            if p == "level" and adjust[k]:
+                seq.append("adjust")
+                feats.append([n_cells, -4.0])
+        seq.append("release")
+        feats.append([n_cells, -4.0])
+    return seq, np.array(feats, dtype=float)
+
+
+def sequence_set(rng: np.random.Generator, count: int, cells: tuple[int, ...]) -> tuple[list[list[str]], list[np.ndarray]]:
+    seqs, feats = [], []
+    for i in range(count):
+        n = cells[i % len(cells)]
+        s, f = task_sequence(n, list(rng.random(n) < 0.4))
+        seqs.append(s)
+        feats.append(f)
+    return seqs, feats
+
+
+def test_gru_multitile_perfect_and_beats_hmm(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    tr_s, tr_f = sequence_set(rng, 24, (1, 2, 3))
+    te_s, te_f = sequence_set(rng, 12, (1, 2, 3))
+    gru = SequentialSkill.fit(tr_s, tr_f, epochs=250, seed=0, hidden=32)
+    hmm = HMMSequencer.fit(tr_s, seed=0)
+    acc, hacc = gru.accuracy(te_s, te_f), hmm.accuracy(te_s)
+    assert acc == 1.0
+    assert hacc < acc
+    # Perceptual aliasing: the same observation after `release` means "next tile" or "end".
+    one_done, f = task_sequence(2, [False, False])
+    first_release = one_done.index("release") + 1
+    assert gru.predict_next(one_done[:first_release], f[: first_release + 1]) == "approach"
+    assert gru.predict_next(one_done, f) == END
+    gru.save(tmp_path / "gru")
+    hmm.save(tmp_path / "hmm")
+    g2, h2 = SequentialSkill.load(tmp_path / "gru"), HMMSequencer.load(tmp_path / "hmm")
+    assert g2.predict_proba(one_done, f) == gru.predict_proba(one_done, f)
+    assert h2.predict_proba(one_done) == hmm.predict_proba(one_done)
+    assert g2.accuracy(te_s, te_f) == acc
+
+
+def test_gru_is_seeded_and_checks_features() -> None:
+    rng = np.random.default_rng(2)
+    s, f = sequence_set(rng, 6, (1, 2))
+    a = SequentialSkill.fit(s, f, epochs=20, seed=5)
+    b = SequentialSkill.fit(s, f, epochs=20, seed=5)
+    assert a.predict_proba(s[0], f[0]) == b.predict_proba(s[0], f[0])
+    with pytest.raises(ValueError, match="features"):
+        SequentialSkill.fit(s, [x[:-1] for x in f], epochs=1)
+    with pytest.raises(ValueError, match="reserved"):
+        SequentialSkill.fit([["approach", END]], epochs=1)
