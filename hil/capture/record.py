@@ -77,10 +77,10 @@ def run_demos(
     Returns ``{"sets": {name: {"bags": n, "pushed": n_new, "existing": n_old}}, "calibration": path}``.
     """
     from hil.lake.catalog import push_bag
-    from hil.lake.store import open_store
+    from hil.lake.store import store_from_params
 
     say = progress or (lambda _m: None)
-    store = open_store(lake_url or params.lake.url, params.lake.endpoint_url)
+    store = store_from_params(params.lake, lake_url)
     summary: dict[str, Any] = {"lake": store.url, "sets": {}}
     for s in params.demos.sets:
         bags = record_set(params, s, incoming / s.name)

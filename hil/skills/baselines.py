@@ -44,7 +44,9 @@ class _CodecModel:
 
     def __init__(self, codec: TrajectoryCodec, arrays: dict[str, Array], config: dict[str, Any]) -> None:
         self.codec = codec
-        self.arrays = {k: np.array(v, dtype=float) for k, v in arrays.items()}  # own aligned copies
+        # Own C-ordered copies: BLAS results depend on memory layout, and a loaded model must
+        # reproduce the fitted one bit for bit.
+        self.arrays = {k: np.ascontiguousarray(v, dtype=float).copy() for k, v in arrays.items()}
         self.config = config
         self.history: dict[str, list[float]] = {}
 
