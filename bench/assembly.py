@@ -42,9 +42,17 @@ def base_demos() -> tuple[list[Any], list[dict[str, Any]]]:
     for s in p.demos.sets:
         task = Task(s.location, s.tile, s.n_cells)
         for k in range(s.count + 1):
-            d = simulate_demo(task, 10 * s.seed + k, p.demos.noise, p.demos.dtec, poor=k == s.count,
-                              demonstrator=s.demonstrator, site=s.site, room_seed=room_seed_for(s.site),
-                              time_scale=0.5)
+            d = simulate_demo(
+                task,
+                10 * s.seed + k,
+                p.demos.noise,
+                p.demos.dtec,
+                poor=k == s.count,
+                demonstrator=s.demonstrator,
+                site=s.site,
+                room_seed=room_seed_for(s.site),
+                time_scale=0.5,
+            )
             keep = d.recorded
             df = pd.DataFrame(d.pose_dtec[keep], columns=POSE)
             df.insert(0, "t", d.t[keep])
@@ -52,10 +60,21 @@ def base_demos() -> tuple[list[Any], list[dict[str, Any]]]:
             df["collision"] = d.collision[keep]
             df["frame"] = "dtec"
             tables.append(df)
-            records.append({"kind": "ros1", "layout": "file", "source": "bench", "size": 1,
-                            "site": s.site, "demonstrator": s.demonstrator, "tile": s.tile,
-                            "location": list(s.location), "n_cells": s.n_cells,
-                            "recorded_at": d.meta["recorded_at"], "task": task.as_dict()})
+            records.append(
+                {
+                    "kind": "ros1",
+                    "layout": "file",
+                    "source": "bench",
+                    "size": 1,
+                    "site": s.site,
+                    "demonstrator": s.demonstrator,
+                    "tile": s.tile,
+                    "location": list(s.location),
+                    "n_cells": s.n_cells,
+                    "recorded_at": d.meta["recorded_at"],
+                    "task": task.as_dict(),
+                }
+            )
     return tables, records
 
 
@@ -69,9 +88,15 @@ def build_lake(root: Path, n: int, tables: list[Any], records: list[dict[str, An
     ids = [hashlib.sha256(f"bench-{i}".encode()).hexdigest() for i in range(n)]
     which = np.arange(n) % len(tables)
     for did, w in zip(ids, which, strict=True):
-        put_json(store, f"demos/{did}.json", {**records[w], "demo_id": did,
-                                              "files": [{"key": f"demos/{did}.bag", "path": "", "size": 1,
-                                                         "sha256": did}]})
+        put_json(
+            store,
+            f"demos/{did}.json",
+            {
+                **records[w],
+                "demo_id": did,
+                "files": [{"key": f"demos/{did}.bag", "path": "", "size": 1, "sha256": did}],
+            },
+        )
     lengths = np.array([len(tables[w]) for w in which])
     big = pd.concat([tables[w] for w in which], ignore_index=True)
     big.insert(0, "demo_id", np.repeat(np.array(ids, dtype=object), lengths))
@@ -91,8 +116,9 @@ def calibration(root: Path) -> Path:
     p = Params()
     c = p.demos.calibration
     task = Task(c.location, c.tile)
-    rec = simulate_calibration(task, c.readings, c.seed, p.demos.noise, p.demos.dtec, c.outlier_rate,
-                               room_seed_for("site-a"))
+    rec = simulate_calibration(
+        task, c.readings, c.seed, p.demos.noise, p.demos.dtec, c.outlier_rate, room_seed_for("site-a")
+    )
     out = root / "calibration.json"
     write_artifact(calibrate(readings_from_recording(rec, task), p.calibrate), out)
     return out
@@ -109,8 +135,10 @@ def main() -> None:
     params = Params()
     t0 = time.perf_counter()
     tables, records = base_demos()
-    print(f"simulated {len(tables)} base demos ({np.mean([len(t) for t in tables]):.0f} samples each) in "
-          f"{time.perf_counter() - t0:.1f} s")
+    print(
+        f"simulated {len(tables)} base demos ({np.mean([len(t) for t in tables]):.0f} samples each) in "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         cal = calibration(Path(tmp))
@@ -126,28 +154,48 @@ def main() -> None:
             s = run_assemble(params, "D3", root / "D3", ing, cal, records=recs)
             asm_s = time.perf_counter() - t2
             samples = int(sum(len(tables[i % len(tables)]) for i in range(n)))
-            rows.append({"demos": n, "samples": samples, "build_s": build_s, "list_s": list_s, "assemble_s": asm_s,
-                         "ms_per_demo": 1e3 * (list_s + asm_s) / n, "us_per_sample": 1e6 * asm_s / samples,
-                         "admitted": s["admitted"], "poor_left_out": s["poor_left_out"],
-                         "admission_rate": s["admission_rate"],
-                         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
+            rows.append(
+                {
+                    "demos": n,
+                    "samples": samples,
+                    "build_s": build_s,
+                    "list_s": list_s,
+                    "assemble_s": asm_s,
+                    "ms_per_demo": 1e3 * (list_s + asm_s) / n,
+                    "us_per_sample": 1e6 * asm_s / samples,
+                    "admitted": s["admitted"],
+                    "poor_left_out": s["poor_left_out"],
+                    "admission_rate": s["admission_rate"],
+                    "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                }
+            )
             r = rows[-1]
             print(f"n={n}: listed in {list_s:.2f} s, assembled in {asm_s:.2f} s", flush=True)
-    head = (f"{'demos':>6} {'samples':>10} | {'list s':>7} {'assemble s':>10} | {'ms/demo':>8} {'us/sample':>9} | "
-            f"{'admitted':>8} {'poor out':>8} {'adm rate':>8} | {'peak RSS MB':>11}")
+    head = (
+        f"{'demos':>6} {'samples':>10} | {'list s':>7} {'assemble s':>10} | {'ms/demo':>8} {'us/sample':>9} | "
+        f"{'admitted':>8} {'poor out':>8} {'adm rate':>8} | {'peak RSS MB':>11}"
+    )
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['demos']:>6} {r['samples']:>10} | {r['list_s']:>7.2f} {r['assemble_s']:>10.2f} | "
-              f"{r['ms_per_demo']:>8.2f} {r['us_per_sample']:>9.2f} | {r['admitted']:>8} {r['poor_left_out']:>8} "
-              f"{r['admission_rate']:>8.2f} | {r['peak_rss_mb']:>11.0f}")
+        print(
+            f"{r['demos']:>6} {r['samples']:>10} | {r['list_s']:>7.2f} {r['assemble_s']:>10.2f} | "
+            f"{r['ms_per_demo']:>8.2f} {r['us_per_sample']:>9.2f} | {r['admitted']:>8} {r['poor_left_out']:>8} "
+            f"{r['admission_rate']:>8.2f} | {r['peak_rss_mb']:>11.0f}"
+        )
     big = rows[-1]["ms_per_demo"] / rows[1]["ms_per_demo"] if len(rows) > 2 else float("nan")
-    print(f"time per demo, largest / middle size: {big:.2f} (1.0 = linear; the smallest size is dominated by "
-          "fixed costs)")
+    print(
+        f"time per demo, largest / middle size: {big:.2f} (1.0 = linear; the smallest size is dominated by "
+        "fixed costs)"
+    )
     out = HERE / "results" / "assembly.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"rows": rows, "per_demo_ratio_largest_middle": big,
-                               "python": platform.python_version()}, indent=2))
+    out.write_text(
+        json.dumps(
+            {"rows": rows, "per_demo_ratio_largest_middle": big, "python": platform.python_version()},
+            indent=2,
+        )
+    )
     print(f"wrote {out}")
 
 

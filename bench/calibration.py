@@ -47,8 +47,15 @@ def run(seeds: int) -> dict[str, Any]:
             noise = base.model_copy(update={"jitter_m": jitter, "distortion_m": distortion})
             acc: dict[str, list[float]] = {}
             for seed in range(seeds):
-                rec = simulate_calibration(task, cal.readings, seed, noise, params.demos.dtec, cal.outlier_rate,
-                                           room_seed_for(f"bench-{seed}"))
+                rec = simulate_calibration(
+                    task,
+                    cal.readings,
+                    seed,
+                    noise,
+                    params.demos.dtec,
+                    cal.outlier_rate,
+                    room_seed_for(f"bench-{seed}"),
+                )
                 readings = readings_from_recording(rec, task)
                 ours = calibrate(readings, params.calibrate.model_copy(update={"correction": False}))
                 corr = calibrate(readings, params.calibrate.model_copy(update={"correction": True}))
@@ -63,10 +70,21 @@ def run(seeds: int) -> dict[str, Any]:
                     "rejected": ours["n_rejected"],
                 }.items():
                     acc.setdefault(k, []).append(float(v))
-            rows.append({"jitter_m": jitter, "distortion_m": distortion, "seeds": seeds,
-                         **{k: float(np.mean(v)) for k, v in acc.items()}})
-    return {"noise": base.model_dump(mode="json"), "jig_rotation_deg": 0.15, "readings": cal.readings,
-            "outlier_rate": cal.outlier_rate, "rows": rows}
+            rows.append(
+                {
+                    "jitter_m": jitter,
+                    "distortion_m": distortion,
+                    "seeds": seeds,
+                    **{k: float(np.mean(v)) for k, v in acc.items()},
+                }
+            )
+    return {
+        "noise": base.model_dump(mode="json"),
+        "jig_rotation_deg": 0.15,
+        "readings": cal.readings,
+        "outlier_rate": cal.outlier_rate,
+        "rows": rows,
+    }
 
 
 def main() -> None:
@@ -76,28 +94,45 @@ def main() -> None:
     t0 = time.perf_counter()
     res = run(args.seeds)
     n = res["noise"]
-    print(f"noise: jitter_rad {n['jitter_rad']} rad, distortion {n['distortion_m'] * 1e3:.1f} mm over "
-          f"{n['distortion_length_m']} m, glitches {res['outlier_rate']:.0%} of {res['readings']} readings of "
-          f"~{n['glitch_m'] * 1e3:.0f} mm, jig orientation error {res['jig_rotation_deg']} deg/axis, "
-          f"{args.seeds} seeds (one room each)")
-    head = (f"{'jitter mm':>9} {'distort mm':>10} | {'paper mean':>10} {'paper LOO':>9} | {'ours mean':>9} "
-            f"{'ours LOO':>8} | {'+corr mean':>10} {'+corr LOO':>9} | {'rejected':>8}")
+    print(
+        f"noise: jitter_rad {n['jitter_rad']} rad, distortion {n['distortion_m'] * 1e3:.1f} mm over "
+        f"{n['distortion_length_m']} m, glitches {res['outlier_rate']:.0%} of {res['readings']} readings of "
+        f"~{n['glitch_m'] * 1e3:.0f} mm, jig orientation error {res['jig_rotation_deg']} deg/axis, "
+        f"{args.seeds} seeds (one room each)"
+    )
+    head = (
+        f"{'jitter mm':>9} {'distort mm':>10} | {'paper mean':>10} {'paper LOO':>9} | {'ours mean':>9} "
+        f"{'ours LOO':>8} | {'+corr mean':>10} {'+corr LOO':>9} | {'rejected':>8}"
+    )
     print(head)
     print("-" * len(head))
     for r in res["rows"]:
-        print(f"{r['jitter_m'] * 1e3:>9.1f} {r['distortion_m'] * 1e3:>10.1f} | {r['paper_mean'] * 1e3:>10.3f} "
-              f"{r['paper_loo'] * 1e3:>9.3f} | {r['ours_mean'] * 1e3:>9.3f} {r['ours_loo'] * 1e3:>8.3f} | "
-              f"{r['corr_mean'] * 1e3:>10.3f} {r['corr_loo'] * 1e3:>9.3f} | {r['rejected']:>8.1f}")
+        print(
+            f"{r['jitter_m'] * 1e3:>9.1f} {r['distortion_m'] * 1e3:>10.1f} | {r['paper_mean'] * 1e3:>10.3f} "
+            f"{r['paper_loo'] * 1e3:>9.3f} | {r['ours_mean'] * 1e3:>9.3f} {r['ours_loo'] * 1e3:>8.3f} | "
+            f"{r['corr_mean'] * 1e3:>10.3f} {r['corr_loo'] * 1e3:>9.3f} | {r['rejected']:>8.1f}"
+        )
     default = next(r for r in res["rows"] if r["jitter_m"] == 0.0005 and r["distortion_m"] > 0)
     met_abs = default["ours_mean"] <= TARGET_MEAN_M
     met_rel = all(r["ours_mean"] <= 0.5 * r["paper_mean"] for r in res["rows"])
     met_rel_default = default["ours_mean"] <= 0.5 * default["paper_mean"]
-    print(f"target ours <= {TARGET_MEAN_M * 1e3:.1f} mm at 0.5 mm jitter with distortion (paper reports "
-          f"{PAPER_REPORTED_M * 1e3:.1f} mm): {'met' if met_abs else 'NOT met'} ({default['ours_mean'] * 1e3:.3f} mm)")
-    print(f"target ours <= half the paper method: {'met' if met_rel_default else 'NOT met'} at the default noise "
-          f"({default['ours_mean'] / default['paper_mean']:.2f}x); {'met' if met_rel else 'NOT met'} in every row")
-    res.update({"met_absolute": met_abs, "met_half_default": met_rel_default, "met_half_all_rows": met_rel,
-                "seconds": time.perf_counter() - t0, "python": platform.python_version()})
+    print(
+        f"target ours <= {TARGET_MEAN_M * 1e3:.1f} mm at 0.5 mm jitter with distortion (paper reports "
+        f"{PAPER_REPORTED_M * 1e3:.1f} mm): {'met' if met_abs else 'NOT met'} ({default['ours_mean'] * 1e3:.3f} mm)"
+    )
+    print(
+        f"target ours <= half the paper method: {'met' if met_rel_default else 'NOT met'} at the default noise "
+        f"({default['ours_mean'] / default['paper_mean']:.2f}x); {'met' if met_rel else 'NOT met'} in every row"
+    )
+    res.update(
+        {
+            "met_absolute": met_abs,
+            "met_half_default": met_rel_default,
+            "met_half_all_rows": met_rel,
+            "seconds": time.perf_counter() - t0,
+            "python": platform.python_version(),
+        }
+    )
     out = HERE / "results" / "calibration.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))

@@ -45,7 +45,9 @@ def smoothing_rows(n_demos: int) -> list[dict[str, Any]]:
 
     params = Params()
     noise, dtec = params.demos.noise, params.demos.dtec
-    clean_noise = noise.model_copy(update={"jitter_m": 0.0, "jitter_rad": 0.0, "glitch_rate": 0.0, "dropout_rate": 0.0})
+    clean_noise = noise.model_copy(
+        update={"jitter_m": 0.0, "jitter_rad": 0.0, "glitch_rate": 0.0, "dropout_rate": 0.0}
+    )
     T = T_world_dtec(dtec)
     s0 = params.demos.sets[0]
     task = Task(s0.location, s0.tile)
@@ -77,7 +79,10 @@ def smoothing_rows(n_demos: int) -> list[dict[str, Any]]:
                 "max_true_mm": 1e3 * e_true.max(),
             }.items():
                 a.setdefault(key, []).append(float(v))
-    return [{"filter": f, "demos": n_demos, **{k: float(np.mean(v)) for k, v in m.items()}} for f, m in acc.items()]
+    return [
+        {"filter": f, "demos": n_demos, **{k: float(np.mean(v)) for k, v in m.items()}}
+        for f, m in acc.items()
+    ]
 
 
 def segmentation_row(n_train: int, n_test: int) -> dict[str, Any]:
@@ -93,7 +98,9 @@ def segmentation_row(n_train: int, n_test: int) -> dict[str, Any]:
     T = T_world_dtec(params.demos.dtec)
     data = []
     for k in range(n_train + n_test):
-        d = simulate_demo(task, 5000 + k, params.demos.noise, params.demos.dtec, room_seed=room_seed_for(s0.site))
+        d = simulate_demo(
+            task, 5000 + k, params.demos.noise, params.demos.dtec, room_seed=room_seed_for(s0.site)
+        )
         keep = d.recorded
         world = smooth(d.t[keep], transform_poses(T, d.pose_dtec[keep]), params.trajectory)
         data.append((d.t[keep], transform_poses(task.T_cell_world(0), world), d.primitive_labels()[keep]))
@@ -115,29 +122,47 @@ def main() -> None:
     t0 = time.perf_counter()
     p = Params()
     n = p.demos.noise
-    print(f"noise: jitter {n.jitter_m * 1e3:.1f} mm / {n.jitter_rad} rad, distortion {n.distortion_m * 1e3:.1f} mm, "
-          f"glitches {n.glitch_rate:.1%} of ~{n.glitch_m * 1e3:.0f} mm, dropouts {n.dropout_rate:.1%}; filters: "
-          f"window {p.trajectory.window} s, threshold {p.trajectory.threshold_m * 1e3:.1f} mm, "
-          f"despike {p.trajectory.spike_m * 1e3:.0f} mm; {args.demos} demos")
+    print(
+        f"noise: jitter {n.jitter_m * 1e3:.1f} mm / {n.jitter_rad} rad, distortion {n.distortion_m * 1e3:.1f} mm, "
+        f"glitches {n.glitch_rate:.1%} of ~{n.glitch_m * 1e3:.0f} mm, dropouts {n.dropout_rate:.1%}; filters: "
+        f"window {p.trajectory.window} s, threshold {p.trajectory.threshold_m * 1e3:.1f} mm, "
+        f"despike {p.trajectory.spike_m * 1e3:.0f} mm; {args.demos} demos"
+    )
     rows = smoothing_rows(args.demos)
-    head = (f"{'filter':<9} | {'RMSE ref':>8} {'p99 ref':>8} {'max ref':>8} {'ang deg':>8} {'HF removed':>10} | "
-            f"{'RMSE true':>9} {'max true':>8}")
+    head = (
+        f"{'filter':<9} | {'RMSE ref':>8} {'p99 ref':>8} {'max ref':>8} {'ang deg':>8} {'HF removed':>10} | "
+        f"{'RMSE true':>9} {'max true':>8}"
+    )
     print("vs noise-free reference (mm) | vs world truth (mm, includes room distortion)")
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['filter']:<9} | {r['rmse_ref_mm']:>8.3f} {r['p99_ref_mm']:>8.3f} {r['max_ref_mm']:>8.3f} "
-              f"{r['ang_ref_deg']:>8.3f} {r['hf_removed_pct']:>9.1f}% | {r['rmse_true_mm']:>9.3f} {r['max_true_mm']:>8.3f}")
+        print(
+            f"{r['filter']:<9} | {r['rmse_ref_mm']:>8.3f} {r['p99_ref_mm']:>8.3f} {r['max_ref_mm']:>8.3f} "
+            f"{r['ang_ref_deg']:>8.3f} {r['hf_removed_pct']:>9.1f}% | {r['rmse_true_mm']:>9.3f} {r['max_true_mm']:>8.3f}"
+        )
     seg = segmentation_row(8, 4)
-    print(f"HMM segmentation ({seg['train_demos']} train / {seg['test_demos']} held-out demos): label accuracy "
-          f"{seg['label_accuracy']:.3f}, boundary error mean {seg['boundary_error_mean_s']:.3f} s / median "
-          f"{seg['boundary_error_median_s']:.3f} s, boundaries {seg['n_pred_boundaries']:.1f} predicted vs "
-          f"{seg['n_true_boundaries']:.1f} true")
+    print(
+        f"HMM segmentation ({seg['train_demos']} train / {seg['test_demos']} held-out demos): label accuracy "
+        f"{seg['label_accuracy']:.3f}, boundary error mean {seg['boundary_error_mean_s']:.3f} s / median "
+        f"{seg['boundary_error_median_s']:.3f} s, boundaries {seg['n_pred_boundaries']:.1f} predicted vs "
+        f"{seg['n_true_boundaries']:.1f} true"
+    )
     out = HERE / "results" / "smoothing.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"noise": n.model_dump(mode="json"), "trajectory": p.trajectory.model_dump(mode="json"),
-                               "smoothing": rows, "segmentation": seg, "seconds": time.perf_counter() - t0,
-                               "python": platform.python_version()}, indent=2))
+    out.write_text(
+        json.dumps(
+            {
+                "noise": n.model_dump(mode="json"),
+                "trajectory": p.trajectory.model_dump(mode="json"),
+                "smoothing": rows,
+                "segmentation": seg,
+                "seconds": time.perf_counter() - t0,
+                "python": platform.python_version(),
+            },
+            indent=2,
+        )
+    )
     print(f"wrote {out}")
 
 

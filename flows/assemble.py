@@ -57,6 +57,12 @@ def assemble_flow(
             target = str(Path(out or paths.datasets_dir()) / name)
         results[name] = assemble_one(params, name, target, ing, cal, records)
         r = results[name]
-        log.info("%s: %d admitted of %d considered (%d poor left out), hash %s", name, r["admitted"],
-                 r["considered"], r["poor_left_out"], r["content_hash"][:12])
+        log.info(
+            "%s: %d admitted of %d considered (%d poor left out), hash %s",
+            name,
+            r["admitted"],
+            r["considered"],
+            r["poor_left_out"],
+            r["content_hash"][:12],
+        )
     return results

@@ -14,7 +14,9 @@ from hil.config import Params
 
 
 @task(cache_policy=NONE)
-def fit(params: Params, bags: list[str], location: list[float] | None, tile: str | None, out: str) -> dict[str, Any]:
+def fit(
+    params: Params, bags: list[str], location: list[float] | None, tile: str | None, out: str
+) -> dict[str, Any]:
     """Fit the transform and write the artifact (compute: no retries, no cache)."""
     from hil.calibration import run_calibrate
 
@@ -49,8 +51,12 @@ def calibrate_flow(
         raise ValueError("calibrate: no calibration bags given")
     out_path = out or str(paths.calibration_dir() / "calibration.json")
     summary = fit(params, bags, location, tile, out_path)
-    log.info("calibration %s: mean error %s mm (paper method %s mm)", summary["id"], summary["mean_error_mm"],
-             summary["paper_mean_error_mm"])
+    log.info(
+        "calibration %s: mean error %s mm (paper method %s mm)",
+        summary["id"],
+        summary["mean_error_mm"],
+        summary["paper_mean_error_mm"],
+    )
     if publish_to_lake:
         summary["lake"] = publish(params, out_path, lake_url)
     return summary

@@ -22,7 +22,11 @@ def pull_needed(params: Params, datasets: list[str] | None, bag_dir: str, lake_u
 
     store = store_from_params(params.lake, lake_url)
     everything = all_demos(store)
-    needed = {r.demo_id: r for name in datasets or list(params.assemble.datasets) for r in select_demos(params, name, everything)}
+    needed = {
+        r.demo_id: r
+        for name in datasets or list(params.assemble.datasets)
+        for r in select_demos(params, name, everything)
+    }
     return [str(pull_demo(store, rec, Path(bag_dir))) for rec in needed.values()]
 
 
@@ -31,7 +35,9 @@ def ingest(bags: list[str], out: str, params: Params) -> dict[str, Any]:
     from hil.ingest import ingest_many
 
     p = params.ingest
-    summary = ingest_many([Path(b) for b in bags], Path(out), topic=p.topic, field=p.field, child_frame=p.child_frame)
+    summary = ingest_many(
+        [Path(b) for b in bags], Path(out), topic=p.topic, field=p.field, child_frame=p.child_frame
+    )
     if not summary.ok:
         raise RuntimeError("ingest failed for: " + "; ".join(summary.errors.values()))
     return {"ingested": len(summary.results), "outputs": {k: str(v) for k, v in summary.outputs.items()}}

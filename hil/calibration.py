@@ -390,7 +390,9 @@ def _fitter(method: str, cfg: CalibrateParams) -> Fitter:
     def paper(prep: _Prepared, locs: Sequence[int]) -> tuple[Array, NDArray[np.bool_], dict[str, Any] | None]:
         return fit_paper(prep, locs), prep.keep & np.isin(prep.loc, np.asarray(locs)), None
 
-    def robust(prep: _Prepared, locs: Sequence[int]) -> tuple[Array, NDArray[np.bool_], dict[str, Any] | None]:
+    def robust(
+        prep: _Prepared, locs: Sequence[int]
+    ) -> tuple[Array, NDArray[np.bool_], dict[str, Any] | None]:
         T, keep = fit_robust(prep, locs)
         corr = None
         if cfg.correction:
@@ -441,7 +443,11 @@ def _errors(prep: _Prepared, fit: Fitter) -> dict[str, Any]:
         "mean_orientation_error_rad": float(np.mean(ang)),
         "heldout_mean_error_m": float(np.mean(heldout)) if heldout else None,
         "residuals": {
-            n: {"error_m": float(err[j]), "residual_m": res[j].tolist(), "n_used": int(np.sum(keep & (prep.loc == j)))}
+            n: {
+                "error_m": float(err[j]),
+                "residual_m": res[j].tolist(),
+                "n_used": int(np.sum(keep & (prep.loc == j))),
+            }
             for j, n in enumerate(prep.names)
         },
     }
@@ -457,7 +463,13 @@ def _content_id(readings: CalibrationReadings, method: str, cfg: CalibrateParams
     return h.hexdigest()[:16]
 
 
-_ERROR_KEYS = ("mean_error_m", "rms_error_m", "max_error_m", "heldout_mean_error_m", "mean_orientation_error_rad")
+_ERROR_KEYS = (
+    "mean_error_m",
+    "rms_error_m",
+    "max_error_m",
+    "heldout_mean_error_m",
+    "mean_orientation_error_rad",
+)
 
 
 def calibrate(readings: CalibrationReadings, cfg: CalibrateParams) -> dict[str, Any]:
@@ -515,7 +527,9 @@ def T_world_dtec_of(artifact: dict[str, Any]) -> Array:
     """The rigid part ``(4, 4)`` of a calibration artifact, validated."""
     T = np.asarray(artifact.get("T_world_dtec"), dtype=float)
     if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise CalibrationError(f"calibration {artifact.get('id')!r}: T_world_dtec is not a 4x4 rigid transform")
+        raise CalibrationError(
+            f"calibration {artifact.get('id')!r}: T_world_dtec is not a 4x4 rigid transform"
+        )
     R = T[:3, :3]
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
         raise CalibrationError(f"calibration {artifact.get('id')!r}: T_world_dtec rotation is not proper")
@@ -574,7 +588,9 @@ def run_calibrate(
     if not bags:
         raise CalibrationError("no calibration bags given")
     loc = tuple(location) if location is not None else params.demos.calibration.location
-    task = Task(location=(float(loc[0]), float(loc[1]), float(loc[2])), tile=tile or params.demos.calibration.tile)
+    task = Task(
+        location=(float(loc[0]), float(loc[1]), float(loc[2])), tile=tile or params.demos.calibration.tile
+    )
     readings = read_calibration_bags([Path(b) for b in bags], task)
     artifact = calibrate(readings, params.calibrate)
     write_artifact(artifact, out)

@@ -22,7 +22,12 @@ label (with the cell index for multi-cell tasks) -> resample every segment to
 ``trajectory.steps_per_primitive`` steps -> target cell frame. Poor demos (any collision flag) are
 left out; a transformed demo is admitted only if the tile, inflated by 1 cm before ``lower``
 (un-inflated during ``lower``/``release``), stays clear of the target grid's T-bars; an optional
-``admit`` callable adds further checks (e.g. a robot simulation).
+``admit`` callable adds further checks (e.g. a robot simulation). The check runs on the measured
+(calibrated, smoothed) poses, which sit 1-3 mm off the truth near the grid; resting on the flanges
+during ``lower``/``release`` is therefore allowed ``assemble.contact_tol_m`` of penetration, while
+the inflated phases use the exact test. Demos without primitive labels are labelled by a
+:class:`hil.trajectory.PrimitiveHMM` fitted on the dataset's labelled demos. Demos are processed in
+batches of 1,000 (bounded memory, linear cost).
 """
 
 from __future__ import annotations
@@ -39,7 +44,14 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from hil.config import DatasetSpec, Params
-from hil.geometry import Array, make_transform, matrix_to_quat, normalize_quat, quat_mul, quat_to_matrix, rot_z
+from hil.geometry import (
+    Array,
+    make_transform,
+    matrix_to_quat,
+    normalize_quat,
+    quat_mul,
+    quat_to_matrix,
+)
 from hil.task import FLANGE_THICKNESS, WEB_HEIGHT, Task
 from hil.trajectory import POSE_COLUMNS, resample_segment, resample_table, smooth_table
 
@@ -61,7 +73,9 @@ class AssemblyError(ValueError):
 
 def eq1_transform(source_location: Sequence[float], target_location: Sequence[float]) -> Array:
     """The paper's Eq. 1 as a ``(4, 4)`` transform: translation by ``target - source`` (world, m)."""
-    return make_transform(t=np.asarray(target_location, dtype=float) - np.asarray(source_location, dtype=float))
+    return make_transform(
+        t=np.asarray(target_location, dtype=float) - np.asarray(source_location, dtype=float)
+    )
 
 
 def se3_transform(source: Task, target: Task) -> Array:
@@ -131,7 +145,7 @@ def _grid_boxes(task: Task) -> tuple[Array, Array]:
 
 
 def tiles_hit_grid(
-    pose_world: Array, inflate: Array | float, task: Task, tol: Array | float = 1e-6, chunk: int = 5000
+    pose_world: Array, inflate: Array | float, task: Task, tol: Array | float = 1e-6, chunk: int = 20000
 ) -> NDArray[np.bool_]:
     """Vectorised :func:`hil.task.tile_hits_grid`: which tile poses ``(P, 7)`` overlap a T-bar.
 
@@ -156,9 +170,12 @@ def tiles_hit_grid(
     h1 = np.stack([np.full(P, spec.side / 2), np.full(P, spec.side / 2), np.full(P, spec.thickness / 2)], 1)
     h1 = h1 + inflate[:, None]
     z_ext = np.sum(np.abs(R1[:, 2, :]) * h1, axis=1)
-    near = (c1[:, 2] - z_ext < WEB_HEIGHT) & (c1[:, 2] + z_ext > -FLANGE_THICKNESS)
-    idx = np.flatnonzero(near)
+    reach = np.linalg.norm(h1, axis=1)
     bc, bh = _grid_boxes(task)
+    lo, hi = (bc - bh).min(axis=0), (bc + bh).max(axis=0)
+    near = (c1[:, 2] - z_ext < WEB_HEIGHT) & (c1[:, 2] + z_ext > -FLANGE_THICKNESS)
+    near &= np.all((c1[:, :2] + reach[:, None] > lo[:2]) & (c1[:, :2] - reach[:, None] < hi[:2]), axis=1)
+    idx = np.flatnonzero(near)
     eye = np.eye(3)
     for s in range(0, len(idx), chunk):
         sel = idx[s : s + chunk]
@@ -209,7 +226,9 @@ def dataset_queries(params: Params, name: str) -> list[dict[str, Any]]:
     try:
         spec = params.assemble.datasets[name]
     except KeyError:
-        raise AssemblyError(f"dataset {name!r} is not declared in assemble.datasets {sorted(params.assemble.datasets)}") from None
+        raise AssemblyError(
+            f"dataset {name!r} is not declared in assemble.datasets {sorted(params.assemble.datasets)}"
+        ) from None
     sets = {s.name: s for s in params.demos.sets}
     queries: list[dict[str, Any]] = []
     for set_name in spec.sets:
@@ -275,18 +294,23 @@ def _read_ingested(ingested_dir: Path, ids: list[str]) -> tuple[pd.DataFrame, pd
         if not p.exists():
             raise FileNotFoundError(f"{p}: no ingested table (run `hil ingest` first)")
     cols = ["demo_id", "t", *POSE_COLUMNS, "primitive", "collision"]
-    traj = pd.read_parquet(traj_p, columns=cols, filters=[("demo_id", "in", ids)]) if ids else pd.DataFrame(columns=cols)
+    traj = (
+        pd.read_parquet(traj_p, columns=cols, filters=[("demo_id", "in", ids)])
+        if ids
+        else pd.DataFrame(columns=cols)
+    )
     demos = pd.read_parquet(demos_p)
     demos = demos[demos["demo_id"].isin(ids)]
     have = set(traj["demo_id"].unique())
     lacking = [d for d in ids if d not in have]
     if lacking:
         raise AssemblyError(f"{traj_p}: no ingested samples for demos {lacking} (ingest their bags first)")
-    # Ingest writes demos contiguously and in time order; sorting is only paid when it did not.
+    # Ingest writes each demo's rows contiguously and in time order; sorting is only paid when not.
     d = traj["demo_id"].to_numpy()
     t = traj["t"].to_numpy()
-    ordered = bool(np.all(d[1:] >= d[:-1])) and bool(np.all((d[1:] != d[:-1]) | (t[1:] > t[:-1])))
-    if not ordered:
+    change = d[1:] != d[:-1]
+    contiguous = int(change.sum()) + 1 == traj["demo_id"].nunique() if len(d) else True
+    if not (contiguous and bool(np.all(change | (t[1:] > t[:-1])))):
         traj = traj.sort_values(["demo_id", "t"], kind="stable").reset_index(drop=True)
     return traj, demos.set_index("demo_id")
 
@@ -309,8 +333,15 @@ def segment_table(df: pd.DataFrame) -> pd.DataFrame:
     t1 = np.where(same_demo_next, t[np.minimum(stop, n - 1)], t[stop - 1])
     demo_idx = np.cumsum(new_demo) - 1
     seg = pd.DataFrame(
-        {"demo_id": demo[start], "primitive": lab[start], "row0": start, "row1": stop, "t0": t[start], "t1": t1,
-         "demo": demo_idx[start]}
+        {
+            "demo_id": demo[start],
+            "primitive": lab[start],
+            "row0": start,
+            "row1": stop,
+            "t0": t[start],
+            "t1": t1,
+            "demo": demo_idx[start],
+        }
     )
     seg = seg[~seg["primitive"].isin(["", "None", "nan"])].reset_index(drop=True)
     seg["seg"] = seg.groupby("demo_id").cumcount()
@@ -376,7 +407,9 @@ def assemble_dataset(
     cfg = params.trajectory
     chosen = select_demos(params, name, records)
     if not chosen:
-        raise AssemblyError(f"dataset {name}: its queries {dataset_queries(params, name)} match no demo in the lake")
+        raise AssemblyError(
+            f"dataset {name}: its queries {dataset_queries(params, name)} match no demo in the lake"
+        )
     ids = [r.demo_id for r in chosen]
     traj, ing_demos = _read_ingested(ingested_dir, ids)
 
@@ -405,8 +438,10 @@ def assemble_dataset(
         rejected.update(rej_b)
         auto_labelled += auto_b
     admitted = [d for d in good_ids if d not in rejected]
-    segs = pd.concat(seg_parts, ignore_index=True) if seg_parts else _resampled_segments(
-        traj.iloc[:0], src, tgt, M, cfg.steps_per_primitive, cfg.interp
+    segs = (
+        pd.concat(seg_parts, ignore_index=True)
+        if seg_parts
+        else _resampled_segments(traj.iloc[:0], src, tgt, M, cfg.steps_per_primitive, cfg.interp)
     )
     demos_df = _demo_rows(admitted, by_id, src, tgt, kind, calibration, segs, ing_demos)
     stats = _stats(segs)
@@ -520,7 +555,9 @@ def _process_batch(
     task_key = np.array([json.dumps(tgt[d].as_dict(), sort_keys=True) for d in demo_uniques])
     for key in np.unique(task_key):
         rows = np.isin(demo_codes, np.flatnonzero(task_key == key))
-        hit[rows] = tiles_hit_grid(pose_target[rows], inflate[rows], Task.from_dict(json.loads(key)), tol[rows])
+        hit[rows] = tiles_hit_grid(
+            pose_target[rows], inflate[rows], Task.from_dict(json.loads(key)), tol[rows]
+        )
     hit_ids = set(traj.loc[hit, "demo_id"].unique().tolist())
     rejected = {str(d): "touches the target grid" for d in demo_uniques if d in hit_ids}
     if admit is not None:
@@ -539,7 +576,12 @@ def _process_batch(
 
 
 def _resampled_segments(
-    traj: pd.DataFrame, src: dict[str, Task], tgt: dict[str, Task], M: dict[str, Array], steps: int, interp: str
+    traj: pd.DataFrame,
+    src: dict[str, Task],
+    tgt: dict[str, Task],
+    M: dict[str, Array],
+    steps: int,
+    interp: str,
 ) -> pd.DataFrame:
     """Segments of the admitted, smoothed world table, resampled and expressed in the target cell frame."""
     cols = ["demo_id", "seg", "primitive", "cell", "step", "duration_s", "tile_side", *POSE_COLUMNS]
@@ -548,7 +590,9 @@ def _resampled_segments(
     seg = segment_table(traj)
     t = traj["t"].to_numpy(dtype=float)
     pose = traj[POSE_COLUMNS].to_numpy(dtype=float)
-    demo_start = np.flatnonzero(np.r_[True, traj["demo_id"].to_numpy()[1:] != traj["demo_id"].to_numpy()[:-1]])
+    demo_start = np.flatnonzero(
+        np.r_[True, traj["demo_id"].to_numpy()[1:] != traj["demo_id"].to_numpy()[:-1]]
+    )
     t0, t1 = seg["t0"].to_numpy(), seg["t1"].to_numpy()
     if interp == "linear":
         res = resample_table(t, pose, demo_start, seg["demo"].to_numpy(), t0, t1, steps)
@@ -556,7 +600,9 @@ def _resampled_segments(
         stop = np.r_[demo_start[1:], len(t)]
         res = np.concatenate(
             [
-                resample_segment(t[demo_start[d] : stop[d]], pose[demo_start[d] : stop[d]], a, b, steps, interp)
+                resample_segment(
+                    t[demo_start[d] : stop[d]], pose[demo_start[d] : stop[d]], a, b, steps, interp
+                )
                 for d, a, b in zip(seg["demo"].to_numpy(), t0, t1, strict=True)
             ]
         )
@@ -570,7 +616,9 @@ def _resampled_segments(
     cell = assign_cells(seg, end_grid[:, :2], src)
     # One transform per distinct (demo, cell), applied by index.
     pair_codes, pairs = pd.factorize(pd.Series(ids).astype(str) + "#" + pd.Series(cell).astype(str))
-    T_pair = np.stack([tgt[p.split("#")[0]].T_cell_world(int(p.split("#")[1])) @ M[p.split("#")[0]] for p in pairs])
+    T_pair = np.stack(
+        [tgt[p.split("#")[0]].T_cell_world(int(p.split("#")[1])) @ M[p.split("#")[0]] for p in pairs]
+    )
     pose_cell = apply_transform(T_pair, res, np.repeat(pair_codes, steps))
     n_seg = len(seg)
     out = pd.DataFrame(

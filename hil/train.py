@@ -154,9 +154,9 @@ def model_kwargs(kind: str, tp: TrainParams) -> dict[str, Any]:
     """Keyword arguments for ``MODELS[kind].fit`` from the ``train`` params section."""
     common: dict[str, Any] = {"start_cols": START_COLS, "quat_slice": QUAT_SLICE}
     if kind == "vae":
-        return {**common, "epochs": tp.epochs, "latent_dim": tp.latent_dim, "hidden": tp.hidden, "lr": tp.lr, "beta": tp.beta, "batch_size": tp.batch_size}
+        return {**common, "epochs": tp.epochs, "latent_dim": tp.latent_dim, "hidden": tp.hidden, "lr": tp.lr, "beta": tp.beta, "batch_size": tp.batch_size, "ridge": tp.ridge}
     if kind == "ppca":
-        return {**common, "latent_dim": tp.latent_dim}
+        return {**common, "latent_dim": tp.latent_dim, "ridge": tp.ridge}
     if kind == "gmr":
         return {**common, "n_components": tp.gmr_components}
     return common
@@ -347,6 +347,81 @@ def _model_id(name: str, policy_dir: Path) -> str:
     return f"{name.lower()}-{_sha256(policy_dir / 'policy.safetensors')[:16]}"
 
 
+def train_one(params: Params, name: str, datasets_dir: str | Path | None = None, out: str | Path | None = None, progress: Progress | None = None) -> dict[str, Any]:
+    """Train dataset ``name`` from ``datasets_dir/<name>/`` and save its policy to ``out/<name>/``.
+
+    Returns ``{dataset, model_id, policy_dir, tags, metrics, details}`` (details: per-epoch losses
+    and curves for tracking). The policy directory is replaced only once the new one is complete.
+    """
+    if name not in params.assemble.datasets:
+        raise ValueError(f"train: dataset {name!r} is not declared in assemble.datasets {sorted(params.assemble.datasets)}")
+    ddir = Path(datasets_dir) if datasets_dir is not None else paths.datasets_dir()
+    ds = load_dataset(ddir / name, name)
+    policy, res = train_dataset(ds, params.train, progress=progress)
+    pdir = (Path(out) if out is not None else paths.models_dir()) / name
+    policy.save(pdir)
+    model_id = _model_id(name, pdir)
+    tags = {"dataset": name, "dataset_hash": ds.content_hash, "calibration_id": ds.calibration_id, "model_id": model_id}
+    return {"dataset": name, "model_id": model_id, "policy_dir": str(pdir), "tags": tags, **res}
+
+
+def push_policy(params: Params, policy_dir: str | Path, model_id: str, lake_url: str | None = None) -> list[str]:
+    """Upload a saved policy to the lake's ``knowledge/<model_id>/`` (write-once); returns the keys."""
+    from hil.lake.store import store_from_params
+
+    return HILPolicy.push(Path(policy_dir), store_from_params(params.lake, lake_url), model_id)
+
+
+def track_training(params: Params, result: dict[str, Any]) -> int | None:
+    """Log one :func:`train_one` result to MLflow and register its policy; returns the version."""
+    from hil.tracking import Tracker
+
+    return Tracker().log_training(result["dataset"], params, result, Path(result["policy_dir"]), result["tags"])
+
+
+def write_train_outputs(results: Sequence[dict[str, Any]], metrics_path: str | Path | None = None, plots_path: str | Path | None = None) -> dict[str, str]:
+    """Merge the results into ``data/metrics/train.json`` and ``data/plots/train_error_vs_epochs.csv``
+    (entries of datasets not in ``results`` are kept); both written atomically."""
+    import pandas as pd
+
+    mpath = Path(metrics_path) if metrics_path is not None else paths.metrics_dir() / "train.json"
+    ppath = Path(plots_path) if plots_path is not None else paths.plots_dir() / "train_error_vs_epochs.csv"
+    all_metrics: dict[str, Any] = _read_json(mpath) if mpath.is_file() else {}
+    curves: list[dict[str, Any]] = []
+    for r in results:
+        all_metrics[r["dataset"]] = r["metrics"]
+        fit = r["details"]["fit"]
+        curves += [{"dataset": r["dataset"], "epoch": e, "train_rmse_m": v} for e, v in zip(fit["epochs"], fit["train_rmse_vs_epoch_m"], strict=True)]
+    mpath.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_write(mpath, json.dumps(all_metrics, indent=1, sort_keys=True))
+    names = {r["dataset"] for r in results}
+    plot = pd.DataFrame(curves, columns=["dataset", "epoch", "train_rmse_m"])
+    if ppath.is_file():
+        old = pd.read_csv(ppath)
+        old = old[~old["dataset"].isin(names)]
+        plot = pd.concat([old, plot], ignore_index=True) if len(old) else plot
+    ppath.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_write(ppath, plot.sort_values(["dataset", "epoch"]).to_csv(index=False, float_format="%.9g"))
+    return {"metrics": str(mpath), "plots": str(ppath)}
+
+
+def summarize(result: dict[str, Any]) -> dict[str, Any]:
+    """The small per-dataset summary printed by ``hil train``."""
+    m = result["metrics"]
+    return {
+        "model_id": result["model_id"],
+        "policy_dir": result["policy_dir"],
+        "n_demos": m["n_demos"],
+        "train_rmse_m": m["reactive"]["train_rmse_m"],
+        "heldout_rmse_m": m["reactive"]["heldout_rmse_m"],
+        "nearest_demo_rmse_m": m["reactive"]["nearest_demo_rmse_m"],
+        "train_time_s": m["reactive"]["train_time_s"],
+        "gru_accuracy": m["sequential"]["accuracy"],
+        "hmm_accuracy": m["sequential"]["hmm_accuracy"],
+        "baselines_heldout_rmse_m": {k: v["heldout_rmse_m"] for k, v in m["baselines"].items()},
+    }
+
+
 def run_train(
     params: Params,
     datasets: Sequence[str] | None = None,
@@ -361,56 +436,25 @@ def run_train(
 ) -> dict[str, Any]:
     """Train every dataset named (default ``params.train.datasets``) from ``datasets_dir/<name>/``.
 
-    Writes ``out/<name>/`` policies, ``metrics_path`` (default ``data/metrics/train.json``) and
-    ``plots_path`` (default ``data/plots/train_error_vs_epochs.csv``), pushes each policy to the lake
-    (``push``) and logs to MLflow (``track``). Metrics of datasets not trained this time are kept.
-    Returns ``{name: {model_id, policy_dir, metrics}}``.
+    Writes ``out/<name>/`` policies, the metrics JSON and the epochs plot CSV, pushes each policy to
+    the lake (``push``) and logs to MLflow (``track``). Every dataset is loaded (and checked) before
+    any training. Returns ``{name: summary}`` (see :func:`summarize`).
     """
-    import pandas as pd
-
-    from hil.tracking import Tracker
-
-    tp = params.train
-    names = list(datasets or tp.datasets)
-    undeclared = [n for n in names if n not in params.assemble.datasets]
-    if undeclared:
-        raise ValueError(f"train: datasets {undeclared} are not declared in assemble.datasets {sorted(params.assemble.datasets)}")
+    names = list(datasets or params.train.datasets)
     ddir = Path(datasets_dir) if datasets_dir is not None else paths.datasets_dir()
-    out_dir = Path(out) if out is not None else paths.models_dir()
-    mpath = Path(metrics_path) if metrics_path is not None else paths.metrics_dir() / "train.json"
-    ppath = Path(plots_path) if plots_path is not None else paths.plots_dir() / "train_error_vs_epochs.csv"
-    loaded = [load_dataset(ddir / n, n) for n in names]  # fail before any training if one is bad
-    tracker = Tracker(enabled=track)
+    for n in names:
+        if n not in params.assemble.datasets:
+            raise ValueError(f"train: dataset {n!r} is not declared in assemble.datasets {sorted(params.assemble.datasets)}")
+        load_dataset(ddir / n, n)  # fail before any training if one is bad
+    results = []
     summary: dict[str, Any] = {}
-    all_metrics: dict[str, Any] = _read_json(mpath) if mpath.is_file() else {}
-    curves: list[dict[str, Any]] = []
-    for ds in loaded:
-        policy, res = train_dataset(ds, tp, progress=progress)
-        pdir = out_dir / ds.name
-        policy.save(pdir)
-        model_id = _model_id(ds.name, pdir)
-        keys = []
-        if push:
-            from hil.lake.store import store_from_params
-
-            keys = HILPolicy.push(pdir, store_from_params(params.lake, lake_url), model_id)
-        version = tracker.log_training(ds.name, params, res, pdir, tags={
-            "dataset": ds.name,
-            "dataset_hash": ds.content_hash,
-            "calibration_id": ds.calibration_id,
-            "model_id": model_id,
-        })
-        all_metrics[ds.name] = res["metrics"]
-        fit = res["details"]["fit"]
-        curves += [{"dataset": ds.name, "epoch": e, "train_rmse_m": r} for e, r in zip(fit["epochs"], fit["train_rmse_vs_epoch_m"], strict=True)]
-        summary[ds.name] = {"model_id": model_id, "policy_dir": str(pdir), "lake_keys": len(keys), "registry_version": version, "metrics": res["metrics"]}
-    mpath.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(mpath, json.dumps(all_metrics, indent=1, sort_keys=True))
-    old = pd.read_csv(ppath) if ppath.is_file() else pd.DataFrame(columns=["dataset", "epoch", "train_rmse_m"])
-    old = old[~old["dataset"].isin(names)]
-    ppath.parent.mkdir(parents=True, exist_ok=True)
-    plot = pd.concat([old, pd.DataFrame(curves)], ignore_index=True) if len(old) else pd.DataFrame(curves)
-    _atomic_write(ppath, plot.sort_values(["dataset", "epoch"]).to_csv(index=False, float_format="%.9g"))
+    for n in names:
+        r = train_one(params, n, ddir, out, progress)
+        keys = push_policy(params, r["policy_dir"], r["model_id"], lake_url) if push else []
+        version = track_training(params, r) if track else None
+        summary[n] = {**summarize(r), "lake_keys": len(keys), "registry_version": version}
+        results.append(r)
+    write_train_outputs(results, metrics_path, plots_path)
     return summary
 
 

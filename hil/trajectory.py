@@ -22,8 +22,8 @@ Savitzky-Golay (scipy) is the comparison: a polynomial fit over a fixed ``window
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -228,12 +228,14 @@ def savgol_smooth(t: Array, pose: Array, window_s: float = 0.1, polyorder: int =
     t = np.asarray(t, dtype=float)
     pose = np.asarray(pose, dtype=float)
     dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
-    win = max(int(round(window_s / dt)) | 1, polyorder + 2 | 1)
+    win = max(round(window_s / dt) | 1, (polyorder + 2) | 1)
     if len(t) < win:
         return pose.copy()
     out = np.empty_like(pose)
     out[:, :3] = savgol_filter(pose[:, :3], win, polyorder, axis=0, mode="interp")
-    out[:, 3:7] = normalize_quat(savgol_filter(quat_continuous(pose[:, 3:7]), win, polyorder, axis=0, mode="interp"))
+    out[:, 3:7] = normalize_quat(
+        savgol_filter(quat_continuous(pose[:, 3:7]), win, polyorder, axis=0, mode="interp")
+    )
     return out
 
 
@@ -372,7 +374,9 @@ def velocity_boundaries(
 # ------------------------------------------------------------------------------------ resampling
 
 
-def resample_segment(t: Array, pose: Array, t0: float, t1: float, steps: int, method: str = "linear") -> Array:
+def resample_segment(
+    t: Array, pose: Array, t0: float, t1: float, steps: int, method: str = "linear"
+) -> Array:
     """A trajectory ``pose (n, 7)`` at ``t (n,)`` resampled at ``steps`` uniform stamps over ``[t0, t1]``.
 
     Positions ``linear`` or ``cubic`` (scipy's not-a-knot cubic spline), orientations by slerp.
@@ -390,7 +394,12 @@ def resample_segment(t: Array, pose: Array, t0: float, t1: float, steps: int, me
 
 
 def resample_table(
-    t: Array, pose: Array, demo_start: NDArray[np.intp], seg_demo: NDArray[np.intp], seg_t0: Array, seg_t1: Array,
+    t: Array,
+    pose: Array,
+    demo_start: NDArray[np.intp],
+    seg_demo: NDArray[np.intp],
+    seg_t0: Array,
+    seg_t1: Array,
     steps: int,
 ) -> Array:
     """Vectorised linear/slerp resampling of many segments at once -> ``(n_seg * steps, 7)``.
@@ -571,7 +580,10 @@ class PrimitiveHMM:
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> PrimitiveHMM:
         """Inverse of :meth:`to_json`."""
-        return cls(list(d["labels"]), *(np.asarray(d[k], dtype=float) for k in ("startprob", "transmat", "means", "covars")))
+        return cls(
+            list(d["labels"]),
+            *(np.asarray(d[k], dtype=float) for k in ("startprob", "transmat", "means", "covars")),
+        )
 
 
 def boundary_times(t: Array, labels: Sequence[str] | NDArray[np.str_]) -> Array:

@@ -23,7 +23,14 @@ from hil.calibration import (
 )
 from hil.capture.demonstrator import T_world_dtec, room_seed_for, simulate_calibration
 from hil.config import CalibrateParams, DtecFrame, Params, TrackerNoise
-from hil.geometry import axis_angle_to_quat, make_transform, matrix_to_quat, quat_angle, rot_z, transform_points
+from hil.geometry import (
+    axis_angle_to_quat,
+    make_transform,
+    matrix_to_quat,
+    quat_angle,
+    rot_z,
+    transform_points,
+)
 from hil.task import ORIGINAL_LOCATION, Task
 
 TASK = Task(ORIGINAL_LOCATION)
@@ -82,8 +89,14 @@ def test_without_distortion_the_fit_is_at_the_jitter_level() -> None:
 def test_simulated_glitches_are_rejected() -> None:
     readings, rec = _readings()
     art = calibrate(readings, CalibrateParams())
-    big = np.linalg.norm(rec.pose_dtec[:, :3] - transform_points(np.linalg.inv(T_world_dtec(DtecFrame())),
-                                                               rec.pose_world[:, :3]), axis=1) > 0.01
+    big = (
+        np.linalg.norm(
+            rec.pose_dtec[:, :3]
+            - transform_points(np.linalg.inv(T_world_dtec(DtecFrame())), rec.pose_world[:, :3]),
+            axis=1,
+        )
+        > 0.01
+    )
     assert big.sum() > 0
     assert art["n_rejected"] >= big.sum()
     assert art["n_rejected"] < 0.1 * len(readings.pose_dtec)
@@ -110,8 +123,9 @@ def test_content_id_is_deterministic_and_depends_on_method() -> None:
 
 def _subset(readings: CalibrationReadings, names: list[str]) -> CalibrationReadings:
     sel = np.isin(readings.point_name, names)
-    return CalibrationReadings(readings.pose_dtec[sel], readings.point_name[sel], readings.ref_points,
-                               readings.q_world_jig)
+    return CalibrationReadings(
+        readings.pose_dtec[sel], readings.point_name[sel], readings.ref_points, readings.q_world_jig
+    )
 
 
 def test_too_few_or_collinear_locations_fail_clearly() -> None:
@@ -201,7 +215,8 @@ def test_cli_runs_the_calibrate_flow(tmp_path: Path, monkeypatch: pytest.MonkeyP
     out = tmp_path / "cal.json"
     lake = tmp_path / "lake"
     res = CliRunner().invoke(
-        app, ["calibrate", str(bag), "--location", "2.95", "1.5", "2.0", "--out", str(out), "--lake", str(lake)]
+        app,
+        ["calibrate", str(bag), "--location", "2.95", "1.5", "2.0", "--out", str(out), "--lake", str(lake)],
     )
     assert res.exit_code == 0, res.output
     art = load_calibration(out)

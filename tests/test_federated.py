@@ -96,10 +96,18 @@ def _table(d: Demonstration, demo_id: str) -> pd.DataFrame:
 
 def _record(demo_id: str, d: Demonstration) -> dict[str, Any]:
     return {
-        "demo_id": demo_id, "kind": "ros1", "layout": "file", "source": "simulated", "size": 1,
+        "demo_id": demo_id,
+        "kind": "ros1",
+        "layout": "file",
+        "source": "simulated",
+        "size": 1,
         "files": [{"key": f"demos/{demo_id}.bag", "path": "", "size": 1, "sha256": demo_id}],
-        "site": d.meta["site"], "demonstrator": d.meta["demonstrator"], "tile": d.task.tile,
-        "location": list(d.task.location), "n_cells": d.task.n_cells, "recorded_at": d.meta["recorded_at"],
+        "site": d.meta["site"],
+        "demonstrator": d.meta["demonstrator"],
+        "tile": d.task.tile,
+        "location": list(d.task.location),
+        "n_cells": d.task.n_cells,
+        "recorded_at": d.meta["recorded_at"],
         "task": d.task.as_dict(),
     }
 
@@ -109,10 +117,23 @@ PARAMS = params_from_dict(
         "demos": {
             "sets": [
                 {"name": "d1", "location": [2.95, 1.5, 2.0], "tile": "2x2", "count": 2, "seed": 1},
-                {"name": "d2", "location": [2.95, 1.5, 2.0], "tile": "1x1", "count": 2, "seed": 2,
-                 "demonstrator": "worker-2"},
-                {"name": "d3", "location": [3.5, 1.5, 2.0], "tile": "2x2", "count": 2, "seed": 3,
-                 "site": "site-b", "demonstrator": "worker-3"},
+                {
+                    "name": "d2",
+                    "location": [2.95, 1.5, 2.0],
+                    "tile": "1x1",
+                    "count": 2,
+                    "seed": 2,
+                    "demonstrator": "worker-2",
+                },
+                {
+                    "name": "d3",
+                    "location": [3.5, 1.5, 2.0],
+                    "tile": "2x2",
+                    "count": 2,
+                    "seed": 3,
+                    "site": "site-b",
+                    "demonstrator": "worker-3",
+                },
             ]
         },
         "trajectory": {"steps_per_primitive": 8},
@@ -129,9 +150,17 @@ def lake(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     for s in PARAMS.demos.sets:
         task = Task(s.location, s.tile)
         for k in range(s.count + 1):
-            d = simulate_demo(task, 100 * s.seed + k, PARAMS.demos.noise, PARAMS.demos.dtec, poor=k == s.count,
-                              demonstrator=s.demonstrator, site=s.site, room_seed=room_seed_for("site-a"),
-                              time_scale=0.5)
+            d = simulate_demo(
+                task,
+                100 * s.seed + k,
+                PARAMS.demos.noise,
+                PARAMS.demos.dtec,
+                poor=k == s.count,
+                demonstrator=s.demonstrator,
+                site=s.site,
+                room_seed=room_seed_for("site-a"),
+                time_scale=0.5,
+            )
             did = _demo_id(f"{s.name}-{k}")
             ids[f"{s.name}-{k}"] = did
             tables.append(_table(d, did))
@@ -148,7 +177,9 @@ def lake(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return {"root": root, "store": store, "ing": ing, "cal": cal, "ids": ids}
 
 
-def _assemble(lake: dict[str, Any], name: str, params: Params = PARAMS, **kw: Any) -> tuple[dict[str, Any], Path]:
+def _assemble(
+    lake: dict[str, Any], name: str, params: Params = PARAMS, **kw: Any
+) -> tuple[dict[str, Any], Path]:
     out = lake["root"] / "out" / f"{name}-{len(list((lake['root']).glob('out/*')))}"
     summary = run_assemble(params, name, out, lake["ing"], lake["cal"], store=lake["store"], **kw)
     return summary, out
@@ -169,7 +200,16 @@ def test_datasets_d1_d2_d3(lake: dict[str, Any]) -> None:
 
     seg = pd.read_parquet(out / "segments.parquet")
     demos = pd.read_parquet(out / "demos.parquet")
-    assert list(seg.columns) == ["demo_id", "seg", "primitive", "cell", "step", "duration_s", "tile_side", *POSE]
+    assert list(seg.columns) == [
+        "demo_id",
+        "seg",
+        "primitive",
+        "cell",
+        "step",
+        "duration_s",
+        "tile_side",
+        *POSE,
+    ]
     assert (seg.groupby(["demo_id", "seg"]).size() == 8).all()
     assert set(seg["tile_side"]) == {0.603, 0.299}
     # Target cell frame: every demo ends resting level at the cell centre, whichever location it came from.
@@ -188,7 +228,9 @@ def test_assembly_is_reproducible_and_hash_tracks_content(lake: dict[str, Any]) 
     a, out_a = _assemble(lake, "D1")
     b, _ = _assemble(lake, "D1")
     assert a["content_hash"] == b["content_hash"]
-    more = PARAMS.model_copy(update={"trajectory": PARAMS.trajectory.model_copy(update={"steps_per_primitive": 9})})
+    more = PARAMS.model_copy(
+        update={"trajectory": PARAMS.trajectory.model_copy(update={"steps_per_primitive": 9})}
+    )
     c, _ = _assemble(lake, "D1", params=more)
     assert c["content_hash"] != a["content_hash"]
     files = json.loads((out_a / "manifest.json").read_text())["files"]
@@ -208,8 +250,9 @@ def test_unknown_demo_ids_are_listed(lake: dict[str, Any]) -> None:
 
 
 def test_free_query_and_rotated_target(lake: dict[str, Any]) -> None:
-    params = _with_dataset(tile="2x2", near=[3.5, 1.5, 2.0], radius_m=0.1, target=[4.0, 0.5, 2.2],
-                           target_yaw_deg=30.0)
+    params = _with_dataset(
+        tile="2x2", near=[3.5, 1.5, 2.0], radius_m=0.1, target=[4.0, 0.5, 2.2], target_yaw_deg=30.0
+    )
     summary, out = _assemble(lake, "X", params=params)
     assert summary["selected"] == 3 and summary["admitted"] == 2
     seg = pd.read_parquet(out / "segments.parquet")
@@ -265,7 +308,7 @@ def test_admit_hook_and_unlabelled_demo(lake: dict[str, Any]) -> None:
 
 
 def test_a_failed_assembly_keeps_the_previous_dataset(lake: dict[str, Any]) -> None:
-    summary, out = _assemble(lake, "D1")
+    _, out = _assemble(lake, "D1")
     before = (out / "manifest.json").read_text()
     with pytest.raises(FileNotFoundError, match="no calibration artifact"):
         run_assemble(PARAMS, "D1", out, lake["ing"], lake["root"] / "missing.json", store=lake["store"])

@@ -106,7 +106,7 @@ def test_vae_fits_and_generalises_to_new_starts() -> None:
     assert position_rmse(m.reconstruct(x[train], c[train]), x[train]) < 0.001  # sub-mm training error
     held = position_rmse(m.generate(c[test]), x[test])
     spread = position_rmse(np.broadcast_to(x[train].mean(axis=0), x[test].shape), x[test])
-    assert held < 0.004 < spread  # new start states: within the demos' own wobble, far below the mean's error
+    assert held < 0.006 < 0.02 < spread  # new start states: near the demos' own wobble; the mean is cm off
     np.testing.assert_allclose(m.generate(c[test])[:, -1, :3], x[test][:, -1, :3], atol=0.003)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -88,7 +89,7 @@ def test_table_smoothing_in_lockstep_equals_one_demo_at_a_time() -> None:
 
 
 def test_despike_removes_glitches_and_keeps_the_rest() -> None:
-    t, truth, noisy = _still()
+    _, truth, noisy = _still()
     noisy[[40, 41, 150]] += [0.05, 0.0, 0.0, 0, 0, 0, 0]
     clean, spike = despike(noisy, spike_m=0.01)
     assert set(np.flatnonzero(spike)) == {40, 41, 150}
@@ -128,9 +129,10 @@ def test_resampling_hits_the_ends_and_matches_the_table_version() -> None:
     np.testing.assert_allclose(cubic[:, 0], np.sin(np.linspace(0.5, 1.5, 16)), atol=1e-7)
     # Two demos back to back: the table resampler never reads the neighbour's rows.
     tt = np.r_[t, t]
-    pp = np.r_[pose, pose + [1, 0, 0, 0, 0, 0, 0]]
-    res = resample_table(tt, pp, np.array([0, len(t)]), np.array([0, 1]), np.array([0.5, 0.5]),
-                         np.array([1.5, 1.5]), 16)
+    pp = np.r_[pose, pose + np.array([1.0, 0, 0, 0, 0, 0, 0])]
+    res = resample_table(
+        tt, pp, np.array([0, len(t)]), np.array([0, 1]), np.array([0.5, 0.5]), np.array([1.5, 1.5]), 16
+    )
     np.testing.assert_allclose(res[:16], seg, atol=1e-12)
     np.testing.assert_allclose(res[16:, 0], seg[:, 0] + 1, atol=1e-12)
 
@@ -141,7 +143,7 @@ def test_segments_from_labels_keeps_repeats_and_joins_segments() -> None:
     segs = segments_from_labels(t, lab)
     assert [s.primitive for s in segs] == ["approach", "grasp", "adjust", "grasp", "lift"]
     assert [(s.start, s.stop) for s in segs] == [(0, 2), (2, 3), (3, 5), (5, 7), (7, 8)]
-    assert all(a.t1 == b.t0 for a, b in zip(segs, segs[1:], strict=False))
+    assert all(a.t1 == b.t0 for a, b in itertools.pairwise(segs))
     assert segs[-1].t1 == t[-1]
 
 
@@ -154,11 +156,16 @@ def _measured(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     world = transform_poses(T_world_dtec(DtecFrame()), d.pose_dtec[k])
     sm = smooth(d.t[k], world, TrajectoryParams())
     T_cell_world = task.T_cell_world(0)
-    return d.t[k], transform_poses(T_cell_world, sm), d.primitive_labels()[k], transform_poses(T_cell_world, d.pose_world[k])
+    return (
+        d.t[k],
+        transform_poses(T_cell_world, sm),
+        d.primitive_labels()[k],
+        transform_poses(T_cell_world, d.pose_world[k]),
+    )
 
 
 def test_smoothing_stays_close_to_ground_truth_and_removes_jitter() -> None:
-    t, sm, _, truth = _measured(3)
+    _, sm, _, truth = _measured(3)
     err = np.linalg.norm(sm[:, :3] - truth[:, :3], axis=1)
     assert np.sqrt(np.mean(err**2)) < 0.005 and err.max() < 0.015
 
@@ -189,7 +196,7 @@ def test_corner_boundaries_on_real_drawn_squares(real_bags: Path) -> None:
         b = corner_boundaries(pos)
         assert len(b) >= 3, bag.name
         cuts = np.r_[0, b[:3], len(pos) - 1]
-        for a, c in zip(cuts[:3], cuts[1:4], strict=True):  # the sides before the third corner
+        for a, c in itertools.pairwise(cuts[:4]):  # the sides before the third corner
             seg = pos[a : c + 1]
             straight = np.linalg.norm(seg[-1] - seg[0]) / np.sum(np.linalg.norm(np.diff(seg, axis=0), axis=1))
             assert straight > 0.8, (bag.name, straight)
@@ -203,7 +210,12 @@ def test_corner_boundaries_on_real_drawn_squares(real_bags: Path) -> None:
 def test_corner_boundaries_on_a_synthetic_square() -> None:
     side = np.linspace(0, 1, 100, endpoint=False)
     square = np.concatenate(
-        [np.c_[side, 0 * side], np.c_[1 + 0 * side, side], np.c_[1 - side, 1 + 0 * side], np.c_[0 * side, 1 - side]]
+        [
+            np.c_[side, 0 * side],
+            np.c_[1 + 0 * side, side],
+            np.c_[1 - side, 1 + 0 * side],
+            np.c_[0 * side, 1 - side],
+        ]
     )
     pos = np.c_[square * 0.3, np.zeros(len(square))]
     b = corner_boundaries(pos)

@@ -8,14 +8,10 @@ set (``demos.sets``) is simulated, written as bags under ``incoming/<set>/`` and
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 from hil.config import DemoSet, Params
 from hil.task import Task
-
-Progress = Callable[[str], None]
 
 
 def _set_task(s: DemoSet) -> Task:
@@ -67,30 +63,3 @@ def record_calibration(params: Params, out_dir: Path) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     suffix = ".bag" if d.format == "ros1" else ""
     return write_calibration_bag(rec, out_dir / f"calibration{suffix}", d.format, overwrite=True)
-
-
-def run_demos(
-    params: Params, incoming: Path, lake_url: str | None = None, progress: Progress | None = None
-) -> dict[str, Any]:
-    """Record every declared set + the calibration recording and push the demos to the lake.
-
-    Returns ``{"sets": {name: {"bags": n, "pushed": n_new, "existing": n_old}}, "calibration": path}``.
-    """
-    from hil.lake.catalog import push_bag
-    from hil.lake.store import store_from_params
-
-    say = progress or (lambda _m: None)
-    store = store_from_params(params.lake, lake_url)
-    summary: dict[str, Any] = {"lake": store.url, "sets": {}}
-    for s in params.demos.sets:
-        bags = record_set(params, s, incoming / s.name)
-        created = 0
-        for bag in bags:
-            res = push_bag(store, bag, site=s.site, demonstrator=s.demonstrator)
-            created += int(res.created)
-        summary["sets"][s.name] = {"bags": len(bags), "pushed": created, "existing": len(bags) - created}
-        say(f"{s.name}: {len(bags)} demonstrations ({created} new in the lake)")
-    cal = record_calibration(params, incoming / "calibration")
-    summary["calibration"] = str(cal)
-    say(f"calibration recording: {cal}")
-    return summary

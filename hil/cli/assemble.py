@@ -11,11 +11,17 @@ from hil.cli._common import ParamsOpt, SetOpt, get_params, user_errors
 
 
 def assemble(
-    dataset: list[str] | None = typer.Option(None, "--dataset", help="dataset name from assemble.datasets (repeatable; default: all)"),
-    out: Path | None = typer.Option(
-        None, "--out", help="with one --dataset: its directory; else the parent of <out>/<name> (default: data/datasets)"
+    dataset: list[str] | None = typer.Option(
+        None, "--dataset", help="dataset name from assemble.datasets (repeatable; default: all)"
     ),
-    ingested: Path | None = typer.Option(None, "--ingested", help="ingested tables dir (default: data/ingested)"),
+    out: Path | None = typer.Option(
+        None,
+        "--out",
+        help="with one --dataset: its directory; else the parent of <out>/<name> (default: data/datasets)",
+    ),
+    ingested: Path | None = typer.Option(
+        None, "--ingested", help="ingested tables dir (default: data/ingested)"
+    ),
     calibration: Path | None = typer.Option(
         None, "--calibration", help="calibration artifact (default: data/calibration/calibration.json)"
     ),
@@ -29,19 +35,22 @@ def assemble(
     if unknown:
         from hil.cli._common import fail
 
-        fail(f"--dataset {unknown} not declared in assemble.datasets {sorted(params.assemble.datasets)}", code=2)
+        fail(
+            f"--dataset {unknown} not declared in assemble.datasets {sorted(params.assemble.datasets)}",
+            code=2,
+        )
     with user_errors():
         from flows.assemble import assemble_flow
 
         summary = assemble_flow(
-                params_path=str(params_path) if params_path else None,
-                overrides=list(overrides or []),
-                datasets=list(dataset) if dataset else None,
-                out=str(out) if out else None,
-                ingested=str(ingested) if ingested else None,
-                calibration=str(calibration) if calibration else None,
-                lake_url=lake,
-            )
+            params_path=str(params_path) if params_path else None,
+            overrides=list(overrides or []),
+            datasets=list(dataset) if dataset else None,
+            out=str(out) if out else None,
+            ingested=str(ingested) if ingested else None,
+            calibration=str(calibration) if calibration else None,
+            lake_url=lake,
+        )
     typer.echo(json.dumps(summary, indent=2))
 
 

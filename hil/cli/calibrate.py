@@ -11,12 +11,20 @@ from hil.cli._common import ParamsOpt, SetOpt, get_params, user_errors
 
 
 def calibrate(
-    bags: list[Path] = typer.Argument(..., help="calibration bags (tracker held at the cell's corners + centre)"),
-    location: tuple[float, float, float] | None = typer.Option(
-        None, "--location", help="upper-left corner of the calibrated cell, world m (default: demos.calibration.location)"
+    bags: list[Path] = typer.Argument(
+        ..., help="calibration bags (tracker held at the cell's corners + centre)"
     ),
-    tile: str | None = typer.Option(None, "--tile", help="tile size of the calibrated cell (default: demos.calibration.tile)"),
-    out: Path | None = typer.Option(None, "--out", help="artifact JSON (default: data/calibration/calibration.json)"),
+    location: tuple[float, float, float] | None = typer.Option(
+        None,
+        "--location",
+        help="upper-left corner of the calibrated cell, world m (default: demos.calibration.location)",
+    ),
+    tile: str | None = typer.Option(
+        None, "--tile", help="tile size of the calibrated cell (default: demos.calibration.tile)"
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", help="artifact JSON (default: data/calibration/calibration.json)"
+    ),
     lake: str | None = typer.Option(None, "--lake", help="lake URL (default: $HIL_LAKE_URL or lake.url)"),
     no_lake: bool = typer.Option(False, "--no-lake", help="do not copy the artifact to the lake"),
     params_path: Path | None = ParamsOpt,
@@ -34,15 +42,15 @@ def calibrate(
         from flows.calibrate import calibrate_flow
 
         summary = calibrate_flow(
-                params_path=str(params_path) if params_path else None,
-                overrides=list(overrides or []),
-                bags=[str(b) for b in bags],
-                location=list(location) if location is not None else None,
-                tile=tile,
-                out=str(out_path),
-                lake_url=lake,
-                publish_to_lake=not no_lake,
-            )
+            params_path=str(params_path) if params_path else None,
+            overrides=list(overrides or []),
+            bags=[str(b) for b in bags],
+            location=list(location) if location is not None else None,
+            tile=tile,
+            out=str(out_path),
+            lake_url=lake,
+            publish_to_lake=not no_lake,
+        )
     typer.echo(json.dumps(summary, indent=2))
 
 

@@ -75,7 +75,11 @@ def ingest(
 
 
 def _ingest_from_lake(
-    params_path: Path | None, overrides: list[str] | None, datasets: list[str] | None, out_dir: Path, lake: str | None
+    params_path: Path | None,
+    overrides: list[str] | None,
+    datasets: list[str] | None,
+    out_dir: Path,
+    lake: str | None,
 ) -> None:
     """The DVC/pipeline ``ingest`` stage: the Prefect flow pulls (verified) and ingests."""
     from flows.ingest import ingest_flow

@@ -11,7 +11,9 @@ from hil.cli._common import ParamsOpt, SetOpt, get_params, user_errors
 
 
 def demos(
-    incoming: Path | None = typer.Option(None, "--incoming", help="where bags are recorded (default data/incoming)"),
+    incoming: Path | None = typer.Option(
+        None, "--incoming", help="where bags are recorded (default data/incoming)"
+    ),
     lake: str | None = typer.Option(None, "--lake", help="lake URL (default $HIL_LAKE_URL or lake.url)"),
     params_path: Path | None = ParamsOpt,
     overrides: list[str] | None = SetOpt,

@@ -208,6 +208,35 @@ class Kinematics:
         assert best is not None
         return best
 
+    def ik_global(
+        self,
+        T_world_tcp: Array,
+        *,
+        tol: float = 1e-5,
+        starts: int = 48,
+        rng: np.random.Generator | None = None,
+    ) -> IKResult:
+        """IK without a good seed: the nominal seed first, then uniform random seeds within the limits.
+
+        Of all converged solutions, returns the one closest to the nominal seed (joint-space distance,
+        wrist joints wrapped), which keeps the nominal branch (elbow-down for ceiling work) whenever
+        it can reach the pose. Used for the first waypoint of a path; ``rng`` default is seeded.
+        """
+        rng = rng if rng is not None else np.random.default_rng(0)
+        first = self.ik(T_world_tcp, self.seed, tol=tol, restarts=0, max_iter=80)
+        best, best_d = (first, self._branch_distance(first.q)) if first.success else (first, math.inf)
+        for _ in range(starts):
+            r = self.ik(T_world_tcp, rng.uniform(self.lower, self.upper), tol=tol, restarts=0, max_iter=80)
+            if r.success:
+                d = self._branch_distance(r.q)
+                if d < best_d:
+                    best, best_d = r, d
+        return best
+
+    def _branch_distance(self, q: Array) -> float:
+        d = np.asarray(q, dtype=float) - self.seed
+        return float(np.sum(np.abs(np.arctan2(np.sin(d), np.cos(d)))))
+
     def _dls(
         self,
         target: Any,
@@ -300,8 +329,9 @@ class Kinematics:
     ) -> JointTrajectory:
         """IK along a TCP path ``(n, 4, 4)`` (or poses ``(n, 7)``), warm-started waypoint to waypoint.
 
-        The first waypoint is seeded with ``q_start`` (default: the nominal elbow-down seed); every
-        later one with the previous solution, which keeps the branch. A failed waypoint keeps the
+        The first waypoint is seeded with ``q_start`` (default: :meth:`ik_global`, the solution closest
+        to the nominal elbow-down seed); every later one with the previous solution, which keeps the
+        branch. A failed waypoint keeps the
         previous joints (and is reported), so one bad sample does not derail the rest of the path.
         """
         T = np.asarray(T_world_tcp, dtype=float)
@@ -315,7 +345,10 @@ class Kinematics:
         jumps: list[int] = []
         for i in range(n):
             # Warm starts need no restarts; a restart from a random seed could switch branch.
-            r = self.ik(T[i], prev, tol=tol, restarts=0 if i else 4, respect_limits=respect_limits, rng=rng)
+            if i == 0 and q_start is None and respect_limits:
+                r = self.ik_global(T[i], tol=tol, rng=rng)
+            else:
+                r = self.ik(T[i], prev, tol=tol, restarts=0 if i else 4, respect_limits=respect_limits, rng=rng)
             if not r.success and i:
                 r = self.ik(T[i], prev, tol=tol, max_iter=200, restarts=2, respect_limits=respect_limits, rng=rng)
             q[i], success[i], residual[i] = r.q, r.success, r.residual

@@ -170,7 +170,7 @@ class PPCATrajectory(_CodecModel):
         seed: int = 0,
         *,
         latent_dim: int = 4,
-        ridge: float = 1e-2,
+        ridge: float = 1e-3,
         start_cols: Sequence[int] | None = None,
         quat_slice: tuple[int, int] | None = None,
         context_stats: dict[str, ArrayLike] | None = None,

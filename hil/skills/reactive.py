@@ -273,13 +273,19 @@ def context_batch(context: ArrayLike | None) -> tuple[Array | None, bool]:
 # ----------------------------------------------------------------------------------------------
 
 
-def _build_net(flat: int, n_ctx: int, latent: int, hidden: int, ctx_in_mlp: bool = True) -> Any:
+def _build_net(flat: int, n_ctx: int, latent: int, hidden: int, ctx_in_mlp: bool = False, centered: bool = True) -> Any:
     import torch
     from torch import nn
 
     class CVAE(nn.Module):
-        """Encoder q(z | y, c), decoder p(y | z, c) with a linear context path (why: most of a
-        primitive's dependence on its start state is an affine shift, which extrapolates)."""
+        """Encoder q(z | y, c), decoder p(y | z, c).
+
+        ``centered``: the decoder outputs ``dec(z, c) - dec(0, c)``, so the prior mean decodes exactly
+        to the linear context trend fitted outside the network (the conditional mean; why: with a
+        dozen demos per primitive a nonlinear context path memorises instead of generalising, and a
+        small KL weight alone does not pin the prior mean). Without centering a learned linear
+        context path (``skip``) is added instead.
+        """
 
         def __init__(self) -> None:
             super().__init__()
@@ -290,7 +296,8 @@ def _build_net(flat: int, n_ctx: int, latent: int, hidden: int, ctx_in_mlp: bool
             self.dec = nn.Sequential(
                 nn.Linear(latent + self.dec_ctx, hidden), nn.ELU(), nn.Linear(hidden, hidden), nn.ELU(), nn.Linear(hidden, flat)
             )
-            self.skip = nn.Linear(n_ctx, flat) if n_ctx > 0 else None
+            self.skip = nn.Linear(n_ctx, flat) if n_ctx > 0 and not centered else None
+            self.centered = centered
             self.latent = latent
 
         def encode(self, y: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -299,6 +306,9 @@ def _build_net(flat: int, n_ctx: int, latent: int, hidden: int, ctx_in_mlp: bool
 
         def decode(self, z: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
             out = self.dec(torch.cat([z, c], dim=1) if self.dec_ctx else z)
+            if self.centered:
+                z0 = torch.zeros_like(z)
+                out = out - self.dec(torch.cat([z0, c], dim=1) if self.dec_ctx else z0)
             if self.skip is not None:
                 out = out + self.skip(c)
             return out
@@ -353,7 +363,7 @@ class ReactiveSkill:
         batch_size: int = 64,
         mean_weight: float = 1.0,
         weight_decay: float = 0.0,
-        ridge: float | None = 1e-2,
+        ridge: float | None = 1e-3,
         ctx_in_mlp: bool = False,
         start_cols: Sequence[int] | None = None,
         quat_slice: tuple[int, int] | None = None,
@@ -369,6 +379,10 @@ class ReactiveSkill:
         learning rate, KL weight ``beta``. ``val`` (trajs, context) adds a per-epoch validation loss;
         ``eval_epochs`` records the reconstruction RMSE over ``pos_dims`` columns (default: 3 when
         ``quat_slice`` is set, else all) in ``history["train_rmse"]`` at those epochs.
+        ``ridge`` (default) fits the linear context trend in closed form (ridge regression on the
+        standardised context) and centres the decoder on it: the prior mean is that trend and the
+        latent models the demos' variation around it. ``ridge=None`` instead learns the context
+        path and adds a ``mean_weight`` loss pulling the decoded prior mean to the data.
         Same ``seed`` -> identical weights and outputs (torch RNG forked, nothing global touched).
         """
         import torch
@@ -377,7 +391,7 @@ class ReactiveSkill:
         n, s, d = x.shape
         codec = TrajectoryCodec.fit(x, context, start_cols, quat_slice, context_stats)
         trend = None
-        if ridge is not None and codec.n_ctx > 0:
+        if ridge is not None:
             trend = ridge_fit(codec.encode_context(context, n), codec.encode(x, context).reshape(n, s * d), ridge)
         pos_dims = pos_dims if pos_dims is not None else (3 if quat_slice is not None else d)
         config = {
@@ -396,12 +410,13 @@ class ReactiveSkill:
             "weight_decay": float(weight_decay),
             "ridge": None if ridge is None else float(ridge),
             "ctx_in_mlp": bool(ctx_in_mlp),
+            "centered": ridge is not None,
             "pos_dims": int(pos_dims),
             "n_train": int(n),
         }
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            net = _build_net(s * d, codec.n_ctx, latent_dim, hidden, ctx_in_mlp)
+            net = _build_net(s * d, codec.n_ctx, latent_dim, hidden, ctx_in_mlp, ridge is not None)
         skill = cls(codec, net, config, trend)
         y, c = skill._targets(x, context)
         gen = torch.Generator().manual_seed(seed + 1)
@@ -417,7 +432,7 @@ class ReactiveSkill:
         recon = ((self.net.decode(z, c) - y) ** 2).sum(dim=1).mean()
         kl = (-0.5 * (1 + logvar - mu**2 - logvar.exp()).sum(dim=1)).mean()
         loss = recon + self.config["beta"] * kl
-        if self.config["mean_weight"] > 0:
+        if self.config["mean_weight"] > 0 and not self.config["centered"]:
             # The prior mean (z = 0) must decode to the conditional mean E[y | c]: generation uses it.
             prior = self.net.decode(torch.zeros_like(mu), c)
             loss = loss + self.config["mean_weight"] * ((prior - y) ** 2).sum(dim=1).mean()
@@ -530,7 +545,7 @@ class ReactiveSkill:
         if config.get("kind") != cls.kind:
             raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
         codec = TrajectoryCodec.from_state(unprefixed(tensors, "codec"), config["codec"])
-        net = _build_net(config["n_steps"] * config["dim"], config["n_ctx"], config["latent_dim"], config["hidden"], config.get("ctx_in_mlp", True))
+        net = _build_net(config["n_steps"] * config["dim"], config["n_ctx"], config["latent_dim"], config["hidden"], config["ctx_in_mlp"], config["centered"])
         weights = {k: torch.from_numpy(np.array(v)) for k, v in unprefixed(tensors, "net").items()}
         trend = tensors.get("trend")
         net.load_state_dict(weights, strict=True)

@@ -1,0 +1,288 @@
+"""The train stage: dataset loading against the contract, held-out metrics, outputs, lake, MLflow, flow.
+
+Also home of the tiny synthetic dataset writer used by the policy tests (:func:`write_dataset`):
+datasets in the ``data/datasets/<name>/`` contract with start-dependent motion, smooth human-like
+variability, an ``adjust`` explained by the tile's offset, and multi-cell tasks. Every segment is in
+its own cell's frame (metres, quaternions scalar-last).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.geometry import axis_angle_to_quat, normalize_quat, slerp
+from hil.task import Task
+
+STAND_WORLD = np.array([3.0, 0.6, 1.0])  # tile on the pick-up stand, world frame
+ADJUST_THRESHOLD_M = 0.003
+
+
+def _minjerk(n: int) -> np.ndarray:
+    s = np.linspace(0.0, 1.0, n)
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+def _segment(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray, n: int, rng: np.random.Generator, wobble: float) -> np.ndarray:
+    """Min-jerk move ``p0 -> p1`` with a smooth random bump (zero at both ends) and slerp ``q0 -> q1``."""
+    s = _minjerk(n)
+    u = np.linspace(0.0, 1.0, n)
+    bump = np.sin(np.pi * u)[:, None] * rng.normal(0.0, wobble, 3) + np.sin(2 * np.pi * u)[:, None] * rng.normal(0.0, wobble / 2, 3)
+    p = p0 + (p1 - p0) * s[:, None] + bump
+    q = slerp(q0, q1, s)
+    return np.concatenate([p, normalize_quat(q)], axis=1)
+
+
+def demo_segments(task: Task, rng: np.random.Generator, n_steps: int = 16, wobble: float = 0.004) -> list[tuple[str, int, np.ndarray, float]]:
+    """One demo: ``[(primitive, cell, traj (n_steps, 7) in that cell's frame, duration_s), ...]``."""
+    spec = task.spec
+    level = np.array([0.0, 0.0, 0.0, 1.0])
+    tilt_q = axis_angle_to_quat([1.0, 0.0, 0.0], np.deg2rad(35.0 + rng.normal(0, 1.0)))
+    rest_z = spec.thickness / 2
+    out = []
+    for cell in range(task.n_cells):
+        T = task.T_cell_world(cell)
+        stand = T[:3, :3] @ (STAND_WORLD + rng.normal(0, 0.01, 3)) + T[:3, 3]
+        below = np.array([0.0, 0.0, -0.35]) + rng.normal(0, 0.004, 3)
+        above = np.array([0.0, 0.0, 0.06]) + np.r_[rng.normal(0, 0.002, 2), 0.0]
+        off = rng.normal(0, 0.003, 2)
+        down = np.array([off[0], off[1], rest_z])
+        plan = [
+            ("approach", stand, stand, level, level, 1.0),
+            ("grasp", stand, stand + [0, 0, 0.01], level, level, 0.6),
+            ("lift", stand + [0, 0, 0.01], stand + [0, 0, 0.3], level, level, 1.2),
+            ("transport", stand + [0, 0, 0.3], below, level, level, 3.0),
+            ("tilt", below, below + [0, 0, 0.05], level, tilt_q, 1.0),
+            ("insert", below + [0, 0, 0.05], above, tilt_q, tilt_q, 1.5),
+            ("level", above, above + [0, 0, 0.01], tilt_q, level, 1.0),
+            ("lower", above + [0, 0, 0.01], down, level, level, 1.2),
+        ]
+        if np.hypot(*off) > ADJUST_THRESHOLD_M:
+            plan.append(("adjust", down, np.array([0.0, 0.0, rest_z]), level, level, 0.8))
+            down = np.array([0.0, 0.0, rest_z])
+        if task.n_cells > 1:
+            plan.append(("release", down, down, level, level, 0.5))
+        p_prev = None
+        for name, p0, p1, q0, q1, dur in plan:
+            p0 = np.asarray(p0, dtype=float) if p_prev is None else p_prev
+            traj = _segment(p0, np.asarray(p1, dtype=float), q0, q1, n_steps, rng, 0.0 if name in ("approach", "grasp", "release") else wobble)
+            if name in ("approach", "release"):
+                traj[:, :3] = p0  # the tile waits while the hand comes or goes
+            out.append((name, cell, traj, dur * float(np.exp(rng.normal(0, 0.05)))))
+            p_prev = traj[-1, :3]
+    return out
+
+
+def write_dataset(
+    directory: Path,
+    tasks: list[Task],
+    seed: int = 0,
+    n_steps: int = 16,
+    calibration_id: str = "cal-test",
+) -> Path:
+    """Write ``segments.parquet``, ``demos.parquet``, ``stats.json``, ``manifest.json`` for one demo
+    per task in ``tasks`` (each expressed in its own cells' frames). Returns ``directory``."""
+    import pandas as pd
+
+    rng = np.random.default_rng(seed)
+    directory.mkdir(parents=True, exist_ok=True)
+    seg_rows, demo_rows = [], []
+    for i, task in enumerate(tasks):
+        demo_id = hashlib.sha256(f"{seed}-{i}".encode()).hexdigest()
+        segs = demo_segments(task, rng, n_steps)
+        for k, (name, cell, traj, dur) in enumerate(segs):
+            for s, p in enumerate(traj):
+                seg_rows.append({"demo_id": demo_id, "seg": k, "primitive": name, "cell": cell, "step": s, "duration_s": dur,
+                                 "tile_side": task.spec.side, **dict(zip(["x", "y", "z", "qx", "qy", "qz", "qw"], p, strict=True))})
+        demo_rows.append({"demo_id": demo_id, "tile": task.tile, "tile_side": task.spec.side, "n_cells": task.n_cells,
+                          "source_location_x": task.location[0], "source_location_y": task.location[1], "source_location_z": task.location[2],
+                          "calibration_id": calibration_id, "transform": json.dumps({"kind": "se3"}),
+                          "sequence": json.dumps([s[0] for s in segs])})
+    pd.DataFrame(seg_rows).to_parquet(directory / "segments.parquet", index=False)
+    pd.DataFrame(demo_rows).to_parquet(directory / "demos.parquet", index=False)
+    (directory / "stats.json").write_text(json.dumps({}))
+    h = hashlib.sha256()
+    for f in ("segments.parquet", "demos.parquet", "stats.json"):
+        h.update((directory / f).read_bytes())
+    manifest = {"demo_ids": [r["demo_id"] for r in demo_rows], "calibration_id": calibration_id, "content_hash": h.hexdigest(),
+                "counts": {"admitted": len(demo_rows), "poor_left_out": 0, "rejected": 0}}
+    (directory / "manifest.json").write_text(json.dumps(manifest))
+    return directory
+
+
+# ----------------------------------------------------------------------------------------------
+# Tests
+# ----------------------------------------------------------------------------------------------
+
+torch = pytest.importorskip("torch")
+torch.set_num_threads(1)
+
+ORIGINAL = (2.95, 1.5, 2.0)
+NEW = (3.5, 1.5, 2.0)
+FAST_TRAIN = {"epochs": 80, "hidden": 32, "folds": 3, "gru_epochs": 150, "samples": 4, "gmr_components": 3}
+
+
+def fast_params(**train: object):
+    from hil.config import params_from_dict
+
+    return params_from_dict({"train": {**FAST_TRAIN, **train}, "lake": {"url": "unused"}})
+
+
+def small_tasks() -> list[Task]:
+    return [Task(ORIGINAL, "2x2")] * 3 + [Task(ORIGINAL, "1x1")] * 2 + [Task(NEW, "2x2")] * 3
+
+
+@pytest.fixture(scope="module")
+def datasets_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("datasets")
+    write_dataset(root / "D1", small_tasks(), seed=0, n_steps=12)
+    return root
+
+
+def test_load_dataset_follows_the_contract(datasets_dir: Path) -> None:
+    from hil.train import load_dataset
+
+    ds = load_dataset(datasets_dir / "D1")
+    assert len(ds.demo_ids) == 8 and ds.content_hash != "unknown" and ds.calibration_id == "cal-test"
+    lift = ds.primitives["lift"]
+    assert lift.trajs.shape == (8, 12, 7) and lift.context.shape == (8, 8)
+    np.testing.assert_allclose(lift.context[:, 1:], lift.trajs[:, 0])  # context = tile side + start pose
+    assert set(lift.context[:, 0]) == {0.603, 0.299}
+    for seq, f in zip(ds.sequences, ds.features, strict=True):
+        assert seq[:8] == ["approach", "grasp", "lift", "transport", "tilt", "insert", "level", "lower"]
+        assert f.shape == (len(seq) + 1, 2) and np.all(f[:, 0] == 1)
+
+
+def test_load_dataset_errors_name_file_and_problem(datasets_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    import pandas as pd
+
+    from hil.train import load_dataset
+
+    with pytest.raises(FileNotFoundError, match="segments.parquet"):
+        load_dataset(tmp_path / "nothing")
+    bad = tmp_path / "bad"
+    shutil.copytree(datasets_dir / "D1", bad)
+    demos = pd.read_parquet(bad / "demos.parquet")
+    demos.loc[0, "sequence"] = json.dumps(["approach", "lower"])
+    demos.to_parquet(bad / "demos.parquet")
+    with pytest.raises(ValueError, match="demos.parquet.*sequence"):
+        load_dataset(bad)
+    seg = pd.read_parquet(bad / "segments.parquet").drop(columns=["qw"])
+    seg.to_parquet(bad / "segments.parquet")
+    with pytest.raises(ValueError, match=r"segments.parquet: missing columns \['qw'\]"):
+        load_dataset(bad)
+
+
+def test_demo_folds_partition_the_demos() -> None:
+    from hil.train import demo_folds
+
+    ids = [f"d{i}" for i in range(11)]
+    folds = demo_folds(ids, 4, seed=3)
+    assert len(folds) == 4 and sorted(sum(folds, [])) == sorted(ids)
+    assert {len(f) for f in folds} <= {2, 3}
+    assert demo_folds(ids, 4, seed=3) == folds
+    with pytest.raises(ValueError, match="at least 2"):
+        demo_folds(["a"], 3, 0)
+
+
+def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_path: Path) -> None:
+    from hil.lake.store import open_store
+    from hil.skills import HILPolicy
+    from hil.train import run_train
+
+    params = fast_params()
+    lake = tmp_path / "lake"
+    out = run_train(params, ["D1"], datasets_dir, tmp_path / "models", tmp_path / "m.json", tmp_path / "p.csv",
+                    lake_url=str(lake), track=False)
+    s = out["D1"]
+    m = json.loads((tmp_path / "m.json").read_text())["D1"]
+    r = m["reactive"]
+    # Training error is the reconstruction error: well below the held-out error of the same model.
+    assert 0 < r["train_rmse_m"] < r["heldout_rmse_m"]
+    assert r["nearest_demo_rmse_m"] > 0 and r["train_time_s"] > 0
+    assert set(m["baselines"]) == {"mean", "ppca", "gmr"}
+    assert all(v["heldout_rmse_m"] > 0 for v in m["baselines"].values())
+    assert 0.0 <= m["sequential"]["hmm_accuracy"] <= 1.0 and 0.0 <= m["sequential"]["accuracy"] <= 1.0
+    assert s["heldout_rmse_m"] == r["heldout_rmse_m"]
+    # The VAE's conditional mean follows the start state; the context-free mean cannot.
+    assert r["heldout_rmse_m"] < m["baselines"]["mean"]["heldout_rmse_m"]
+    import pandas as pd
+
+    plot = pd.read_csv(tmp_path / "p.csv")
+    assert list(plot.columns) == ["dataset", "epoch", "train_rmse_m"]
+    assert plot["epoch"].tolist() == [10, 20, 50, 80] and plot["train_rmse_m"].iloc[-1] < plot["train_rmse_m"].iloc[0]
+    store = open_store(str(lake))
+    keys = store.list(f"knowledge/{s['model_id']}/")
+    assert len(keys) == 5 and s["lake_keys"] == 5
+    pulled = HILPolicy.pull(store, s["model_id"], tmp_path / "pulled")
+    assert pulled.metrics["reactive"]["heldout_rmse_m"] == r["heldout_rmse_m"]
+    # A second run keeps the other datasets' metrics and replaces this one's.
+    (tmp_path / "m.json").write_text(json.dumps({"D9": {"kept": 1}, "D1": {}}))
+    run_train(params, ["D1"], datasets_dir, tmp_path / "models", tmp_path / "m.json", tmp_path / "p.csv", push=False, track=False)
+    again = json.loads((tmp_path / "m.json").read_text())
+    assert again["D9"] == {"kept": 1} and again["D1"]["reactive"] == r
+
+
+def test_run_train_rejects_bad_input_before_training(datasets_dir: Path, tmp_path: Path) -> None:
+    from hil.train import run_train
+
+    with pytest.raises(ValueError, match="not declared"):
+        run_train(fast_params(), ["D7"], datasets_dir, tmp_path, push=False, track=False)
+    with pytest.raises(FileNotFoundError, match="D2"):
+        run_train(fast_params(), ["D1", "D2"], datasets_dir, tmp_path / "models", push=False, track=False)
+    assert not (tmp_path / "models").exists()  # nothing trained or written
+
+
+def test_mlflow_run_nested_runs_and_registry(datasets_dir: Path, tmp_path: Path) -> None:
+    pytest.importorskip("mlflow")
+    from mlflow.tracking import MlflowClient
+
+    from hil.tracking import REGISTERED_MODEL, Tracker
+    from hil.train import train_one
+
+    params = fast_params(epochs=20, folds=2, gru_epochs=20)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    r = train_one(params, "D1", datasets_dir, tmp_path / "models")
+    tracker = Tracker(uri=uri)
+    v1 = tracker.log_training("D1", params, r, Path(r["policy_dir"]), r["tags"])
+    v2 = tracker.log_training("D1", params, r, Path(r["policy_dir"]), r["tags"])
+    assert (v1, v2) == (1, 2)
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("hil-train").experiment_id])
+    parents = [x for x in runs if "mlflow.parentRunId" not in x.data.tags]
+    children = [x for x in runs if "mlflow.parentRunId" in x.data.tags]
+    assert len(parents) == 2 and len(children) == 2 * len(r["details"]["fit"]["primitives"])
+    top = parents[0]
+    assert top.data.tags["dataset_hash"] == r["tags"]["dataset_hash"] and top.data.tags["calibration_id"] == "cal-test"
+    assert top.data.tags["git_commit"]
+    assert top.data.params["train.epochs"] == "20"
+    assert top.data.metrics["reactive.heldout_rmse_m"] == pytest.approx(r["metrics"]["reactive"]["heldout_rmse_m"])
+    loss = client.get_metric_history(children[0].info.run_id, "train_loss")
+    assert len(loss) == 20
+    arts = {a.path for a in client.list_artifacts(top.info.run_id, "policy")}
+    assert {"policy/policy.safetensors", "policy/MANIFEST.sha256"} <= arts
+    assert not any(a.endswith((".pkl", ".pt")) for a in arts)
+    assert client.get_model_version(REGISTERED_MODEL, "2").run_id in {p.info.run_id for p in parents}
+
+
+@pytest.mark.flow
+def test_train_flow_runs(datasets_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+    params_file = tmp_path / "params.yaml"
+    import yaml
+
+    params_file.write_text(yaml.safe_dump({"train": {**FAST_TRAIN, "epochs": 20, "gru_epochs": 20, "folds": 2}}))
+    from flows.train import train_flow
+
+    out = train_flow(params_path=str(params_file), overrides=["train.seed=1"], datasets=["D1"], datasets_dir=str(datasets_dir),
+                     out=str(tmp_path / "models"), metrics_path=str(tmp_path / "m.json"), plots_path=str(tmp_path / "p.csv"),
+                     lake_url=str(tmp_path / "lake"), track=False)
+    assert out["D1"]["lake_keys"] == 5
+    assert (tmp_path / "models" / "D1" / "MANIFEST.sha256").is_file()
+    assert "D1" in json.loads((tmp_path / "m.json").read_text())
