@@ -60,7 +60,8 @@ trajectory:
 assemble:
   transform: se3            # eq1 (paper: translate by new - old location) | se3 (rotated grids too)
   set_radius_m: 0.05       # a named demo set resolves to demos within this radius of its location
-  contact_tol_m: 0.003     # lower/release rest on the flanges: measured poses may penetrate this much
+  clearance_m: 0.005       # in transit the measured tile must clear the target grid by this much
+  contact_tol_m: 0.005     # lower/release rest on the flanges: measured poses may penetrate this much (angular jitter x half tile width + calibration residual)
   datasets:
     D1: {sets: [d1], target: [2.95, 1.5, 2.0], target_tile: 2x2}
     D2: {sets: [d1, d2], target: [2.95, 1.5, 2.0], target_tile: 2x2}

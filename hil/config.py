@@ -150,7 +150,8 @@ class DatasetSpec(_Section):
 class AssembleParams(_Section):
     transform: Literal["eq1", "se3"] = "se3"
     set_radius_m: float = Field(0.05, gt=0)  # a demo set's demos lie within this of its declared location
-    contact_tol_m: float = Field(0.003, ge=0)  # allowed flange penetration while lower/release (noise)
+    clearance_m: float = Field(0.005, ge=0)  # measured tile must clear the target grid by this in transit
+    contact_tol_m: float = Field(0.005, ge=0)  # allowed flange penetration while lower/release (noise)
     datasets: dict[str, DatasetSpec] = {
         "D1": DatasetSpec(sets=["d1"]),
         "D2": DatasetSpec(sets=["d1", "d2"]),

@@ -20,12 +20,13 @@ Assembly per demo (vectorised over all demos of a dataset with numpy/pandas): in
 calibration (``T_world_dtec``) -> world -> smoothing (``trajectory.filter``) -> segment by primitive
 label (with the cell index for multi-cell tasks) -> resample every segment to
 ``trajectory.steps_per_primitive`` steps -> target cell frame. Poor demos (any collision flag) are
-left out; a transformed demo is admitted only if the tile, inflated by 1 cm before ``lower``
-(un-inflated during ``lower``/``release``), stays clear of the target grid's T-bars; an optional
-``admit`` callable adds further checks (e.g. a robot simulation). The check runs on the measured
-(calibrated, smoothed) poses, which sit 1-3 mm off the truth near the grid; resting on the flanges
-during ``lower``/``release`` is therefore allowed ``assemble.contact_tol_m`` of penetration, while
-the inflated phases use the exact test. Demos without primitive labels are labelled by a
+left out; a transformed demo is admitted only if the tile, inflated by ``assemble.clearance_m``
+before ``lower`` (un-inflated during ``lower``/``release``), stays clear of the target grid's
+T-bars; an optional ``admit`` callable adds further checks (e.g. a robot simulation). The check runs
+on the measured (calibrated, smoothed) poses, which sit 1-3 mm off the truth near the grid: the
+training environment's 1 cm collider flags contact on the true pose, so asking the measured pose for
+the full 1 cm would reject good demonstrations that passed within a few mm of that margin. Resting on
+the flanges during ``lower``/``release`` is allowed ``assemble.contact_tol_m`` of penetration. Demos without primitive labels are labelled by a
 :class:`hil.trajectory.PrimitiveHMM` fitted on the dataset's labelled demos. Demos are processed in
 batches of 1,000 (bounded memory, linear cost).
 """
@@ -55,7 +56,6 @@ from hil.geometry import (
 from hil.task import FLANGE_THICKNESS, WEB_HEIGHT, Task
 from hil.trajectory import POSE_COLUMNS, resample_segment, resample_table, smooth_table
 
-INFLATE_M = 0.01  # the training environment's collider inflation (paper: 1 cm larger than the objects)
 UNINFLATED = ("lower", "release")  # contact with the flanges is the goal here
 FEATURES = POSE_COLUMNS
 CONTEXT = ["tile_side", "duration_s"]
@@ -542,12 +542,12 @@ def _process_batch(
             traj.loc[(traj["demo_id"] == d).to_numpy(), "primitive"] = hmm.predict(t, pose)
             auto.append(str(d))
 
-    # Admission: the transformed tile must clear the target grid (inflated before lower).
+    # Admission: the transformed tile must clear the target grid (by clearance_m before lower).
     demo_codes, demo_uniques = pd.factorize(traj["demo_id"], sort=False)
     M_stack = np.stack([M[d] for d in demo_uniques])
     pose_target = apply_transform(M_stack, traj[POSE_COLUMNS].to_numpy(dtype=float), demo_codes)
     resting = traj["primitive"].isin(UNINFLATED).to_numpy()
-    inflate = np.where(resting, 0.0, INFLATE_M)
+    inflate = np.where(resting, 0.0, params.assemble.clearance_m)
     # Resting on the flanges is the goal of lower/release; measured poses sit ~1-3 mm off the truth
     # (tracker distortion left after calibration), so contact there is allowed that much penetration.
     tol = np.where(resting, params.assemble.contact_tol_m, 1e-6)

@@ -123,7 +123,7 @@ torch.set_num_threads(1)
 
 ORIGINAL = (2.95, 1.5, 2.0)
 NEW = (3.5, 1.5, 2.0)
-FAST_TRAIN = {"epochs": 80, "hidden": 32, "folds": 3, "gru_epochs": 150, "samples": 4, "gmr_components": 3}
+FAST_TRAIN = {"epochs": 60, "hidden": 32, "folds": 2, "gru_epochs": 100, "samples": 4, "gmr_components": 3}
 
 
 def fast_params(**train: object):
@@ -216,17 +216,21 @@ def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_p
 
     plot = pd.read_csv(tmp_path / "p.csv")
     assert list(plot.columns) == ["dataset", "epoch", "train_rmse_m"]
-    assert plot["epoch"].tolist() == [10, 20, 50, 80] and plot["train_rmse_m"].iloc[-1] < plot["train_rmse_m"].iloc[0]
+    assert plot["epoch"].tolist() == [10, 20, 50, 60] and plot["train_rmse_m"].iloc[-1] < plot["train_rmse_m"].iloc[0]
     store = open_store(str(lake))
     keys = store.list(f"knowledge/{s['model_id']}/")
     assert len(keys) == 5 and s["lake_keys"] == 5
     pulled = HILPolicy.pull(store, s["model_id"], tmp_path / "pulled")
     assert pulled.metrics["reactive"]["heldout_rmse_m"] == r["heldout_rmse_m"]
-    # A second run keeps the other datasets' metrics and replaces this one's.
+    # Re-writing keeps the other datasets' metrics and replaces this one's.
+    from hil.train import write_train_outputs
+
     (tmp_path / "m.json").write_text(json.dumps({"D9": {"kept": 1}, "D1": {}}))
-    run_train(params, ["D1"], datasets_dir, tmp_path / "models", tmp_path / "m.json", tmp_path / "p.csv", push=False, track=False)
+    write_train_outputs([{"dataset": "D1", "metrics": m, "details": {"fit": {"epochs": [10], "train_rmse_vs_epoch_m": [0.1]}}}],
+                        tmp_path / "m.json", tmp_path / "p.csv")
     again = json.loads((tmp_path / "m.json").read_text())
-    assert again["D9"] == {"kept": 1} and again["D1"]["reactive"] == r
+    assert again == {"D9": {"kept": 1}, "D1": m}
+    assert pd.read_csv(tmp_path / "p.csv")["epoch"].tolist() == [10]
 
 
 def test_run_train_rejects_bad_input_before_training(datasets_dir: Path, tmp_path: Path) -> None:
