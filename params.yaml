@@ -81,7 +81,7 @@ train:
   gru_epochs: 200
   samples: 16             # K samples per primitive for the rollout's uncertainty
   gmr_components: 6        # Gaussians of the GMR baseline
-  ridge: 0.001             # ridge on the linear context trend (VAE prior mean, PPCA latent regression)
+  ridge: auto              # ridge on the linear context trend (VAE prior mean, PPCA latent): auto = leave-one-out
 
 execute:
   datasets: [D1, D3]

@@ -173,7 +173,7 @@ class TrainParams(_Section):
     gru_epochs: int = Field(200, ge=1)
     samples: int = Field(16, ge=1)
     gmr_components: int = Field(6, ge=1)
-    ridge: float = Field(1e-3, ge=0)
+    ridge: float | Literal["auto"] = "auto"
 
 
 class RobotParams(_Section):

@@ -30,6 +30,7 @@ from hil.skills.reactive import (
     context_batch,
     load_state,
     prefixed,
+    ridge_fit,
     save_state,
     unprefixed,
 )
@@ -170,13 +171,14 @@ class PPCATrajectory(_CodecModel):
         seed: int = 0,
         *,
         latent_dim: int = 4,
-        ridge: float = 1e-3,
+        ridge: float | str = "auto",
         start_cols: Sequence[int] | None = None,
         quat_slice: tuple[int, int] | None = None,
         context_stats: dict[str, ArrayLike] | None = None,
         **_: Any,
     ) -> PPCATrajectory:
-        """Closed-form ML fit; ``latent_dim`` clipped to ``n_demos - 1``; ridge ``ridge * n`` on A."""
+        """Closed-form ML fit; ``latent_dim`` clipped to ``n_demos - 1``; ridge ``ridge * n`` on A
+        (``"auto"``: chosen by leave-one-out, :func:`hil.skills.reactive.ridge_fit`)."""
         codec, y, c = cls._prepare(trajs, context, start_cols, quat_slice, context_stats)
         n, dflat = y.shape
         mu = y.mean(axis=0)
@@ -188,9 +190,7 @@ class PPCATrajectory(_CodecModel):
         M = W.T @ W + s2 * np.eye(q)
         z = np.linalg.solve(M, W.T @ (y - mu).T).T  # posterior means (n, q)
         X = np.concatenate([c, np.ones((n, 1))], axis=1)
-        reg = ridge * n * np.eye(X.shape[1])
-        reg[-1, -1] = 0.0  # the intercept is not shrunk
-        A = np.linalg.solve(X.T @ X + reg, X.T @ z)  # (n_ctx + 1, q)
+        A, ridge = ridge_fit(c, z, ridge)  # (n_ctx + 1, q); leave-one-out lambda with "auto"
         res = z - X @ A
         S_res = res.T @ res / max(n - 1, 1) + s2 * np.linalg.inv(M)
         arrays = {"mu": mu, "W": W, "A": A, "S_res": S_res, "s2": np.array([s2]), "M": M}

@@ -246,16 +246,37 @@ def check_context(context: ArrayLike | None, n: int, n_ctx: int | None = None) -
     return c
 
 
-def ridge_fit(c: Array, y: Array, ridge: float) -> Array:
-    """Ridge regression ``y ~ [c, 1] @ B``: ``c (n, n_ctx)``, ``y (n, k)`` -> ``B (n_ctx + 1, k)``.
+RIDGE_GRID = tuple(10.0**k for k in range(-5, 4))
 
-    Penalty ``ridge * n`` on the slopes (not the intercept): few demos, many context columns.
+
+def ridge_fit(c: Array, y: Array, ridge: float | str, weights: Array | None = None) -> tuple[Array, float]:
+    """Ridge regression ``y ~ [c, 1] @ B``: ``c (n, n_ctx)``, ``y (n, k)`` -> ``(B (n_ctx + 1, k), lambda)``.
+
+    Penalty ``lambda * n`` on the slopes (not the intercept): few demos, many context columns.
+    ``ridge="auto"`` picks lambda from :data:`RIDGE_GRID` by exact leave-one-out error (closed form,
+    residuals scaled by ``weights (k,)``, e.g. the per-step std so the choice is made in metres).
     """
     n = c.shape[0]
     X = np.concatenate([c, np.ones((n, 1))], axis=1)
-    reg = ridge * n * np.eye(X.shape[1])
-    reg[-1, -1] = 0.0
-    return np.linalg.solve(X.T @ X + reg, X.T @ y)
+    pen = np.eye(X.shape[1])
+    pen[-1, -1] = 0.0
+
+    def solve(lam: float) -> tuple[Array, Array]:
+        A = X.T @ X + lam * n * pen + 1e-12 * np.eye(X.shape[1])
+        return np.linalg.solve(A, X.T @ y), np.linalg.solve(A, X.T)
+
+    if ridge != "auto":
+        return solve(float(ridge))[0], float(ridge)
+    w = np.ones(y.shape[1]) if weights is None else np.asarray(weights, dtype=float)
+    best = (np.inf, RIDGE_GRID[0])
+    for lam in RIDGE_GRID:
+        B, P = solve(lam)
+        h = np.einsum("ij,ji->i", X, P)  # leverages
+        loo = (y - X @ B) / np.maximum(1.0 - h, 1e-9)[:, None]
+        err = float(np.sum((loo * w) ** 2))
+        if err < best[0]:
+            best = (err, lam)
+    return solve(best[1])[0], best[1]
 
 
 def context_batch(context: ArrayLike | None) -> tuple[Array | None, bool]:
@@ -363,7 +384,7 @@ class ReactiveSkill:
         batch_size: int = 64,
         mean_weight: float = 1.0,
         weight_decay: float = 0.0,
-        ridge: float | None = 1e-3,
+        ridge: float | str | None = "auto",
         ctx_in_mlp: bool = False,
         start_cols: Sequence[int] | None = None,
         quat_slice: tuple[int, int] | None = None,
@@ -379,8 +400,8 @@ class ReactiveSkill:
         learning rate, KL weight ``beta``. ``val`` (trajs, context) adds a per-epoch validation loss;
         ``eval_epochs`` records the reconstruction RMSE over ``pos_dims`` columns (default: 3 when
         ``quat_slice`` is set, else all) in ``history["train_rmse"]`` at those epochs.
-        ``ridge`` (default) fits the linear context trend in closed form (ridge regression on the
-        standardised context) and centres the decoder on it: the prior mean is that trend and the
+        ``ridge`` (default ``"auto"``: chosen by leave-one-out) fits the linear context trend in closed
+        form (ridge regression on the standardised context) and centres the decoder on it: the prior mean is that trend and the
         latent models the demos' variation around it. ``ridge=None`` instead learns the context
         path and adds a ``mean_weight`` loss pulling the decoded prior mean to the data.
         Same ``seed`` -> identical weights and outputs (torch RNG forked, nothing global touched).
@@ -390,10 +411,13 @@ class ReactiveSkill:
         x = check_trajs(trajs)
         n, s, d = x.shape
         codec = TrajectoryCodec.fit(x, context, start_cols, quat_slice, context_stats)
+        pos_dims = pos_dims if pos_dims is not None else (3 if quat_slice is not None else d)
         trend = None
         if ridge is not None:
-            trend = ridge_fit(codec.encode_context(context, n), codec.encode(x, context).reshape(n, s * d), ridge)
-        pos_dims = pos_dims if pos_dims is not None else (3 if quat_slice is not None else d)
+            # Leave-one-out choice made on the position error in metres (std undoes the scaling).
+            w = np.zeros((s, d))
+            w[:, :pos_dims] = codec.std[:, :pos_dims]
+            trend, ridge = ridge_fit(codec.encode_context(context, n), codec.encode(x, context).reshape(n, s * d), ridge, w.reshape(-1))
         config = {
             "kind": cls.kind,
             "n_steps": s,
@@ -408,15 +432,15 @@ class ReactiveSkill:
             "batch_size": int(batch_size),
             "mean_weight": float(mean_weight),
             "weight_decay": float(weight_decay),
-            "ridge": None if ridge is None else float(ridge),
+            "ridge": None if trend is None else float(ridge),
             "ctx_in_mlp": bool(ctx_in_mlp),
-            "centered": ridge is not None,
+            "centered": trend is not None,
             "pos_dims": int(pos_dims),
             "n_train": int(n),
         }
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            net = _build_net(s * d, codec.n_ctx, latent_dim, hidden, ctx_in_mlp, ridge is not None)
+            net = _build_net(s * d, codec.n_ctx, latent_dim, hidden, ctx_in_mlp, trend is not None)
         skill = cls(codec, net, config, trend)
         y, c = skill._targets(x, context)
         gen = torch.Generator().manual_seed(seed + 1)
