@@ -12,7 +12,9 @@ from hil.config import Params
 
 
 @task(cache_policy=NONE)
-def train_dataset_task(params: Params, name: str, datasets_dir: str | None, out: str | None) -> dict[str, Any]:
+def train_dataset_task(
+    params: Params, name: str, datasets_dir: str | None, out: str | None
+) -> dict[str, Any]:
     """Train one dataset and save its policy (compute: no retries, no cache)."""
     from hil.train import train_one
 
@@ -36,7 +38,9 @@ def track_task(params: Params, result: dict[str, Any]) -> int | None:
 
 
 @task(cache_policy=NONE)
-def write_outputs_task(results: list[dict[str, Any]], metrics_path: str | None, plots_path: str | None) -> dict[str, str]:
+def write_outputs_task(
+    results: list[dict[str, Any]], metrics_path: str | None, plots_path: str | None
+) -> dict[str, str]:
     from hil.train import write_train_outputs
 
     return write_train_outputs(results, metrics_path, plots_path)

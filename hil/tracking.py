@@ -24,7 +24,12 @@ def git_commit(cwd: Path | None = None) -> str:
     """``git rev-parse HEAD`` of the project, or ``"unknown"`` (no git, not a repository)."""
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=cwd or paths.root(), capture_output=True, text=True, timeout=10, check=False
+            ["git", "rev-parse", "HEAD"],
+            cwd=cwd or paths.root(),
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=False,
         )
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -57,7 +62,9 @@ class Tracker:
             client = MlflowClient(self.uri)
             exp = client.get_experiment_by_name(self.experiment)
             if exp is None:
-                self._exp_id = client.create_experiment(self.experiment, artifact_location=_artifact_root(self.uri))
+                self._exp_id = client.create_experiment(
+                    self.experiment, artifact_location=_artifact_root(self.uri)
+                )
             else:
                 self._exp_id = exp.experiment_id
             self._client = client
@@ -102,7 +109,9 @@ class Tracker:
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
-        items = [Metric(k, float(v), now, first_step + i) for k, vs in series.items() for i, v in enumerate(vs)]
+        items = [
+            Metric(k, float(v), now, first_step + i) for k, vs in series.items() for i, v in enumerate(vs)
+        ]
         for i in range(0, len(items), 1000):
             self._setup().log_batch(run_id, metrics=items[i : i + 1000])
 
@@ -115,16 +124,27 @@ class Tracker:
             self._setup().log_artifact(run_id, str(local_file), artifact_path)
 
     def register(self, run_id: str | None, artifact_path: str, name: str = REGISTERED_MODEL) -> int | None:
-        """Register ``runs:/<run>/<artifact_path>`` as a new version of ``name``; returns the version."""
+        """Register the run's ``artifact_path`` (plain files) as a new version of ``name``; returns it.
+
+        Through the client API (``create_model_version`` with the artifact URI as source): MLflow 3's
+        ``register_model("runs:/...")`` wants a logged-model flavour, which would pickle.
+        """
         if run_id is None:
             return None
-        import mlflow
+        from mlflow.exceptions import MlflowException
 
-        self._setup()
-        mv = mlflow.register_model(f"runs:/{run_id}/{artifact_path}", name)
+        client = self._setup()
+        try:
+            client.get_registered_model(name)
+        except MlflowException:
+            client.create_registered_model(name, description="HIL ceiling-tile policies (safetensors + JSON)")
+        source = f"{client.get_run(run_id).info.artifact_uri.rstrip('/')}/{artifact_path}"
+        mv = client.create_model_version(name, source, run_id=run_id)
         return int(mv.version)
 
-    def log_training(self, dataset: str, params: Params, result: dict[str, Any], policy_dir: Path, tags: dict[str, str]) -> int | None:
+    def log_training(
+        self, dataset: str, params: Params, result: dict[str, Any], policy_dir: Path, tags: dict[str, str]
+    ) -> int | None:
         """The ``train`` stage's MLflow record for one dataset; returns the registry version.
 
         One run per dataset (flattened params, tags incl. git commit, overall metrics, the policy
@@ -137,14 +157,35 @@ class Tracker:
         run = self.start(f"train-{dataset}", {**tags, "git_commit": git_commit(), "stage": "train"})
         try:
             self.log_params(run, flatten(params))
-            flat = {k: v for k, v in flatten({"reactive": metrics["reactive"], "sequential": metrics["sequential"], "baselines": metrics["baselines"]}).items() if isinstance(v, (int, float))}
+            flat = {
+                k: v
+                for k, v in flatten(
+                    {
+                        "reactive": metrics["reactive"],
+                        "sequential": metrics["sequential"],
+                        "baselines": metrics["baselines"],
+                    }
+                ).items()
+                if isinstance(v, (int, float))
+            }
             self.log_metrics(run, flat)
             self.log_series(run, {"train_rmse_m_vs_epoch": details["fit"]["train_rmse_vs_epoch_m"]})
             for name, rep in details["fit"]["primitives"].items():
                 child = self.start(f"{dataset}-{name}", {**tags, "primitive": name}, parent=run)
-                self.log_series(child, {"train_loss": rep["loss"], "val_loss": details["heldout"]["val_loss"].get(name, [])})
+                self.log_series(
+                    child,
+                    {"train_loss": rep["loss"], "val_loss": details["heldout"]["val_loss"].get(name, [])},
+                )
                 per = metrics["reactive"]["per_primitive"][name]
-                self.log_metrics(child, {"train_rmse_m": per["train_rmse_m"], "heldout_rmse_m": per["heldout_rmse_m"], "nearest_demo_rmse_m": per["nearest_demo_rmse_m"], "train_time_s": rep["train_time_s"]})
+                self.log_metrics(
+                    child,
+                    {
+                        "train_rmse_m": per["train_rmse_m"],
+                        "heldout_rmse_m": per["heldout_rmse_m"],
+                        "nearest_demo_rmse_m": per["nearest_demo_rmse_m"],
+                        "train_time_s": rep["train_time_s"],
+                    },
+                )
                 self.end(child)
             self.log_artifacts(run, policy_dir, "policy")
             pfile = paths.params_file()

@@ -30,7 +30,6 @@ from numpy.typing import NDArray
 from hil import paths
 from hil.config import Params, TrainParams
 from hil.skills.policy import QUAT_SLICE, START_COLS, HILPolicy, observation, primitive_context
-from hil.skills.reactive import position_rmse
 
 Array = NDArray[np.float64]
 POSE_COLS = ["x", "y", "z", "qx", "qy", "qz", "qw"]
@@ -99,7 +98,9 @@ def load_dataset(directory: str | Path, name: str | None = None) -> Dataset:
     seg = seg.sort_values(["demo_id", "seg", "step"], kind="stable")
     steps = seg.groupby(["demo_id", "seg"]).size()
     if steps.nunique() != 1:
-        raise ValueError(f"{d / 'segments.parquet'}: segments have differing step counts {sorted(steps.unique())}")
+        raise ValueError(
+            f"{d / 'segments.parquet'}: segments have differing step counts {sorted(steps.unique())}"
+        )
     n_steps = int(steps.iloc[0])
     prim_rows: dict[str, list[tuple[Array, Array, str, float]]] = {}
     sequences, features, demo_ids = [], [], []
@@ -112,25 +113,33 @@ def load_dataset(directory: str | Path, name: str | None = None) -> Dataset:
         side = float(g["tile_side"].iloc[0])
         durs = g["duration_s"].to_numpy(float)[::n_steps]
         row = demos.loc[demos["demo_id"].astype(str) == demo_id].iloc[0]
-        declared = json.loads(row["sequence"]) if "sequence" in demos.columns and isinstance(row["sequence"], str) else names
+        declared = (
+            json.loads(row["sequence"])
+            if "sequence" in demos.columns and isinstance(row["sequence"], str)
+            else names
+        )
         if list(declared) != names:
-            raise ValueError(f"{d / 'demos.parquet'}: demo {demo_id[:12]} sequence {declared} != its segments {names}")
+            raise ValueError(
+                f"{d / 'demos.parquet'}: demo {demo_id[:12]} sequence {declared} != its segments {names}"
+            )
         n_cells = int(row["n_cells"]) if "n_cells" in demos.columns else int(g["cell"].max()) + 1
         obs = [observation(n_cells, poses[0, 0])] + [observation(n_cells, p[-1]) for p in poses]
         sequences.append(names)
         features.append(np.stack(obs))
         demo_ids.append(demo_id)
-        for name, traj, dur in zip(names, poses, durs, strict=True):
-            prim_rows.setdefault(name, []).append((traj, primitive_context(side, traj[0]), demo_id, float(dur)))
+        for prim, traj, dur in zip(names, poses, durs, strict=True):
+            prim_rows.setdefault(prim, []).append(
+                (traj, primitive_context(side, traj[0]), demo_id, float(dur))
+            )
     prims = {
-        name: PrimitiveData(
-            name,
+        prim: PrimitiveData(
+            prim,
             np.stack([r[0] for r in rows]),
             np.stack([r[1] for r in rows]),
             np.array([r[2] for r in rows]),
             np.array([r[3] for r in rows]),
         )
-        for name, rows in prim_rows.items()
+        for prim, rows in prim_rows.items()
     }
     return Dataset(name or d.name, d, prims, demo_ids, sequences, features, manifest, stats)
 
@@ -154,7 +163,16 @@ def model_kwargs(kind: str, tp: TrainParams) -> dict[str, Any]:
     """Keyword arguments for ``MODELS[kind].fit`` from the ``train`` params section."""
     common: dict[str, Any] = {"start_cols": START_COLS, "quat_slice": QUAT_SLICE}
     if kind == "vae":
-        return {**common, "epochs": tp.epochs, "latent_dim": tp.latent_dim, "hidden": tp.hidden, "lr": tp.lr, "beta": tp.beta, "batch_size": tp.batch_size, "ridge": tp.ridge}
+        return {
+            **common,
+            "epochs": tp.epochs,
+            "latent_dim": tp.latent_dim,
+            "hidden": tp.hidden,
+            "lr": tp.lr,
+            "beta": tp.beta,
+            "batch_size": tp.batch_size,
+            "ridge": tp.ridge,
+        }
     if kind == "ppca":
         return {**common, "latent_dim": tp.latent_dim, "ridge": tp.ridge}
     if kind == "gmr":
@@ -166,7 +184,9 @@ def fit_model(kind: str, data: PrimitiveData, idx: Array, tp: TrainParams, **ext
     """Fit ``MODELS[kind]`` on the segments ``idx`` of ``data``."""
     from hil.skills.baselines import model_class
 
-    return model_class(kind).fit(data.trajs[idx], data.context[idx], seed=tp.seed, **{**model_kwargs(kind, tp), **extra})
+    return model_class(kind).fit(
+        data.trajs[idx], data.context[idx], seed=tp.seed, **{**model_kwargs(kind, tp), **extra}
+    )
 
 
 def demo_folds(demo_ids: Sequence[str], k: int, seed: int) -> list[list[str]]:
@@ -204,7 +224,9 @@ class _SqErr:
         return float(np.sqrt(sum(self.sum[k] for k in keys) / sum(self.n[k] for k in keys)))
 
 
-def heldout_reactive(ds: Dataset, tp: TrainParams, kinds: Sequence[str], progress: Progress | None = None) -> dict[str, Any]:
+def heldout_reactive(
+    ds: Dataset, tp: TrainParams, kinds: Sequence[str], progress: Progress | None = None
+) -> dict[str, Any]:
     """k-fold (over demos) held-out position RMSE (m) per model kind and primitive, plus the
     nearest-demo reference; also the VAE's per-epoch validation loss of the first fold."""
     folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
@@ -217,7 +239,9 @@ def heldout_reactive(ds: Dataset, tp: TrainParams, kinds: Sequence[str], progres
             if not test.any() or train.sum() < 2:
                 continue  # this primitive has no held-out segment here, or too few to train on
             xt, ct = data.trajs[test], data.context[test]
-            d = np.sqrt(np.mean(np.sum((xt[:, None, :, :3] - data.trajs[train][None, :, :, :3]) ** 2, -1), -1))
+            d = np.sqrt(
+                np.mean(np.sum((xt[:, None, :, :3] - data.trajs[train][None, :, :, :3]) ** 2, -1), -1)
+            )
             err["nearest_demo"].add(name, data.trajs[train][np.argmin(d, axis=1)], xt)
             for kind in kinds:
                 extra = {"val": (xt, ct)} if kind == "vae" else {}
@@ -252,7 +276,9 @@ def heldout_sequential(ds: Dataset, tp: TrainParams) -> dict[str, float]:
         seq_tr = [ds.sequences[i] for i in tr]
         seq_te = [ds.sequences[i] for i in te]
         n_pos = sum(len(s) + 1 for s in seq_te)
-        gru = SequentialSkill.fit(seq_tr, [ds.features[i] for i in tr], epochs=tp.gru_epochs, seed=tp.seed, hidden=tp.gru_hidden)
+        gru = SequentialSkill.fit(
+            seq_tr, [ds.features[i] for i in tr], epochs=tp.gru_epochs, seed=tp.seed, hidden=tp.gru_hidden
+        )
         hmm = HMMSequencer.fit(seq_tr, seed=tp.seed)
         hits["gru"] += gru.accuracy(seq_te, [ds.features[i] for i in te]) * n_pos
         hits["hmm"] += hmm.accuracy(seq_te) * n_pos
@@ -260,7 +286,9 @@ def heldout_sequential(ds: Dataset, tp: TrainParams) -> dict[str, float]:
     return {"accuracy": hits["gru"] / total, "hmm_accuracy": hits["hmm"] / total, "folds": float(len(folds))}
 
 
-def train_policy(ds: Dataset, tp: TrainParams, eval_epochs: Sequence[int] = EPOCH_GRID) -> tuple[HILPolicy, dict[str, Any]]:
+def train_policy(
+    ds: Dataset, tp: TrainParams, eval_epochs: Sequence[int] = EPOCH_GRID
+) -> tuple[HILPolicy, dict[str, Any]]:
     """Fit the final VAE per primitive and the GRU on all demos; returns the policy and a report
     (train RMSE per primitive and overall, RMSE against epochs, train time, per-epoch losses)."""
     from hil.skills.sequential import SequentialSkill
@@ -285,11 +313,18 @@ def train_policy(ds: Dataset, tp: TrainParams, eval_epochs: Sequence[int] = EPOC
             "loss": model.history["loss"],
         }
     train_time = time.perf_counter() - t0
-    gru = SequentialSkill.fit(ds.sequences, ds.features, epochs=tp.gru_epochs, seed=tp.seed, hidden=tp.gru_hidden)
+    gru = SequentialSkill.fit(
+        ds.sequences, ds.features, epochs=tp.gru_epochs, seed=tp.seed, hidden=tp.gru_hidden
+    )
     durations = {n: float(np.mean(d.durations)) for n, d in ds.primitives.items()}
     mean_ctx = {n: d.context.mean(axis=0).tolist() for n, d in ds.primitives.items()}
     max_len = 2 * max(len(s) for s in ds.sequences) + 2
-    policy = HILPolicy(gru, models, durations, {"max_len": max_len, "samples": tp.samples, "mean_context": mean_ctx, "dataset": ds.name})
+    policy = HILPolicy(
+        gru,
+        models,
+        durations,
+        {"max_len": max_len, "samples": tp.samples, "mean_context": mean_ctx, "dataset": ds.name},
+    )
     report = {
         "train_rmse_m": sq.total(list(ds.primitives)),
         "train_time_s": train_time,
@@ -301,7 +336,9 @@ def train_policy(ds: Dataset, tp: TrainParams, eval_epochs: Sequence[int] = EPOC
     return policy, report
 
 
-def train_dataset(ds: Dataset, tp: TrainParams, kinds: Sequence[str] | None = None, progress: Progress | None = None) -> tuple[HILPolicy, dict[str, Any]]:
+def train_dataset(
+    ds: Dataset, tp: TrainParams, kinds: Sequence[str] | None = None, progress: Progress | None = None
+) -> tuple[HILPolicy, dict[str, Any]]:
     """Everything for one dataset: final policy + held-out comparison; returns (policy, metrics)."""
     from hil.skills.baselines import MODELS
 
@@ -323,11 +360,19 @@ def train_dataset(ds: Dataset, tp: TrainParams, kinds: Sequence[str] | None = No
             "train_rmse_epoch_mean_m": float(curve.mean()),
             "train_rmse_epoch_var_m2": float(curve.var()),
             "per_primitive": {
-                n: {"train_rmse_m": fit["primitives"][n]["train_rmse_m"], "heldout_rmse_m": ho["per_primitive_m"]["vae"].get(n), "nearest_demo_rmse_m": ho["per_primitive_m"]["nearest_demo"].get(n)}
+                n: {
+                    "train_rmse_m": fit["primitives"][n]["train_rmse_m"],
+                    "heldout_rmse_m": ho["per_primitive_m"]["vae"].get(n),
+                    "nearest_demo_rmse_m": ho["per_primitive_m"]["nearest_demo"].get(n),
+                }
                 for n in ds.primitives
             },
         },
-        "sequential": {"accuracy": seq["accuracy"], "hmm_accuracy": seq["hmm_accuracy"], "train_accuracy": fit["gru_train_accuracy"]},
+        "sequential": {
+            "accuracy": seq["accuracy"],
+            "hmm_accuracy": seq["hmm_accuracy"],
+            "train_accuracy": fit["gru_train_accuracy"],
+        },
         "baselines": {k: {"heldout_rmse_m": ho["rmse_m"][k]} for k in kinds if k != "vae"},
         "folds": ho["folds"],
     }
@@ -347,25 +392,40 @@ def _model_id(name: str, policy_dir: Path) -> str:
     return f"{name.lower()}-{_sha256(policy_dir / 'policy.safetensors')[:16]}"
 
 
-def train_one(params: Params, name: str, datasets_dir: str | Path | None = None, out: str | Path | None = None, progress: Progress | None = None) -> dict[str, Any]:
+def train_one(
+    params: Params,
+    name: str,
+    datasets_dir: str | Path | None = None,
+    out: str | Path | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
     """Train dataset ``name`` from ``datasets_dir/<name>/`` and save its policy to ``out/<name>/``.
 
     Returns ``{dataset, model_id, policy_dir, tags, metrics, details}`` (details: per-epoch losses
     and curves for tracking). The policy directory is replaced only once the new one is complete.
     """
     if name not in params.assemble.datasets:
-        raise ValueError(f"train: dataset {name!r} is not declared in assemble.datasets {sorted(params.assemble.datasets)}")
+        raise ValueError(
+            f"train: dataset {name!r} is not declared in assemble.datasets {sorted(params.assemble.datasets)}"
+        )
     ddir = Path(datasets_dir) if datasets_dir is not None else paths.datasets_dir()
     ds = load_dataset(ddir / name, name)
     policy, res = train_dataset(ds, params.train, progress=progress)
     pdir = (Path(out) if out is not None else paths.models_dir()) / name
     policy.save(pdir)
     model_id = _model_id(name, pdir)
-    tags = {"dataset": name, "dataset_hash": ds.content_hash, "calibration_id": ds.calibration_id, "model_id": model_id}
+    tags = {
+        "dataset": name,
+        "dataset_hash": ds.content_hash,
+        "calibration_id": ds.calibration_id,
+        "model_id": model_id,
+    }
     return {"dataset": name, "model_id": model_id, "policy_dir": str(pdir), "tags": tags, **res}
 
 
-def push_policy(params: Params, policy_dir: str | Path, model_id: str, lake_url: str | None = None) -> list[str]:
+def push_policy(
+    params: Params, policy_dir: str | Path, model_id: str, lake_url: str | None = None
+) -> list[str]:
     """Upload a saved policy to the lake's ``knowledge/<model_id>/`` (write-once); returns the keys."""
     from hil.lake.store import store_from_params
 
@@ -376,10 +436,16 @@ def track_training(params: Params, result: dict[str, Any]) -> int | None:
     """Log one :func:`train_one` result to MLflow and register its policy; returns the version."""
     from hil.tracking import Tracker
 
-    return Tracker().log_training(result["dataset"], params, result, Path(result["policy_dir"]), result["tags"])
+    return Tracker().log_training(
+        result["dataset"], params, result, Path(result["policy_dir"]), result["tags"]
+    )
 
 
-def write_train_outputs(results: Sequence[dict[str, Any]], metrics_path: str | Path | None = None, plots_path: str | Path | None = None) -> dict[str, str]:
+def write_train_outputs(
+    results: Sequence[dict[str, Any]],
+    metrics_path: str | Path | None = None,
+    plots_path: str | Path | None = None,
+) -> dict[str, str]:
     """Merge the results into ``data/metrics/train.json`` and ``data/plots/train_error_vs_epochs.csv``
     (entries of datasets not in ``results`` are kept); both written atomically."""
     import pandas as pd
@@ -391,7 +457,10 @@ def write_train_outputs(results: Sequence[dict[str, Any]], metrics_path: str | P
     for r in results:
         all_metrics[r["dataset"]] = r["metrics"]
         fit = r["details"]["fit"]
-        curves += [{"dataset": r["dataset"], "epoch": e, "train_rmse_m": v} for e, v in zip(fit["epochs"], fit["train_rmse_vs_epoch_m"], strict=True)]
+        curves += [
+            {"dataset": r["dataset"], "epoch": e, "train_rmse_m": v}
+            for e, v in zip(fit["epochs"], fit["train_rmse_vs_epoch_m"], strict=True)
+        ]
     mpath.parent.mkdir(parents=True, exist_ok=True)
     _atomic_write(mpath, json.dumps(all_metrics, indent=1, sort_keys=True))
     names = {r["dataset"] for r in results}
@@ -444,7 +513,9 @@ def run_train(
     ddir = Path(datasets_dir) if datasets_dir is not None else paths.datasets_dir()
     for n in names:
         if n not in params.assemble.datasets:
-            raise ValueError(f"train: dataset {n!r} is not declared in assemble.datasets {sorted(params.assemble.datasets)}")
+            raise ValueError(
+                f"train: dataset {n!r} is not declared in assemble.datasets {sorted(params.assemble.datasets)}"
+            )
         load_dataset(ddir / n, n)  # fail before any training if one is bad
     results = []
     summary: dict[str, Any] = {}

@@ -32,7 +32,9 @@ def pose_demos(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray
     trajs = np.zeros((n, N_STEPS, 7))
     for i in range(n):
         trajs[i, :, :3] = starts[i] + (end - starts[i]) * (3 * s**2 - 2 * s**3)
-        trajs[i, :, 2] += 0.1 * np.sin(np.pi * s[:, 0]) + 0.003 * rng.standard_normal() * np.sin(np.pi * s[:, 0])
+        trajs[i, :, 2] += 0.1 * np.sin(np.pi * s[:, 0]) + 0.003 * rng.standard_normal() * np.sin(
+            np.pi * s[:, 0]
+        )
         ang = 0.2 * s[:, 0] + 0.01 * rng.standard_normal()
         trajs[i, :, 3] = np.sin(ang / 2)
         trajs[i, :, 6] = np.cos(ang / 2)
@@ -58,7 +60,7 @@ def _fit(kind: str, x: np.ndarray, c: np.ndarray | None, kw: dict, seed: int = 0
 @pytest.mark.parametrize("case", ["hand2d", "pose7d"])
 def test_model_contract(kind: str, case: str, data: dict, tmp_path: Path) -> None:
     x, c, kw = data[case]
-    n, s, d = x.shape
+    _, s, d = x.shape
     m = _fit(kind, x, c, kw)
     one = None if c is None else c[0]
     g = m.generate(one)
@@ -102,7 +104,9 @@ def test_vae_fits_and_generalises_to_new_starts() -> None:
     rng = np.random.default_rng(1)
     x, c = pose_demos(14, rng)
     train, test = slice(0, 10), slice(10, 14)
-    m = ReactiveSkill.fit(x[train], c[train], epochs=300, seed=0, start_cols=START_COLS, quat_slice=QUAT_SLICE, hidden=64)
+    m = ReactiveSkill.fit(
+        x[train], c[train], epochs=300, seed=0, start_cols=START_COLS, quat_slice=QUAT_SLICE, hidden=64
+    )
     assert position_rmse(m.reconstruct(x[train], c[train]), x[train]) < 0.001  # sub-mm training error
     held = position_rmse(m.generate(c[test]), x[test])
     spread = position_rmse(np.broadcast_to(x[train].mean(axis=0), x[test].shape), x[test])
@@ -145,7 +149,9 @@ def task_sequence(n_cells: int, adjust: list[bool]) -> tuple[list[str], np.ndarr
     return seq, np.array(feats, dtype=float)
 
 
-def sequence_set(rng: np.random.Generator, count: int, cells: tuple[int, ...]) -> tuple[list[list[str]], list[np.ndarray]]:
+def sequence_set(
+    rng: np.random.Generator, count: int, cells: tuple[int, ...]
+) -> tuple[list[list[str]], list[np.ndarray]]:
     seqs, feats = [], []
     for i in range(count):
         n = cells[i % len(cells)]

@@ -22,22 +22,39 @@ STAND_WORLD = np.array([3.0, 0.6, 1.0])  # tile on the pick-up stand, world fram
 ADJUST_THRESHOLD_M = 0.003
 
 
+def _up(h: float) -> np.ndarray:
+    """A vertical offset ``(3,)`` of ``h`` metres."""
+    return np.array([0.0, 0.0, h])
+
+
 def _minjerk(n: int) -> np.ndarray:
     s = np.linspace(0.0, 1.0, n)
     return 10 * s**3 - 15 * s**4 + 6 * s**5
 
 
-def _segment(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray, n: int, rng: np.random.Generator, wobble: float) -> np.ndarray:
+def _segment(
+    p0: np.ndarray,
+    p1: np.ndarray,
+    q0: np.ndarray,
+    q1: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
+    wobble: float,
+) -> np.ndarray:
     """Min-jerk move ``p0 -> p1`` with a smooth random bump (zero at both ends) and slerp ``q0 -> q1``."""
     s = _minjerk(n)
     u = np.linspace(0.0, 1.0, n)
-    bump = np.sin(np.pi * u)[:, None] * rng.normal(0.0, wobble, 3) + np.sin(2 * np.pi * u)[:, None] * rng.normal(0.0, wobble / 2, 3)
+    bump = np.sin(np.pi * u)[:, None] * rng.normal(0.0, wobble, 3) + np.sin(2 * np.pi * u)[
+        :, None
+    ] * rng.normal(0.0, wobble / 2, 3)
     p = p0 + (p1 - p0) * s[:, None] + bump
     q = slerp(q0, q1, s)
     return np.concatenate([p, normalize_quat(q)], axis=1)
 
 
-def demo_segments(task: Task, rng: np.random.Generator, n_steps: int = 16, wobble: float = 0.004) -> list[tuple[str, int, np.ndarray, float]]:
+def demo_segments(
+    task: Task, rng: np.random.Generator, n_steps: int = 16, wobble: float = 0.004
+) -> list[tuple[str, int, np.ndarray, float]]:
     """One demo: ``[(primitive, cell, traj (n_steps, 7) in that cell's frame, duration_s), ...]``."""
     spec = task.spec
     level = np.array([0.0, 0.0, 0.0, 1.0])
@@ -53,13 +70,13 @@ def demo_segments(task: Task, rng: np.random.Generator, n_steps: int = 16, wobbl
         down = np.array([off[0], off[1], rest_z])
         plan = [
             ("approach", stand, stand, level, level, 1.0),
-            ("grasp", stand, stand + [0, 0, 0.01], level, level, 0.6),
-            ("lift", stand + [0, 0, 0.01], stand + [0, 0, 0.3], level, level, 1.2),
-            ("transport", stand + [0, 0, 0.3], below, level, level, 3.0),
-            ("tilt", below, below + [0, 0, 0.05], level, tilt_q, 1.0),
-            ("insert", below + [0, 0, 0.05], above, tilt_q, tilt_q, 1.5),
-            ("level", above, above + [0, 0, 0.01], tilt_q, level, 1.0),
-            ("lower", above + [0, 0, 0.01], down, level, level, 1.2),
+            ("grasp", stand, stand + _up(0.01), level, level, 0.6),
+            ("lift", stand + _up(0.01), stand + _up(0.3), level, level, 1.2),
+            ("transport", stand + _up(0.3), below, level, level, 3.0),
+            ("tilt", below, below + _up(0.05), level, tilt_q, 1.0),
+            ("insert", below + _up(0.05), above, tilt_q, tilt_q, 1.5),
+            ("level", above, above + _up(0.01), tilt_q, level, 1.0),
+            ("lower", above + _up(0.01), down, level, level, 1.2),
         ]
         if np.hypot(*off) > ADJUST_THRESHOLD_M:
             plan.append(("adjust", down, np.array([0.0, 0.0, rest_z]), level, level, 0.8))
@@ -69,7 +86,15 @@ def demo_segments(task: Task, rng: np.random.Generator, n_steps: int = 16, wobbl
         p_prev = None
         for name, p0, p1, q0, q1, dur in plan:
             p0 = np.asarray(p0, dtype=float) if p_prev is None else p_prev
-            traj = _segment(p0, np.asarray(p1, dtype=float), q0, q1, n_steps, rng, 0.0 if name in ("approach", "grasp", "release") else wobble)
+            traj = _segment(
+                p0,
+                np.asarray(p1, dtype=float),
+                q0,
+                q1,
+                n_steps,
+                rng,
+                0.0 if name in ("approach", "grasp", "release") else wobble,
+            )
             if name in ("approach", "release"):
                 traj[:, :3] = p0  # the tile waits while the hand comes or goes
             out.append((name, cell, traj, dur * float(np.exp(rng.normal(0, 0.05)))))
@@ -96,20 +121,44 @@ def write_dataset(
         segs = demo_segments(task, rng, n_steps)
         for k, (name, cell, traj, dur) in enumerate(segs):
             for s, p in enumerate(traj):
-                seg_rows.append({"demo_id": demo_id, "seg": k, "primitive": name, "cell": cell, "step": s, "duration_s": dur,
-                                 "tile_side": task.spec.side, **dict(zip(["x", "y", "z", "qx", "qy", "qz", "qw"], p, strict=True))})
-        demo_rows.append({"demo_id": demo_id, "tile": task.tile, "tile_side": task.spec.side, "n_cells": task.n_cells,
-                          "source_location_x": task.location[0], "source_location_y": task.location[1], "source_location_z": task.location[2],
-                          "calibration_id": calibration_id, "transform": json.dumps({"kind": "se3"}),
-                          "sequence": json.dumps([s[0] for s in segs])})
+                seg_rows.append(
+                    {
+                        "demo_id": demo_id,
+                        "seg": k,
+                        "primitive": name,
+                        "cell": cell,
+                        "step": s,
+                        "duration_s": dur,
+                        "tile_side": task.spec.side,
+                        **dict(zip(["x", "y", "z", "qx", "qy", "qz", "qw"], p, strict=True)),
+                    }
+                )
+        demo_rows.append(
+            {
+                "demo_id": demo_id,
+                "tile": task.tile,
+                "tile_side": task.spec.side,
+                "n_cells": task.n_cells,
+                "source_location_x": task.location[0],
+                "source_location_y": task.location[1],
+                "source_location_z": task.location[2],
+                "calibration_id": calibration_id,
+                "transform": json.dumps({"kind": "se3"}),
+                "sequence": json.dumps([s[0] for s in segs]),
+            }
+        )
     pd.DataFrame(seg_rows).to_parquet(directory / "segments.parquet", index=False)
     pd.DataFrame(demo_rows).to_parquet(directory / "demos.parquet", index=False)
     (directory / "stats.json").write_text(json.dumps({}))
     h = hashlib.sha256()
     for f in ("segments.parquet", "demos.parquet", "stats.json"):
         h.update((directory / f).read_bytes())
-    manifest = {"demo_ids": [r["demo_id"] for r in demo_rows], "calibration_id": calibration_id, "content_hash": h.hexdigest(),
-                "counts": {"admitted": len(demo_rows), "poor_left_out": 0, "rejected": 0}}
+    manifest = {
+        "demo_ids": [r["demo_id"] for r in demo_rows],
+        "calibration_id": calibration_id,
+        "content_hash": h.hexdigest(),
+        "counts": {"admitted": len(demo_rows), "poor_left_out": 0, "rejected": 0},
+    }
     (directory / "manifest.json").write_text(json.dumps(manifest))
     return directory
 
@@ -123,7 +172,7 @@ torch.set_num_threads(1)
 
 ORIGINAL = (2.95, 1.5, 2.0)
 NEW = (3.5, 1.5, 2.0)
-FAST_TRAIN = {"epochs": 60, "hidden": 32, "folds": 2, "gru_epochs": 100, "samples": 4, "gmr_components": 3}
+FAST_TRAIN = {"epochs": 50, "hidden": 16, "folds": 2, "gru_epochs": 60, "samples": 4, "gmr_components": 2}
 
 
 def fast_params(**train: object):
@@ -147,7 +196,8 @@ def test_load_dataset_follows_the_contract(datasets_dir: Path) -> None:
     from hil.train import load_dataset
 
     ds = load_dataset(datasets_dir / "D1")
-    assert len(ds.demo_ids) == 8 and ds.content_hash != "unknown" and ds.calibration_id == "cal-test"
+    assert ds.name == "D1" and len(ds.demo_ids) == 8
+    assert ds.content_hash != "unknown" and ds.calibration_id == "cal-test"
     lift = ds.primitives["lift"]
     assert lift.trajs.shape == (8, 12, 7) and lift.context.shape == (8, 8)
     np.testing.assert_allclose(lift.context[:, 1:], lift.trajs[:, 0])  # context = tile side + start pose
@@ -164,14 +214,14 @@ def test_load_dataset_errors_name_file_and_problem(datasets_dir: Path, tmp_path:
 
     from hil.train import load_dataset
 
-    with pytest.raises(FileNotFoundError, match="segments.parquet"):
+    with pytest.raises(FileNotFoundError, match=r"segments\.parquet"):
         load_dataset(tmp_path / "nothing")
     bad = tmp_path / "bad"
     shutil.copytree(datasets_dir / "D1", bad)
     demos = pd.read_parquet(bad / "demos.parquet")
     demos.loc[0, "sequence"] = json.dumps(["approach", "lower"])
     demos.to_parquet(bad / "demos.parquet")
-    with pytest.raises(ValueError, match="demos.parquet.*sequence"):
+    with pytest.raises(ValueError, match=r"demos\.parquet.*sequence"):
         load_dataset(bad)
     seg = pd.read_parquet(bad / "segments.parquet").drop(columns=["qw"])
     seg.to_parquet(bad / "segments.parquet")
@@ -184,7 +234,7 @@ def test_demo_folds_partition_the_demos() -> None:
 
     ids = [f"d{i}" for i in range(11)]
     folds = demo_folds(ids, 4, seed=3)
-    assert len(folds) == 4 and sorted(sum(folds, [])) == sorted(ids)
+    assert len(folds) == 4 and sorted(i for f in folds for i in f) == sorted(ids)
     assert {len(f) for f in folds} <= {2, 3}
     assert demo_folds(ids, 4, seed=3) == folds
     with pytest.raises(ValueError, match="at least 2"):
@@ -198,8 +248,16 @@ def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_p
 
     params = fast_params()
     lake = tmp_path / "lake"
-    out = run_train(params, ["D1"], datasets_dir, tmp_path / "models", tmp_path / "m.json", tmp_path / "p.csv",
-                    lake_url=str(lake), track=False)
+    out = run_train(
+        params,
+        ["D1"],
+        datasets_dir,
+        tmp_path / "models",
+        tmp_path / "m.json",
+        tmp_path / "p.csv",
+        lake_url=str(lake),
+        track=False,
+    )
     s = out["D1"]
     m = json.loads((tmp_path / "m.json").read_text())["D1"]
     r = m["reactive"]
@@ -216,7 +274,10 @@ def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_p
 
     plot = pd.read_csv(tmp_path / "p.csv")
     assert list(plot.columns) == ["dataset", "epoch", "train_rmse_m"]
-    assert plot["epoch"].tolist() == [10, 20, 50, 60] and plot["train_rmse_m"].iloc[-1] < plot["train_rmse_m"].iloc[0]
+    assert (
+        plot["epoch"].tolist() == [10, 20, 50]
+        and plot["train_rmse_m"].iloc[-1] < plot["train_rmse_m"].iloc[0]
+    )
     store = open_store(str(lake))
     keys = store.list(f"knowledge/{s['model_id']}/")
     assert len(keys) == 5 and s["lake_keys"] == 5
@@ -226,8 +287,17 @@ def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_p
     from hil.train import write_train_outputs
 
     (tmp_path / "m.json").write_text(json.dumps({"D9": {"kept": 1}, "D1": {}}))
-    write_train_outputs([{"dataset": "D1", "metrics": m, "details": {"fit": {"epochs": [10], "train_rmse_vs_epoch_m": [0.1]}}}],
-                        tmp_path / "m.json", tmp_path / "p.csv")
+    write_train_outputs(
+        [
+            {
+                "dataset": "D1",
+                "metrics": m,
+                "details": {"fit": {"epochs": [10], "train_rmse_vs_epoch_m": [0.1]}},
+            }
+        ],
+        tmp_path / "m.json",
+        tmp_path / "p.csv",
+    )
     again = json.loads((tmp_path / "m.json").read_text())
     assert again == {"D9": {"kept": 1}, "D1": m}
     assert pd.read_csv(tmp_path / "p.csv")["epoch"].tolist() == [10]
@@ -250,7 +320,7 @@ def test_mlflow_run_nested_runs_and_registry(datasets_dir: Path, tmp_path: Path)
     from hil.tracking import REGISTERED_MODEL, Tracker
     from hil.train import train_one
 
-    params = fast_params(epochs=20, folds=2, gru_epochs=20)
+    params = fast_params(epochs=10, folds=2, gru_epochs=10)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     r = train_one(params, "D1", datasets_dir, tmp_path / "models")
     tracker = Tracker(uri=uri)
@@ -263,12 +333,17 @@ def test_mlflow_run_nested_runs_and_registry(datasets_dir: Path, tmp_path: Path)
     children = [x for x in runs if "mlflow.parentRunId" in x.data.tags]
     assert len(parents) == 2 and len(children) == 2 * len(r["details"]["fit"]["primitives"])
     top = parents[0]
-    assert top.data.tags["dataset_hash"] == r["tags"]["dataset_hash"] and top.data.tags["calibration_id"] == "cal-test"
+    assert (
+        top.data.tags["dataset_hash"] == r["tags"]["dataset_hash"]
+        and top.data.tags["calibration_id"] == "cal-test"
+    )
     assert top.data.tags["git_commit"]
-    assert top.data.params["train.epochs"] == "20"
-    assert top.data.metrics["reactive.heldout_rmse_m"] == pytest.approx(r["metrics"]["reactive"]["heldout_rmse_m"])
+    assert top.data.params["train.epochs"] == "10"
+    assert top.data.metrics["reactive.heldout_rmse_m"] == pytest.approx(
+        r["metrics"]["reactive"]["heldout_rmse_m"]
+    )
     loss = client.get_metric_history(children[0].info.run_id, "train_loss")
-    assert len(loss) == 20
+    assert len(loss) == 10
     arts = {a.path for a in client.list_artifacts(top.info.run_id, "policy")}
     assert {"policy/policy.safetensors", "policy/MANIFEST.sha256"} <= arts
     assert not any(a.endswith((".pkl", ".pt")) for a in arts)
@@ -281,12 +356,22 @@ def test_train_flow_runs(datasets_dir: Path, tmp_path: Path, monkeypatch: pytest
     params_file = tmp_path / "params.yaml"
     import yaml
 
-    params_file.write_text(yaml.safe_dump({"train": {**FAST_TRAIN, "epochs": 20, "gru_epochs": 20, "folds": 2}}))
+    params_file.write_text(
+        yaml.safe_dump({"train": {**FAST_TRAIN, "epochs": 20, "gru_epochs": 20, "folds": 2}})
+    )
     from flows.train import train_flow
 
-    out = train_flow(params_path=str(params_file), overrides=["train.seed=1"], datasets=["D1"], datasets_dir=str(datasets_dir),
-                     out=str(tmp_path / "models"), metrics_path=str(tmp_path / "m.json"), plots_path=str(tmp_path / "p.csv"),
-                     lake_url=str(tmp_path / "lake"), track=False)
+    out = train_flow(
+        params_path=str(params_file),
+        overrides=["train.seed=1"],
+        datasets=["D1"],
+        datasets_dir=str(datasets_dir),
+        out=str(tmp_path / "models"),
+        metrics_path=str(tmp_path / "m.json"),
+        plots_path=str(tmp_path / "p.csv"),
+        lake_url=str(tmp_path / "lake"),
+        track=False,
+    )
     assert out["D1"]["lake_keys"] == 5
     assert (tmp_path / "models" / "D1" / "MANIFEST.sha256").is_file()
     assert "D1" in json.loads((tmp_path / "m.json").read_text())

@@ -32,6 +32,45 @@ def demos(
     typer.echo(json.dumps(summary, indent=2))
 
 
+def run(
+    lake: str | None = typer.Option(None, "--lake", help="lake URL (default $HIL_LAKE_URL or lake.url)"),
+    params_path: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """Run the whole pipeline (demos -> ingest -> calibrate -> assemble -> train -> execute -> report)."""
+    get_params(params_path, overrides)
+    from flows.pipeline import pipeline_flow
+
+    with user_errors():
+        result = pipeline_flow(
+            params_path=str(params_path) if params_path else None, overrides=overrides, lake_url=lake
+        )
+    typer.echo(f"report: {result['report']}")
+
+
+def serve(
+    limit: int | None = typer.Option(None, "--limit", help="at most this many concurrent runs"),
+) -> None:
+    """Serve every flow as a Prefect deployment (start runs from the Prefect UI or API)."""
+    from flows.serve import serve_all
+
+    serve_all(limit=limit)
+
+
+def report(
+    out: Path | None = typer.Option(None, "--out", help="report directory (default reports/)"),
+) -> None:
+    """Write reports/index.html from the stage outputs (no server needed to read it)."""
+    from hil.evaluate import write_report
+
+    with user_errors():
+        page = write_report(out)
+    typer.echo(f"report: {page}")
+
+
 def register(app: typer.Typer) -> None:
     """Add the pipeline-level commands to the ``hil`` app."""
     app.command("demos")(demos)
+    app.command("run")(run)
+    app.command("serve")(serve)
+    app.command("report")(report)

@@ -11,11 +11,21 @@ from hil.cli._common import ParamsOpt, SetOpt, fail, get_params, user_errors
 
 
 def train(
-    dataset: list[str] | None = typer.Option(None, "--dataset", help="dataset name (repeatable; default: train.datasets)"),
-    out: Path | None = typer.Option(None, "--out", help="models directory: policies go to <out>/<name>/ (default: data/models)"),
-    datasets_dir: Path | None = typer.Option(None, "--datasets", help="datasets directory (default: data/datasets)"),
-    metrics: Path | None = typer.Option(None, "--metrics", help="metrics JSON (default: data/metrics/train.json)"),
-    plots: Path | None = typer.Option(None, "--plots", help="epochs plot CSV (default: data/plots/train_error_vs_epochs.csv)"),
+    dataset: list[str] | None = typer.Option(
+        None, "--dataset", help="dataset name (repeatable; default: train.datasets)"
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", help="models directory: policies go to <out>/<name>/ (default: data/models)"
+    ),
+    datasets_dir: Path | None = typer.Option(
+        None, "--datasets", help="datasets directory (default: data/datasets)"
+    ),
+    metrics: Path | None = typer.Option(
+        None, "--metrics", help="metrics JSON (default: data/metrics/train.json)"
+    ),
+    plots: Path | None = typer.Option(
+        None, "--plots", help="epochs plot CSV (default: data/plots/train_error_vs_epochs.csv)"
+    ),
     lake: str | None = typer.Option(None, "--lake", help="lake URL (default: $HIL_LAKE_URL or lake.url)"),
     no_push: bool = typer.Option(False, "--no-push", help="do not upload the policy to the lake"),
     no_track: bool = typer.Option(False, "--no-track", help="do not log to MLflow"),
@@ -26,7 +36,10 @@ def train(
     params = get_params(params_path, overrides)
     unknown = [d for d in dataset or [] if d not in params.assemble.datasets]
     if unknown:
-        fail(f"--dataset {unknown} not declared in assemble.datasets {sorted(params.assemble.datasets)}", code=2)
+        fail(
+            f"--dataset {unknown} not declared in assemble.datasets {sorted(params.assemble.datasets)}",
+            code=2,
+        )
     with user_errors():
         from flows.train import train_flow
 

@@ -103,7 +103,10 @@ class _CodecModel:
 
     def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         tensors, codec_cfg = self.codec.state()
-        return {**prefixed(tensors, "codec"), **prefixed(self.arrays, "model")}, {**self.config, "codec": codec_cfg}
+        return {**prefixed(tensors, "codec"), **prefixed(self.arrays, "model")}, {
+            **self.config,
+            "codec": codec_cfg,
+        }
 
     @classmethod
     def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> Any:
@@ -253,13 +256,29 @@ class GMRTrajectory(_CodecModel):
         gmm = _fit_gmm(X, int(n_components), max(int(epochs), 1), float(reg), int(seed))
         cov = gmm.covariances
         arrays = {"priors": gmm.priors, "means": gmm.means, "covariances": cov, "phase": ph}
-        return cls(codec, arrays, {"kind": cls.kind, "n_components": int(n_components), "reg": float(reg), "seed": int(seed), "n_train": n})
+        return cls(
+            codec,
+            arrays,
+            {
+                "kind": cls.kind,
+                "n_components": int(n_components),
+                "reg": float(reg),
+                "seed": int(seed),
+                "n_train": n,
+            },
+        )
 
     def _gmm(self) -> Any:
         from gmr import GMM
 
         a = self.arrays
-        return GMM(len(a["priors"]), priors=a["priors"], means=a["means"], covariances=a["covariances"], random_state=0)
+        return GMM(
+            len(a["priors"]),
+            priors=a["priors"],
+            means=a["means"],
+            covariances=a["covariances"],
+            random_state=0,
+        )
 
     def _inputs(self, c: Array) -> Array:
         ph = self.arrays["phase"]
@@ -278,8 +297,13 @@ class GMRTrajectory(_CodecModel):
         out = []
         for row in self._inputs(c):
             cond = base.condition(idx, row)
-            g = GMM(cond.n_components, priors=cond.priors, means=cond.means, covariances=cond.covariances,
-                    random_state=int(rng.integers(2**31 - 1)))
+            g = GMM(
+                cond.n_components,
+                priors=cond.priors,
+                means=cond.means,
+                covariances=cond.covariances,
+                random_state=int(rng.integers(2**31 - 1)),
+            )
             out.append(g.sample(n))
         return np.stack(out, axis=1).reshape(n, -1)
 
@@ -294,7 +318,9 @@ def _fit_gmm(X: Array, k: int, n_iter: int, reg: float, seed: int) -> Any:
     k = max(1, min(k, n))
     means = kmeansplusplus_initialization(X, k, rs)
     cov0 = np.cov(X, rowvar=False).reshape(d, d) + reg * np.eye(d)
-    gmm = GMM(k, priors=np.full(k, 1.0 / k), means=means, covariances=np.repeat(cov0[None], k, 0), random_state=rs)
+    gmm = GMM(
+        k, priors=np.full(k, 1.0 / k), means=means, covariances=np.repeat(cov0[None], k, 0), random_state=rs
+    )
     R_prev = np.zeros((n, k))
     for _ in range(n_iter):
         R = gmm.to_responsibilities(X)

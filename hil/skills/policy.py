@@ -101,7 +101,9 @@ def verify_manifest(directory: Path) -> dict[str, str]:
             raise ManifestError(f"{p}: listed in the manifest but missing")
         got = _sha256(p)
         if got != digest:
-            raise ManifestError(f"{p}: sha256 {got[:12]}... does not match the manifest ({digest[:12]}...): tampered or corrupt")
+            raise ManifestError(
+                f"{p}: sha256 {got[:12]}... does not match the manifest ({digest[:12]}...): tampered or corrupt"
+            )
     return listed
 
 
@@ -182,15 +184,22 @@ class HILPolicy:
                 if cell >= task.n_cells:
                     break  # the sequencer asks for more tiles than the task has cells
                 pose = transform_poses(task.T_cell_world(cell), start[None])[0]
-                feats[-1] = observation(task.n_cells, pose)
             model = self.primitives.get(nxt)
             if model is None:
-                raise ValueError(f"the sequencer chose {nxt!r} but the policy has no model for it; have {sorted(self.primitives)}")
+                raise ValueError(
+                    f"the sequencer chose {nxt!r} but the policy has no model for it; have {sorted(self.primitives)}"
+                )
             ctx = primitive_context(side, pose)
-            traj = model.sample(ctx, n=1, seed=int(rng.integers(2**31 - 1)))[0] if sample else model.generate(ctx)
+            traj = (
+                model.sample(ctx, n=1, seed=int(rng.integers(2**31 - 1)))[0]
+                if sample
+                else model.generate(ctx)
+            )
             traj = _join(traj, pose)
             spread = model.sample(ctx, n=int(self.config["samples"]), seed=int(rng.integers(2**31 - 1)))
-            u = float(np.sqrt(np.mean(np.sum((spread[..., :3] - spread[..., :3].mean(axis=0)) ** 2, axis=-1))))
+            u = float(
+                np.sqrt(np.mean(np.sum((spread[..., :3] - spread[..., :3].mean(axis=0)) ** 2, axis=-1)))
+            )
             uncertainty[nxt] = max(uncertainty.get(nxt, 0.0), u)
             n = traj.shape[0]
             tt = t0 + self.durations[nxt] * np.linspace(0.0, 1.0, n)
@@ -249,8 +258,16 @@ class HILPolicy:
                 t, c = model.state()
                 arrays.update(prefixed(t, f"prim.{name}"))
                 prim_cfg[name] = c
-            save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp / "policy.safetensors"))
-            doc = {"format": FORMAT, "sequencer": seq_cfg, "primitives": prim_cfg, "durations": self.durations, "config": self.config}
+            save_file(
+                {k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp / "policy.safetensors")
+            )
+            doc = {
+                "format": FORMAT,
+                "sequencer": seq_cfg,
+                "primitives": prim_cfg,
+                "durations": self.durations,
+                "config": self.config,
+            }
             (tmp / "policy.json").write_text(json.dumps(doc, indent=1, sort_keys=True))
             self._write_csv(tmp / "trajectories.csv")
             (tmp / "metrics.json").write_text(json.dumps(self.metrics, indent=1, sort_keys=True))
@@ -273,7 +290,14 @@ class HILPolicy:
         for name, traj in self.mean_trajectories().items():
             t = self.durations[name] * np.linspace(0.0, 1.0, len(traj))
             for k, (ti, p) in enumerate(zip(t, traj, strict=True)):
-                rows.append({"primitive": name, "step": k, "t_s": float(ti), **dict(zip(["x", "y", "z", "qx", "qy", "qz", "qw"], map(float, p), strict=True))})
+                rows.append(
+                    {
+                        "primitive": name,
+                        "step": k,
+                        "t_s": float(ti),
+                        **dict(zip(["x", "y", "z", "qx", "qy", "qz", "qw"], map(float, p), strict=True)),
+                    }
+                )
         pd.DataFrame(rows).to_csv(path, index=False, float_format="%.9g")
 
     @classmethod
@@ -317,7 +341,10 @@ class HILPolicy:
         keys = []
         for name in (*POLICY_FILES, MANIFEST):
             key = f"knowledge/{model_id}/{name}"
-            if not store.put_file(key, d / name) and store.get_bytes(key) != (d / name).read_bytes():
+            # Check first as well: not every S3-compatible server honours conditional (write-once) puts.
+            if (store.exists(key) or not store.put_file(key, d / name)) and store.get_bytes(key) != (
+                d / name
+            ).read_bytes():
                 raise ValueError(f"{store.url}: {key} already holds different bytes; pick a new model id")
             keys.append(key)
         return keys

@@ -97,6 +97,11 @@ class TrajectoryCodec:
     - Standardisation per (step, dim): ``y = (rel - mean[s, d]) / std[s, d]``; std is floored at a
       tenth of the dim's typical spread (and 1e-9) so steps with no variation (e.g. the start of a
       relative trajectory) do not blow up.
+      ``anchor (n_steps,)`` weights the start per step: ``rel_t = x_t - anchor_t * x_0``; ``"start"``
+      is all ones (the whole move relative to its start, e.g. a lift), ``"blend"`` fades from 1 to
+      0 (starts at the start, ends in absolute cell coordinates, e.g. a lower onto the flanges);
+      ``"auto"`` takes whichever makes the demos most alike (least variance), as task-parameterised
+      models pick the frame in which demonstrations agree.
     - ``quat_slice``: columns holding a scalar-last quaternion, renormalised on decode.
     - Context is standardised per column (floored std), or left empty when there is no context.
     """
@@ -109,7 +114,9 @@ class TrajectoryCodec:
         ctx_std: Array,
         start_cols: Sequence[int] = (),
         quat_slice: tuple[int, int] | None = None,
+        anchor: ArrayLike | None = None,
     ) -> None:
+        self.anchor = np.ones(np.shape(mean)[0]) if anchor is None else np.array(anchor, dtype=float)
         self.mean = np.array(mean, dtype=float)
         self.std = np.array(std, dtype=float)
         self.ctx_mean = np.array(ctx_mean, dtype=float)
@@ -137,6 +144,7 @@ class TrajectoryCodec:
         start_cols: Sequence[int] | None = None,
         quat_slice: tuple[int, int] | None = None,
         context_stats: dict[str, ArrayLike] | None = None,
+        anchor: str = "auto",
     ) -> TrajectoryCodec:
         """Stats from ``trajs (n, n_steps, dim)`` and ``context (n, n_ctx)``; context stats may come
         from the dataset's ``stats.json`` (``{"mean": (n_ctx,), "std": (n_ctx,)}``)."""
@@ -147,8 +155,25 @@ class TrajectoryCodec:
             raise ValueError("start_cols given but there is no context to take the start state from")
         if len(start_cols) > x.shape[2] or any(not 0 <= i < c.shape[1] for i in start_cols):
             raise ValueError(f"start_cols {start_cols} do not fit dim={x.shape[2]}, n_ctx={c.shape[1]}")
-        probe = cls(np.zeros(x.shape[1:]), np.ones(x.shape[1:]), np.zeros(c.shape[1]), np.ones(c.shape[1]), start_cols, quat_slice)
-        rel = probe._relative(x, c)
+        if anchor not in ("auto", "start", "blend"):
+            raise ValueError(f"anchor must be 'auto', 'start' or 'blend', got {anchor!r}")
+        options = {"start": np.ones(x.shape[1]), "blend": np.linspace(1.0, 0.0, x.shape[1])}
+        rels = {}
+        for name, a in options.items():
+            probe = cls(
+                np.zeros(x.shape[1:]),
+                np.ones(x.shape[1:]),
+                np.zeros(c.shape[1]),
+                np.ones(c.shape[1]),
+                start_cols,
+                quat_slice,
+                a,
+            )
+            rels[name] = probe._relative(x, c)
+        k = len(start_cols)
+        spread = {name: float(np.sum(r[..., :k].var(axis=0))) for name, r in rels.items()}
+        chosen = (min(spread, key=lambda n: spread[n]) if anchor == "auto" else anchor) if k else "start"
+        rel = rels[chosen]
         mean = rel.mean(axis=0)
         std = rel.std(axis=0)
         typical = np.sqrt(np.mean(std**2, axis=0, keepdims=True))
@@ -162,7 +187,7 @@ class TrajectoryCodec:
             ctx_mean = c.mean(axis=0) if c.shape[0] else np.zeros(c.shape[1])
             ctx_std = c.std(axis=0) if c.shape[0] else np.ones(c.shape[1])
         ctx_std = np.maximum(ctx_std, 1e-6)
-        return cls(mean, std, ctx_mean, ctx_std, start_cols, quat_slice)
+        return cls(mean, std, ctx_mean, ctx_std, start_cols, quat_slice, options[chosen])
 
     def _start(self, c: Array) -> Array:
         return c[:, self.start_cols][:, None, :]
@@ -171,7 +196,7 @@ class TrajectoryCodec:
         rel = x.copy()
         if self.start_cols:
             k = len(self.start_cols)
-            rel[..., :k] -= self._start(c)
+            rel[..., :k] -= self.anchor[None, :, None] * self._start(c)
         return rel
 
     def encode(self, trajs: ArrayLike, context: ArrayLike | None) -> Array:
@@ -187,7 +212,7 @@ class TrajectoryCodec:
         x = y * self.std + self.mean
         if self.start_cols:
             k = len(self.start_cols)
-            x[..., :k] += self._start(c)
+            x[..., :k] += self.anchor[None, :, None] * self._start(c)
         if self.quat_slice is not None:
             a, b = self.quat_slice
             x[..., a:b] = normalize_quat(x[..., a:b])
@@ -199,7 +224,13 @@ class TrajectoryCodec:
         return (c - self.ctx_mean) / self.ctx_std
 
     def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        tensors = {"mean": self.mean, "std": self.std, "ctx_mean": self.ctx_mean, "ctx_std": self.ctx_std}
+        tensors = {
+            "mean": self.mean,
+            "std": self.std,
+            "ctx_mean": self.ctx_mean,
+            "ctx_std": self.ctx_std,
+            "anchor": self.anchor,
+        }
         config = {"start_cols": self.start_cols, "quat_slice": self.quat_slice}
         return tensors, config
 
@@ -213,6 +244,7 @@ class TrajectoryCodec:
             tensors["ctx_std"],
             config.get("start_cols", []),
             None if qs is None else (int(qs[0]), int(qs[1])),
+            tensors.get("anchor"),
         )
 
 
@@ -294,7 +326,9 @@ def context_batch(context: ArrayLike | None) -> tuple[Array | None, bool]:
 # ----------------------------------------------------------------------------------------------
 
 
-def _build_net(flat: int, n_ctx: int, latent: int, hidden: int, ctx_in_mlp: bool = False, centered: bool = True) -> Any:
+def _build_net(
+    flat: int, n_ctx: int, latent: int, hidden: int, ctx_in_mlp: bool = False, centered: bool = True
+) -> Any:
     import torch
     from torch import nn
 
@@ -311,11 +345,19 @@ def _build_net(flat: int, n_ctx: int, latent: int, hidden: int, ctx_in_mlp: bool
         def __init__(self) -> None:
             super().__init__()
             self.enc = nn.Sequential(
-                nn.Linear(flat + n_ctx, hidden), nn.ELU(), nn.Linear(hidden, hidden), nn.ELU(), nn.Linear(hidden, 2 * latent)
+                nn.Linear(flat + n_ctx, hidden),
+                nn.ELU(),
+                nn.Linear(hidden, hidden),
+                nn.ELU(),
+                nn.Linear(hidden, 2 * latent),
             )
             self.dec_ctx = n_ctx if ctx_in_mlp else 0
             self.dec = nn.Sequential(
-                nn.Linear(latent + self.dec_ctx, hidden), nn.ELU(), nn.Linear(hidden, hidden), nn.ELU(), nn.Linear(hidden, flat)
+                nn.Linear(latent + self.dec_ctx, hidden),
+                nn.ELU(),
+                nn.Linear(hidden, hidden),
+                nn.ELU(),
+                nn.Linear(hidden, flat),
             )
             self.skip = nn.Linear(n_ctx, flat) if n_ctx > 0 and not centered else None
             self.centered = centered
@@ -346,7 +388,9 @@ class ReactiveSkill:
 
     kind = "vae"
 
-    def __init__(self, codec: TrajectoryCodec, net: Any, config: dict[str, Any], trend: Array | None = None) -> None:
+    def __init__(
+        self, codec: TrajectoryCodec, net: Any, config: dict[str, Any], trend: Array | None = None
+    ) -> None:
         self.codec = codec
         self.net = net
         self.config = config
@@ -417,7 +461,12 @@ class ReactiveSkill:
             # Leave-one-out choice made on the position error in metres (std undoes the scaling).
             w = np.zeros((s, d))
             w[:, :pos_dims] = codec.std[:, :pos_dims]
-            trend, ridge = ridge_fit(codec.encode_context(context, n), codec.encode(x, context).reshape(n, s * d), ridge, w.reshape(-1))
+            trend, ridge = ridge_fit(
+                codec.encode_context(context, n),
+                codec.encode(x, context).reshape(n, s * d),
+                ridge,
+                w.reshape(-1),
+            )
         config = {
             "kind": cls.kind,
             "n_steps": s,
@@ -569,7 +618,14 @@ class ReactiveSkill:
         if config.get("kind") != cls.kind:
             raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
         codec = TrajectoryCodec.from_state(unprefixed(tensors, "codec"), config["codec"])
-        net = _build_net(config["n_steps"] * config["dim"], config["n_ctx"], config["latent_dim"], config["hidden"], config["ctx_in_mlp"], config["centered"])
+        net = _build_net(
+            config["n_steps"] * config["dim"],
+            config["n_ctx"],
+            config["latent_dim"],
+            config["hidden"],
+            config["ctx_in_mlp"],
+            config["centered"],
+        )
         weights = {k: torch.from_numpy(np.array(v)) for k, v in unprefixed(tensors, "net").items()}
         trend = tensors.get("trend")
         net.load_state_dict(weights, strict=True)

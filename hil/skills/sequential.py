@@ -55,7 +55,9 @@ def _features_for(
         if a.ndim == 1:
             a = np.broadcast_to(a, (len(s) + 1, a.shape[0])).copy()
         if a.ndim != 2 or a.shape[0] != len(s) + 1:
-            raise ValueError(f"features[{i}] must have shape ({len(s) + 1}, n_feat) or (n_feat,), got {a.shape}")
+            raise ValueError(
+                f"features[{i}] must have shape ({len(s) + 1}, n_feat) or (n_feat,), got {a.shape}"
+            )
         out.append(a)
     widths = {a.shape[1] for a in out}
     if len(widths) > 1:
@@ -93,7 +95,9 @@ class SequentialSkill:
 
     kind = "gru"
 
-    def __init__(self, net: Any, vocab: list[str], feat_mean: Array, feat_std: Array, config: dict[str, Any]) -> None:
+    def __init__(
+        self, net: Any, vocab: list[str], feat_mean: Array, feat_std: Array, config: dict[str, Any]
+    ) -> None:
         self.net = net
         self.vocab = vocab
         self.feat_mean = np.asarray(feat_mean, dtype=float)
@@ -127,11 +131,15 @@ class SequentialSkill:
         *,
         hidden: int = 32,
         lr: float = 1e-2,
+        feature_noise: float = 0.3,
     ) -> SequentialSkill:
         """Train by teacher forcing (cross-entropy over every next-token position incl. END).
 
         ``sequences``: lists of primitive names; ``features``: per sequence ``(len + 1, n_feat)`` or
         ``(n_feat,)``, or ``None``. Full-batch Adam; seeded (torch RNG forked, nothing global).
+        ``feature_noise``: std of Gaussian noise added to the standardised features each epoch (why:
+        with a dozen sequences the GRU otherwise keys on incidental feature values, e.g. a tile's
+        sub-millimetre offset, instead of counting tiles in its history).
         """
         import torch
 
@@ -142,16 +150,31 @@ class SequentialSkill:
         mean = allf.mean(axis=0)
         std = np.maximum(allf.std(axis=0), 1e-6)
         vocab = build_vocab(sequences)
-        config = {"kind": cls.kind, "hidden": int(hidden), "epochs": int(epochs), "seed": int(seed), "lr": float(lr), "n_feat": int(allf.shape[1])}
+        config = {
+            "kind": cls.kind,
+            "hidden": int(hidden),
+            "epochs": int(epochs),
+            "seed": int(seed),
+            "lr": float(lr),
+            "n_feat": int(allf.shape[1]),
+            "feature_noise": float(feature_noise),
+        }
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             net = _build_gru(len(vocab) + allf.shape[1], hidden, len(vocab))
         model = cls(net, vocab, mean, std, config)
         x, y, mask = model._batch(sequences, feats)
         opt = torch.optim.Adam(net.parameters(), lr=lr)
+        gen = torch.Generator().manual_seed(seed + 1)
+        n_tok = model.n_in_tokens
         losses = []
         for _ in range(epochs):
-            logits = net(x)
+            xi = x
+            if feature_noise > 0 and x.shape[2] > n_tok:
+                noise = torch.zeros_like(x)
+                noise[..., n_tok:] = feature_noise * torch.randn(x[..., n_tok:].shape, generator=gen)
+                xi = x + noise * mask[..., None]
+            logits = net(xi)
             loss = torch.nn.functional.cross_entropy(logits[mask], y[mask])
             opt.zero_grad()
             loss.backward()
@@ -193,7 +216,9 @@ class SequentialSkill:
         p = self.predict_proba(history, features)
         return max(p, key=lambda k: p[k])
 
-    def accuracy(self, sequences: Sequence[Sequence[str]], features: Sequence[ArrayLike] | None = None) -> float:
+    def accuracy(
+        self, sequences: Sequence[Sequence[str]], features: Sequence[ArrayLike] | None = None
+    ) -> float:
         """Share of next-token positions (incl. END) predicted right by teacher forcing, in [0, 1]."""
         import torch
 
@@ -217,7 +242,9 @@ class SequentialSkill:
             raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
         vocab = list(config["vocab"])
         net = _build_gru(len(vocab) + config["n_feat"], config["hidden"], len(vocab))
-        net.load_state_dict({k[4:]: torch.from_numpy(np.array(v)) for k, v in tensors.items() if k.startswith("net.")})
+        net.load_state_dict(
+            {k[4:]: torch.from_numpy(np.array(v)) for k, v in tensors.items() if k.startswith("net.")}
+        )
         net.eval()
         cfg = {k: v for k, v in config.items() if k != "vocab"}
         return cls(net, vocab, tensors["feat_mean"], tensors["feat_std"], cfg)
@@ -239,7 +266,9 @@ class HMMSequencer:
 
     kind = "hmm"
 
-    def __init__(self, startprob: Array, transmat: Array, emission: Array, vocab: list[str], config: dict[str, Any]) -> None:
+    def __init__(
+        self, startprob: Array, transmat: Array, emission: Array, vocab: list[str], config: dict[str, Any]
+    ) -> None:
         self.startprob = np.asarray(startprob, dtype=float)
         self.transmat = np.asarray(transmat, dtype=float)
         self.emission = np.asarray(emission, dtype=float)
@@ -266,7 +295,9 @@ class HMMSequencer:
         distinct = len({i for s in ids for i in s})
         k = int(n_states or distinct + 1)
         X = np.concatenate(ids).reshape(-1, 1)
-        hmm = CategoricalHMM(n_components=k, n_features=len(vocab), n_iter=int(epochs), random_state=int(seed), tol=1e-4)
+        hmm = CategoricalHMM(
+            n_components=k, n_features=len(vocab), n_iter=int(epochs), random_state=int(seed), tol=1e-4
+        )
         log = logging.getLogger("hmmlearn")
         level = log.level
         log.setLevel(logging.ERROR)  # its "degenerate solution" warning is expected on few demos
@@ -295,7 +326,9 @@ class HMMSequencer:
         p = self.predict_proba(history)
         return max(p, key=lambda k: p[k])
 
-    def accuracy(self, sequences: Sequence[Sequence[str]], features: Sequence[ArrayLike] | None = None) -> float:
+    def accuracy(
+        self, sequences: Sequence[Sequence[str]], features: Sequence[ArrayLike] | None = None
+    ) -> float:
         """Share of next-token positions (incl. END) predicted right, in [0, 1]."""
         hits = total = 0
         for s in sequences:

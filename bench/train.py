@@ -1,0 +1,239 @@
+"""Training benchmark: the paper's Table 2 / Fig. 9 measures for D1, D2, D3, held-out comparisons, GRU vs HMM.
+
+Datasets: by default built here in seconds the way the pipeline builds them: the simulated
+demonstrator records 5 good + 1 poor demonstration per declared demo set (``bench/assembly.py``'s
+helpers: half-speed demos, tracker noise, DTEC frame), a calibration recording is calibrated with
+the project's method, and ``hil.federated.run_assemble`` assembles D1, D2, D3 (poor demos left
+out, SE(3) task transform to the target cell). ``--datasets DIR`` uses existing
+``DIR/<name>/`` datasets instead (e.g. ``data/datasets`` after ``dvc repro``).
+
+Per dataset, with ``params.yaml``'s ``train`` section: training (reconstruction) position RMSE
+after 500 epochs (the paper's measure) and its mean/variance over epochs 10..500 (Table 2),
+training time for all primitives, k-fold held-out RMSE of the VAE and every baseline beside the
+nearest-demonstration reference, GRU and HMM next-primitive accuracy on held-out demos. A second
+experiment runs the sequencers on simulated multi-tile tasks (1-3 cells).
+
+Run: ``.venv/bin/python bench/train.py [--datasets DIR] [--folds K]``; prints a table and writes
+``bench/results/train.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+PAPER = {
+    "table2_error_mean": {"D1": 0.389, "D2": 0.184, "D3": 0.0639},
+    "table2_error_var": {"D1": 0.454, "D2": 0.183, "D3": 0.00885},
+    "table2_time_mean": {"D1": 19.356, "D2": 19.264, "D3": 19.115},
+    "vae_error_500_m": 0.000895,
+    "gru_error": 0.0,
+}
+
+
+def build_datasets(root: Path) -> Path:
+    """D1-D3 assembled from a freshly simulated lake (see module docstring); returns the datasets dir."""
+    sys.path.insert(0, str(HERE))
+    from assembly import base_demos, build_lake, calibration
+
+    from hil.config import Params
+    from hil.federated import run_assemble
+    from hil.lake import all_demos
+
+    tables, records = base_demos()
+    store, ing = build_lake(root, len(tables), tables, records)
+    cal = calibration(root)
+    recs = all_demos(store)
+    for name in ("D1", "D2", "D3"):
+        run_assemble(Params(), name, root / "datasets" / name, ing, cal, records=recs)
+    return root / "datasets"
+
+
+def multitile_sequences(n_per: int, seed: int) -> tuple[list[list[str]], list[np.ndarray], list[int]]:
+    """Simulated demos of 1-, 2- and 3-cell tasks: primitive sequences and observation rows
+    (:func:`hil.skills.policy.observation` at each primitive boundary, noise-free world poses)."""
+    from hil.capture.demonstrator import simulate_demo
+    from hil.geometry import transform_poses
+    from hil.skills.policy import observation
+    from hil.task import Task
+
+    seqs, feats, cells = [], [], []
+    for k in range(3 * n_per):
+        n_cells = 1 + k % 3
+        task = Task((2.95, 1.5, 2.0), "2x2", n_cells=n_cells)
+        d = simulate_demo(task, seed * 1000 + k, time_scale=0.5)
+        starts = [t for t, _ in d.primitives] + [np.inf]
+        names = [p for _, p in d.primitives]
+        rows = [observation(n_cells, transform_poses(task.T_cell_world(0), d.pose_world[:1])[0])]
+        for j in range(len(names)):
+            last = int(np.flatnonzero(d.t < starts[j + 1])[-1])
+            c = int(d.cell[last])
+            rows.append(
+                observation(n_cells, transform_poses(task.T_cell_world(c), d.pose_world[last : last + 1])[0])
+            )
+        seqs.append(names)
+        feats.append(np.stack(rows))
+        cells.append(n_cells)
+    return seqs, feats, cells
+
+
+def sequencer_experiment(tp: Any, n_per: int = 8) -> dict[str, Any]:
+    """k-fold GRU vs HMM on multi-tile sequences; also how often the next token is a coin flip."""
+    from hil.skills.sequential import HMMSequencer, SequentialSkill
+    from hil.train import demo_folds
+
+    seqs, feats, cells = multitile_sequences(n_per, seed=11)
+    ids = [str(i) for i in range(len(seqs))]
+    hits = {"gru": 0.0, "hmm": 0.0}
+    total = 0
+    for held in demo_folds(ids, tp.folds, tp.seed):
+        te = [int(i) for i in held]
+        tr = [i for i in range(len(seqs)) if i not in set(te)]
+        gru = SequentialSkill.fit(
+            [seqs[i] for i in tr],
+            [feats[i] for i in tr],
+            epochs=tp.gru_epochs,
+            seed=tp.seed,
+            hidden=tp.gru_hidden,
+        )
+        hmm = HMMSequencer.fit([seqs[i] for i in tr], seed=tp.seed)
+        n = sum(len(seqs[i]) + 1 for i in te)
+        hits["gru"] += gru.accuracy([seqs[i] for i in te], [feats[i] for i in te]) * n
+        hits["hmm"] += hmm.accuracy([seqs[i] for i in te]) * n
+        total += n
+    # After `lower` the demonstrator releases with probability 0.85 whatever it observes: no
+    # sequencer can predict those positions; count them to bound the reachable accuracy.
+    after_lower = sum(s[:-1].count("lower") + (s[-1] == "lower") for s in seqs)
+    positions = sum(len(s) + 1 for s in seqs)
+    return {
+        "demos": len(seqs),
+        "cells": sorted(set(cells)),
+        "gru_accuracy": hits["gru"] / total,
+        "hmm_accuracy": hits["hmm"] / total,
+        "coin_flip_share": after_lower / positions,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--datasets", type=Path, default=None, help="existing datasets dir (default: build D1-D3 here)"
+    )
+    ap.add_argument("--folds", type=int, default=None, help="override train.folds")
+    args = ap.parse_args()
+
+    import torch
+
+    torch.set_num_threads(1)
+    from hil.config import load_params
+    from hil.train import load_dataset, train_dataset
+
+    params = load_params(HERE.parent / "params.yaml", [f"train.folds={args.folds}"] if args.folds else None)
+    tp = params.train
+    with tempfile.TemporaryDirectory(prefix="hil-bench-train-") as tmp:
+        t0 = time.perf_counter()
+        ddir = args.datasets or build_datasets(Path(tmp))
+        build_s = time.perf_counter() - t0
+        per: dict[str, Any] = {}
+        for name in ("D1", "D2", "D3"):
+            ds = load_dataset(ddir / name, name)
+            t = time.perf_counter()
+            _, res = train_dataset(ds, tp, progress=lambda m: print(m, file=sys.stderr, flush=True))
+            m = res["metrics"]
+            fit = res["details"]["fit"]
+            per[name] = {
+                "n_demos": m["n_demos"],
+                "train_rmse_m": m["reactive"]["train_rmse_m"],
+                "train_rmse_epoch_mean_m": m["reactive"]["train_rmse_epoch_mean_m"],
+                "train_rmse_epoch_var_m2": m["reactive"]["train_rmse_epoch_var_m2"],
+                "train_time_s": m["reactive"]["train_time_s"],
+                "heldout_rmse_m": {
+                    "vae": m["reactive"]["heldout_rmse_m"],
+                    **{k: v["heldout_rmse_m"] for k, v in m["baselines"].items()},
+                },
+                "nearest_demo_rmse_m": m["reactive"]["nearest_demo_rmse_m"],
+                "gru_accuracy": m["sequential"]["accuracy"],
+                "hmm_accuracy": m["sequential"]["hmm_accuracy"],
+                "folds": m["folds"],
+                "epochs": fit["epochs"],
+                "train_rmse_vs_epoch_m": fit["train_rmse_vs_epoch_m"],
+                "per_primitive": m["reactive"]["per_primitive"],
+                "wall_s": time.perf_counter() - t,
+            }
+        seq = sequencer_experiment(tp)
+
+    mm = 1e3
+    print(
+        f"\nTraining benchmark (params.yaml train: epochs={tp.epochs}, latent={tp.latent_dim}, hidden={tp.hidden}, folds={tp.folds}); datasets built in {build_s:.1f} s\n"
+    )
+    hdr = f"{'dataset':8}{'demos':>6}{'train mm':>10}{'paper':>8}{'ep-mean mm':>11}{'ep-var mm2':>11}{'p.mean':>8}{'p.var':>8}{'time s':>8}{'p.time':>8}"
+    print(hdr)
+    print("-" * len(hdr))
+    for n, r in per.items():
+        print(
+            f"{n:8}{r['n_demos']:>6}{r['train_rmse_m'] * mm:>10.3f}{PAPER['vae_error_500_m'] * mm:>8.3f}{r['train_rmse_epoch_mean_m'] * mm:>11.3f}"
+            f"{r['train_rmse_epoch_var_m2'] * mm * mm:>11.3f}{PAPER['table2_error_mean'][n]:>8}{PAPER['table2_error_var'][n]:>8}"
+            f"{r['train_time_s']:>8.1f}{PAPER['table2_time_mean'][n]:>8}"
+        )
+    print(
+        "\nHeld-out position RMSE (mm), k-fold over demos; 'nearest' = closest training demo (oracle choice)"
+    )
+    kinds = list(next(iter(per.values()))["heldout_rmse_m"])
+    hdr = f"{'dataset':8}" + "".join(f"{k:>9}" for k in kinds) + f"{'nearest':>9}{'GRU acc':>9}{'HMM acc':>9}"
+    print(hdr)
+    print("-" * len(hdr))
+    for n, r in per.items():
+        print(
+            f"{n:8}"
+            + "".join(f"{r['heldout_rmse_m'][k] * mm:>9.1f}" for k in kinds)
+            + f"{r['nearest_demo_rmse_m'] * mm:>9.1f}{r['gru_accuracy']:>9.3f}{r['hmm_accuracy']:>9.3f}"
+        )
+    print(
+        f"\nMulti-tile sequences ({seq['demos']} simulated demos, {seq['cells']} cells, k-fold): GRU {seq['gru_accuracy']:.3f}, "
+        f"HMM {seq['hmm_accuracy']:.3f}; {100 * seq['coin_flip_share']:.1f}% of positions follow `lower` (release drawn at random, p=0.85)"
+    )
+    d3 = per["D3"]
+    checks = {
+        "D3 training RMSE <= 0.9 mm": d3["train_rmse_m"] <= 0.0009,
+        "D3 VAE held-out below every baseline": all(
+            d3["heldout_rmse_m"]["vae"] < v for k, v in d3["heldout_rmse_m"].items() if k != "vae"
+        ),
+        "D3 VAE held-out below nearest-demo": d3["heldout_rmse_m"]["vae"] < d3["nearest_demo_rmse_m"],
+        "GRU beats HMM (D1-D3 and multi-tile)": all(
+            r["gru_accuracy"] > r["hmm_accuracy"] for r in per.values()
+        )
+        and seq["gru_accuracy"] > seq["hmm_accuracy"],
+        "GRU 100% on held-out (D3, multi-tile)": d3["gru_accuracy"] == 1.0 and seq["gru_accuracy"] == 1.0,
+        "D3 all primitives 500 epochs <= 60 s": d3["train_time_s"] <= 60.0,
+        "training error falls D1 > D2 > D3": per["D1"]["train_rmse_m"]
+        > per["D2"]["train_rmse_m"]
+        > d3["train_rmse_m"],
+    }
+    print("\nDone-when targets")
+    for k, ok in checks.items():
+        print(f"  [{'PASS' if ok else 'FAIL'}] {k}")
+    out = {
+        "machine": {"python": platform.python_version(), "cpus_used": 1, "torch_threads": 1},
+        "params": params.train.model_dump(mode="json"),
+        "datasets": per,
+        "multitile_sequencer": seq,
+        "paper": PAPER,
+        "checks": checks,
+        "dataset_build_s": build_s,
+    }
+    (HERE / "results").mkdir(exist_ok=True)
+    (HERE / "results" / "train.json").write_text(json.dumps(out, indent=1))
+    print(f"\nwrote {HERE / 'results' / 'train.json'}")
+
+
+if __name__ == "__main__":
+    main()

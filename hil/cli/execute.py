@@ -1,0 +1,69 @@
+"""``hil execute``: run learned policies (or demo replays) on the simulated KR120 and score them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from hil.cli._common import ParamsOpt, SetOpt, fail, get_params, user_errors
+
+
+def execute(
+    model: Path | None = typer.Option(None, "--model", help="policy directory (from `hil train`)"),
+    demo: str | None = typer.Option(
+        None, "--demo", help="replay instead of a policy: a bag file, 'sim' or 'sim:SEED'"
+    ),
+    location: tuple[float, float, float] | None = typer.Option(
+        None, "--location", help="cell's upper-left corner X Y Z (m); omit for the Table-3 stage"
+    ),
+    tile: str | None = typer.Option(None, "--tile", help="tile size: 2x2 or 1x1 (default: execute.tile)"),
+    trials: int | None = typer.Option(None, "--trials", min=1, help="trials (default: execute.trials)"),
+    seed: int | None = typer.Option(None, "--seed", help="trial seed (default: execute.seed)"),
+    out: Path | None = typer.Option(None, "--out", help="output directory (execution.json, frames/)"),
+    models: Path | None = typer.Option(None, "--models", help="stage mode: models dir (default: data/models)"),
+    metrics: Path | None = typer.Option(None, "--metrics", help="stage mode: metrics JSON path"),
+    render: bool = typer.Option(False, "--render", help="render key frames of trial 0 to <out>/frames/"),
+    params_path: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """Execute tile installations in the pybullet scene and print success rate, CI and failures.
+
+    With --location: one task from --model or --demo, results in <out>/execution.json. Without it:
+    the Table-3 stage over execute.datasets x execute.locations (data/metrics/execution.json).
+    """
+    params = get_params(params_path, overrides)
+    if location is not None:
+        if out is None:
+            fail("--out is required with --location", code=2)
+        if model is None and demo is None:
+            fail("give --model DIR or --demo BAG_OR_SIM with --location", code=2)
+        if model is not None and demo is not None:
+            fail("--model and --demo are exclusive", code=2)
+        if model is not None and not (model / "policy.json").exists():
+            fail(f"--model {model}: no policy.json there (train one with `hil train`)", code=2)
+    if tile is not None and tile not in ("1x1", "2x2"):
+        fail(f"--tile must be one of ['1x1', '2x2'], got {tile!r}", code=2)
+    with user_errors():
+        from flows.execute import execute_flow
+
+        summary = execute_flow(
+            params_path=str(params_path) if params_path else None,
+            overrides=list(overrides or []),
+            models=str(models) if models else None,
+            out=str(out) if out else None,
+            metrics=str(metrics) if metrics else None,
+            model=str(model) if model else None,
+            demo=demo,
+            location=list(location) if location else None,
+            tile=tile,
+            trials=trials,
+            seed=seed,
+            render=render,
+        )
+    typer.echo(json.dumps(summary, indent=2))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("execute")(execute)

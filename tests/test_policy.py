@@ -1,0 +1,161 @@
+"""HILPolicy: rollout on held-out tasks (single and multi-cell), dual storage, manifest, lake push/pull."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+torch.set_num_threads(1)
+
+from test_train import NEW, ORIGINAL, STAND_WORLD, small_tasks, write_dataset  # noqa: E402
+
+from hil.config import TrainParams  # noqa: E402
+from hil.geometry import quat_angle, transform_poses  # noqa: E402
+from hil.skills import HILPolicy, ManifestError  # noqa: E402
+from hil.task import Task  # noqa: E402
+
+TP = TrainParams(epochs=60, hidden=32, gru_epochs=150, samples=4)
+LEVEL = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def stand_pose() -> np.ndarray:
+    return np.concatenate([STAND_WORLD, LEVEL])
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory: pytest.TempPathFactory) -> HILPolicy:
+    from hil.train import load_dataset, train_policy
+
+    d = write_dataset(tmp_path_factory.mktemp("ds") / "D1", small_tasks(), seed=1, n_steps=12)
+    return train_policy(load_dataset(d), TP)[0]
+
+
+@pytest.fixture(scope="module")
+def multi_policy(tmp_path_factory: pytest.TempPathFactory) -> HILPolicy:
+    from hil.train import load_dataset, train_policy
+
+    tasks = [Task(ORIGINAL, "2x2", n_cells=n) for n in (1, 2, 3, 2, 1)] + [
+        Task(NEW, "2x2", n_cells=n) for n in (2, 3, 1)
+    ]
+    d = write_dataset(tmp_path_factory.mktemp("ds") / "D1", tasks, seed=2, n_steps=12)
+    return train_policy(load_dataset(d), TP.model_copy(update={"gru_epochs": 300}))[0]
+
+
+def test_rollout_on_a_new_cell_ends_at_its_target(policy: HILPolicy) -> None:
+    task = Task((3.25, 1.8, 2.05), "2x2")  # a location no demonstration used
+    r = policy.rollout(task, stand_pose())
+    assert r.sequence[:8] == ["approach", "grasp", "lift", "transport", "tilt", "insert", "level", "lower"]
+    assert r.sequence[-1] in ("lower", "adjust")
+    n = len(r.t)
+    assert (
+        r.pose_world.shape == (n, 7)
+        and r.pose_cell.shape == (n, 7)
+        and r.primitive.shape == (n,)
+        and r.cell.shape == (n,)
+    )
+    assert np.all(np.diff(r.t) > 0)
+    target = task.target_pose(0)
+    assert np.linalg.norm(r.pose_world[-1, :3] - target[:3]) < 0.004  # within a few mm of the cell's target
+    assert quat_angle(r.pose_world[-1, 3:], target[3:]) < np.deg2rad(1.0)
+    np.testing.assert_allclose(r.pose_world[0, :3], STAND_WORLD, atol=1e-9)  # starts where the tile is
+    np.testing.assert_allclose(r.pose_world, transform_poses(task.T_world_cell(0), r.pose_cell), atol=1e-12)
+    steps = np.linalg.norm(np.diff(r.pose_world[:, :3], axis=0), axis=1)
+    assert steps.max() < 0.2  # chained primitives: no jumps between segments
+    assert set(r.uncertainty) == set(r.sequence) and all(v >= 0 for v in r.uncertainty.values())
+    # The durations are the learned mean segment durations.
+    first = r.segments[1]
+    assert r.t[first[2] - 1] - r.t[first[1] - 1] == pytest.approx(policy.durations["grasp"])
+
+
+def test_sampled_rollouts_are_seeded(policy: HILPolicy) -> None:
+    task = Task(NEW, "2x2")
+    a = policy.rollout(task, stand_pose(), seed=4, sample=True)
+    b = policy.rollout(task, stand_pose(), seed=4, sample=True)
+    c = policy.rollout(task, stand_pose(), seed=5, sample=True)
+    np.testing.assert_array_equal(a.pose_world, b.pose_world)
+    assert not np.array_equal(a.pose_world, c.pose_world)
+
+
+def test_multi_cell_rollout_does_every_cell(multi_policy: HILPolicy) -> None:
+    task = Task((3.1, 1.4, 2.0), "2x2", n_cells=2)
+    r = multi_policy.rollout(task, stand_pose())
+    assert r.sequence.count("approach") == 2 and r.sequence[-1] == "release"
+    assert set(r.cell.tolist()) == {0, 1}
+    for i in (0, 1):
+        last = np.flatnonzero(r.cell == i)[-1]
+        assert np.linalg.norm(r.pose_world[last, :3] - task.target_pose(i)[:3]) < 0.005
+
+
+def test_save_load_round_trip_and_dual_storage(policy: HILPolicy, tmp_path: Path) -> None:
+    import pandas as pd
+
+    d = tmp_path / "pol"
+    digests = policy.save(d)
+    assert sorted(p.name for p in d.iterdir()) == sorted([*digests, "MANIFEST.sha256"])
+    loaded = HILPolicy.load(d)
+    task = Task(NEW, "2x2")
+    a, b = policy.rollout(task, stand_pose(), seed=1), loaded.rollout(task, stand_pose(), seed=1)
+    np.testing.assert_array_equal(a.pose_world, b.pose_world)
+    assert a.uncertainty == b.uncertainty
+    csv = pd.read_csv(d / "trajectories.csv")
+    assert list(csv.columns) == ["primitive", "step", "t_s", "x", "y", "z", "qx", "qy", "qz", "qw"]
+    assert set(csv["primitive"]) == set(policy.primitives) and len(csv) == 12 * len(policy.primitives)
+    lower = csv[csv["primitive"] == "lower"].to_numpy()[:, 3:].astype(float)
+    np.testing.assert_allclose(lower, policy.mean_trajectories()["lower"], atol=1e-8)
+    doc = json.loads((d / "policy.json").read_text())
+    assert doc["format"] == "hil-policy/1" and doc["sequencer"]["kind"] == "gru"
+
+
+def test_manifest_tampering_is_detected(policy: HILPolicy, tmp_path: Path) -> None:
+    d = tmp_path / "pol"
+    policy.save(d)
+    doc = json.loads((d / "policy.json").read_text())
+    doc["durations"]["lower"] = 0.1
+    (d / "policy.json").write_text(json.dumps(doc))
+    with pytest.raises(ManifestError, match=r"policy\.json.*does not match"):
+        HILPolicy.load(d)
+    policy.save(d)  # a good save replaces the tampered directory
+    HILPolicy.load(d)
+    raw = bytearray((d / "policy.safetensors").read_bytes())
+    raw[-3] ^= 0xFF
+    (d / "policy.safetensors").write_bytes(bytes(raw))
+    with pytest.raises(ManifestError, match=r"policy\.safetensors"):
+        HILPolicy.load(d)
+    policy.save(d)
+    (d / "extra.pkl").write_bytes(b"\x80\x04K\x01.")
+    with pytest.raises(ManifestError, match="pickle"):
+        HILPolicy.load(d)
+    (d / "extra.pkl").unlink()
+    (d / "MANIFEST.sha256").unlink()
+    with pytest.raises(ManifestError, match="missing manifest"):
+        HILPolicy.load(d)
+
+
+@pytest.mark.s3
+def test_push_pull_through_s3(policy: HILPolicy, tmp_path: Path, s3_endpoint: str, s3_bucket: str) -> None:
+    from hil.lake.store import open_store
+
+    d = tmp_path / "pol"
+    policy.save(d)
+    store = open_store(f"s3://{s3_bucket}/lake", endpoint_url=s3_endpoint)
+    keys = HILPolicy.push(d, store, "d1-test")
+    assert keys == [
+        f"knowledge/d1-test/{n}"
+        for n in ("policy.safetensors", "policy.json", "trajectories.csv", "metrics.json", "MANIFEST.sha256")
+    ]
+    assert HILPolicy.push(d, store, "d1-test") == keys  # identical bytes: a no-op
+    pulled = HILPolicy.pull(store, "d1-test", tmp_path / "pulled")
+    task = Task(ORIGINAL, "1x1")
+    np.testing.assert_array_equal(
+        pulled.rollout(task, stand_pose()).pose_world, policy.rollout(task, stand_pose()).pose_world
+    )
+    (d / "metrics.json").write_text('{"edited": true}')
+    from hil.skills.policy import write_manifest
+
+    write_manifest(d)
+    with pytest.raises(ValueError, match="different bytes"):
+        HILPolicy.push(d, store, "d1-test")
