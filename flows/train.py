@@ -41,6 +41,7 @@ def track_task(params: Params, result: dict[str, Any]) -> int | None:
 def write_outputs_task(
     results: list[dict[str, Any]], metrics_path: str | None, plots_path: str | None
 ) -> dict[str, str]:
+    """Write the DVC metrics JSON and the epochs plot CSV."""
     from hil.train import write_train_outputs
 
     return write_train_outputs(results, metrics_path, plots_path)

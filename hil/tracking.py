@@ -82,6 +82,7 @@ class Tracker:
         return str(client.create_run(self._exp_id, tags=t, run_name=name).info.run_id)
 
     def end(self, run_id: str | None, failed: bool = False) -> None:
+        """Close a run (FINISHED, or FAILED)."""
         if run_id is not None:
             self._setup().set_terminated(run_id, status="FAILED" if failed else "FINISHED")
 
@@ -96,6 +97,7 @@ class Tracker:
             self._setup().log_batch(run_id, params=items[i : i + 100])
 
     def log_metrics(self, run_id: str | None, metrics: dict[str, float], step: int = 0) -> None:
+        """Log scalar metrics at ``step`` (``None`` values skipped)."""
         if run_id is None:
             return
         self.log_series(run_id, {k: [float(v)] for k, v in metrics.items() if v is not None}, first_step=step)
@@ -116,10 +118,12 @@ class Tracker:
             self._setup().log_batch(run_id, metrics=items[i : i + 1000])
 
     def log_artifacts(self, run_id: str | None, local_dir: Path, artifact_path: str | None = None) -> None:
+        """Copy a directory's files into the run's artifacts (plain files)."""
         if run_id is not None:
             self._setup().log_artifacts(run_id, str(local_dir), artifact_path)
 
     def log_artifact(self, run_id: str | None, local_file: Path, artifact_path: str | None = None) -> None:
+        """Copy one file into the run's artifacts."""
         if run_id is not None:
             self._setup().log_artifact(run_id, str(local_file), artifact_path)
 

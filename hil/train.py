@@ -65,10 +65,12 @@ class Dataset:
 
     @property
     def content_hash(self) -> str:
+        """The dataset manifest's ``content_hash`` (``unknown`` if absent)."""
         return str(self.manifest.get("content_hash", "unknown"))
 
     @property
     def calibration_id(self) -> str:
+        """The calibration the dataset was assembled with (``unknown`` if absent)."""
         return str(self.manifest.get("calibration_id", "unknown"))
 
 
@@ -213,14 +215,17 @@ class _SqErr:
         self.n: dict[str, int] = {}
 
     def add(self, key: str, pred: Array, true: Array) -> None:
+        """Add the errors of ``pred`` against ``true`` (``(..., 7)`` arrays) under ``key``."""
         e = np.sum((np.asarray(pred)[..., :3] - np.asarray(true)[..., :3]) ** 2, axis=-1)
         self.sum[key] = self.sum.get(key, 0.0) + float(e.sum())
         self.n[key] = self.n.get(key, 0) + int(e.size)
 
     def rmse(self, key: str) -> float:
+        """Position RMSE (m) of ``key``."""
         return float(np.sqrt(self.sum[key] / self.n[key]))
 
     def total(self, keys: Sequence[str]) -> float:
+        """Position RMSE (m) pooled over ``keys`` (weighted by their point counts)."""
         return float(np.sqrt(sum(self.sum[k] for k in keys) / sum(self.n[k] for k in keys)))
 
 

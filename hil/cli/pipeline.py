@@ -68,9 +68,46 @@ def report(
     typer.echo(f"report: {page}")
 
 
+def task(
+    location: tuple[float, float, float] = typer.Option(
+        ..., "--location", help="upper-left corner of the cell, world m"
+    ),
+    tile: str = typer.Option("2x2", "--tile", help="tile size: 2x2 or 1x1"),
+    min_demos: int | None = typer.Option(
+        None, "--min-demos", min=1, help="related demos needed (default lake.min_demos)"
+    ),
+    trials: int | None = typer.Option(
+        None, "--trials", min=1, help="execution trials (default execute.trials)"
+    ),
+    lake: str | None = typer.Option(None, "--lake", help="lake URL (default $HIL_LAKE_URL or lake.url)"),
+    params_path: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """The paper's Fig. 2 for one task: lake lookup -> request demos if too few -> assemble -> train
+    (or reuse the lake's knowledge) -> execute -> report -> knowledge back to the lake."""
+    from hil.task import tile_spec
+
+    get_params(params_path, overrides)
+    with user_errors():
+        tile_spec(tile)
+        from flows.task import task_flow
+
+        result = task_flow(
+            location=list(location),
+            tile=tile,
+            min_demos=min_demos,
+            trials=trials,
+            params_path=str(params_path) if params_path else None,
+            overrides=overrides,
+            lake_url=lake,
+        )
+    typer.echo(json.dumps(result, indent=2, default=str))
+
+
 def register(app: typer.Typer) -> None:
     """Add the pipeline-level commands to the ``hil`` app."""
     app.command("demos")(demos)
     app.command("run")(run)
     app.command("serve")(serve)
     app.command("report")(report)
+    app.command("task")(task)

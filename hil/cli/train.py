@@ -59,4 +59,5 @@ def train(
 
 
 def register(app: typer.Typer) -> None:
+    """Add ``hil train`` to the app."""
     app.command("train")(train)

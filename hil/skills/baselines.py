@@ -102,6 +102,7 @@ class _CodecModel:
         return self._out(self._mean_y(c), rows)
 
     def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Arrays and JSON config to store the model (no pickle)."""
         tensors, codec_cfg = self.codec.state()
         return {**prefixed(tensors, "codec"), **prefixed(self.arrays, "model")}, {
             **self.config,
@@ -110,6 +111,7 @@ class _CodecModel:
 
     @classmethod
     def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> Any:
+        """Rebuild from what :meth:`state` returned (inverse of it)."""
         if config.get("kind") != cls.kind:
             raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
         codec = TrajectoryCodec.from_state(unprefixed(tensors, "codec"), config["codec"])
@@ -121,6 +123,7 @@ class _CodecModel:
 
     @classmethod
     def load(cls, directory: str | Path) -> Any:
+        """Inverse of :meth:`save` (no pickle involved)."""
         return cls.from_state(*load_state(directory))
 
 

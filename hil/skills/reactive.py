@@ -126,14 +126,17 @@ class TrajectoryCodec:
 
     @property
     def n_steps(self) -> int:
+        """Steps per trajectory."""
         return int(self.mean.shape[0])
 
     @property
     def dim(self) -> int:
+        """Values per step (e.g. 7 for a pose)."""
         return int(self.mean.shape[1])
 
     @property
     def n_ctx(self) -> int:
+        """Context columns (0 without context)."""
         return int(self.ctx_mean.shape[0])
 
     @classmethod
@@ -224,6 +227,7 @@ class TrajectoryCodec:
         return (c - self.ctx_mean) / self.ctx_std
 
     def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Arrays and JSON config to store the model (no pickle)."""
         tensors = {
             "mean": self.mean,
             "std": self.std,
@@ -236,6 +240,7 @@ class TrajectoryCodec:
 
     @classmethod
     def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> TrajectoryCodec:
+        """Rebuild from what :meth:`state` returned (inverse of it)."""
         qs = config.get("quat_slice")
         return cls(
             tensors["mean"],
@@ -294,6 +299,7 @@ def ridge_fit(c: Array, y: Array, ridge: float | str, weights: Array | None = No
     pen[-1, -1] = 0.0
 
     def solve(lam: float) -> tuple[Array, Array]:
+        """Slopes+intercept ``(n_ctx + 1, k)`` and the hat-matrix factor for lambda."""
         A = X.T @ X + lam * n * pen + 1e-12 * np.eye(X.shape[1])
         return np.linalg.solve(A, X.T @ y), np.linalg.solve(A, X.T)
 
@@ -364,10 +370,12 @@ def _build_net(
             self.latent = latent
 
         def encode(self, y: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            """Posterior mean and log-variance ``(n, latent)`` of standardised ``y`` given ``c``."""
             h = self.enc(torch.cat([y, c], dim=1))
             return h[:, : self.latent], h[:, self.latent :].clamp(-12.0, 6.0)
 
         def decode(self, z: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+            """Standardised trajectories ``(n, n_steps * dim)`` from latents and context."""
             out = self.dec(torch.cat([z, c], dim=1) if self.dec_ctx else z)
             if self.centered:
                 z0 = torch.zeros_like(z)
@@ -613,6 +621,7 @@ class ReactiveSkill:
 
     @classmethod
     def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> ReactiveSkill:
+        """Rebuild from what :meth:`state` returned (inverse of it)."""
         import torch
 
         if config.get("kind") != cls.kind:

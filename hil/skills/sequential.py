@@ -78,12 +78,15 @@ def _build_gru(n_in: int, hidden: int, n_out: int) -> Any:
     from torch import nn
 
     class GRUSeq(nn.Module):
+        """One GRU layer and a linear head over the next-token vocabulary."""
+
         def __init__(self) -> None:
             super().__init__()
             self.gru = nn.GRU(n_in, hidden, batch_first=True)
             self.head = nn.Linear(hidden, n_out)
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
+            """Logits ``(batch, steps, vocab)`` from inputs ``(batch, steps, n_in)``."""
             h, _ = self.gru(x)
             return self.head(h)
 
@@ -107,6 +110,7 @@ class SequentialSkill:
 
     @property
     def n_in_tokens(self) -> int:
+        """Width of the one-hot token input (START shares END's slot)."""
         return len(self.vocab)  # START takes the slot of END (END is never an input)
 
     def _inputs(self, seq: Sequence[str], feats: Array) -> Array:
@@ -229,6 +233,7 @@ class SequentialSkill:
         return float((pred[mask] == y[mask]).double().mean())
 
     def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Arrays and JSON config to store the model (no pickle)."""
         out = {f"net.{k}": v.detach().cpu().numpy().copy() for k, v in self.net.state_dict().items()}
         out["feat_mean"] = self.feat_mean
         out["feat_std"] = self.feat_std
@@ -236,6 +241,7 @@ class SequentialSkill:
 
     @classmethod
     def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> SequentialSkill:
+        """Rebuild from what :meth:`state` returned (inverse of it)."""
         import torch
 
         if config.get("kind") != cls.kind:
@@ -250,10 +256,12 @@ class SequentialSkill:
         return cls(net, vocab, tensors["feat_mean"], tensors["feat_std"], cfg)
 
     def save(self, directory: str | Path) -> None:
+        """Write ``model.safetensors`` + ``model.json`` to ``directory``."""
         save_state(directory, *self.state())
 
     @classmethod
     def load(cls, directory: str | Path) -> SequentialSkill:
+        """Inverse of :meth:`save` (no pickle involved)."""
         return cls.from_state(*load_state(directory))
 
 
@@ -323,6 +331,7 @@ class HMMSequencer:
         return dict(zip(self.vocab, (probs / probs.sum()).tolist(), strict=True))
 
     def predict_next(self, history: Sequence[str], features: ArrayLike | None = None) -> str:
+        """The most likely next primitive name, or :data:`END` (features ignored)."""
         p = self.predict_proba(history)
         return max(p, key=lambda k: p[k])
 
@@ -338,21 +347,25 @@ class HMMSequencer:
         return hits / max(total, 1)
 
     def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Arrays and JSON config to store the model (no pickle)."""
         t = {"startprob": self.startprob, "transmat": self.transmat, "emission": self.emission}
         return t, {**self.config, "vocab": self.vocab}
 
     @classmethod
     def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> HMMSequencer:
+        """Rebuild from what :meth:`state` returned (inverse of it)."""
         if config.get("kind") != cls.kind:
             raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
         cfg = {k: v for k, v in config.items() if k != "vocab"}
         return cls(tensors["startprob"], tensors["transmat"], tensors["emission"], list(config["vocab"]), cfg)
 
     def save(self, directory: str | Path) -> None:
+        """Write ``model.safetensors`` + ``model.json`` to ``directory``."""
         save_state(directory, *self.state())
 
     @classmethod
     def load(cls, directory: str | Path) -> HMMSequencer:
+        """Inverse of :meth:`save` (no pickle involved)."""
         return cls.from_state(*load_state(directory))
 
 

@@ -1,0 +1,125 @@
+"""The task workflow of the paper's Fig. 2, as library functions the ``task`` flow composes.
+
+A robot identifies a task (cell location + tile) -> asks the lake for related demonstrations ->
+if there are not enough, requests new ones from a training environment (on the embedded default the
+simulated one records and pushes them; the request and who answered it are stored in the lake under
+``requests/``) -> assembles a federated dataset for this task from every demonstration near it
+(any tile size: heterogeneous but related) -> trains, unless the lake already holds knowledge learned
+from exactly this dataset (same content hash), which is then reused -> executes -> reports ->
+pushes the knowledge back to the lake.
+
+Everything for one task lives under ``data/tasks/<name>/`` so it never overwrites the pipeline's
+own stage outputs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from hil import __version__, paths
+from hil.config import DemoSet, Params
+
+REQUEST_SITE = "dtec-sim"
+REQUEST_DEMONSTRATOR = "sim-worker"
+
+
+def task_name(location: tuple[float, float, float], tile: str) -> str:
+    """A stable, readable name for a task: ``task-2x2-3.500-1.500-2.000``."""
+    return f"task-{tile}-{location[0]:.3f}-{location[1]:.3f}-{location[2]:.3f}"
+
+
+def task_dir(name: str) -> Path:
+    return paths.data_dir() / "tasks" / name
+
+
+def dataset_override(name: str, location: tuple[float, float, float], tile: str, radius: float) -> str:
+    """A ``--set`` override declaring the task's dataset: every demo within ``radius`` m, any tile."""
+    loc = ", ".join(f"{v:.6g}" for v in location)
+    return f"assemble.datasets.{name}={{near: [{loc}], radius_m: {radius}, target: [{loc}], target_tile: {tile}}}"
+
+
+@dataclass(frozen=True)
+class Request:
+    """A request for new demonstrations, and who answered it."""
+
+    request_id: str
+    task: dict[str, Any]
+    count: int
+    answered_by: dict[str, str]
+    bags: list[str]
+    requested_at: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "request_id": self.request_id,
+            "task": self.task,
+            "count": self.count,
+            "answered_by": self.answered_by,
+            "bags": self.bags,
+            "requested_at": self.requested_at,
+            "software_version": __version__,
+        }
+
+
+def record_request(
+    params: Params, location: tuple[float, float, float], tile: str, count: int, have: int, out_dir: Path
+) -> Request:
+    """Record ``count`` new demonstrations of the task with the simulated training environment.
+
+    The seed depends on the task and on how many related demos the lake already had, so a later
+    request for the same task records different demonstrations (new content, new lake objects).
+    """
+    from hil.capture.record import record_set
+
+    key = json.dumps({"location": location, "tile": tile, "have": have}, sort_keys=True)
+    digest = hashlib.sha256(key.encode()).hexdigest()
+    seed = int(digest[:8], 16)
+    s = DemoSet(
+        name=f"request-{digest[:10]}",
+        location=location,
+        tile=tile,  # type: ignore[arg-type]
+        count=count,
+        seed=seed,
+        site=REQUEST_SITE,
+        demonstrator=REQUEST_DEMONSTRATOR,
+    )
+    bags = record_set(params, s, out_dir / s.name)
+    return Request(
+        request_id=digest[:16],
+        task={"location": list(location), "tile": tile},
+        count=count,
+        answered_by={
+            "environment": "simulated training environment (hil.capture)",
+            "site": s.site,
+            "demonstrator": s.demonstrator,
+        },
+        bags=[str(b) for b in bags],
+        requested_at=datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z"),
+    )
+
+
+def find_knowledge(store: Any, content_hash: str) -> str | None:
+    """The lake's ``knowledge/<model_id>`` learned from a dataset with ``content_hash``, if any."""
+    from hil.lake import get_json
+
+    for key in store.list("knowledge/"):
+        if key.endswith("/metrics.json"):
+            metrics = get_json(store, key)
+            if isinstance(metrics, dict) and metrics.get("content_hash") == content_hash:
+                return key[len("knowledge/") : -len("/metrics.json")]
+    return None
+
+
+def reuse_knowledge(store: Any, model_id: str, out_dir: Path) -> Path:
+    """Download ``knowledge/<model_id>/`` into ``out_dir`` and verify it loads (manifest checked)."""
+    from hil.lake import get_tree
+    from hil.skills.policy import HILPolicy
+
+    get_tree(store, f"knowledge/{model_id}", out_dir)
+    HILPolicy.load(out_dir)
+    return out_dir
