@@ -88,3 +88,75 @@ stages:
       - trajectory.steps_per_primitive
     outs:
       - data/datasets
+
+  train:
+    cmd: hil train --out data/models
+    deps:
+      - hil/train.py
+      - hil/tracking.py
+      - hil/skills/reactive.py
+      - hil/skills/sequential.py
+      - hil/skills/baselines.py
+      - hil/skills/policy.py
+      - flows/train.py
+      - data/datasets
+    params:
+      - train.datasets
+      - train.epochs
+      - train.latent_dim
+      - train.hidden
+      - train.lr
+      - train.beta
+      - train.batch_size
+      - train.folds
+      - train.seed
+      - train.gru_hidden
+      - train.gru_epochs
+      - train.samples
+    outs:
+      - data/models
+      - data/lake/knowledge:
+          persist: true
+    metrics:
+      - data/metrics/train.json:
+          cache: false
+    plots:
+      - data/plots/train_error_vs_epochs.csv:
+          cache: false
+          x: epoch
+          y: train_rmse_m
+          template: linear
+
+  execute:
+    cmd: hil execute --models data/models --out data/eval
+    deps:
+      - hil/robot/kinematics.py
+      - hil/robot/sim.py
+      - hil/robot/execute.py
+      - hil/trajectory.py
+      - hil/task.py
+      - flows/execute.py
+      - data/models
+    params:
+      - execute
+      - trajectory.filter
+      - trajectory.window
+      - trajectory.threshold_m
+    outs:
+      - data/eval
+    metrics:
+      - data/metrics/execution.json:
+          cache: false
+
+  report:
+    cmd: hil report
+    deps:
+      - hil/evaluate.py
+      - data/metrics/train.json
+      - data/metrics/execution.json
+      - data/calibration
+      - data/datasets
+      - data/models
+      - data/eval
+    outs:
+      - reports

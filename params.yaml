@@ -96,10 +96,21 @@ execute:
   calibration_noise_m: 0.0005
   success_tolerance_m: 0.005
   level_tolerance_deg: 1.0
+  stand: [2.6, 0.9, 1.9]   # the robot's pick-up stand (tile centre); the worker's (2.0, 0.4, 1.0) is out of reach tool-up
+  control_rate_hz: 20.0    # IK waypoints per second of object path
+  approach_m: 0.12         # tool comes up to the tile from below, and retracts, this far
+  approach_s: 1.0
   robot:
     urdf: null             # null = the shipped KUKA KR120 R2500 PRO
     base: [3.2, 0.7, 0.0]
     base_yaw_deg: 0.0
     tool_frame: tool0
-    tcp_offset_m: 0.2
+    tcp_offset_m: 0.05     # suction plate; 0.2 cannot seat the tile at (2.95,1.5,2.0) from this base (A3 limit)
     seed_deg: [-107.0, -16.0, -114.0, 0.0, 40.0, 107.0]
+    wrist_joint: 4         # A5: |A5| < wrist_singular_deg is reported as a wrist singularity
+    wrist_singular_deg: 2.0
+    limit_margin_deg: 1.0
+    max_jump_deg: 15.0     # larger joint step between IK waypoints = branch switch (unreachable)
+    ik_tolerance_m: 1.0e-5
+    velocity_scale: 0.9    # share of the URDF joint velocity limits used by the time parameterisation
+    joint_force_nm: 20000.0

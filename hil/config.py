@@ -183,7 +183,7 @@ class RobotParams(_Section):
     base: Vec3 = (3.2, 0.7, 0.0)
     base_yaw_deg: float = 0.0
     tool_frame: str = "tool0"
-    tcp_offset_m: float = Field(0.2, ge=0)
+    tcp_offset_m: float = Field(0.05, ge=0)  # 0.2 puts the final seat past A3 (-130 deg) at the default base
     seed_deg: tuple[float, float, float, float, float, float] = (-107.0, -16.0, -114.0, 0.0, 40.0, 107.0)
     wrist_joint: int | None = Field(4, ge=0)  # index of the wrist-bend joint (A5) for singularity checks
     wrist_singular_deg: float = Field(2.0, ge=0)
@@ -207,7 +207,7 @@ class ExecuteParams(_Section):
     level_tolerance_deg: float = Field(1.0, gt=0)
     # The robot's pick-up stand (tile centre, world, m). Not the DTEC worker's stand at (2.0, 0.4, 1.0):
     # the KR120 cannot hold a tile tool-z-up that low (A5 would pass 130 deg), see hil/robot/execute.py.
-    stand: Vec3 = (2.3, 1.7, 1.5)
+    stand: Vec3 = (2.6, 0.9, 1.9)
     control_rate_hz: float = Field(20.0, gt=0)  # IK waypoints per second of the object path
     approach_m: float = Field(0.12, gt=0)  # the tool comes up to the tile (and retracts) this far, along z
     approach_s: float = Field(1.0, gt=0)

@@ -22,9 +22,11 @@ def execute(
     trials: int | None = typer.Option(None, "--trials", min=1, help="trials (default: execute.trials)"),
     seed: int | None = typer.Option(None, "--seed", help="trial seed (default: execute.seed)"),
     out: Path | None = typer.Option(None, "--out", help="output directory (execution.json, frames/)"),
-    models: Path | None = typer.Option(None, "--models", help="stage mode: models dir (default: data/models)"),
+    models: Path | None = typer.Option(
+        None, "--models", help="stage mode: models dir (default: data/models)"
+    ),
     metrics: Path | None = typer.Option(None, "--metrics", help="stage mode: metrics JSON path"),
-    render: bool = typer.Option(False, "--render", help="render key frames of trial 0 to <out>/frames/"),
+    render: bool = typer.Option(False, "--render", help="render key frames of every trial to <out>/frames/"),
     params_path: Path | None = ParamsOpt,
     overrides: list[str] | None = SetOpt,
 ) -> None:
@@ -33,7 +35,7 @@ def execute(
     With --location: one task from --model or --demo, results in <out>/execution.json. Without it:
     the Table-3 stage over execute.datasets x execute.locations (data/metrics/execution.json).
     """
-    params = get_params(params_path, overrides)
+    get_params(params_path, overrides)
     if location is not None:
         if out is None:
             fail("--out is required with --location", code=2)

@@ -30,9 +30,9 @@ from numpy.typing import NDArray
 from hil.config import ExecuteParams, Params, TrajectoryParams
 from hil.geometry import Array, matrix_to_quat, quat_mul, quat_to_matrix, rot_z
 from hil.robot.sim import (
+    FAILURE_REASONS,
     JOINT_LIMIT,
     UNREACHABLE,
-    FAILURE_REASONS,
     CeilingScene,
     failure_reason,
     score_placement,
@@ -208,7 +208,7 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
     robot = ep.robot
     T_obj = pose_to_matrix(path.pose_world)
     rate = ep.control_rate_hz
-    n_app = max(2, int(round(ep.approach_s * rate)))
+    n_app = max(2, round(ep.approach_s * rate))
     approach = _linear_tcp(T_obj[0], -ep.approach_m, n_app)[::-1]
     retract = _linear_tcp(T_obj[-1], -ep.approach_m, n_app)
     T_all = np.concatenate([approach, T_obj[1:], retract[1:]])
@@ -223,7 +223,9 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
     lower = path.first("lower")
     transit_end = grasp + (lower if lower is not None else len(path.t) - 1)
     release = grasp + len(path.t) - 1
-    traj = kin.ik_path(T_all, tol=robot.ik_tolerance_m, max_jump_rad=math.radians(robot.max_jump_deg), rng=rng)
+    traj = kin.ik_path(
+        T_all, tol=robot.ik_tolerance_m, max_jump_rad=math.radians(robot.max_jump_deg), rng=rng
+    )
     plan = Plan(
         q=traj.q,
         t=t_all,
@@ -241,7 +243,9 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
         free = kin.ik(T_all[i], seed, tol=robot.ik_tolerance_m, respect_limits=False, restarts=6, rng=rng)
         plan.reason = JOINT_LIMIT if free.success else UNREACHABLE
         where = "approach" if i < grasp else ("retract" if i > release else str(path.primitive[i - grasp]))
-        plan.detail = f"{len(traj.failed)} waypoints without IK solution, first at {where} (t={t_all[i]:.2f} s)"
+        plan.detail = (
+            f"{len(traj.failed)} waypoints without IK solution, first at {where} (t={t_all[i]:.2f} s)"
+        )
         return plan
     if traj.jumps:
         plan.reason = UNREACHABLE
@@ -449,7 +453,7 @@ def trial_specs(
                 path_primitive=[str(s) for s in path.primitive],
                 pickup_pose=pickup,
                 params=params.model_dump(mode="json"),
-                render_dir=str(render_dir) if render_dir is not None and i == 0 else None,
+                render_dir=str(render_dir) if render_dir is not None else None,
             )
         )
     return specs
@@ -491,16 +495,22 @@ def replay_source(params: Params, task: Task, demo: str) -> Any:
 
 
 def _bag_path(bag: Path) -> ObjectPath:
+    """A bag's tile path (:func:`hil.ingest.read_bag`); it must already be in the world frame."""
     if not bag.exists():
         raise FileNotFoundError(f"--demo: no such bag {bag}")
     from hil import ingest
 
-    table = ingest.read_bag(bag) if hasattr(ingest, "read_bag") else None
-    if table is None:
-        raise ValueError(f"--demo {bag}: hil.ingest has no read_bag(); replay a simulated demo (--demo sim)")
-    df = table[0] if isinstance(table, tuple) else table
+    df = ingest.read_bag(bag)
+    frames = sorted({str(f) for f in df["frame"].unique()}) if "frame" in df.columns else []
+    if frames and frames != ["world"]:
+        raise ValueError(
+            f"--demo {bag}: poses are in frame(s) {frames}, not 'world'; replay needs the calibrated "
+            "world-frame path (use a dataset's demo or --demo sim[:SEED])"
+        )
     cols = ["x", "y", "z", "qx", "qy", "qz", "qw"]
-    return ObjectPath(df["t"].to_numpy(float), df[cols].to_numpy(float), df["primitive"].astype(str).to_numpy())
+    return ObjectPath(
+        df["t"].to_numpy(float), df[cols].to_numpy(float), df["primitive"].astype(str).to_numpy()
+    )
 
 
 def policy_source(model_dir: Path) -> Any:
@@ -622,13 +632,16 @@ def run_execute(
     return {"table3": table, "metrics": str(metrics)}
 
 
-def replay_admissible(demo_world_poses: Array, task: Task, params: Params | None = None) -> bool:
+def replay_admissible(
+    demo_world_poses: Array, task: Task, params: Params | None = None, check_collisions: bool = True
+) -> bool:
     """Whether the robot can execute this (transformed) demonstration at ``task``.
 
     ``demo_world_poses (n, 7)`` is the tile path in the world (tile held: no ``approach`` samples).
     Admissible = every pose has an IK solution within the joint limits on one continuous branch
-    (from the robot's approach from below to its retract). Kinematic only (no physics), so dataset
-    assembly can call it per demo: about 10-30 ms for a resampled demonstration.
+    (from the robot's approach from below to its retract) and, with ``check_collisions``, no robot
+    link penetrates the task's T-bar grid at any waypoint (kinematic check, no physics). About
+    0.05-0.2 s per resampled demonstration.
     """
     params = params or Params()
     poses = np.asarray(demo_world_poses, dtype=float)
@@ -637,4 +650,10 @@ def replay_admissible(demo_world_poses: Array, task: Task, params: Params | None
     n = len(poses)
     path = ObjectPath(np.arange(n) / params.execute.control_rate_hz, poses, np.full(n, "transport"))
     plan = plan_path(_kinematics(params), path, params.execute)
-    return plan.reason is None
+    if plan.reason is not None:
+        return False
+    if not check_collisions:
+        return True
+    with CeilingScene(task, params.execute.robot, None) as scene:
+        clearance, _ = scene.robot_grid_clearance(plan.q)
+    return clearance >= 0.0

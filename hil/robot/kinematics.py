@@ -107,7 +107,9 @@ class Kinematics:
         self.model = pin.buildModelFromUrdf(str(urdf))
         if not self.model.existFrame(tool_frame):
             names = [f.name for f in self.model.frames]
-            raise ValueError(f"robot.tool_frame: {tool_frame!r} is not a frame of {urdf.name}; frames: {names}")
+            raise ValueError(
+                f"robot.tool_frame: {tool_frame!r} is not a frame of {urdf.name}; frames: {names}"
+            )
         tool_id = self.model.getFrameId(tool_frame)
         tool = self.model.frames[tool_id]
         # The TCP is a frame of the model, so FK and Jacobians come straight from Pinocchio.
@@ -213,7 +215,7 @@ class Kinematics:
         T_world_tcp: Array,
         *,
         tol: float = 1e-5,
-        starts: int = 48,
+        starts: int = 16,
         rng: np.random.Generator | None = None,
     ) -> IKResult:
         """IK without a good seed: the nominal seed first, then uniform random seeds within the limits.
@@ -287,9 +289,7 @@ class Kinematics:
         pe, re = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
         return IKResult(q, ok, float(np.linalg.norm(err)), pe, re, it, restarts, self._limit_set(q))
 
-    def _limit_aware(
-        self, q: Array, dq: Array, J: Array, err: Array, lam: float
-    ) -> Array:
+    def _limit_aware(self, q: Array, dq: Array, J: Array, err: Array, lam: float) -> Array:
         """Pin joints that ``dq`` pushes past a limit and re-solve the step with the free joints."""
         pinned = np.zeros(self.nq, dtype=bool)
         for _ in range(self.nq):
@@ -348,9 +348,13 @@ class Kinematics:
             if i == 0 and q_start is None and respect_limits:
                 r = self.ik_global(T[i], tol=tol, rng=rng)
             else:
-                r = self.ik(T[i], prev, tol=tol, restarts=0 if i else 4, respect_limits=respect_limits, rng=rng)
+                r = self.ik(
+                    T[i], prev, tol=tol, restarts=0 if i else 4, respect_limits=respect_limits, rng=rng
+                )
             if not r.success and i:
-                r = self.ik(T[i], prev, tol=tol, max_iter=200, restarts=2, respect_limits=respect_limits, rng=rng)
+                r = self.ik(
+                    T[i], prev, tol=tol, max_iter=200, restarts=2, respect_limits=respect_limits, rng=rng
+                )
             q[i], success[i], residual[i] = r.q, r.success, r.residual
             if i and r.success and float(np.max(np.abs(r.q - prev))) > max_jump_rad:
                 jumps.append(i)
@@ -360,7 +364,9 @@ class Kinematics:
         near = np.any((q <= self.lower + m) | (q >= self.upper - m), axis=1)
         singular: list[int] = []
         if self.wrist_joint is not None:
-            singular = [int(i) for i in np.flatnonzero(np.abs(q[:, self.wrist_joint]) < self.wrist_singular_rad)]
+            singular = [
+                int(i) for i in np.flatnonzero(np.abs(q[:, self.wrist_joint]) < self.wrist_singular_rad)
+            ]
         return JointTrajectory(
             q=q,
             success=success,

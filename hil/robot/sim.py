@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.geometry import Array, quat_angle, quat_to_matrix, tilt_angle
+from hil.geometry import Array, quat_to_matrix, tilt_angle
 from hil.task import Task
 
 # Failure reasons: exact strings, used in reports and metrics.
@@ -57,7 +57,7 @@ def _quiet_stdout() -> Iterator[None]:
 class SceneConfig:
     """Physics settings of the scene (SI units)."""
 
-    timestep: float = 1.0 / 240.0
+    timestep: float = 1.0 / 120.0  # 240 Hz doubles the cost for no change in the seated pose (tests)
     joint_force_nm: float = 20000.0
     position_gain: float = 0.3
     velocity_gain: float = 1.0
@@ -65,7 +65,7 @@ class SceneConfig:
     grid_friction: float = 0.5
     grasp_force_n: float = 20000.0
     settle_s: float = 0.6
-    contact_every: int = 2  # contact queries every k physics steps (contacts last longer than that)
+    contact_every: int = 1  # contact queries every k physics steps (contacts last longer than that)
     penetration_m: float = 1e-4  # a contact this deep (or deeper) counts; grazing manifolds do not
 
 
@@ -152,7 +152,8 @@ def failure_reason(result: SimResult, placement: Placement) -> str | None:
 class CeilingScene:
     """A pybullet world with the arm at its base, the task's T-bar grid, a stand and a tile.
 
-    ``stand_pose`` ``(7,)`` is the tile's nominal pose on the stand (the stand is built under it);
+    ``stand_pose`` ``(7,)`` is the tile's nominal pose on the stand (the stand is built under it and
+    the tile placed on it); None builds no stand and leaves the tile to :meth:`place_tile`;
     ``robot`` is a :class:`hil.config.RobotParams`. Use as a context manager or call :meth:`close`.
     """
 
@@ -160,7 +161,7 @@ class CeilingScene:
         self,
         task: Task,
         robot: Any,
-        stand_pose: Array,
+        stand_pose: Array | None,
         *,
         config: SceneConfig | None = None,
         gui: bool = False,
@@ -204,10 +205,11 @@ class CeilingScene:
         self.tool = self.link_index[robot.tool_frame]
         self.tcp_offset = float(robot.tcp_offset_m)
         self.grid = self._build_grid()
-        self.stand = self._build_stand(np.asarray(stand_pose, dtype=float))
+        self.stand = self._build_stand(np.asarray(stand_pose, dtype=float)) if stand_pose is not None else -1
         self.tile = self._build_tile()
         self.grasp: int | None = None
-        self.place_tile(np.asarray(stand_pose, dtype=float))
+        if stand_pose is not None:
+            self.place_tile(np.asarray(stand_pose, dtype=float))
 
     # ------------------------------------------------------------------ building
     def _build_grid(self) -> int:
@@ -268,7 +270,9 @@ class CeilingScene:
         spec = self.task.spec
         half = [spec.side / 2, spec.side / 2, spec.thickness / 2]
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
-        visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=[0.95, 0.93, 0.85, 1.0], physicsClientId=c)
+        visual = p.createVisualShape(
+            p.GEOM_BOX, halfExtents=half, rgbaColor=[0.95, 0.93, 0.85, 1.0], physicsClientId=c
+        )
         body = p.createMultiBody(spec.mass, shape, visual, physicsClientId=c)
         p.changeDynamics(body, -1, lateralFriction=self.cfg.tile_friction, physicsClientId=c)
         return int(body)
@@ -277,7 +281,9 @@ class CeilingScene:
     def place_tile(self, pose: Array) -> None:
         """Put the tile at world ``pose`` ``(7,)``, at rest."""
         pose = np.asarray(pose, dtype=float)
-        self.p.resetBasePositionAndOrientation(self.tile, pose[:3].tolist(), pose[3:7].tolist(), physicsClientId=self.client)
+        self.p.resetBasePositionAndOrientation(
+            self.tile, pose[:3].tolist(), pose[3:7].tolist(), physicsClientId=self.client
+        )
         self.p.resetBaseVelocity(self.tile, [0, 0, 0], [0, 0, 0], physicsClientId=self.client)
 
     def set_robot(self, q: Array) -> None:
@@ -297,7 +303,9 @@ class CeilingScene:
 
     def link_pose(self, name: str) -> Array:
         """World pose ``(7,)`` of robot link ``name`` (pybullet FK of the current state)."""
-        st = self.p.getLinkState(self.robot, self.link_index[name], computeForwardKinematics=True, physicsClientId=self.client)
+        st = self.p.getLinkState(
+            self.robot, self.link_index[name], computeForwardKinematics=True, physicsClientId=self.client
+        )
         return np.array([*st[4], *st[5]], dtype=float)
 
     def attach(self) -> None:
@@ -357,8 +365,8 @@ class CeilingScene:
         qd = np.gradient(q, t, axis=0) if len(t) > 1 else np.zeros_like(q)
         res = SimResult(final_tile_pose=self.tile_pose())
         dt = cfg.timestep
-        n_steps = int(math.ceil(t[-1] / dt)) + 1
-        settle_steps = int(math.ceil(cfg.settle_s / dt))
+        n_steps = math.ceil(t[-1] / dt) + 1
+        settle_steps = math.ceil(cfg.settle_s / dt)
         forces = [cfg.joint_force_nm] * len(self.arm)
         kp = [cfg.position_gain] * len(self.arm)
         kd = [cfg.velocity_gain] * len(self.arm)
@@ -392,7 +400,7 @@ class CeilingScene:
             if step % cfg.contact_every == 0:
                 if len(res.robot_grid_contacts) < max_contacts:
                     res.robot_grid_contacts += self._contacts(self.robot, self.grid, now, self.link_name)
-                if len(res.robot_stand_contacts) < max_contacts:
+                if self.stand >= 0 and len(res.robot_stand_contacts) < max_contacts:
                     res.robot_stand_contacts += self._contacts(self.robot, self.stand, now, self.link_name)
                 if k < transit_end and len(res.tile_grid_transit_contacts) < max_contacts:
                     res.tile_grid_transit_contacts += self._contacts(self.tile, self.grid, now, None)
@@ -408,8 +416,24 @@ class CeilingScene:
         res.wall_s = time.perf_counter() - wall0
         return res
 
+    def robot_grid_clearance(self, q: Array, probe_m: float = 0.1) -> tuple[float, int]:
+        """Kinematic check of a joint path ``q (n, nq)``: smallest robot-grid distance (m) and where.
+
+        Distances beyond ``probe_m`` are reported as ``probe_m``; a negative value is penetration.
+        No physics is stepped (the robot is reset to each configuration).
+        """
+        best, where = probe_m, -1
+        for i, qi in enumerate(np.asarray(q, dtype=float)):
+            self.set_robot(qi)
+            for cp in self.p.getClosestPoints(self.robot, self.grid, probe_m, physicsClientId=self.client):
+                if cp[8] < best:
+                    best, where = float(cp[8]), i
+        return best, where
+
     # ------------------------------------------------------------------ rendering
-    def render(self, path: str | Path, *, width: int = 480, height: int = 360, target: Array | None = None) -> Path:
+    def render(
+        self, path: str | Path, *, width: int = 480, height: int = 360, target: Array | None = None
+    ) -> Path:
         """Render the scene with pybullet's TinyRenderer to a PNG, looking up at the cell from below."""
         import matplotlib.image as mpimg
 
@@ -419,7 +443,9 @@ class CeilingScene:
             cameraTargetPosition=look.tolist(), distance=3.2, yaw=-60.0, pitch=12.0, roll=0.0, upAxisIndex=2,
             physicsClientId=c,
         )  # fmt: skip
-        proj = p.computeProjectionMatrixFOV(fov=55.0, aspect=width / height, nearVal=0.05, farVal=20.0, physicsClientId=c)
+        proj = p.computeProjectionMatrixFOV(
+            fov=55.0, aspect=width / height, nearVal=0.05, farVal=20.0, physicsClientId=c
+        )
         _, _, rgba, _, _ = p.getCameraImage(
             width, height, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=c
         )
@@ -439,8 +465,3 @@ class CeilingScene:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def angle_between(a: Array, b: Array) -> float:
-    """Rotation angle (rad) between world orientations ``a`` and ``b`` ``(4,)`` (xyzw)."""
-    return float(quat_angle(a, b))

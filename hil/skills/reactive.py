@@ -283,7 +283,9 @@ def check_context(context: ArrayLike | None, n: int, n_ctx: int | None = None) -
     return c
 
 
-RIDGE_GRID = tuple(10.0**k for k in range(-5, 4))
+# Up to 1e6: in effect the intercept alone (the mean), which leave-one-out picks when the context
+# cannot be trusted (a handful of demos).
+RIDGE_GRID = tuple(10.0**k for k in range(-5, 7))
 
 
 def ridge_fit(c: Array, y: Array, ridge: float | str, weights: Array | None = None) -> tuple[Array, float]:

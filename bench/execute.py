@@ -1,0 +1,60 @@
+"""Execution benchmark: the Table-3 equivalent (dataset x location) over >= 50 simulated trials per cell.
+
+Uses the trained policies in data/models/<name>/ (from `hil train`); a dataset without one is run
+as a replay of a clean simulated demonstration at that location (marked ``replay``). Prints the
+table with the paper's numbers (5 trials per cell) beside ours and writes bench/results/execute.json.
+Usage: .venv/bin/python bench/execute.py [TRIALS]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hil import paths  # noqa: E402
+from hil.config import load_params  # noqa: E402
+from hil.robot.execute import run_execute  # noqa: E402
+
+
+def main() -> None:
+    trials = int(sys.argv[1]) if len(sys.argv) > 1 else 50
+    params = load_params(ROOT / "params.yaml", [f"execute.trials={trials}"])
+    runs = ROOT / "bench" / "results" / "execute_runs"
+    t0 = time.perf_counter()
+    res = run_execute(params, paths.models_dir(), runs, metrics=runs / "table3.json")
+    wall = time.perf_counter() - t0
+    table = res["table3"]
+    n_cells = sum(len(v) for v in table.values())
+    per_trial = wall / max(1, trials * n_cells)
+    print(
+        f"Table 3 equivalent: {trials} trials per cell, {params.execute.workers} workers, {wall:.1f} s total"
+    )
+    print(
+        f"{'dataset':<8}{'location':<10}{'source':<8}{'success':>9}{'ci95':>16}{'paper':>8}  failures (non-zero)  median err mm"
+    )
+    for name, locs in table.items():
+        for loc, r in locs.items():
+            fails = ", ".join(f"{k}={v}" for k, v in r["failures"].items() if v) or "-"
+            med = r["placement_error_m"]["median"]
+            paper = "-" if r["paper_success_rate"] is None else f"{100 * r['paper_success_rate']:.0f}%"
+            ci = f"[{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]%"
+            print(
+                f"{name:<8}{loc:<10}{r['source']:<8}{100 * r['success_rate']:>8.0f}%{ci:>16}{paper:>8}  {fails:<20} "
+                f"{'-' if med is None else f'{1000 * med:.2f}'}"
+            )
+    print(
+        f"wall time per trial (incl. process start-up, {params.execute.workers} workers): {per_trial:.2f} s"
+    )
+    out = ROOT / "bench" / "results" / "execute.json"
+    out.write_text(
+        json.dumps({"trials": trials, "wall_s": wall, "s_per_trial": per_trial, "table3": table}, indent=2)
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,123 @@
+"""Execution: trial variations, statistics, execution.json, replay admissibility, the flow."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.config import Params, load_params
+from hil.geometry import quat_to_matrix
+from hil.robot import execute as ex
+from hil.robot.sim import FAILURE_REASONS
+from hil.task import ORIGINAL_LOCATION, Task
+
+
+def _path(n: int = 50) -> ex.ObjectPath:
+    t = np.linspace(0, 5, n)
+    pose = np.zeros((n, 7))
+    pose[:, 0] = np.linspace(2.6, 3.25, n)
+    pose[:, 1] = 0.9
+    pose[:, 2] = np.linspace(1.9, 2.1, n)
+    pose[:, 6] = 1.0
+    prim = np.array(["lift"] * 10 + ["transport"] * 15 + ["tilt"] * 10 + ["insert"] * 10 + ["lower"] * 5)
+    return ex.ObjectPath(t, pose, prim)
+
+
+def test_wilson_interval_known_values() -> None:
+    lo, hi = ex.wilson_interval(4, 5)
+    assert lo == pytest.approx(0.3755, abs=1e-3) and hi == pytest.approx(0.9638, abs=1e-3)
+    assert ex.wilson_interval(0, 5)[0] == 0.0 and ex.wilson_interval(5, 5)[1] == 1.0
+
+
+def test_retarget_start_moves_pickup_and_keeps_the_grid_part() -> None:
+    path = _path()
+    start = path.pose_world[0].copy()
+    start[:2] += [0.01, -0.02]
+    yaw = math.radians(2.0)
+    start[3:7] = [0, 0, math.sin(yaw / 2), math.cos(yaw / 2)]
+    out = ex.retarget_start(path, start)
+    assert np.allclose(out.pose_world[0], start, atol=1e-12)
+    i = path.first("tilt")
+    assert i is not None
+    assert np.allclose(out.pose_world[i:], path.pose_world[i:], atol=1e-12)
+    R = quat_to_matrix(out.pose_world[5, 3:7])
+    assert 0 < math.atan2(R[1, 0], R[0, 0]) < yaw  # fading, not jumping
+
+
+def test_calibration_offset_fades_in_after_pickup() -> None:
+    path = _path()
+    d = np.array([0.0005, -0.0003, 0.0002])
+    out = ex.offset_after_pickup(path, d)
+    assert np.allclose(out.pose_world[0, :3], path.pose_world[0, :3])
+    assert np.allclose(out.pose_world[-1, :3] - path.pose_world[-1, :3], d)
+
+
+def test_object_path_validates_shapes() -> None:
+    with pytest.raises(ValueError, match="do not agree"):
+        ex.ObjectPath(np.arange(3.0), np.zeros((4, 7)), np.array(["a"] * 3))
+    with pytest.raises(ValueError, match="strictly increasing"):
+        ex.ObjectPath(np.zeros(3), np.zeros((3, 7)), np.array(["a"] * 3))
+
+
+def test_summarize_counts_reasons() -> None:
+    recs = [
+        ex.TrialRecord(trial=0, seed=1, success=True, reason=None, placement_error_m=0.001),
+        ex.TrialRecord(trial=1, seed=2, success=False, reason="misplaced", placement_error_m=0.008),
+        ex.TrialRecord(trial=2, seed=3, success=False, reason="unreachable"),
+    ]
+    s = ex.summarize(recs)
+    assert s["success_rate"] == pytest.approx(1 / 3)
+    assert s["failures"]["misplaced"] == 1 and s["failures"]["unreachable"] == 1
+    assert s["placement_error_m"] == {"median": pytest.approx(0.0045), "max": pytest.approx(0.008)}
+    assert set(s["failures"]) == set(FAILURE_REASONS)
+
+
+def test_execute_run_writes_execution_json(tmp_path: Path) -> None:
+    params = load_params(None, ["execute.workers=1"])
+    task = Task(location=ORIGINAL_LOCATION)
+    make = ex.replay_source(params, task, "sim:1")
+    summary = ex.execute_run(params, task, make, tmp_path, trials=2, seed=5, source={"kind": "replay"})
+    doc = json.loads((tmp_path / ex.EXECUTION_FILE).read_text())
+    assert doc["trials"] == 2 and len(doc["records"]) == 2
+    assert summary["success_rate"] == doc["success_rate"]
+    assert sum(doc["failures"].values()) + doc["successes"] == 2
+    for r in doc["records"]:
+        assert r["success"] == (r["reason"] is None)
+        assert r["reason"] is None or r["reason"] in FAILURE_REASONS
+    # Different trials draw different pick-up poses.
+    specs = ex.trial_specs(params, task, make, 2, 5)
+    assert not np.allclose(specs[0].pickup_pose, specs[1].pickup_pose)
+
+
+def test_replay_admissible_accepts_a_reachable_lowering(tmp_path: Path) -> None:
+    task = Task(location=ORIGINAL_LOCATION)
+    target = task.target_pose(0)
+    poses = np.repeat(target[None], 10, axis=0)
+    poses[:, 2] += np.linspace(0.06, 0.0, 10)
+    assert ex.replay_admissible(poses, task, Params()) is True
+    with pytest.raises(ValueError, match=r"\(n >= 2, 7\)"):
+        ex.replay_admissible(np.zeros((3, 6)), task)
+
+
+@pytest.mark.flow
+def test_execute_flow_single_task(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+    monkeypatch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    from flows.execute import execute_flow
+
+    out = tmp_path / "run"
+    summary = execute_flow(
+        overrides=["execute.workers=1"],
+        demo="sim:2",
+        location=list(ORIGINAL_LOCATION),
+        trials=1,
+        out=str(out),
+    )
+    assert summary["trials"] == 1
+    assert (out / ex.EXECUTION_FILE).exists()
+    assert os.path.getsize(out / ex.EXECUTION_FILE) > 100

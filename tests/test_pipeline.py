@@ -1,0 +1,102 @@
+"""End to end: the whole pipeline on tiny settings, through `hil run` and through `dvc repro`.
+
+These are the slowest tests (real Prefect runs, real training, real pybullet trials), kept small:
+2 demos per set, few epochs, 2 trials per location.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+PROJECT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+TINY = {
+    "demos": {
+        "sets": [
+            {"name": "d1", "location": [2.95, 1.5, 2.0], "tile": "2x2", "count": 3, "seed": 1, "site": "site-a", "demonstrator": "worker-1"},
+            {"name": "d2", "location": [2.95, 1.5, 2.0], "tile": "1x1", "count": 2, "seed": 2, "site": "site-a", "demonstrator": "worker-2"},
+            {"name": "d3", "location": [3.5, 1.5, 2.0], "tile": "2x2", "count": 2, "seed": 3, "site": "site-b", "demonstrator": "worker-3"},
+        ],
+        "calibration": {"readings": 200},
+    },
+    "train": {"epochs": 30, "gru_epochs": 30, "folds": 2, "datasets": ["D1", "D3"]},
+    "execute": {"trials": 2, "workers": 1, "datasets": ["D3"]},
+}
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def make_project(root: Path) -> dict[str, str]:
+    """A copy of the project with tiny params; returns the environment to run `hil` / `dvc` in it."""
+    for name in ("hil", "flows"):
+        shutil.copytree(PROJECT / name, root / name, ignore=shutil.ignore_patterns("__pycache__", "robots"))
+    (root / "hil" / "robots").symlink_to(PROJECT / "hil" / "robots")
+    shutil.copy(PROJECT / "dvc.yaml", root / "dvc.yaml")
+    params = _merge(yaml.safe_load((PROJECT / "params.yaml").read_text()), TINY)
+    (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    env = dict(os.environ)
+    env.update(
+        {
+            "PATH": f"{BIN}{os.pathsep}{env.get('PATH', '')}",
+            "HIL_ROOT": str(root),
+            "PREFECT_HOME": str(root / ".prefect"),
+            "MLFLOW_TRACKING_URI": f"sqlite:///{root / 'mlflow.db'}",
+        }
+    )
+    env.pop("PREFECT_API_URL", None)
+    return env
+
+
+def run(cmd: list[str], cwd: Path, env: dict[str, str], timeout: float = 900) -> subprocess.CompletedProcess[str]:
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc
+
+
+@pytest.mark.slow
+@pytest.mark.flow
+def test_hil_run_produces_the_report_with_measured_numbers(tmp_path: Path) -> None:
+    env = make_project(tmp_path)
+    run([str(BIN / "hil"), "run"], tmp_path, env)
+    page = (tmp_path / "reports" / "index.html").read_text()
+    train = json.loads((tmp_path / "data" / "metrics" / "train.json").read_text())
+    execution = json.loads((tmp_path / "data" / "metrics" / "execution.json").read_text())["table3"]
+    cal = json.loads((tmp_path / "data" / "calibration" / "calibration.json").read_text())
+    assert set(train) == {"D1", "D3"}
+    # The report's tables carry the measured numbers, formatted as the report formats them.
+    assert f"{1000 * train['D3']['reactive']['train_rmse_m']:.3f}" in page
+    assert f"{1000 * cal['mean_error_m']:.3f}" in page
+    rate = execution["D3"]["original"]["success_rate"]
+    assert f"{100 * rate:.0f}%" in page
+    assert execution["D3"]["original"]["trials"] == 2
+    # Knowledge went back to the lake, as safetensors + JSON with a manifest.
+    knowledge = list((tmp_path / "data" / "lake" / "knowledge").glob("*/MANIFEST.sha256"))
+    assert len(knowledge) == 2
+
+
+@pytest.mark.slow
+def test_dvc_repro_then_nothing_to_do_then_an_experiment(tmp_path: Path) -> None:
+    env = make_project(tmp_path)
+    run(["git", "init", "-q"], tmp_path, env)
+    run([str(BIN / "dvc"), "init", "-q"], tmp_path, env)
+    run([str(BIN / "dvc"), "repro"], tmp_path, env)
+    assert (tmp_path / "dvc.lock").is_file()
+    assert (tmp_path / "reports" / "index.html").is_file()
+    again = run([str(BIN / "dvc"), "repro"], tmp_path, env)
+    assert "Running stage" not in again.stdout, again.stdout
+    status = run([str(BIN / "dvc"), "status"], tmp_path, env)
+    assert "up to date" in status.stdout.lower(), status.stdout
