@@ -341,6 +341,17 @@ class InsertPlan:
     c_pre: Array
     c_start: Array
     c_end: Array
+    c_turn: Array
+    pivot: Array
+
+
+# Where the insert hands over to the level (see :func:`plan_insert`): the tool axis (the tile normal
+# through its centre) meets the pivot height this far (m) from the cell centre along the slide. Below
+# ~0.25 m the tile, turned level about that point, touches the inflated collider; above ~0.32 m a
+# wrist under the tile no longer fits inside the opening (its half-diagonal is 0.414 m).
+TURN_RANGE_M: tuple[float, float] = (0.26, 0.30)
+PIVOT_Z_M = WEB_HEIGHT / 2
+"""Height (m, cell frame) of the level pivot: mid-web, inside the band the T-bars occupy."""
 
 
 def plan_insert(
@@ -352,13 +363,23 @@ def plan_insert(
     axis_offset: float = 0.0,
     clear_below: float = 0.04,
     clear_above: float = 0.03,
+    turn: float = 0.28,
 ) -> InsertPlan:
     """Plan the tilt and in-plane insert through a cell (cell frame, metres, radians).
 
     ``yaw`` is the tile's yaw to the grid during the insert (about +-pi/4), ``lead`` (+1/-1) which of
     the two edges perpendicular to the tilt axis leads upward. ``chord_offset`` / ``axis_offset`` move
     the plate plane off the best chord across / along the diagonal. The insert starts with the tile's
-    top ``clear_below`` under the flanges and ends with its lowest edge ``clear_above`` over the web tops.
+    top ``clear_below`` under the flanges; ``c_end`` is where its lowest edge is ``clear_above`` over the
+    web tops (the whole tile is through).
+
+    The demonstrated slide stops earlier, at ``c_turn``: where the tile's normal through its centre
+    (the line a hand or tool under the tile lies on) meets the height :data:`PIVOT_Z_M` at ``pivot``,
+    ``turn`` m from the cell centre along the slide's horizontal direction. The tile is then turned
+    level about the horizontal line through ``pivot`` along ``u``, so whatever holds the tile from
+    below keeps passing through the opening at ``pivot``. Sliding on to ``c_end`` would put that line
+    0.50-0.55 m off centre, past the opening's corner (0.414 m along the diagonal): every holder
+    under the tile would cross the T-bars. Raises when ``turn`` is not on the slide above its start.
     """
     if lead not in (1, -1):
         raise ValueError(f"lead must be +1 or -1, got {lead}")
@@ -381,7 +402,23 @@ def plan_insert(
     c_end = p0 + (z_end / np.sin(a)) * slide
     edge = c_start - h * slide
     c_pre = edge + h * w
-    return InsertPlan(a, float(yaw), lead, R_pre, R_tilt, u, slide, edge, c_pre, c_start, c_end)
+    # The normal line through c_start + k slide meets z = PIVOT_Z_M at a w-coordinate linear in k.
+    n = R_tilt[:, 2]
+
+    def crossing(c: Array) -> Array:
+        return c - ((c[2] - PIVOT_Z_M) / n[2]) * n
+
+    x0, x1 = crossing(c_start) @ w, crossing(c_end) @ w
+    k = (turn - x0) / (x1 - x0)
+    if not 0.0 < k <= 1.0:
+        raise ValueError(
+            f"turn={turn:.3f} m is not on the slide (its normal line spans {x0:.3f}..{x1:.3f} m)"
+        )
+    c_turn = c_start + k * (c_end - c_start)
+    pivot = crossing(c_turn)
+    return InsertPlan(
+        a, float(yaw), lead, R_pre, R_tilt, u, slide, edge, c_pre, c_start, c_end, c_turn, pivot
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -424,6 +461,22 @@ def _pivot(c0: Array, q0: Array, point: Array, axis: Array, angle: float, kappa:
         qr = axis_angle_to_quat(np.broadcast_to(axis, (len(s), 3)), angle * _profile(s, kappa))
         p = point + np.einsum("nij,j->ni", quat_to_matrix(qr), c0 - point)
         return np.hstack([p, normalize_quat(quat_mul(qr, np.broadcast_to(q0, qr.shape)))])
+
+    return fn
+
+
+def _chain(first: PoseFn, second: PoseFn, split: float) -> PoseFn:
+    """``first`` over ``s in [0, split]``, then ``second`` (each ends at rest, so the joint is smooth)."""
+
+    def fn(s: Array) -> Array:
+        s = np.asarray(s, dtype=float)
+        out = np.empty((len(s), 7))
+        a = s < split
+        if a.any():
+            out[a] = first(s[a] / split)
+        if (~a).any():
+            out[~a] = second((s[~a] - split) / (1.0 - split))
+        return out
 
     return fn
 
@@ -531,6 +584,7 @@ class _CellBuilder:
             axis_offset=axis,
             clear_below=float(rng.uniform(0.03, 0.06)),
             clear_above=float(rng.uniform(0.025, 0.045)),
+            turn=float(rng.uniform(*TURN_RANGE_M)),
         )
 
     def build(self, start: Array | None) -> Array:
@@ -585,15 +639,23 @@ class _CellBuilder:
             _pivot(p_pre, q_pre, self._cell_p(plan.edge), axis_w, plan.lead * plan.tilt, self._kappa()),
         )
         q_tilt = self._cell_q(plan.R_tilt)
-        p_start, p_end = self._cell_p(plan.c_start), self._cell_p(plan.c_end)
-        self._add("insert", _move(p_start, q_tilt, p_end, q_tilt, self._kappa()))
+        p_start, p_turn = self._cell_p(plan.c_start), self._cell_p(plan.c_turn)
+        self._add("insert", _move(p_start, q_tilt, p_turn, q_tilt, self._kappa()))
 
-        # Level above the web tops, never descending (the lowest point only rises as the tile levels).
+        # Level: turn the tile flat about the pivot line (the holder keeps passing through the opening
+        # there), then carry it, above the web tops, over the cell centre while squaring its yaw.
+        pivot_w = self._cell_p(plan.pivot)
+        lean = -plan.lead * plan.tilt
+        R_flat = quat_to_matrix(axis_angle_to_quat(axis_w, lean))
+        p_flat = pivot_w + R_flat @ (p_turn - pivot_w)
         target = task.target_pose(self.cell)
-        z_above = plan.c_end[2] + rng.uniform(0.0, 0.015)
+        z_above = p_flat[2] - self.T[2, 3] + rng.uniform(0.0, 0.015)
         p_above = self._cell_p(np.array([0.0, 0.0, z_above]))
         p_level = p_above + (self._lateral_offset() if adjust_where == "before_lower" else 0.0)
-        self._add("level", _move(p_end, q_tilt, p_level, target[3:], self._kappa()))
+        turn = _pivot(p_turn, q_tilt, pivot_w, axis_w, lean, self._kappa())
+        q_flat = turn(np.array([1.0]))[0, 3:]
+        carry = _move(p_flat, q_flat, p_level, target[3:], self._kappa())
+        self._add("level", _chain(turn, carry, float(rng.uniform(0.45, 0.6))))
         if adjust_where == "before_lower":
             self._add("adjust", _move(p_level, target[3:], p_above, target[3:], self._kappa()))
         self._add("lower", _move(p_above, target[3:], target[:3], target[3:], self._kappa()))
