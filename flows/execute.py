@@ -18,13 +18,18 @@ def table_task(params: Params, models: str | None, out: str | None, metrics: str
 
     from hil import paths
     from hil.robot.execute import run_execute
+    from hil.tracking import log_execution
 
-    return run_execute(
+    models_dir = Path(models) if models else paths.models_dir()
+    result = run_execute(
         params,
-        Path(models) if models else paths.models_dir(),
-        Path(out) if out else paths.eval_dir() / "execute",
+        models_dir,
+        Path(out) if out else paths.eval_dir(),
         metrics=Path(metrics) if metrics else None,
+        replay_fallback=False,
     )
+    log_execution(result["table3"], params, models_dir)
+    return result
 
 
 @task(cache_policy=NONE)

@@ -288,7 +288,7 @@ def failed_trials(evals: Path, limit: int = 12) -> list[dict[str, Any]]:
         doc = json.loads(f.read_text())
         for r in doc.get("records", []):
             if not r.get("success"):
-                frame = f.parent / "frames" / f"trial_{int(r['trial']):03d}.png"
+                shots = sorted((f.parent / "frames").glob(f"trial{int(r['trial']):03d}_*.png"))
                 out.append(
                     {
                         "dataset": f.parent.parent.name,
@@ -296,7 +296,7 @@ def failed_trials(evals: Path, limit: int = 12) -> list[dict[str, Any]]:
                         "trial": r["trial"],
                         "reason": r.get("reason"),
                         "detail": r.get("detail", ""),
-                        "frame": frame if frame.is_file() else None,
+                        "frame": shots[-1] if shots else None,
                     }
                 )
     return out[:limit]

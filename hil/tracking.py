@@ -192,9 +192,9 @@ class Tracker:
                 )
                 self.end(child)
             self.log_artifacts(run, policy_dir, "policy")
-            pfile = paths.params_file()
-            if pfile.is_file():
-                self.log_artifact(run, pfile)
+            for pfile in (paths.params_file(), paths.root() / "dvc.lock"):
+                if pfile.is_file():
+                    self.log_artifact(run, pfile)
             version = self.register(run, "policy")
             self._setup().set_tag(run, "registry_version", str(version))
         except Exception:
@@ -202,3 +202,105 @@ class Tracker:
             raise
         self.end(run)
         return version
+
+
+EXECUTE_EXPERIMENT = "hil-execute"
+
+
+def model_id_of(dataset: str, model_dir: Path) -> str | None:
+    """The lake/registry id of a saved policy (as ``hil train`` names it), or None if absent."""
+    f = Path(model_dir) / "policy.safetensors"
+    if not f.is_file():
+        return None
+    import hashlib
+
+    return f"{dataset.lower()}-{hashlib.sha256(f.read_bytes()).hexdigest()[:16]}"
+
+
+def log_execution(table3: dict[str, Any], params: Params, models: Path, uri: str | None = None) -> list[str]:
+    """The ``execute`` stage's MLflow record: one run per dataset (experiment ``hil-execute``) with
+    ``execute.<location>.success_rate`` etc.; the same metrics are added to the training run of the
+    executed policy (tag ``model_id``), so one row of the UI / ``hil compare`` holds both."""
+    tracker = Tracker(uri=uri, experiment=EXECUTE_EXPERIMENT)
+    client = tracker._setup()
+    runs = []
+    for dataset, by_loc in table3.items():
+        mid = model_id_of(dataset, Path(models) / dataset) or "none"
+        metrics: dict[str, float] = {}
+        for loc, r in by_loc.items():
+            metrics[f"execute.{loc}.success_rate"] = float(r["success_rate"])
+            metrics[f"execute.{loc}.trials"] = float(r["trials"])
+            pe = r.get("placement_error_m") or {}
+            if pe.get("median") is not None:
+                metrics[f"execute.{loc}.placement_median_m"] = float(pe["median"])
+        run = tracker.start(
+            f"execute-{dataset}",
+            {"dataset": dataset, "model_id": mid, "stage": "execute", "git_commit": git_commit()},
+        )
+        tracker.log_params(run, flatten(params.execute, "execute."))
+        tracker.log_metrics(run, metrics)
+        tracker.end(run)
+        runs.append(str(run))
+        train_exp = client.get_experiment_by_name(EXPERIMENT)
+        if train_exp is not None and mid != "none":
+            found = client.search_runs(
+                [train_exp.experiment_id], filter_string=f"tags.model_id = '{mid}'", max_results=1
+            )
+            for tr in found:
+                for k, v in metrics.items():
+                    client.log_metric(tr.info.run_id, k, v)
+    return runs
+
+
+def compare_runs(
+    experiment: str | None = None, uri: str | None = None, max_runs: int = 50
+) -> tuple[list[str], list[dict[str, Any]]]:
+    """Top-level runs of ``experiment`` (default the training experiment) via MLflow's search API.
+
+    Returns ``(columns, rows)``: run, dataset, the params that differ between the runs, the held-out
+    and training errors and the execution success rates.
+    """
+    import mlflow
+
+    mlflow.set_tracking_uri(uri or paths.mlflow_uri())
+    df = mlflow.search_runs(
+        experiment_names=[experiment or EXPERIMENT],
+        filter_string="attributes.status = 'FINISHED'",
+        max_results=max_runs,
+        order_by=["attributes.start_time DESC"],
+        search_all_experiments=False,
+    )
+    if df.empty:
+        return [], []
+    if "tags.mlflow.parentRunId" in df.columns:
+        df = df[df["tags.mlflow.parentRunId"].isna()]
+    pcols = [c for c in df.columns if c.startswith("params.")]
+    differing = [c for c in pcols if df[c].astype(str).nunique(dropna=False) > 1]
+    wanted = [
+        "metrics.reactive.heldout_rmse_m",
+        "metrics.reactive.train_rmse_m",
+        "metrics.reactive.nearest_demo_rmse_m",
+        "metrics.sequential.accuracy",
+        *sorted(c for c in df.columns if c.startswith("metrics.execute.") and c.endswith("success_rate")),
+    ]
+    mcols = [c for c in wanted if c in df.columns]
+    columns = [
+        "run",
+        "started",
+        "dataset",
+        *[c[len("params.") :] for c in differing],
+        *[c[len("metrics.") :] for c in mcols],
+    ]
+    rows = []
+    for _, r in df.iterrows():
+        row: dict[str, Any] = {
+            "run": r.get("tags.mlflow.runName", r["run_id"][:8]),
+            "started": str(r["start_time"])[:19],
+            "dataset": r.get("tags.dataset", ""),
+        }
+        for c in differing:
+            row[c[len("params.") :]] = r[c]
+        for c in mcols:
+            row[c[len("metrics.") :]] = r[c]
+        rows.append(row)
+    return columns, rows

@@ -86,6 +86,12 @@ def test_hil_run_produces_the_report_with_measured_numbers(tmp_path: Path) -> No
     # Knowledge went back to the lake, as safetensors + JSON with a manifest.
     knowledge = list((tmp_path / "data" / "lake" / "knowledge").glob("*/MANIFEST.sha256"))
     assert len(knowledge) == 2
+    # MLflow lines the runs up: training errors and execution success of the same policy in one row.
+    rows = json.loads(run([str(BIN / "hil"), "compare", "--json"], tmp_path, env).stdout)
+    by_dataset = {r["dataset"]: r for r in rows}
+    assert set(by_dataset) == {"D1", "D3"}
+    assert by_dataset["D3"]["reactive.heldout_rmse_m"] == pytest.approx(train["D3"]["reactive"]["heldout_rmse_m"])
+    assert by_dataset["D3"]["execute.original.success_rate"] == pytest.approx(rate)
 
 
 @pytest.mark.slow

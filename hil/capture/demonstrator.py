@@ -327,7 +327,7 @@ class InsertPlan:
     """Via-points of tilt + insert, in the cell frame (m); rotations ``(3, 3)`` cell from tile.
 
     ``u`` is the tile edge axis (horizontal) the tile tilts about; ``slide`` the in-plane unit direction
-    of the insert (up through the opening); ``edge`` a point on the lower edge line the tilt pivots on.
+    of the insert (up through the opening); ``edge`` a point on the lower edge line at the insert start.
     """
 
     tilt: float
@@ -401,7 +401,10 @@ def plan_insert(
     c_start = p0 + (z_start / np.sin(a)) * slide
     c_end = p0 + (z_end / np.sin(a)) * slide
     edge = c_start - h * slide
-    c_pre = edge + h * w
+    # The tile tilts about its own centre line, already at the insert's start height: the staging
+    # stays within ``clear_below`` + the tilted half-height under the grid (pivoting on the lower edge
+    # would stage it ``h sin(tilt)`` lower, where the arm under it runs out of joint range).
+    c_pre = c_start.copy()
     # The normal line through c_start + k slide meets z = PIVOT_Z_M at a w-coordinate linear in k.
     n = R_tilt[:, 2]
 
@@ -636,7 +639,7 @@ class _CellBuilder:
         axis_w = self.R @ plan.u
         self._add(
             "tilt",
-            _pivot(p_pre, q_pre, self._cell_p(plan.edge), axis_w, plan.lead * plan.tilt, self._kappa()),
+            _pivot(p_pre, q_pre, p_pre, axis_w, plan.lead * plan.tilt, self._kappa()),
         )
         q_tilt = self._cell_q(plan.R_tilt)
         p_start, p_turn = self._cell_p(plan.c_start), self._cell_p(plan.c_turn)

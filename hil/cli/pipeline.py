@@ -104,6 +104,31 @@ def task(
     typer.echo(json.dumps(result, indent=2, default=str))
 
 
+def compare(
+    experiment: str | None = typer.Option(None, "--experiment", help="MLflow experiment (default hil-train)"),
+    as_json: bool = typer.Option(False, "--json", help="print the rows as JSON"),
+) -> None:
+    """Table of MLflow runs: dataset, params that differ, held-out error, success rates."""
+    from hil.tracking import compare_runs
+
+    with user_errors():
+        columns, rows = compare_runs(experiment)
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2, default=str))
+        return
+    if not rows:
+        typer.echo("no finished runs")
+        return
+
+    def fmt(v: object) -> str:
+        return f"{v:.6g}" if isinstance(v, float) else str(v)
+
+    widths = [max(len(c), *(len(fmt(r.get(c, ""))) for r in rows)) for c in columns]
+    typer.echo("  ".join(c.ljust(w) for c, w in zip(columns, widths, strict=True)))
+    for r in rows:
+        typer.echo("  ".join(fmt(r.get(c, "")).ljust(w) for c, w in zip(columns, widths, strict=True)))
+
+
 def register(app: typer.Typer) -> None:
     """Add the pipeline-level commands to the ``hil`` app."""
     app.command("demos")(demos)
@@ -111,3 +136,4 @@ def register(app: typer.Typer) -> None:
     app.command("serve")(serve)
     app.command("report")(report)
     app.command("task")(task)
+    app.command("compare")(compare)
