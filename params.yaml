@@ -96,16 +96,16 @@ execute:
   calibration_noise_m: 0.0005
   success_tolerance_m: 0.005
   level_tolerance_deg: 1.0
-  stand: [2.6, 0.9, 1.9]   # the robot's pick-up stand (tile centre); the worker's (2.0, 0.4, 1.0) is out of reach tool-up
+  stand: [3.2, 0.3, 1.7]   # the robot's pick-up (lift table, tile centre) between base and cells; the worker's (2.0, 0.4, 1.0) is out of reach tool-up
   control_rate_hz: 20.0    # IK waypoints per second of object path
   approach_m: 0.12         # tool comes up to the tile from below, and retracts, this far
   approach_s: 1.0
   robot:
     urdf: null             # null = the shipped KUKA KR120 R2500 PRO
-    base: [3.2, 0.7, 0.0]
+    base: [3.6, -0.6, 0.0]  # 1.8-1.9 m from the cells: elbow low and forearm clear of the grid; at (3.2, 0.7) the wrist/forearm hit it
     base_yaw_deg: 0.0
     tool_frame: tool0
-    tcp_offset_m: 0.05     # suction plate; 0.2 cannot seat the tile at (2.95,1.5,2.0) from this base (A3 limit)
+    tcp_offset_m: 0.2      # suction plate: keeps the wrist (link_5) under the flanges while the tool passes the opening
     seed_deg: [-107.0, -16.0, -114.0, 0.0, 40.0, 107.0]
     wrist_joint: 4         # A5: |A5| < wrist_singular_deg is reported as a wrist singularity
     wrist_singular_deg: 2.0

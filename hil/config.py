@@ -180,10 +180,11 @@ class RobotParams(_Section):
     """The arm: URDF (default: the shipped KR120), base pose in the world, tool (TCP) offset."""
 
     urdf: str | None = None
-    base: Vec3 = (3.2, 0.7, 0.0)
+    # 1.8-1.9 m from the default cells: at (3.2, 0.7) the forearm and wrist go through the T-bar grid.
+    base: Vec3 = (3.6, -0.6, 0.0)
     base_yaw_deg: float = 0.0
     tool_frame: str = "tool0"
-    tcp_offset_m: float = Field(0.05, ge=0)  # 0.2 puts the final seat past A3 (-130 deg) at the default base
+    tcp_offset_m: float = Field(0.2, ge=0)  # keeps the wrist (link_5) under the flanges during the insert
     seed_deg: tuple[float, float, float, float, float, float] = (-107.0, -16.0, -114.0, 0.0, 40.0, 107.0)
     wrist_joint: int | None = Field(4, ge=0)  # index of the wrist-bend joint (A5) for singularity checks
     wrist_singular_deg: float = Field(2.0, ge=0)
@@ -205,9 +206,9 @@ class ExecuteParams(_Section):
     calibration_noise_m: float = Field(0.0005, ge=0)
     success_tolerance_m: float = Field(0.005, gt=0)
     level_tolerance_deg: float = Field(1.0, gt=0)
-    # The robot's pick-up stand (tile centre, world, m). Not the DTEC worker's stand at (2.0, 0.4, 1.0):
-    # the KR120 cannot hold a tile tool-z-up that low (A5 would pass 130 deg), see hil/robot/execute.py.
-    stand: Vec3 = (2.6, 0.9, 1.9)
+    # The robot's pick-up stand (a lift table; tile centre, world, m) between the base and the cells. Not
+    # the DTEC worker's stand at (2.0, 0.4, 1.0): the KR120 cannot hold a tile tool-z-up that low.
+    stand: Vec3 = (3.2, 0.3, 1.7)
     control_rate_hz: float = Field(20.0, gt=0)  # IK waypoints per second of the object path
     approach_m: float = Field(0.12, gt=0)  # the tool comes up to the tile (and retracts) this far, along z
     approach_s: float = Field(1.0, gt=0)

@@ -11,7 +11,7 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
-from test_train import NEW, ORIGINAL, STAND_WORLD, small_tasks, write_dataset  # noqa: E402
+from tests.test_train import NEW, ORIGINAL, STAND_WORLD, small_tasks, write_dataset  # noqa: E402
 
 from hil.config import TrainParams  # noqa: E402
 from hil.geometry import quat_angle, transform_poses  # noqa: E402
