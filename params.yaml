@@ -96,8 +96,8 @@ execute:
   calibration_noise_m: 0.0005
   success_tolerance_m: 0.005
   level_tolerance_deg: 1.0
-  stand: [3.2, 0.3, 1.7]   # the robot's pick-up (lift table, tile centre) between base and cells; the worker's (2.0, 0.4, 1.0) is out of reach tool-up
-  control_rate_hz: 20.0    # IK waypoints per second of object path
+  stand: [2.4, 0.9, 1.75]  # the robot's pick-up (lift table, tile centre), 1.9 m from the base like the cells; the worker's (2.0, 0.4, 1.0) is out of reach tool-up
+  control_rate_hz: 80.0    # IK waypoints per second of object path (at 20 Hz the level's wrist roll near A5 ~ -7 deg steps > max_jump_deg)
   approach_m: 0.12         # tool comes up to the tile from below, and retracts, this far
   approach_s: 1.0
   robot:

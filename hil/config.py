@@ -206,10 +206,13 @@ class ExecuteParams(_Section):
     calibration_noise_m: float = Field(0.0005, ge=0)
     success_tolerance_m: float = Field(0.005, gt=0)
     level_tolerance_deg: float = Field(1.0, gt=0)
-    # The robot's pick-up stand (a lift table; tile centre, world, m) between the base and the cells. Not
-    # the DTEC worker's stand at (2.0, 0.4, 1.0): the KR120 cannot hold a tile tool-z-up that low.
-    stand: Vec3 = (3.2, 0.3, 1.7)
-    control_rate_hz: float = Field(20.0, gt=0)  # IK waypoints per second of the object path
+    # The robot's pick-up stand (a lift table; tile centre, world, m), ~1.9 m from the base like the cells
+    # (closer, the folded forearm pokes into the tile). Not the DTEC worker's stand at (2.0, 0.4, 1.0):
+    # the KR120 cannot hold a tile tool-z-up that low.
+    stand: Vec3 = (2.4, 0.9, 1.75)
+    # IK waypoints per second of the object path; 80 Hz resolves the fast wrist roll (A5 ~ -7 deg) while
+    # the level squares the tile's yaw, which at 20 Hz steps past robot.max_jump_deg.
+    control_rate_hz: float = Field(80.0, gt=0)
     approach_m: float = Field(0.12, gt=0)  # the tool comes up to the tile (and retracts) this far, along z
     approach_s: float = Field(1.0, gt=0)
     robot: RobotParams = RobotParams()

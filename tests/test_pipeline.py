@@ -95,7 +95,8 @@ def test_hil_run_produces_the_report_with_measured_numbers(tmp_path: Path) -> No
 
 
 @pytest.mark.slow
-def test_dvc_repro_then_nothing_to_do_then_an_experiment(tmp_path: Path) -> None:
+@pytest.mark.s3
+def test_dvc_repro_then_nothing_to_do_then_an_experiment(tmp_path: Path, s3_endpoint: str, s3_bucket: str) -> None:
     env = make_project(tmp_path)
     run(["git", "init", "-q"], tmp_path, env)
     run([str(BIN / "dvc"), "init", "-q"], tmp_path, env)
@@ -106,3 +107,25 @@ def test_dvc_repro_then_nothing_to_do_then_an_experiment(tmp_path: Path) -> None
     assert "Running stage" not in again.stdout, again.stdout
     status = run([str(BIN / "dvc"), "status"], tmp_path, env)
     assert "up to date" in status.stdout.lower(), status.stdout
+
+    # The lake snapshot goes to an S3 remote and comes back, byte for byte.
+    dvc = str(BIN / "dvc")
+    run([dvc, "remote", "add", "-d", "lake", f"s3://{s3_bucket}/dvc"], tmp_path, env)
+    run([dvc, "remote", "modify", "lake", "endpointurl", s3_endpoint], tmp_path, env)
+    run([dvc, "push"], tmp_path, env)
+    lake = tmp_path / "data" / "lake" / "demos"
+    before = {p.relative_to(lake): p.read_bytes() for p in lake.rglob("*") if p.is_file()}
+    assert len(before) >= 2 * 7
+    shutil.rmtree(lake)
+    shutil.rmtree(tmp_path / ".dvc" / "cache")
+    run([dvc, "pull", "demos"], tmp_path, env)
+    after = {p.relative_to(lake): p.read_bytes() for p in lake.rglob("*") if p.is_file()}
+    assert after == before
+
+    # An experiment changes one param, reruns what depends on it and lines up in `dvc exp show`.
+    run(["git", "add", "-A"], tmp_path, env)
+    run(["git", "-c", "user.name=ci", "-c", "user.email=ci@localhost", "commit", "-qm", "baseline"], tmp_path, env)
+    exp = run([dvc, "exp", "run", "-S", "train.epochs=10"], tmp_path, env)
+    assert "Running stage 'train'" in exp.stdout and "Running stage 'demos'" not in exp.stdout, exp.stdout
+    show = run([dvc, "exp", "show", "--json"], tmp_path, env)
+    assert '"epochs": 10' in show.stdout.replace(" ", "").replace('"epochs":10', '"epochs": 10')
