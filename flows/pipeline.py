@@ -5,6 +5,7 @@ and DVC stage, so a run here and ``dvc repro`` produce the same layout."""
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from prefect import flow, get_run_logger
@@ -28,12 +29,22 @@ def pipeline_flow(
     params_for(params_path, overrides)  # fail on bad params before any stage runs
     common = {"params_path": params_path, "overrides": overrides}
     out: dict[str, Any] = {}
-    out["demos"] = demos_flow(**common, lake_url=lake_url)
-    out["ingest"] = ingest_flow(**common, lake_url=lake_url)
-    out["calibrate"] = calibrate_flow(**common, bags=[out["demos"]["calibration"]], lake_url=lake_url)
-    out["assemble"] = assemble_flow(**common, lake_url=lake_url)
-    out["train"] = train_flow(**common, lake_url=lake_url)
-    out["execute"] = execute_flow(**common)
-    out["report"] = report_flow()
+    timings: dict[str, float] = {}
+
+    def stage(name: str, fn: Any, **kw: Any) -> Any:
+        t0 = time.perf_counter()
+        out[name] = fn(**kw)
+        timings[name] = time.perf_counter() - t0
+        log.info("stage %s done in %.1f s", name, timings[name])
+        return out[name]
+
+    demos = stage("demos", demos_flow, **common, lake_url=lake_url)
+    stage("ingest", ingest_flow, **common, lake_url=lake_url)
+    stage("calibrate", calibrate_flow, **common, bags=[demos["calibration"]], lake_url=lake_url)
+    stage("assemble", assemble_flow, **common, lake_url=lake_url)
+    stage("train", train_flow, **common, lake_url=lake_url)
+    stage("execute", execute_flow, **common)
+    stage("report", report_flow)
+    out["timings_s"] = timings
     log.info("pipeline done: report at %s", out["report"])
     return out

@@ -244,7 +244,9 @@ def log_execution(table3: dict[str, Any], params: Params, models: Path, uri: str
         train_exp = client.get_experiment_by_name(EXPERIMENT)
         if train_exp is not None and mid != "none":
             found = client.search_runs(
-                [train_exp.experiment_id], filter_string=f"tags.model_id = '{mid}'", max_results=1
+                [train_exp.experiment_id],
+                filter_string=f"tags.model_id = '{mid}' and tags.stage = 'train'",
+                max_results=1,
             )
             for tr in found:
                 for k, v in metrics.items():

@@ -22,9 +22,33 @@ BIN = Path(sys.executable).parent
 TINY = {
     "demos": {
         "sets": [
-            {"name": "d1", "location": [2.95, 1.5, 2.0], "tile": "2x2", "count": 3, "seed": 1, "site": "site-a", "demonstrator": "worker-1"},
-            {"name": "d2", "location": [2.95, 1.5, 2.0], "tile": "1x1", "count": 2, "seed": 2, "site": "site-a", "demonstrator": "worker-2"},
-            {"name": "d3", "location": [3.5, 1.5, 2.0], "tile": "2x2", "count": 2, "seed": 3, "site": "site-b", "demonstrator": "worker-3"},
+            {
+                "name": "d1",
+                "location": [2.95, 1.5, 2.0],
+                "tile": "2x2",
+                "count": 3,
+                "seed": 1,
+                "site": "site-a",
+                "demonstrator": "worker-1",
+            },
+            {
+                "name": "d2",
+                "location": [2.95, 1.5, 2.0],
+                "tile": "1x1",
+                "count": 2,
+                "seed": 2,
+                "site": "site-a",
+                "demonstrator": "worker-2",
+            },
+            {
+                "name": "d3",
+                "location": [3.5, 1.5, 2.0],
+                "tile": "2x2",
+                "count": 2,
+                "seed": 3,
+                "site": "site-b",
+                "demonstrator": "worker-3",
+            },
         ],
         "calibration": {"readings": 200},
     },
@@ -61,7 +85,9 @@ def make_project(root: Path) -> dict[str, str]:
     return env
 
 
-def run(cmd: list[str], cwd: Path, env: dict[str, str], timeout: float = 900) -> subprocess.CompletedProcess[str]:
+def run(
+    cmd: list[str], cwd: Path, env: dict[str, str], timeout: float = 900
+) -> subprocess.CompletedProcess[str]:
     proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     return proc
@@ -90,13 +116,17 @@ def test_hil_run_produces_the_report_with_measured_numbers(tmp_path: Path) -> No
     rows = json.loads(run([str(BIN / "hil"), "compare", "--json"], tmp_path, env).stdout)
     by_dataset = {r["dataset"]: r for r in rows}
     assert set(by_dataset) == {"D1", "D3"}
-    assert by_dataset["D3"]["reactive.heldout_rmse_m"] == pytest.approx(train["D3"]["reactive"]["heldout_rmse_m"])
+    assert by_dataset["D3"]["reactive.heldout_rmse_m"] == pytest.approx(
+        train["D3"]["reactive"]["heldout_rmse_m"]
+    )
     assert by_dataset["D3"]["execute.original.success_rate"] == pytest.approx(rate)
 
 
 @pytest.mark.slow
 @pytest.mark.s3
-def test_dvc_repro_then_nothing_to_do_then_an_experiment(tmp_path: Path, s3_endpoint: str, s3_bucket: str) -> None:
+def test_dvc_repro_then_nothing_to_do_then_an_experiment(
+    tmp_path: Path, s3_endpoint: str, s3_bucket: str
+) -> None:
     env = make_project(tmp_path)
     run(["git", "init", "-q"], tmp_path, env)
     run([str(BIN / "dvc"), "init", "-q"], tmp_path, env)
@@ -124,7 +154,11 @@ def test_dvc_repro_then_nothing_to_do_then_an_experiment(tmp_path: Path, s3_endp
 
     # An experiment changes one param, reruns what depends on it and lines up in `dvc exp show`.
     run(["git", "add", "-A"], tmp_path, env)
-    run(["git", "-c", "user.name=ci", "-c", "user.email=ci@localhost", "commit", "-qm", "baseline"], tmp_path, env)
+    run(
+        ["git", "-c", "user.name=ci", "-c", "user.email=ci@localhost", "commit", "-qm", "baseline"],
+        tmp_path,
+        env,
+    )
     exp = run([dvc, "exp", "run", "-S", "train.epochs=10"], tmp_path, env)
     assert "Running stage 'train'" in exp.stdout and "Running stage 'demos'" not in exp.stdout, exp.stdout
     show = run([dvc, "exp", "show", "--json"], tmp_path, env)

@@ -11,12 +11,11 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
-from tests.test_train import NEW, ORIGINAL, STAND_WORLD, small_tasks, write_dataset  # noqa: E402
-
 from hil.config import TrainParams  # noqa: E402
 from hil.geometry import quat_angle, transform_poses  # noqa: E402
 from hil.skills import HILPolicy, ManifestError  # noqa: E402
 from hil.task import Task  # noqa: E402
+from tests.test_train import NEW, ORIGINAL, STAND_WORLD, small_tasks, write_dataset  # noqa: E402
 
 TP = TrainParams(epochs=60, hidden=32, gru_epochs=150, samples=4)
 LEVEL = np.array([0.0, 0.0, 0.0, 1.0])

@@ -20,7 +20,7 @@ def _wait(url: str, timeout: float) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
-            urllib.request.urlopen(url, timeout=2)  # noqa: S310 - loopback only
+            urllib.request.urlopen(url, timeout=2)
             return
         except Exception:
             time.sleep(0.5)
@@ -47,14 +47,22 @@ def test_served_deployment_run_started_through_the_api_completes(tmp_path: Path)
     logs.mkdir()
     server = subprocess.Popen(
         [str(BIN / "prefect"), "server", "start", "--host", "127.0.0.1", "--port", str(port)],
-        cwd=tmp_path, env=env, stdout=(logs / "server.log").open("wb"), stderr=subprocess.STDOUT, start_new_session=True,
+        cwd=tmp_path,
+        env=env,
+        stdout=(logs / "server.log").open("wb"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
     )
     served = None
     try:
         _wait(f"{api}/health", 90)
         served = subprocess.Popen(
-            [str(BIN / "hil"), "serve"], cwd=tmp_path, env=env,
-            stdout=(logs / "serve.log").open("wb"), stderr=subprocess.STDOUT, start_new_session=True,
+            [str(BIN / "hil"), "serve"],
+            cwd=tmp_path,
+            env=env,
+            stdout=(logs / "serve.log").open("wb"),
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
         )
         trigger = (
             "import time\n"
@@ -69,10 +77,18 @@ def test_served_deployment_run_started_through_the_api_completes(tmp_path: Path)
             "print(run.state.type.value)\n"
         )
         out = subprocess.run(
-            [sys.executable, "-c", trigger], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
+            [sys.executable, "-c", trigger],
+            cwd=tmp_path,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
         )
         assert out.returncode == 0, out.stderr[-3000:]
-        assert out.stdout.strip().splitlines()[-1] == "COMPLETED", (out.stdout, (logs / "serve.log").read_text()[-3000:])
+        assert out.stdout.strip().splitlines()[-1] == "COMPLETED", (
+            out.stdout,
+            (logs / "serve.log").read_text()[-3000:],
+        )
         assert (tmp_path / "reports" / "index.html").is_file()
     finally:
         if served is not None:

@@ -45,6 +45,8 @@ def run(
         result = pipeline_flow(
             params_path=str(params_path) if params_path else None, overrides=overrides, lake_url=lake
         )
+    for name, secs in result["timings_s"].items():
+        typer.echo(f"{name:<10} {secs:7.1f} s")
     typer.echo(f"report: {result['report']}")
 
 
