@@ -18,7 +18,7 @@ from hil.robot.sim import (
     failure_reason,
     score_placement,
 )
-from hil.task import ORIGINAL_LOCATION, Task
+from hil.task import NEW_LOCATION, ORIGINAL_LOCATION, Task
 
 pytestmark = pytest.mark.filterwarnings("ignore")
 
@@ -51,27 +51,25 @@ def test_pinocchio_fk_matches_pybullet(params: Params, kin: Kinematics, task: Ta
                 assert np.abs(T_pin[:3, :3] - T_pb[:3, :3]).max() < 1e-6
 
 
-def _lowering_path(task: Task, n: int = 40) -> ex.ObjectPath:
-    """The end of a clean installation: tile level 6 cm above its seat, lowered straight down."""
-    target = task.target_pose(0)
-    z = np.linspace(target[2] + 0.06, target[2], n)
-    poses = np.repeat(target[None], n, axis=0)
-    poses[:, 2] = z
-    return ex.ObjectPath(np.linspace(0.0, 2.0, n), poses, np.full(n, "lower"))
+@pytest.mark.parametrize("location", [ORIGINAL_LOCATION, NEW_LOCATION])
+def test_clean_demonstration_replay_succeeds(params: Params, location: tuple[float, float, float]) -> None:
+    """A whole clean simulated demo (pick-up to release), replayed with the trial variations, succeeds.
 
-
-def test_clean_lowering_replay_seats_the_tile(params: Params, kin: Kinematics, task: Task) -> None:
-    path = _lowering_path(task)
-    traj = kin.ik_path(path.pose_world)
-    assert traj.ok and not traj.singular
-    t, _ = kin.time_parameterize(traj.q, path.t)
-    with CeilingScene(task, params.execute.robot, None) as scene:
-        scene.place_tile(path.pose_world[0])
-        res = scene.execute(traj.q, t, grasp_index=0, transit_end=0, release_index=len(t) - 1)
-    pl = score_placement(res.final_tile_pose, task)
-    assert failure_reason(res, pl) is None, (pl, res.robot_grid_contacts[:3])
-    assert pl.position_error_m < 0.005 and pl.tilt_deg < 1.0 and pl.seated
-    assert res.max_tracking_error_rad < 0.01
+    The robot picks the tile off its stand, follows the demonstrated tilt, in-plane insert and level
+    through the opening with no link touching the T-bar grid (target cell + neighbouring ring), and
+    leaves the tile seated, level and within 5 mm.
+    """
+    task = Task(location=location)
+    make = ex.replay_source(params, task, "sim:0")
+    spec = ex.trial_specs(params, task, make, 1, 0)[0]
+    assert spec.path_primitive[0] == "grasp" and spec.path_primitive[-1] in ("lower", "release")
+    rec = ex.run_trial(spec)
+    assert rec.success, (rec.reason, rec.detail)
+    assert rec.robot_grid_contacts == 0 and rec.robot_stand_contacts == 0
+    assert rec.tile_grid_transit_contacts == 0
+    assert rec.placement_error_m is not None and rec.placement_error_m < 0.005
+    assert rec.tilt_deg is not None and rec.tilt_deg < 1.0
+    assert rec.height_error_m is not None and abs(rec.height_error_m) <= 0.002
 
 
 def test_released_above_the_webs_is_jammed_and_offset_is_misplaced(params: Params, task: Task) -> None:
@@ -94,11 +92,13 @@ def test_released_above_the_webs_is_jammed_and_offset_is_misplaced(params: Param
 def test_driving_the_arm_into_the_grid_is_robot_collision(
     params: Params, kin: Kinematics, task: Task
 ) -> None:
-    # Tool up through a flange next to the cell: a straight TCP path from below into the T-bar.
+    # Tool up through a flange next to the cell: a straight path from below driving the tool flange
+    # (tool0, tcp_offset_m under the TCP) up to the flange plane of the T-bar.
     c = task.cell_center(0) + np.array([task.spec.pitch / 2, 0.0, 0.0])
     n = 30
     T = np.repeat(make_transform(t=c)[None], n, axis=0)
-    T[:, 2, 3] = np.linspace(c[2] - 0.25, c[2] + 0.05, n)
+    tcp = params.execute.robot.tcp_offset_m
+    T[:, 2, 3] = np.linspace(c[2] + tcp - 0.3, c[2] + tcp, n)
     traj = kin.ik_path(T)
     assert traj.ok
     t, _ = kin.time_parameterize(traj.q, np.linspace(0, 1.5, n))
