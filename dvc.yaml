@@ -29,6 +29,10 @@ stages:
       - demos.calibration.readings
       - demos.calibration.seed
       - demos.calibration.outlier_rate
+      - demos.calibration.hold_rotation_deg
+      - demos.calibration.site
+      - lake.url
+      - lake.endpoint_url
     outs:
       - data/incoming
       - data/lake/demos:
@@ -45,6 +49,7 @@ stages:
       - data/lake/demos
     params:
       - assemble.datasets
+      - demos.sets
       - ingest.topic
       - ingest.field
       - ingest.child_frame
@@ -65,6 +70,9 @@ stages:
       - calibrate.method
       - calibrate.outlier_threshold_m
       - calibrate.correction
+      - calibrate.correction_length_m
+      - calibrate.correction_amplitude_m
+      - calibrate.correction_noise_m
     outs:
       - data/calibration
       - data/lake/calibrations:
@@ -81,11 +89,18 @@ stages:
       - data/ingested
       - data/calibration
     params:
-      - assemble
       - trajectory.filter
       - trajectory.window
       - trajectory.threshold_m
       - trajectory.steps_per_primitive
+      - trajectory.spike_m
+      - trajectory.interp
+      - assemble.transform
+      - assemble.set_radius_m
+      - assemble.clearance_m
+      - assemble.contact_tol_m
+      - assemble.datasets
+      - demos.sets
     outs:
       - data/datasets
 
@@ -98,6 +113,9 @@ stages:
       - hil/skills/sequential.py
       - hil/skills/baselines.py
       - hil/skills/policy.py
+      - hil/geometry.py
+      - hil/task.py
+      - hil/lake/store.py
       - flows/train.py
       - data/datasets
     params:
@@ -113,6 +131,8 @@ stages:
       - train.gru_hidden
       - train.gru_epochs
       - train.samples
+      - train.gmr_components
+      - train.ridge
     outs:
       - data/models
       - data/lake/knowledge:
@@ -133,15 +153,48 @@ stages:
       - hil/robot/kinematics.py
       - hil/robot/sim.py
       - hil/robot/execute.py
+      - hil/robots/kuka_kr120
+      - hil/skills/policy.py
+      - hil/skills/reactive.py
+      - hil/skills/sequential.py
       - hil/trajectory.py
       - hil/task.py
+      - hil/geometry.py
+      - hil/tracking.py
       - flows/execute.py
       - data/models
     params:
-      - execute
+      - execute.datasets
+      - execute.trials
+      - execute.seed
+      - execute.locations
+      - execute.tile
+      - execute.pickup_noise_m
+      - execute.calibration_noise_m
+      - execute.success_tolerance_m
+      - execute.level_tolerance_deg
+      - execute.stand
+      - execute.control_rate_hz
+      - execute.approach_m
+      - execute.approach_s
+      - execute.robot.urdf
+      - execute.robot.base
+      - execute.robot.base_yaw_deg
+      - execute.robot.tool_frame
+      - execute.robot.tcp_offset_m
+      - execute.robot.seed_deg
+      - execute.robot.wrist_joint
+      - execute.robot.wrist_singular_deg
+      - execute.robot.limit_margin_deg
+      - execute.robot.max_jump_deg
+      - execute.robot.ik_tolerance_m
+      - execute.robot.velocity_scale
+      - execute.robot.joint_force_nm
       - trajectory.filter
       - trajectory.window
       - trajectory.threshold_m
+      - trajectory.spike_m
+      - trajectory.interp
     outs:
       - data/eval
     metrics:

@@ -59,6 +59,14 @@ def main() -> None:
         ran = re.findall(r"Running stage '([^']+)'", rep)
         table3 = json.loads((root / "data" / "metrics" / "execution.json").read_text())["table3"]
         trials = {f"{d}/{loc}": r["trials"] for d, by in table3.items() for loc, r in by.items()}
+        success = {f"{d}/{loc}": r["success_rate"] for d, by in table3.items() for loc, r in by.items()}
+        failures = {
+            f"{d}/{loc}": {k: v for k, v in r["failures"].items() if v}
+            for d, by in table3.items()
+            for loc, r in by.items()
+        }
+        train = json.loads((root / "data" / "metrics" / "train.json").read_text())
+        calib = json.loads((root / "data" / "calibration" / "calibration.json").read_text())
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
@@ -70,6 +78,24 @@ def main() -> None:
         f"{'dvc repro #2':<12}{second:>10.1f}   stages re-run: {ran or 'none'} (target < 10 s: {'met' if second < 10 and not ran else 'NOT met'})"
     )
     print(f"trials per cell: {trials}")
+    print("Table 3 from the trained policies (success rate per dataset/location):")
+    for k, v in success.items():
+        print(f"  {k:<14} {100 * v:5.1f}%   failures: {failures[k] or 'none'}")
+    print("Table 2 from the same run (mm):")
+    print(
+        f"  {'dataset':<8}{'train':>8}{'held-out':>10}{'nearest':>9}{'time s':>8}{'GRU':>7}{'HMM':>7}  baselines held-out"
+    )
+    for d, m in sorted(train.items()):
+        r, s_ = m["reactive"], m["sequential"]
+        base = ", ".join(f"{b} {1000 * v['heldout_rmse_m']:.1f}" for b, v in sorted(m["baselines"].items()))
+        print(
+            f"  {d:<8}{1000 * r['train_rmse_m']:>8.3f}{1000 * r['heldout_rmse_m']:>10.1f}{1000 * r['nearest_demo_rmse_m']:>9.1f}"
+            f"{r['train_time_s']:>8.1f}{100 * s_['accuracy']:>6.1f}%{100 * s_['hmm_accuracy']:>6.1f}%  {base}"
+        )
+    print(
+        f"calibration: ours {1000 * calib['mean_error_m']:.3f} mm (held-out {1000 * calib['heldout_mean_error_m']:.3f}); "
+        f"paper method {1000 * calib['comparison']['paper_table1']['mean_error_m']:.3f} mm"
+    )
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(
         json.dumps(
