@@ -131,8 +131,8 @@ def retarget_start(path: ObjectPath, start_pose: Array) -> ObjectPath:
     """Move a path's pick-up to ``start_pose (7,)``; the difference fades out before the grid.
 
     Position and yaw differences are blended with a smooth weight (1 at the pick-up, 0 from the start
-    of ``tilt``), so the installation part of the path is untouched. Used for replays; a policy
-    rollout takes the pick-up pose as its input instead.
+    of ``tilt``), so the installation part of the path is untouched. Used for replays and for policy
+    rollouts (rolled out from the worker's stand, where the skills were learned).
     """
     w = _blend_weight(path)
     start_pose = np.asarray(start_pose, dtype=float)
@@ -517,11 +517,20 @@ def policy_source(model_dir: Path) -> Any:
     """``make_path`` rolling a saved :class:`HILPolicy` out with a fresh latent sample per trial."""
     from hil.skills.policy import HILPolicy
 
+    from hil.capture.demonstrator import STAND_POSITION
+
     policy = HILPolicy.load(model_dir)
 
     def make_for(task: Task) -> Any:
         def make(pickup: Array, trial_seed: int) -> ObjectPath:
-            return rollout_path(policy.rollout(task, pickup, seed=trial_seed, sample=True))
+            # The skills were learned from demonstrations picked up at the worker's stand; a start
+            # state far from it is outside what they know. Roll out from there (with this trial's
+            # pick-up orientation), then move the pick-up to the robot's stand exactly as a replay
+            # does: the installation part of the learned path is untouched.
+            worker = np.asarray(pickup, dtype=float).copy()
+            worker[:3] = STAND_POSITION
+            learned = rollout_path(policy.rollout(task, worker, seed=trial_seed, sample=True))
+            return retarget_start(learned.held(), pickup)
 
         return make
 
