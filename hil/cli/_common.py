@@ -44,6 +44,16 @@ def get_params(params_path: Path | None, overrides: list[str] | None) -> Params:
         raise  # unreachable
 
 
+def require_declared(params: Params, datasets: list[str] | None) -> None:
+    """Exit 2 naming any ``--dataset`` that ``assemble.datasets`` does not declare."""
+    unknown = [d for d in datasets or [] if d not in params.assemble.datasets]
+    if unknown:
+        fail(
+            f"--dataset {unknown} not declared in assemble.datasets {sorted(params.assemble.datasets)}",
+            code=2,
+        )
+
+
 def fail(message: str, code: int = 1) -> None:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from hil.cli._common import ParamsOpt, SetOpt, get_params, user_errors
+from hil.cli._common import ParamsOpt, SetOpt, get_params, require_declared, user_errors
 
 
 def assemble(
@@ -31,14 +31,7 @@ def assemble(
 ) -> None:
     """Select, calibrate, smooth, segment, resample and transform demos into datasets; print the summary."""
     params = get_params(params_path, overrides)
-    unknown = [d for d in dataset or [] if d not in params.assemble.datasets]
-    if unknown:
-        from hil.cli._common import fail
-
-        fail(
-            f"--dataset {unknown} not declared in assemble.datasets {sorted(params.assemble.datasets)}",
-            code=2,
-        )
+    require_declared(params, dataset)
     with user_errors():
         from flows.assemble import assemble_flow
 

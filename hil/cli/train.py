@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from hil.cli._common import ParamsOpt, SetOpt, fail, get_params, user_errors
+from hil.cli._common import ParamsOpt, SetOpt, get_params, require_declared, user_errors
 
 
 def train(
@@ -34,12 +34,7 @@ def train(
 ) -> None:
     """Train the sequencer and per-primitive VAEs (with baselines and held-out errors); print the summary."""
     params = get_params(params_path, overrides)
-    unknown = [d for d in dataset or [] if d not in params.assemble.datasets]
-    if unknown:
-        fail(
-            f"--dataset {unknown} not declared in assemble.datasets {sorted(params.assemble.datasets)}",
-            code=2,
-        )
+    require_declared(params, dataset)
     with user_errors():
         from flows.train import train_flow
 
