@@ -111,7 +111,11 @@ def task_flow(
         bag = record_calibration(params, paths.incoming_dir() / "calibration")
         calibrate_flow(**common, bags=[str(bag)], out=str(calibration))
     assembled = assemble_flow(
-        **common, datasets=[name], out=str(root / "datasets"), ingested=ingested, calibration=str(calibration)
+        **common,
+        datasets=[name],
+        out=str(root / "datasets" / name),
+        ingested=ingested,
+        calibration=str(calibration),
     )
     content_hash = assembled[name]["content_hash"]
     model_dir = root / "models" / name

@@ -29,8 +29,11 @@ REQUEST_DEMONSTRATOR = "sim-worker"
 
 
 def task_name(location: tuple[float, float, float], tile: str) -> str:
-    """A stable, readable name for a task: ``task-2x2-3.500-1.500-2.000``."""
-    return f"task-{tile}-{location[0]:.3f}-{location[1]:.3f}-{location[2]:.3f}"
+    """A stable, readable name for a task, location in mm: ``task-2x2-3500-1500-2000``.
+
+    No dots: the name is a key in ``--set assemble.datasets.<name>=...`` overrides.
+    """
+    return f"task-{tile}-" + "-".join(f"{round(1000 * v):d}" for v in location)
 
 
 def task_dir(name: str) -> Path:

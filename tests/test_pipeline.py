@@ -163,3 +163,48 @@ def test_dvc_repro_then_nothing_to_do_then_an_experiment(
     assert "Running stage 'train'" in exp.stdout and "Running stage 'demos'" not in exp.stdout, exp.stdout
     show = run([dvc, "exp", "show", "--json"], tmp_path, env)
     assert '"epochs": 10' in show.stdout.replace(" ", "").replace('"epochs":10', '"epochs": 10')
+
+
+@pytest.mark.slow
+@pytest.mark.flow
+def test_task_workflow_requests_demos_then_reuses_the_lake(tmp_path: Path) -> None:
+    env = make_project(tmp_path)
+    run([str(BIN / "hil"), "demos"], tmp_path, env)
+    tiny = [
+        "--trials",
+        "1",
+        "--set",
+        "train.epochs=10",
+        "--set",
+        "train.folds=2",
+        "--set",
+        "train.gru_epochs=10",
+    ]
+    cmd = [
+        str(BIN / "hil"),
+        "task",
+        "--location",
+        "3.5",
+        "1.5",
+        "2.0",
+        "--tile",
+        "2x2",
+        "--min-demos",
+        "8",
+        *tiny,
+    ]
+    first = _last_json(run(cmd, tmp_path, env).stdout)
+    assert first["lookup"]["enough"] is False
+    requests = list((tmp_path / "data" / "lake" / "requests").glob("*.json"))
+    assert len(requests) == 1
+    assert json.loads(requests[0].read_text())["answered_by"]["site"] == "dtec-sim"
+    second = _last_json(run(cmd, tmp_path, env).stdout)
+    assert second["lookup"]["enough"] is True and "request" not in second
+    assert second["knowledge"]["reused"] is True
+    assert (tmp_path / "data" / "tasks" / "task-2x2-3500-1500-2000" / "report" / "index.html").is_file()
+
+
+def _last_json(stdout: str) -> dict:
+    """The JSON document a command printed last (Prefect logs may precede it)."""
+    start = stdout.rindex("\n{\n") + 1 if "\n{\n" in stdout else stdout.index("{")
+    return json.loads(stdout[start:])
