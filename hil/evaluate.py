@@ -243,15 +243,15 @@ def plot_rollout_timeline(
     per-primitive uncertainty (mm, spread of K samples). Returns the uncertainties, or None."""
     if not (model_dir / "policy.json").is_file():
         return None
-    from hil.config import ExecuteParams
+    from hil.capture.demonstrator import STAND_POSITION
     from hil.geometry import tilt_angle
-    from hil.robot.execute import stand_pose
     from hil.skills.policy import HILPolicy
     from hil.task import Task
 
     policy = HILPolicy.load(model_dir)
     task = Task(location=location, tile="2x2")
-    ro = policy.rollout(task, stand_pose(ExecuteParams(), task), seed=0)
+    # Roll out from the stand the skills were demonstrated at (as the execute stage does).
+    ro = policy.rollout(task, np.array([*STAND_POSITION, 0.0, 0.0, 0.0, 1.0]), seed=0)
     plt = _plt()
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(8, 4.4), sharex=True)
     ax.plot(ro.t, ro.pose_world[:, 2], color="k", lw=1.2)
