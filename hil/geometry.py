@@ -135,7 +135,7 @@ def slerp(a: ArrayLike, b: ArrayLike, s: ArrayLike) -> Array:
 def pose_to_matrix(pose: ArrayLike) -> Array:
     """Transforms ``(..., 4, 4)`` from poses ``(..., 7)`` ``(x, y, z, qx, qy, qz, qw)``."""
     pose = np.asarray(pose, dtype=float)
-    T = np.zeros(pose.shape[:-1] + (4, 4))
+    T = np.zeros((*pose.shape[:-1], 4, 4))
     T[..., :3, :3] = quat_to_matrix(pose[..., 3:7])
     T[..., :3, 3] = pose[..., :3]
     T[..., 3, 3] = 1.0

@@ -209,12 +209,9 @@ EXECUTE_EXPERIMENT = "hil-execute"
 
 def model_id_of(dataset: str, model_dir: Path) -> str | None:
     """The lake/registry id of a saved policy (as ``hil train`` names it), or None if absent."""
-    f = Path(model_dir) / "policy.safetensors"
-    if not f.is_file():
-        return None
-    import hashlib
+    from hil.skills.policy import model_id
 
-    return f"{dataset.lower()}-{hashlib.sha256(f.read_bytes()).hexdigest()[:16]}"
+    return model_id(dataset, model_dir) if (Path(model_dir) / "policy.safetensors").is_file() else None
 
 
 def log_execution(table3: dict[str, Any], params: Params, models: Path, uri: str | None = None) -> list[str]:

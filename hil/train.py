@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 from hil import paths
 from hil.config import Params, TrainParams
 from hil.skills.policy import QUAT_SLICE, START_COLS, HILPolicy, observation, primitive_context
+from hil.skills.policy import model_id as policy_model_id
 
 Array = NDArray[np.float64]
 POSE_COLS = ["x", "y", "z", "qx", "qy", "qz", "qw"]
@@ -391,12 +392,6 @@ def train_dataset(
 # ----------------------------------------------------------------------------------------------
 
 
-def _model_id(name: str, policy_dir: Path) -> str:
-    from hil.skills.policy import _sha256
-
-    return f"{name.lower()}-{_sha256(policy_dir / 'policy.safetensors')[:16]}"
-
-
 def train_one(
     params: Params,
     name: str,
@@ -418,7 +413,7 @@ def train_one(
     policy, res = train_dataset(ds, params.train, progress=progress)
     pdir = (Path(out) if out is not None else paths.models_dir()) / name
     policy.save(pdir)
-    model_id = _model_id(name, pdir)
+    model_id = policy_model_id(name, pdir)
     tags = {
         "dataset": name,
         "dataset_hash": ds.content_hash,

@@ -515,9 +515,8 @@ def _bag_path(bag: Path) -> ObjectPath:
 
 def policy_source(model_dir: Path) -> Any:
     """``make_path`` rolling a saved :class:`HILPolicy` out with a fresh latent sample per trial."""
-    from hil.skills.policy import HILPolicy
-
     from hil.capture.demonstrator import STAND_POSITION
+    from hil.skills.policy import HILPolicy
 
     policy = HILPolicy.load(model_dir)
 

@@ -66,6 +66,11 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def model_id(name: str, policy_dir: str | Path) -> str:
+    """The lake / registry id of a saved policy: ``<name>-<sha256 of its weights, 16 hex>``."""
+    return f"{name.lower()}-{_sha256(Path(policy_dir) / 'policy.safetensors')[:16]}"
+
+
 def write_manifest(directory: Path, files: tuple[str, ...] = POLICY_FILES) -> str:
     """Write ``MANIFEST.sha256`` over ``files``; returns the manifest's own sha256."""
     lines = [f"{_sha256(directory / f)}  {f}\n" for f in files]
