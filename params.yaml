@@ -44,7 +44,7 @@ ingest:
 calibrate:
   method: robust
   outlier_threshold_m: 0.01
-  correction: false          # GP correction of the rigid fit's residuals (smooth tracker distortion)
+  correction: true           # GP correction of the rigid fit's residuals (room distortion): method robust+gp; false = rigid only
   correction_length_m: 1.5
   correction_amplitude_m: 0.003
   correction_noise_m: 0.0005

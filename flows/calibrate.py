@@ -52,10 +52,13 @@ def calibrate_flow(
     out_path = out or str(paths.calibration_dir() / "calibration.json")
     summary = fit(params, bags, location, tile, out_path)
     log.info(
-        "calibration %s: mean error %s mm (paper method %s mm)",
+        "calibration %s (%s): mean error %s mm, held out %s mm (paper method %s mm, held out %s mm)",
         summary["id"],
+        summary["method"],
         summary["mean_error_mm"],
+        summary["heldout_mean_error_mm"],
         summary["paper_mean_error_mm"],
+        summary["paper_heldout_mean_error_mm"],
     )
     if publish_to_lake:
         summary["lake"] = publish(params, out_path, lake_url)

@@ -19,9 +19,16 @@ Two methods, same readings, same outlier rejection (per location: median + MAD):
   iterative trimmed refit. Orientation readings are not needed, so the lever-arm effect vanishes and
   jitter averages over all readings.
 
-Optional ``correction`` (``calibrate.correction``): the rigid fit cannot absorb the tracker's smooth
-room distortion; the correction adds a Gaussian-process (squared-exponential) interpolation of the
-rigid fit's residuals at the reference points, applied in the world frame after the rigid map.
+``correction`` (``calibrate.correction``, on by default; method ``"robust+gp"`` in the artifact): the
+rigid fit cannot absorb the tracker's smooth room distortion; the correction adds a Gaussian-process
+(squared-exponential) interpolation of the rigid fit's residuals at the reference points, applied to
+positions in the world frame after the rigid map. Far from the reference points (beyond a few length
+scales) it fades to zero, i.e. to the rigid map. The room distortion is a displacement field, so
+orientations are mapped by the rigid rotation alone. The correction is a property of one room: it
+is fitted from readings in the calibration's room and only helps demonstrations recorded there.
+Measured on simulated demonstrations against their noise-free ground truth (``bench/calibration.py``)
+it lowers the mean position error in the calibrated room (in most rooms, not all: where it loses,
+by a fraction of a millimetre) and, with no distortion, equals the rigid map within the jitter. ``correction: false`` gives the rigid fit alone (method ``"robust"``).
 
 Errors are measured at the reference points: the fitted map applied to each location's mean reading
 versus the reference point; ``heldout_mean_error_m`` fits on all locations but one and measures on
@@ -408,7 +415,7 @@ def _fitter(method: str, cfg: CalibrateParams) -> Fitter:
         return T, keep, corr
 
     if method == "paper":
-        return paper
+        return paper  # the paper's method has no correction: calibrate.correction does not apply
     if method == "robust":
         return robust
     raise CalibrationError(f"calibrate.method must be 'robust' or 'paper', got {method!r}")
@@ -453,6 +460,11 @@ def _errors(prep: _Prepared, fit: Fitter) -> dict[str, Any]:
     }
 
 
+def method_name(cfg: CalibrateParams) -> str:
+    """The artifact's ``method``: ``"paper"``, ``"robust"`` (rigid only) or ``"robust+gp"`` (corrected)."""
+    return "robust+gp" if cfg.method == "robust" and cfg.correction else cfg.method
+
+
 def _content_id(readings: CalibrationReadings, method: str, cfg: CalibrateParams) -> str:
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(readings.pose_dtec, dtype="<f8").tobytes())
@@ -475,15 +487,23 @@ _ERROR_KEYS = (
 def calibrate(readings: CalibrationReadings, cfg: CalibrateParams) -> dict[str, Any]:
     """Fit ``T_world_dtec`` by ``cfg.method`` and compare with the paper's method on the same readings.
 
-    Returns the artifact (JSON-able dict, see module docstring and the CLI): ``id``, ``method``,
-    ``T_world_dtec`` (4x4 list), error fields in metres, ``residuals`` per location, ``n_used``,
-    ``n_rejected``, ``correction`` (or null) and ``comparison.paper_table1``. Raises
+    Returns the artifact (JSON-able dict, see module docstring and the CLI): ``id``, ``method``
+    (:func:`method_name`), ``T_world_dtec`` (4x4 list), error fields in metres, ``residuals`` per
+    location, ``n_used``, ``n_rejected``, ``correction`` (``{"points", "alpha", "length_m"}`` as
+    lists, or null), ``comparison.paper_table1`` and, for ``"robust+gp"``, ``comparison.rigid`` (the
+    same fit without the correction). Raises
     :class:`CalibrationError` for too few / collinear locations or a fit whose residual at any
     reference point exceeds ``cfg.outlier_threshold_m`` (readings that fit no rigid transform).
     """
     prep = _prepare(readings, cfg.outlier_threshold_m)
+    method = method_name(cfg)
     ours = _errors(prep, _fitter(cfg.method, cfg))
     paper = ours if cfg.method == "paper" else _errors(prep, _fitter("paper", cfg))
+    comparison = {"paper_table1": {k: paper[k] for k in _ERROR_KEYS}}
+    rigid = ours
+    if ours["correction"] is not None:
+        rigid = _errors(prep, _fitter("robust", cfg.model_copy(update={"correction": False})))
+        comparison["rigid"] = {k: rigid[k] for k in _ERROR_KEYS}
     # Planar reference points admit a mirrored fit (e.g. two corners swapped = a 180 deg flip about a
     # diagonal), which positions alone cannot tell apart; the jig's known orientation can.
     R_pos = np.asarray(ours["T_world_dtec"])[:3, :3]
@@ -495,18 +515,21 @@ def calibrate(readings: CalibrationReadings, cfg: CalibrateParams) -> dict[str, 
             f"by {np.rad2deg(disagree):.1f} deg (> {_MAX_ORIENTATION_DISAGREEMENT_DEG} deg): mislabelled "
             "or swapped reference points?"
         )
-    if ours["max_error_m"] > cfg.outlier_threshold_m:
-        worst = max(ours["residuals"].items(), key=lambda kv: kv[1]["error_m"])
+    # The correction interpolates whatever the rigid fit leaves, so the rigid residuals are checked:
+    # a correction must never absorb readings that fit no rigid transform.
+    if rigid["max_error_m"] > cfg.outlier_threshold_m:
+        worst = max(rigid["residuals"].items(), key=lambda kv: kv[1]["error_m"])
         raise CalibrationError(
-            f"calibration fit ({cfg.method}) leaves {worst[1]['error_m'] * 1000:.1f} mm at {worst[0]} "
+            f"calibration fit ({cfg.method}) leaves a rigid residual of {worst[1]['error_m'] * 1000:.1f} mm at "
+            f"{worst[0]} "
             f"> calibrate.outlier_threshold_m = {cfg.outlier_threshold_m * 1000:.1f} mm: the readings fit "
             "no rigid transform (wrong location, mislabelled points, or a moved jig)"
         )
     keep = ours["keep"]
     T = ours["T_world_dtec"]
     return {
-        "id": _content_id(readings, cfg.method, cfg),
-        "method": cfg.method,
+        "id": _content_id(readings, method, cfg),
+        "method": method,
         "T_world_dtec": np.asarray(T).tolist(),
         **{k: ours[k] for k in _ERROR_KEYS},
         "residuals": ours["residuals"],
@@ -516,7 +539,7 @@ def calibrate(readings: CalibrationReadings, cfg: CalibrateParams) -> dict[str, 
         "correction": ours["correction"],
         "params": cfg.model_dump(mode="json"),
         "sources": readings.sources,
-        "comparison": {"paper_table1": {k: paper[k] for k in _ERROR_KEYS}},
+        "comparison": comparison,
     }
 
 
@@ -536,12 +559,46 @@ def T_world_dtec_of(artifact: dict[str, Any]) -> Array:
     return T
 
 
+def correction_of(artifact: dict[str, Any]) -> dict[str, Any] | None:
+    """The artifact's position correction (None for a rigid calibration), validated.
+
+    A ``"robust+gp"`` artifact must carry one; ``points`` and ``alpha`` must be ``(k, 3)`` finite
+    lists and ``length_m`` positive, else :class:`CalibrationError` naming the artifact.
+    """
+    corr = artifact.get("correction")
+    name = artifact.get("id")
+    if not corr:
+        if artifact.get("method") == "robust+gp":
+            raise CalibrationError(f"calibration {name!r}: method robust+gp but no correction recorded")
+        return None
+    try:
+        pts = np.asarray(corr["points"], dtype=float)
+        alpha = np.asarray(corr["alpha"], dtype=float)
+        length = float(corr["length_m"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CalibrationError(
+            f"calibration {name!r}: correction must hold points, alpha, length_m ({e})"
+        ) from None
+    if pts.ndim != 2 or pts.shape[1] != 3 or alpha.shape != pts.shape:
+        raise CalibrationError(
+            f"calibration {name!r}: correction points {pts.shape} and alpha {alpha.shape} must both be (k, 3)"
+        )
+    if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(alpha)) and np.isfinite(length) and length > 0):
+        raise CalibrationError(f"calibration {name!r}: correction holds non-finite values or length_m <= 0")
+    return corr
+
+
 def apply_calibration(artifact: dict[str, Any], pose_dtec: Array) -> Array:
-    """DTEC-frame poses ``(n, 7)`` -> world poses ``(n, 7)`` by the artifact (rigid + optional correction)."""
+    """DTEC-frame poses ``(n, 7)`` -> world poses ``(n, 7)`` by the artifact.
+
+    Positions: rigid map, then the correction's world-frame offset (``"robust+gp"``); orientations:
+    the rigid rotation (the room distortion displaces positions only).
+    """
     T = T_world_dtec_of(artifact)
+    corr = correction_of(artifact)
     pose_dtec = np.asarray(pose_dtec, dtype=float)
     p = transform_points(T, pose_dtec[:, :3])
-    p = p + correction_offset(artifact.get("correction"), p)
+    p = p + correction_offset(corr, p)
     q = quat_mul(np.broadcast_to(matrix_to_quat(T[:3, :3]), pose_dtec[:, 3:7].shape), pose_dtec[:, 3:7])
     return np.concatenate([p, normalize_quat(q)], axis=1)
 
@@ -558,7 +615,11 @@ def load_calibration(path: Path) -> dict[str, Any]:
     for key in ("id", "method", "T_world_dtec"):
         if key not in art:
             raise CalibrationError(f"{path}: calibration artifact lacks {key!r}")
-    T_world_dtec_of(art)
+    try:
+        T_world_dtec_of(art)
+        correction_of(art)
+    except CalibrationError as e:
+        raise CalibrationError(f"{path}: {e}") from None
     return art
 
 
@@ -607,6 +668,15 @@ def _mm(v: float | None) -> float | None:
 def summary(artifact: dict[str, Any], out: Path | None = None) -> dict[str, Any]:
     """The small summary a stage returns and the CLI prints."""
     paper = artifact["comparison"]["paper_table1"]
+    rigid = artifact["comparison"].get("rigid")
+    extra = (
+        {
+            "rigid_mean_error_mm": _mm(rigid["mean_error_m"]),
+            "rigid_heldout_mean_error_mm": _mm(rigid["heldout_mean_error_m"]),
+        }
+        if rigid
+        else {}
+    )
     return {
         "id": artifact["id"],
         "method": artifact["method"],
@@ -615,6 +685,7 @@ def summary(artifact: dict[str, Any], out: Path | None = None) -> dict[str, Any]
         "heldout_mean_error_mm": _mm(artifact["heldout_mean_error_m"]),
         "paper_mean_error_mm": _mm(paper["mean_error_m"]),
         "paper_heldout_mean_error_mm": _mm(paper["heldout_mean_error_m"]),
+        **extra,
         "n_used": artifact["n_used"],
         "n_rejected": artifact["n_rejected"],
     }

@@ -115,7 +115,7 @@ class CalibrateParams(_Section):
 
     method: Literal["robust", "paper"] = "robust"
     outlier_threshold_m: float = Field(0.01, gt=0)
-    correction: bool = False
+    correction: bool = True  # GP correction of the rigid fit's residuals (method "robust+gp")
     correction_length_m: float = Field(1.5, gt=0)  # GP length scale of the residual field
     correction_amplitude_m: float = Field(0.003, gt=0)  # GP prior amplitude (expected distortion)
     correction_noise_m: float = Field(0.0005, gt=0)  # noise of a location's mean residual

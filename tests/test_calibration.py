@@ -1,4 +1,4 @@
-"""Calibration: Kabsch, both methods on simulated readings, failure modes, bags, lake, CLI + flow."""
+"""Calibration: Kabsch, both methods (+ the GP correction) on simulated data, failure modes, bags, lake, CLI + flow."""
 
 from __future__ import annotations
 
@@ -20,8 +20,9 @@ from hil.calibration import (
     read_calibration_bags,
     readings_from_recording,
     run_calibrate,
+    write_artifact,
 )
-from hil.capture.demonstrator import T_world_dtec, room_seed_for, simulate_calibration
+from hil.capture.demonstrator import T_world_dtec, room_seed_for, simulate_calibration, simulate_demo
 from hil.config import CalibrateParams, DtecFrame, Params, TrackerNoise
 from hil.geometry import (
     axis_angle_to_quat,
@@ -31,7 +32,7 @@ from hil.geometry import (
     rot_z,
     transform_points,
 )
-from hil.task import ORIGINAL_LOCATION, Task
+from hil.task import NEW_LOCATION, ORIGINAL_LOCATION, Task
 
 TASK = Task(ORIGINAL_LOCATION)
 ROOM = room_seed_for("site-a")
@@ -62,9 +63,10 @@ def test_average_quaternions_is_sign_invariant() -> None:
 
 def test_robust_fit_meets_the_target_and_beats_the_paper_method() -> None:
     readings, _ = _readings()
-    art = calibrate(readings, CalibrateParams())
+    art = calibrate(readings, CalibrateParams(correction=False))
     paper = art["comparison"]["paper_table1"]
-    assert art["method"] == "robust"
+    assert art["method"] == "robust" and art["correction"] is None
+    assert "rigid" not in art["comparison"]
     assert art["mean_error_m"] < 1.0e-3  # paper: 1.9 mm
     assert art["mean_error_m"] < paper["mean_error_m"]
     assert art["heldout_mean_error_m"] < paper["heldout_mean_error_m"]
@@ -102,13 +104,80 @@ def test_simulated_glitches_are_rejected() -> None:
     assert art["n_rejected"] < 0.1 * len(readings.pose_dtec)
 
 
-def test_correction_reduces_the_error_at_the_points() -> None:
+def test_the_default_is_the_corrected_fit_at_half_the_paper_error() -> None:
     readings, _ = _readings()
-    rigid = calibrate(readings, CalibrateParams())
-    corr = calibrate(readings, CalibrateParams(correction=True))
-    assert corr["correction"] is not None and rigid["correction"] is None
-    assert corr["mean_error_m"] < rigid["mean_error_m"]
+    corr = calibrate(readings, CalibrateParams())
+    rigid = calibrate(readings, CalibrateParams(correction=False))
+    assert corr["method"] == "robust+gp" and corr["correction"] is not None
     assert corr["id"] != rigid["id"]
+    # Same rigid part; the artifact keeps the rigid fit's errors for comparison.
+    np.testing.assert_allclose(corr["T_world_dtec"], rigid["T_world_dtec"], atol=1e-12)
+    assert corr["comparison"]["rigid"]["mean_error_m"] == pytest.approx(rigid["mean_error_m"])
+    paper = corr["comparison"]["paper_table1"]
+    assert corr["mean_error_m"] < rigid["mean_error_m"]
+    assert corr["heldout_mean_error_m"] < rigid["heldout_mean_error_m"]  # held out, not just fitted
+    assert corr["mean_error_m"] <= 0.5 * paper["mean_error_m"]
+    assert corr["heldout_mean_error_m"] <= 0.5 * paper["heldout_mean_error_m"]
+
+
+def _demo_errors(art: dict, demos: list) -> np.ndarray:
+    """Mean position error (m) per demo of ``art`` applied to its tracker poses, vs the truth."""
+    out = []
+    for d in demos:
+        ok = d.recorded & ~d.glitch
+        world = apply_calibration(art, d.pose_dtec[ok])
+        out.append(np.linalg.norm(world[:, :3] - d.pose_world[ok, :3], axis=1).mean())
+    return np.array(out)
+
+
+@pytest.mark.parametrize("distortion_m", [0.003, 0.0])
+def test_corrected_demo_poses_are_closer_to_the_truth(distortion_m: float) -> None:
+    # Demonstrations in the calibrated room (default jitter, glitches and dropouts), at the calibrated
+    # cell and at the next one. bench/calibration.py measures the same over many rooms.
+    noise = TrackerNoise(distortion_m=distortion_m)
+    readings, _ = _readings(distortion_m=distortion_m)
+    corr = calibrate(readings, CalibrateParams())
+    rigid = calibrate(readings, CalibrateParams(correction=False))
+    demos = [
+        simulate_demo(Task(loc), seed, noise, room_seed=ROOM, time_scale=0.3)
+        for loc in (ORIGINAL_LOCATION, NEW_LOCATION)
+        for seed in (0, 1)
+    ]
+    e_corr, e_rigid = _demo_errors(corr, demos), _demo_errors(rigid, demos)
+    if distortion_m > 0:
+        assert (e_corr < e_rigid).all(), (e_corr, e_rigid)
+        assert e_corr.mean() < 0.85 * e_rigid.mean()
+    else:
+        # Nothing to correct: the correction stays at the level of the fit's noise (~0.1 mm) and
+        # the errors are the rigid ones.
+        poses = np.concatenate([d.pose_dtec for d in demos])
+        shift = np.linalg.norm(
+            apply_calibration(corr, poses)[:, :3] - apply_calibration(rigid, poses)[:, :3], axis=1
+        )
+        assert shift.max() < 2e-4
+        np.testing.assert_allclose(e_corr, e_rigid, atol=2e-5)
+
+
+def test_corrected_artifact_round_trips_as_json(tmp_path: Path) -> None:
+    readings, rec = _readings()
+    art = calibrate(readings, CalibrateParams())
+    out = tmp_path / "cal.json"
+    write_artifact(art, out)
+    text = out.read_text()
+    assert "robust+gp" in text
+    loaded = load_calibration(out)
+    assert np.asarray(loaded["correction"]["alpha"]).shape == (5, 3)
+    np.testing.assert_allclose(
+        apply_calibration(loaded, rec.pose_dtec), apply_calibration(art, rec.pose_dtec), atol=1e-12
+    )
+    # A corrected artifact without its correction, or with a malformed one, is refused by name.
+    for bad in (
+        {**loaded, "correction": None},
+        {**loaded, "correction": {**loaded["correction"], "alpha": [[0.0]]}},
+    ):
+        write_artifact(bad, out)
+        with pytest.raises(CalibrationError, match=r"cal\.json: calibration .*correction"):
+            load_calibration(out)
 
 
 def test_content_id_is_deterministic_and_depends_on_method() -> None:
@@ -152,6 +221,17 @@ def test_mislabelled_readings_fit_no_rigid_transform() -> None:
         calibrate(_swap(readings, "corner_ul", "center"), CalibrateParams())
 
 
+@pytest.mark.parametrize("correction", [False, True])
+def test_a_moved_jig_is_refused_with_or_without_the_correction(correction: bool) -> None:
+    # The correction interpolates residuals, so it could hide a bad location; the rigid fit judges.
+    readings, _ = _readings()
+    pose = readings.pose_dtec.copy()
+    pose[readings.point_name == "center", 2] += 0.015
+    moved = CalibrationReadings(pose, readings.point_name, readings.ref_points, readings.q_world_jig)
+    with pytest.raises(CalibrationError, match="center fit no rigid transform"):
+        calibrate(moved, CalibrateParams(correction=correction))
+
+
 def test_swapped_corners_are_caught_by_the_orientation_readings() -> None:
     # Swapping two corners of a square is a mirror image: a proper rotation flipping the frame upside
     # down fits the positions exactly, so only the orientations can reveal it.
@@ -162,7 +242,7 @@ def test_swapped_corners_are_caught_by_the_orientation_readings() -> None:
 
 def test_apply_calibration_maps_tracker_poses_to_the_world() -> None:
     readings, rec = _readings(distortion_m=0.0)
-    art = calibrate(readings, CalibrateParams())
+    art = calibrate(readings, CalibrateParams(correction=False))
     keep = ~rec.outlier
     world = apply_calibration(art, rec.pose_dtec[keep])
     err = np.linalg.norm(world[:, :3] - rec.pose_world[keep, :3], axis=1)
@@ -220,6 +300,11 @@ def test_cli_runs_the_calibrate_flow(tmp_path: Path, monkeypatch: pytest.MonkeyP
     )
     assert res.exit_code == 0, res.output
     art = load_calibration(out)
+    # The shipped default reaches the artifact: the correction is stored and applied to poses.
+    assert art["method"] == "robust+gp" and art["params"]["correction"] is True
+    rigid_only = {**art, "method": "robust", "correction": None}
+    shift = apply_calibration(art, rec.pose_dtec)[:, :3] - apply_calibration(rigid_only, rec.pose_dtec)[:, :3]
+    assert np.linalg.norm(shift, axis=1).max() > 1e-4
     assert (lake / "calibrations" / f"{art['id']}.json").exists()
     assert json.loads(res.output[res.output.index("{") :])["id"] == art["id"]
     bad = CliRunner().invoke(app, ["calibrate", str(tmp_path / "missing.bag"), "--out", str(out)])

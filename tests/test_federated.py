@@ -83,9 +83,10 @@ def _demo_id(name: str) -> str:
     return hashlib.sha256(name.encode()).hexdigest()
 
 
-def _table(d: Demonstration, demo_id: str) -> pd.DataFrame:
+def _table(d: Demonstration, demo_id: str, truth: bool = False) -> pd.DataFrame:
+    """The ingested table of ``d`` (tracker poses; ``truth``: the noise-free world poses instead)."""
     k = d.recorded
-    df = pd.DataFrame(d.pose_dtec[k], columns=POSE)
+    df = pd.DataFrame((d.pose_world if truth else d.pose_dtec)[k], columns=POSE)
     df.insert(0, "t", d.t[k])
     df.insert(0, "demo_id", demo_id)
     df["primitive"] = d.primitive_labels()[k]
@@ -146,7 +147,7 @@ def lake(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """Per set: 2 good demos + 1 poor one (simulated, half speed), ingested tables, a calibration."""
     root = tmp_path_factory.mktemp("fed")
     store = LocalStore(root / "lake")
-    tables, demos, ids = [], [], {}
+    tables, truth, demos, ids = [], [], [], {}
     for s in PARAMS.demos.sets:
         task = Task(s.location, s.tile)
         for k in range(s.count + 1):
@@ -164,17 +165,22 @@ def lake(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             did = _demo_id(f"{s.name}-{k}")
             ids[f"{s.name}-{k}"] = did
             tables.append(_table(d, did))
+            truth.append(_table(d, did, truth=True))
             put_json(store, f"demos/{did}.json", _record(did, d))
             demos.append({"demo_id": did, "tile": s.tile, "n_cells": 1})
     ing = root / "ingested"
     ing.mkdir()
     pd.concat(tables, ignore_index=True).to_parquet(ing / "trajectories.parquet")
     pd.DataFrame(demos).to_parquet(ing / "demos.parquet")
+    ing_truth = root / "ingested-truth"  # the same demos' noise-free world poses (ground truth)
+    ing_truth.mkdir()
+    pd.concat(truth, ignore_index=True).to_parquet(ing_truth / "trajectories.parquet")
+    pd.DataFrame(demos).to_parquet(ing_truth / "demos.parquet")
     cal_task = Task(ORIGINAL_LOCATION)
     rec = simulate_calibration(cal_task, seed=7, room_seed=room_seed_for("site-a"))
     cal = root / "calibration.json"
     write_artifact(calibrate(readings_from_recording(rec, cal_task), PARAMS.calibrate), cal)
-    return {"root": root, "store": store, "ing": ing, "cal": cal, "ids": ids}
+    return {"root": root, "store": store, "ing": ing, "ing_truth": ing_truth, "cal": cal, "ids": ids}
 
 
 def _assemble(
@@ -222,6 +228,39 @@ def test_datasets_d1_d2_d3(lake: dict[str, Any]) -> None:
     assert {"insert", "lower"} <= set(stats) and stats["lower"]["std"]["x"] < 0.01
     d3 = demos.set_index("demo_id").loc[lake["ids"]["d3-0"]]
     assert d3["source_location_x"] == 3.5 and d3["target_location_x"] == 2.95
+
+
+def test_assembly_applies_the_calibration_correction(lake: dict[str, Any]) -> None:
+    # The default calibration (robust+gp) against the same fit without its correction and against the
+    # ground truth (noise-free world poses through an identity calibration), all through assembly.
+    art = json.loads(lake["cal"].read_text())
+    assert art["method"] == "robust+gp" and art["correction"] is not None
+    rigid = lake["root"] / "calibration-rigid.json"
+    write_artifact({**art, "id": art["id"] + "-rigid", "method": "robust", "correction": None}, rigid)
+    identity = lake["root"] / "calibration-identity.json"
+    write_artifact({"id": "identity", "method": "robust", "T_world_dtec": np.eye(4).tolist()}, identity)
+    segs = {}
+    for key, ing, cal in (
+        ("corr", lake["ing"], lake["cal"]),
+        ("rigid", lake["ing"], rigid),
+        ("truth", lake["ing_truth"], identity),
+    ):
+        out = lake["root"] / "out" / f"D3-{key}"
+        summary = run_assemble(PARAMS, "D3", out, ing, cal, store=lake["store"])
+        assert summary["calibration_id"] == json.loads(cal.read_text())["id"]
+        segs[key] = (
+            pd.read_parquet(out / "segments.parquet").set_index(["demo_id", "seg", "step"]).sort_index()
+        )
+    common = segs["corr"].index.intersection(segs["rigid"].index).intersection(segs["truth"].index)
+    assert len(common) > 0.9 * len(segs["truth"])
+    xyz = ["x", "y", "z"]
+    err = {
+        k: np.linalg.norm(
+            segs[k].loc[common, xyz].to_numpy() - segs["truth"].loc[common, xyz].to_numpy(), axis=1
+        )
+        for k in ("corr", "rigid")
+    }
+    assert err["corr"].mean() < 0.85 * err["rigid"].mean(), {k: v.mean() for k, v in err.items()}
 
 
 def test_assembly_is_reproducible_and_hash_tracks_content(lake: dict[str, Any]) -> None:
