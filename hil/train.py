@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from hil import paths
 from hil.config import Params, TrainParams
-from hil.skills.policy import QUAT_SLICE, START_COLS, HILPolicy, observation, primitive_context
+from hil.skills.policy import MIRROR_DIMS, QUAT_SLICE, START_COLS, HILPolicy, observation, primitive_context
 from hil.skills.policy import model_id as policy_model_id
 
 Array = NDArray[np.float64]
@@ -164,7 +164,7 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 def model_kwargs(kind: str, tp: TrainParams) -> dict[str, Any]:
     """Keyword arguments for ``MODELS[kind].fit`` from the ``train`` params section."""
-    common: dict[str, Any] = {"start_cols": START_COLS, "quat_slice": QUAT_SLICE}
+    common: dict[str, Any] = {"start_cols": START_COLS, "quat_slice": QUAT_SLICE, "mirror_dims": MIRROR_DIMS}
     if kind == "vae":
         return {
             **common,

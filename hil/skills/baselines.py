@@ -59,9 +59,12 @@ class _CodecModel:
         start_cols: Sequence[int] | None,
         quat_slice: tuple[int, int] | None,
         context_stats: dict[str, ArrayLike] | None,
+        mirror_dims: Sequence[int] | None = None,
     ) -> tuple[TrajectoryCodec, Array, Array]:
         x = check_trajs(trajs)
-        codec = TrajectoryCodec.fit(x, context, start_cols, quat_slice, context_stats)
+        codec = TrajectoryCodec.fit(
+            x, context, start_cols, quat_slice, context_stats, mirror_dims=mirror_dims
+        )
         y = codec.encode(x, context).reshape(x.shape[0], -1)
         c = codec.encode_context(context, x.shape[0])
         return codec, y, c
@@ -144,10 +147,11 @@ class MeanTrajectory(_CodecModel):
         start_cols: Sequence[int] | None = None,
         quat_slice: tuple[int, int] | None = None,
         context_stats: dict[str, ArrayLike] | None = None,
+        mirror_dims: Sequence[int] | None = None,
         **_: Any,
     ) -> MeanTrajectory:
         """No training: stores the standardised demos (``epochs``/``seed`` accepted for parity)."""
-        codec, y, c = cls._prepare(trajs, context, start_cols, quat_slice, context_stats)
+        codec, y, c = cls._prepare(trajs, context, start_cols, quat_slice, context_stats, mirror_dims)
         cfg = {"kind": cls.kind, "k": int(min(k, len(y))), "n_train": len(y)}
         return cls(codec, {"y": y, "c": c, "spread": y.std(axis=0)}, cfg)
 
@@ -181,11 +185,12 @@ class PPCATrajectory(_CodecModel):
         start_cols: Sequence[int] | None = None,
         quat_slice: tuple[int, int] | None = None,
         context_stats: dict[str, ArrayLike] | None = None,
+        mirror_dims: Sequence[int] | None = None,
         **_: Any,
     ) -> PPCATrajectory:
         """Closed-form ML fit; ``latent_dim`` clipped to ``n_demos - 1``; ridge ``ridge * n`` on A
         (``"auto"``: chosen by leave-one-out, :func:`hil.skills.reactive.ridge_fit`)."""
-        codec, y, c = cls._prepare(trajs, context, start_cols, quat_slice, context_stats)
+        codec, y, c = cls._prepare(trajs, context, start_cols, quat_slice, context_stats, mirror_dims)
         n, dflat = y.shape
         mu = y.mean(axis=0)
         q = int(max(1, min(latent_dim, n - 1, dflat - 1)))
@@ -242,12 +247,13 @@ class GMRTrajectory(_CodecModel):
         start_cols: Sequence[int] | None = None,
         quat_slice: tuple[int, int] | None = None,
         context_stats: dict[str, ArrayLike] | None = None,
+        mirror_dims: Sequence[int] | None = None,
         **_: Any,
     ) -> GMRTrajectory:
         """EM (``epochs`` iterations, k-means++ init) on ``gmr``'s GMM; ``reg`` is added to every
         covariance diagonal at each M step (``gmr``'s own EM has no such term and breaks down on
         primitives with a constant dimension, e.g. a tile at rest)."""
-        codec, y, c = cls._prepare(trajs, context, start_cols, quat_slice, context_stats)
+        codec, y, c = cls._prepare(trajs, context, start_cols, quat_slice, context_stats, mirror_dims)
         n = y.shape[0]
         s, d = codec.n_steps, codec.dim
         phase = np.linspace(0.0, 1.0, s)

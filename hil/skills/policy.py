@@ -38,6 +38,9 @@ MANIFEST = "MANIFEST.sha256"
 PICKLE_SUFFIXES = (".pkl", ".pickle", ".pt", ".pth", ".ckpt", ".joblib")
 START_COLS = tuple(range(1, 8))  # context columns holding the start pose (the trajectory's dims 0..6)
 QUAT_SLICE = (3, 7)
+# The cell frame is mirror-symmetric in x and y (a square tile in a square opening): the reactive
+# models may canonicalise a primitive by the sign of its start along these dims (TrajectoryCodec).
+MIRROR_DIMS = (0, 1)
 OFFSET_FLOOR_M = 1e-4
 
 

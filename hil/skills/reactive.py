@@ -93,17 +93,36 @@ class TrajectoryCodec:
     """Maps trajectories ``(n, n_steps, dim)`` to standardised network targets and back.
 
     - ``start_cols``: context columns holding the start values of trajectory dims ``0..k-1``; the
-      trajectory is represented relative to that start, so a skill generalises to new start states.
+      trajectory is represented relative to an anchor on that start, so a skill generalises to new
+      start states: ``rel[t, d] = x[t, d] - anchor[t, d] * x0[d]`` with ``anchor (n_steps, k)``:
+
+      - ``"start"``: all ones, the whole move relative to its start (e.g. a lift);
+      - ``"blend"``: fades from 1 to 0, starts at the start and ends in absolute cell coordinates
+        (e.g. a lower onto the flanges: every demo ends at the cell);
+      - ``"goal"``: like blend with the demos' own progress profile: ``1 - phi[t, d]``, ``phi`` the
+        fitted fraction of the way from the start to the end at step ``t`` (see
+        :func:`anchor_weights`): the trajectory relative to the path from its start to a learned end,
+        which it reaches whatever the start;
+      - ``"scale"``: per step and dim the ratio of ``x[t, d]`` to ``x0[d]`` fitted over the demos (see
+        :func:`anchor_weights`): goal-aware where the path is a scaled image of its start about the
+        cell centre (an insert ends mirrored through the opening from where it starts, whichever
+        corner the demonstrator chose), so extrapolation in the start state stays linear and bounded;
+      - ``"auto"`` (default) picks, per dim, whichever of the three predicts held-out demos best by
+        exact leave-one-out over the training demos (the frame in which demonstrations agree, as
+        task-parameterised models pick it; decided on the training data only).
+    - ``mirror`` (chosen in :meth:`fit` among ``mirror_dims``): dims along which the task is mirror
+      symmetric (the cell's x and y: a square tile in a square opening) and each demo is mapped into
+      the frame where its start is on the positive side, before anything else (the quaternion
+      follows the reflection, see :func:`mirror_signs`); the demonstrator's choice of corner for an
+      insert is then one mode, not four, and every demo informs it. Chosen per dim by leave-one-out.
     - Standardisation per (step, dim): ``y = (rel - mean[s, d]) / std[s, d]``; std is floored at a
       tenth of the dim's typical spread (and 1e-9) so steps with no variation (e.g. the start of a
       relative trajectory) do not blow up.
-      ``anchor (n_steps,)`` weights the start per step: ``rel_t = x_t - anchor_t * x_0``; ``"start"``
-      is all ones (the whole move relative to its start, e.g. a lift), ``"blend"`` fades from 1 to
-      0 (starts at the start, ends in absolute cell coordinates, e.g. a lower onto the flanges);
-      ``"auto"`` takes whichever makes the demos most alike (least variance), as task-parameterised
-      models pick the frame in which demonstrations agree.
     - ``quat_slice``: columns holding a scalar-last quaternion, renormalised on decode.
     - Context is standardised per column (floored std), or left empty when there is no context.
+      :meth:`encode_context` clamps it to the training range ``[ctx_lo, ctx_hi]`` first: what a model
+      learns from the context is not extrapolated beyond the demonstrated contexts (the start-state
+      anchor above still follows any start exactly).
     """
 
     def __init__(
@@ -115,14 +134,28 @@ class TrajectoryCodec:
         start_cols: Sequence[int] = (),
         quat_slice: tuple[int, int] | None = None,
         anchor: ArrayLike | None = None,
+        ctx_lo: ArrayLike | None = None,
+        ctx_hi: ArrayLike | None = None,
+        mirror: Sequence[int] = (),
     ) -> None:
-        self.anchor = np.ones(np.shape(mean)[0]) if anchor is None else np.array(anchor, dtype=float)
         self.mean = np.array(mean, dtype=float)
         self.std = np.array(std, dtype=float)
         self.ctx_mean = np.array(ctx_mean, dtype=float)
         self.ctx_std = np.array(ctx_std, dtype=float)
         self.start_cols = [int(c) for c in start_cols]
         self.quat_slice = None if quat_slice is None else (int(quat_slice[0]), int(quat_slice[1]))
+        k, s = len(self.start_cols), self.mean.shape[0]
+        a = np.ones(s) if anchor is None else np.array(anchor, dtype=float)
+        # A per-step anchor (n_steps,) (models saved before per-dim anchors) applies to every dim.
+        self.anchor = np.repeat(a[:, None], k, axis=1) if a.ndim == 1 else a
+        if self.anchor.shape != (s, k):
+            raise ValueError(f"anchor shape {self.anchor.shape} != (n_steps={s}, len(start_cols)={k})")
+        n_ctx = self.ctx_mean.shape[0]
+        self.ctx_lo = np.full(n_ctx, -np.inf) if ctx_lo is None else np.array(ctx_lo, dtype=float)
+        self.ctx_hi = np.full(n_ctx, np.inf) if ctx_hi is None else np.array(ctx_hi, dtype=float)
+        self.mirror = [int(d) for d in mirror]
+        if any(not 0 <= d < k for d in self.mirror):
+            raise ValueError(f"mirror dims {self.mirror} must have a start column (dims 0..{k - 1})")
 
     @property
     def n_steps(self) -> int:
@@ -148,9 +181,14 @@ class TrajectoryCodec:
         quat_slice: tuple[int, int] | None = None,
         context_stats: dict[str, ArrayLike] | None = None,
         anchor: str = "auto",
+        mirror_dims: Sequence[int] | None = None,
     ) -> TrajectoryCodec:
         """Stats from ``trajs (n, n_steps, dim)`` and ``context (n, n_ctx)``; context stats may come
-        from the dataset's ``stats.json`` (``{"mean": (n_ctx,), "std": (n_ctx,)}``)."""
+        from the dataset's ``stats.json`` (``{"mean": (n_ctx,), "std": (n_ctx,)}``).
+
+        ``mirror_dims``: trajectory dims along which the task is mirror-symmetric (the cell's x and
+        y); each is canonicalised by the sign of its start where that predicts held-out demos better
+        (leave-one-out), see the class docstring."""
         x = check_trajs(trajs)
         c = check_context(context, x.shape[0])
         start_cols = list(start_cols or [])
@@ -158,25 +196,60 @@ class TrajectoryCodec:
             raise ValueError("start_cols given but there is no context to take the start state from")
         if len(start_cols) > x.shape[2] or any(not 0 <= i < c.shape[1] for i in start_cols):
             raise ValueError(f"start_cols {start_cols} do not fit dim={x.shape[2]}, n_ctx={c.shape[1]}")
-        if anchor not in ("auto", "start", "blend"):
-            raise ValueError(f"anchor must be 'auto', 'start' or 'blend', got {anchor!r}")
-        options = {"start": np.ones(x.shape[1]), "blend": np.linspace(1.0, 0.0, x.shape[1])}
-        rels = {}
-        for name, a in options.items():
-            probe = cls(
-                np.zeros(x.shape[1:]),
-                np.ones(x.shape[1:]),
-                np.zeros(c.shape[1]),
-                np.ones(c.shape[1]),
-                start_cols,
-                quat_slice,
-                a,
-            )
-            rels[name] = probe._relative(x, c)
+        if anchor != "auto" and anchor not in ANCHORS:
+            raise ValueError(f"anchor must be 'auto' or one of {ANCHORS}, got {anchor!r}")
+        n, s, d = x.shape
         k = len(start_cols)
-        spread = {name: float(np.sum(r[..., :k].var(axis=0))) for name, r in rels.items()}
-        chosen = (min(spread, key=lambda n: spread[n]) if anchor == "auto" else anchor) if k else "start"
-        rel = rels[chosen]
+        cand = sorted({int(i) for i in (mirror_dims or [])})
+        if any(not 0 <= i < k for i in cand):
+            raise ValueError(f"mirror_dims {cand} must have a start column (dims 0..{k - 1})")
+        A = np.ones((s, k))
+        mirror: list[int] = []
+        if k:
+
+            def choose(mir: list[int]) -> tuple[Array, Array]:
+                """Anchor (s, k) and its per-demo leave-one-out error (n, k) with dims ``mir`` mirrored."""
+                sg = mirror_signs(c[:, start_cols], mir, d, quat_slice)
+                xm, x0 = x[..., :k] * sg[:, None, :k], c[:, start_cols] * sg[:, :k]
+                names = ANCHORS if anchor == "auto" else (anchor,)
+                err = np.stack([loo_anchor_error(a, xm, x0) for a in names])  # (names, n, k)
+                best = np.argmin(err.sum(axis=1), axis=0)  # per dim (k,)
+                # One-standard-error rule: the simplest anchor within a standard error of the best.
+                for j in range(k):
+                    for b in range(best[j]):
+                        diff = err[b, :, j] - err[best[j], :, j]
+                        if n > 2 and diff.mean() <= diff.std(ddof=1) / np.sqrt(n):
+                            best[j] = b
+                            break
+                full = [anchor_weights(a, xm, x0) for a in names]
+                A = np.stack([full[b][:, j] for j, b in enumerate(best)], axis=1)
+                return A, err[best, :, np.arange(k)].T
+
+            if n >= 2:
+                A, err = choose([])
+                if cand:
+                    _, err_m = choose(cand)
+                    # A dim's own error does not depend on the other dims' mirroring. Mirror only
+                    # where it helps by more than a standard error of the paired per-demo gains
+                    # (the one-standard-error rule: a handful of demos cannot justify less).
+                    gain = err - err_m
+                    se = gain.std(axis=0, ddof=1) / np.sqrt(n) if n > 1 else np.zeros(k)
+                    mirror = [i for i in cand if gain[:, i].mean() > se[i]]
+                    if mirror:
+                        A, _ = choose(mirror)
+            elif anchor != "auto":
+                A = anchor_weights(anchor, x[..., :k], c[:, start_cols])
+        probe = cls(
+            np.zeros(x.shape[1:]),
+            np.ones(x.shape[1:]),
+            np.zeros(c.shape[1]),
+            np.ones(c.shape[1]),
+            start_cols,
+            quat_slice,
+            A,
+            mirror=mirror,
+        )
+        rel = probe._relative(x, c)
         mean = rel.mean(axis=0)
         std = rel.std(axis=0)
         typical = np.sqrt(np.mean(std**2, axis=0, keepdims=True))
@@ -187,19 +260,40 @@ class TrajectoryCodec:
             if ctx_mean.shape != (c.shape[1],) or ctx_std.shape != (c.shape[1],):
                 raise ValueError(f"context_stats shapes {ctx_mean.shape}/{ctx_std.shape} != ({c.shape[1]},)")
         else:
-            ctx_mean = c.mean(axis=0) if c.shape[0] else np.zeros(c.shape[1])
-            ctx_std = c.std(axis=0) if c.shape[0] else np.ones(c.shape[1])
+            cm = probe._mirror_context(c)
+            ctx_mean = cm.mean(axis=0) if c.shape[0] else np.zeros(c.shape[1])
+            ctx_std = cm.std(axis=0) if c.shape[0] else np.ones(c.shape[1])
         ctx_std = np.maximum(ctx_std, 1e-6)
-        return cls(mean, std, ctx_mean, ctx_std, start_cols, quat_slice, options[chosen])
+        lo = c.min(axis=0) if c.shape[0] else None
+        hi = c.max(axis=0) if c.shape[0] else None
+        if c.shape[0]:
+            cm = probe._mirror_context(c)
+            lo, hi = cm.min(axis=0), cm.max(axis=0)
+        return cls(mean, std, ctx_mean, ctx_std, start_cols, quat_slice, A, lo, hi, mirror)
 
     def _start(self, c: Array) -> Array:
         return c[:, self.start_cols][:, None, :]
 
+    def _signs(self, c: Array) -> Array:
+        """Per-demo mirror signs ``(n, dim)`` of the trajectory dims (all ones without mirroring)."""
+        if not self.mirror:
+            return np.ones((c.shape[0], self.dim))
+        return mirror_signs(c[:, self.start_cols], self.mirror, self.dim, self.quat_slice)
+
+    def _mirror_context(self, c: Array) -> Array:
+        """Context with its start columns in the canonical (mirrored) frame."""
+        if not self.mirror:
+            return c
+        out = c.copy()
+        k = len(self.start_cols)
+        out[:, self.start_cols] *= self._signs(c)[:, :k]
+        return out
+
     def _relative(self, x: Array, c: Array) -> Array:
-        rel = x.copy()
+        rel = x * self._signs(c)[:, None, :]
         if self.start_cols:
             k = len(self.start_cols)
-            rel[..., :k] -= self.anchor[None, :, None] * self._start(c)
+            rel[..., :k] -= self.anchor[None] * self._start(self._mirror_context(c))
         return rel
 
     def encode(self, trajs: ArrayLike, context: ArrayLike | None) -> Array:
@@ -215,16 +309,18 @@ class TrajectoryCodec:
         x = y * self.std + self.mean
         if self.start_cols:
             k = len(self.start_cols)
-            x[..., :k] += self.anchor[None, :, None] * self._start(c)
+            x[..., :k] += self.anchor[None] * self._start(self._mirror_context(c))
+        x = x * self._signs(c)[:, None, :]  # signs are their own inverse
         if self.quat_slice is not None:
             a, b = self.quat_slice
             x[..., a:b] = normalize_quat(x[..., a:b])
         return x
 
     def encode_context(self, context: ArrayLike | None, n: int) -> Array:
-        """Standardised context ``(n, n_ctx)`` (``(n, 0)`` without context)."""
-        c = check_context(context, n, self.n_ctx)
-        return (c - self.ctx_mean) / self.ctx_std
+        """Standardised context ``(n, n_ctx)`` (``(n, 0)`` without context), clamped to the training
+        range first (see the class docstring)."""
+        c = self._mirror_context(check_context(context, n, self.n_ctx))
+        return (np.clip(c, self.ctx_lo, self.ctx_hi) - self.ctx_mean) / self.ctx_std
 
     def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Arrays and JSON config to store the model (no pickle)."""
@@ -234,8 +330,10 @@ class TrajectoryCodec:
             "ctx_mean": self.ctx_mean,
             "ctx_std": self.ctx_std,
             "anchor": self.anchor,
+            "ctx_lo": self.ctx_lo,
+            "ctx_hi": self.ctx_hi,
         }
-        config = {"start_cols": self.start_cols, "quat_slice": self.quat_slice}
+        config = {"start_cols": self.start_cols, "quat_slice": self.quat_slice, "mirror": self.mirror}
         return tensors, config
 
     @classmethod
@@ -250,7 +348,85 @@ class TrajectoryCodec:
             config.get("start_cols", []),
             None if qs is None else (int(qs[0]), int(qs[1])),
             tensors.get("anchor"),
+            tensors.get("ctx_lo"),
+            tensors.get("ctx_hi"),
+            config.get("mirror", []),
         )
+
+
+# ----------------------------------------------------------------------------------------------
+# Start-state anchors (see TrajectoryCodec).
+# ----------------------------------------------------------------------------------------------
+
+ANCHORS = ("start", "blend", "goal", "scale")  # simplest first (see TrajectoryCodec.fit)
+SLOPE_MAX = 3.0  # bound on a fitted anchor slope: extrapolation in the start state stays bounded
+
+
+def anchor_weights(kind: str, x: Array, x0: Array) -> Array:
+    """Anchor ``(n_steps, k)`` of ``kind`` for trajectory dims ``x (n, n_steps, k)`` with starts ``x0 (n, k)``.
+
+    ``"scale"``: per (step, dim) the least-squares ratio of ``x[:, t, d]`` to ``x0[:, d]`` (a slope
+    through the frame's origin, the cell centre: a move mirrored or shrunk through it, as an insert
+    or a level is; a handful of starts on one side of the centre could not pin down a free slope and
+    intercept), ridge-shrunk towards 1 by a millionth of the dims' mean ``sum(x0**2)`` (a dim whose
+    start is always zero keeps moving with its start) and clipped to +-:data:`SLOPE_MAX`. The first
+    step's ratio is 1 when the trajectory starts at its start state.
+    """
+    _, s, k = x.shape
+    if kind == "start":
+        return np.ones((s, k))
+    if kind == "blend":
+        return np.repeat(np.linspace(1.0, 0.0, s)[:, None], k, axis=1)
+    if kind == "goal":
+        # Progress phi_t of each demo from its start towards its own end, fitted over the demos
+        # (least squares through the origin); the anchor 1 - phi_t ends at 0: the path from the start
+        # to the learned (mean) end, whatever the start.
+        d_end = x[:, -1:, :] - x0[:, None, :]
+        num = np.sum((x - x0[:, None, :]) * d_end, axis=0)
+        den = np.sum(d_end**2, axis=0)
+        phi = np.where(den > 1e-18, num / np.maximum(den, 1e-18), np.linspace(0.0, 1.0, s)[:, None])
+        return np.clip(1.0 - phi, -SLOPE_MAX, SLOPE_MAX)
+    if kind != "scale":
+        raise ValueError(f"unknown anchor {kind!r}; expected one of {ANCHORS}")
+    sxx = np.sum(x0**2, axis=0)  # (k,)
+    lam = 1e-6 * float(np.mean(sxx)) + 1e-12
+    a = (np.einsum("nk,ntk->tk", x0, x) + lam) / (sxx + lam)
+    return np.clip(a, -SLOPE_MAX, SLOPE_MAX)
+
+
+def mirror_signs(
+    x0: Array, mirror: Sequence[int], dim: int, quat_slice: tuple[int, int] | None = None
+) -> Array:
+    """Signs ``(n, dim)`` mapping each demo into the canonical frame where its start ``x0 (n, k)`` is
+    non-negative along the ``mirror`` dims: ``x_canonical = signs * x`` (and back, signs being +-1).
+
+    With a pose (position in dims 0..2, quaternion in ``quat_slice`` = (3, 7)) the reflection
+    ``M = diag(m0, m1, m2)`` turns a rotation ``R`` into ``M R M``, whose quaternion vector part is
+    ``det(M) * M * v`` (the scalar part unchanged), so the quaternion columns get those signs.
+    """
+    n = x0.shape[0]
+    sg = np.ones((n, dim))
+    for d in mirror:
+        sg[:, d] = np.where(x0[:, d] < 0.0, -1.0, 1.0)
+    if mirror and quat_slice is not None and tuple(quat_slice) == (3, 7) and dim >= 7:
+        m = sg[:, :3]
+        det = np.prod(m, axis=1, keepdims=True)
+        sg[:, 3:6] = det * m
+    return sg
+
+
+def loo_anchor_error(kind: str, x: Array, x0: Array) -> Array:
+    """Leave-one-out squared error ``(n, k)`` per demo and dim of predicting a demo ``x (n, n_steps, k)``
+    from its start ``x0 (n, k)`` as ``anchor * x0 + mean offset``, both fitted on the other demos."""
+    n = x.shape[0]
+    err = np.zeros((n, x.shape[2]))
+    for i in range(n):
+        tr = np.arange(n) != i
+        a = anchor_weights(kind, x[tr], x0[tr])
+        off = (x[tr] - a[None] * x0[tr, None, :]).mean(axis=0)
+        pred = a * x0[i][None, :] + off
+        err[i] = np.sum((pred - x[i]) ** 2, axis=0)
+    return err
 
 
 def check_trajs(trajs: ArrayLike, n_steps: int | None = None, dim: int | None = None) -> Array:
@@ -293,7 +469,10 @@ def ridge_fit(c: Array, y: Array, ridge: float | str, weights: Array | None = No
 
     Penalty ``lambda * n`` on the slopes (not the intercept): few demos, many context columns.
     ``ridge="auto"`` picks lambda from :data:`RIDGE_GRID` by exact leave-one-out error (closed form,
-    residuals scaled by ``weights (k,)``, e.g. the per-step std so the choice is made in metres).
+    residuals scaled by ``weights (k,)``, e.g. the per-step std so the choice is made in metres),
+    with the one-standard-error rule: the largest lambda whose leave-one-out error exceeds the
+    minimum by less than a standard error of the paired per-demo differences (a context trend that
+    a handful of demos supports only by chance is not taken).
     """
     n = c.shape[0]
     X = np.concatenate([c, np.ones((n, 1))], axis=1)
@@ -308,15 +487,21 @@ def ridge_fit(c: Array, y: Array, ridge: float | str, weights: Array | None = No
     if ridge != "auto":
         return solve(float(ridge))[0], float(ridge)
     w = np.ones(y.shape[1]) if weights is None else np.asarray(weights, dtype=float)
-    best = (np.inf, RIDGE_GRID[0])
+    errs = []  # per lambda: per-demo leave-one-out squared error (n,)
     for lam in RIDGE_GRID:
         B, P = solve(lam)
         h = np.einsum("ij,ji->i", X, P)  # leverages
         loo = (y - X @ B) / np.maximum(1.0 - h, 1e-9)[:, None]
-        err = float(np.sum((loo * w) ** 2))
-        if err < best[0]:
-            best = (err, lam)
-    return solve(best[1])[0], best[1]
+        errs.append(np.sum((loo * w) ** 2, axis=1))
+    e = np.array(errs)
+    best = int(np.argmin(e.sum(axis=1)))
+    if n >= 3:
+        for j in range(len(RIDGE_GRID) - 1, best, -1):
+            diff = e[j] - e[best]
+            if diff.mean() <= diff.std(ddof=1) / np.sqrt(n):
+                best = j
+                break
+    return solve(RIDGE_GRID[best])[0], RIDGE_GRID[best]
 
 
 def context_batch(context: ArrayLike | None) -> tuple[Array | None, bool]:
@@ -443,6 +628,7 @@ class ReactiveSkill:
         start_cols: Sequence[int] | None = None,
         quat_slice: tuple[int, int] | None = None,
         context_stats: dict[str, ArrayLike] | None = None,
+        mirror_dims: Sequence[int] | None = None,
         val: tuple[ArrayLike, ArrayLike | None] | None = None,
         eval_epochs: Sequence[int] = (),
         pos_dims: int | None = None,
@@ -464,7 +650,9 @@ class ReactiveSkill:
 
         x = check_trajs(trajs)
         n, s, d = x.shape
-        codec = TrajectoryCodec.fit(x, context, start_cols, quat_slice, context_stats)
+        codec = TrajectoryCodec.fit(
+            x, context, start_cols, quat_slice, context_stats, mirror_dims=mirror_dims
+        )
         pos_dims = pos_dims if pos_dims is not None else (3 if quat_slice is not None else d)
         trend = None
         if ridge is not None:
