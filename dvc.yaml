@@ -24,13 +24,12 @@ stages:
       - demos.dtec.origin
       - demos.dtec.yaw_deg
       - demos.sets
-      - demos.calibration.location
       - demos.calibration.tile
       - demos.calibration.readings
       - demos.calibration.seed
       - demos.calibration.outlier_rate
       - demos.calibration.hold_rotation_deg
-      - demos.calibration.site
+      - demos.calibration.locations
       - lake.url
       - lake.endpoint_url
     outs:
@@ -57,15 +56,18 @@ stages:
       - data/ingested
 
   calibrate:
-    cmd: hil calibrate data/incoming/calibration/calibration.bag --out data/calibration/calibration.json
+    # One artifact per site of demos.sets, from that site's recording: data/calibration/<site>.json
+    cmd: hil calibrate --incoming data/incoming/calibration --out data/calibration --metrics data/metrics/calibration.json
     deps:
       - hil/calibration.py
-      - hil/ingest.py
+      - hil/capture/record.py
       - hil/task.py
       - flows/calibrate.py
       - data/incoming/calibration
     params:
-      - demos.calibration.location
+      - demos.sets
+      - demos.format
+      - demos.calibration.locations
       - demos.calibration.tile
       - calibrate.method
       - calibrate.outlier_threshold_m
@@ -77,6 +79,9 @@ stages:
       - data/calibration
       - data/lake/calibrations:
           persist: true
+    metrics:
+      - data/metrics/calibration.json:
+          cache: false
 
   assemble:
     cmd: hil assemble --out data/datasets

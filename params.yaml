@@ -18,14 +18,13 @@ demos:
     - {name: d1, location: [2.95, 1.5, 2.0], tile: 2x2, count: 5, seed: 1, site: site-a, demonstrator: worker-1}
     - {name: d2, location: [2.95, 1.5, 2.0], tile: 1x1, count: 5, seed: 2, site: site-a, demonstrator: worker-2}
     - {name: d3, location: [3.5, 1.5, 2.0], tile: 2x2, count: 5, seed: 3, site: site-b, demonstrator: worker-3}
-  calibration:
-    location: [2.95, 1.5, 2.0]
+  calibration:              # one recording per site of the sets, in that site's room (its tracker distortion)
     tile: 2x2
     readings: 728
-    seed: 7
+    seed: 7                  # combined with the site name: each site's recording has its own noise
     outlier_rate: 0.01
     hold_rotation_deg: 0.15  # jig orientation error per calibration hold
-    site: site-a             # the room it is recorded in (same tracker distortion as that site's demos)
+    locations: {}            # site -> cell to calibrate at; default: the site's first set location
 
 lake:
   url: data/lake           # or s3://bucket/prefix (HIL_LAKE_URL overrides)

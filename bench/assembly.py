@@ -108,19 +108,29 @@ def build_lake(root: Path, n: int, tables: list[Any], records: list[dict[str, An
 
 
 def calibration(root: Path) -> Path:
-    from hil.calibration import calibrate, readings_from_recording, write_artifact
-    from hil.capture.demonstrator import room_seed_for, simulate_calibration
+    """One calibration per site of the default sets, in that site's room: ``root/calibration/<site>.json``."""
+    from hil.calibration import artifact_path, calibrate, readings_from_recording, write_artifact
+    from hil.capture.demonstrator import simulate_calibration
+    from hil.capture.record import calibration_seed
     from hil.config import Params
     from hil.task import Task
 
     p = Params()
     c = p.demos.calibration
-    task = Task(c.location, c.tile)
-    rec = simulate_calibration(
-        task, c.readings, c.seed, p.demos.noise, p.demos.dtec, c.outlier_rate, room_seed_for("site-a")
-    )
-    out = root / "calibration.json"
-    write_artifact(calibrate(readings_from_recording(rec, task), p.calibrate), out)
+    out = root / "calibration"
+    for site in p.demos.sites():
+        task = Task(p.demos.calibration_location(site), c.tile)
+        rec = simulate_calibration(
+            task,
+            c.readings,
+            calibration_seed(c.seed, site),
+            p.demos.noise,
+            p.demos.dtec,
+            c.outlier_rate,
+            hold_rotation_deg=c.hold_rotation_deg,
+            site=site,
+        )
+        write_artifact(calibrate(readings_from_recording(rec, task), p.calibrate), artifact_path(out, site))
     return out
 
 

@@ -64,7 +64,7 @@ def run(seeds: int) -> dict[str, Any]:
     cal = params.demos.calibration
     shipped = params.calibrate
     rigid_cfg = shipped.model_copy(update={"correction": False})
-    task = Task(cal.location, cal.tile)
+    task = Task(params.demos.calibration_location(params.demos.sites()[0]), cal.tile)  # site-a's cell
     # The demonstrations' motion (noise-free world poses) depends on the seed only; each row tracks it
     # with that row's noise.
     motion = {

@@ -66,7 +66,7 @@ def main() -> None:
             for loc, r in by.items()
         }
         train = json.loads((root / "data" / "metrics" / "train.json").read_text())
-        calib = json.loads((root / "data" / "calibration" / "calibration.json").read_text())
+        calib = json.loads((root / "data" / "calibration" / "site-a.json").read_text())
     finally:
         shutil.rmtree(root, ignore_errors=True)
 

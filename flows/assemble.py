@@ -1,4 +1,4 @@
-"""``assemble`` flow: lake records + ingested tables + calibration -> federated datasets."""
+"""``assemble`` flow: lake records + ingested tables + per-site calibrations -> federated datasets."""
 
 from __future__ import annotations
 
@@ -42,12 +42,13 @@ def assemble_flow(
     lake_url: str | None = None,
 ) -> dict[str, Any]:
     """Assemble ``datasets`` (default: all declared). With one dataset ``out`` is its directory,
-    otherwise the parent of ``<out>/<name>`` (default ``data/datasets``)."""
+    otherwise the parent of ``<out>/<name>`` (default ``data/datasets``). ``calibration``: the directory
+    of per-site artifacts (default ``data/calibration``) or one artifact file."""
     log = get_run_logger()
     params = params_for(params_path, overrides)
     names = list(datasets or params.assemble.datasets)
     ing = ingested or str(paths.ingested_dir())
-    cal = calibration or str(paths.calibration_dir() / "calibration.json")
+    cal = calibration or str(paths.calibration_dir())  # <site>.json per site
     records = list_records(params, lake_url)
     results: dict[str, Any] = {}
     for name in names:

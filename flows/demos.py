@@ -22,10 +22,11 @@ def record(params: Params, set_name: str, incoming: str) -> list[str]:
 
 
 @task(cache_policy=NONE)
-def record_calibration(params: Params, incoming: str) -> str:
+def record_calibration(params: Params, site: str, incoming: str) -> str:
+    """``site``'s calibration recording, in that site's room, at ``<incoming>/calibration/<site>.bag``."""
     from hil.capture.record import record_calibration as rec
 
-    return str(rec(params, Path(incoming) / "calibration"))
+    return str(rec(params, Path(incoming) / "calibration", site))
 
 
 @task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
@@ -43,7 +44,8 @@ def demos_flow(
     incoming: str | None = None,
     lake_url: str | None = None,
 ) -> dict[str, Any]:
-    """Simulate every set in ``demos.sets`` (the embedded training environment) and push it to the lake."""
+    """Simulate every set in ``demos.sets`` (the embedded training environment) and push it to the lake;
+    record one calibration per site of the sets (``summary["calibrations"]``: ``{site: bag}``)."""
     log = get_run_logger()
     params = params_for(params_path, overrides)
     inc = incoming or str(paths.incoming_dir())
@@ -53,6 +55,8 @@ def demos_flow(
         created = push(params, bags, s.site, s.demonstrator, lake_url)
         summary["sets"][s.name] = {"bags": len(bags), "new_in_lake": created}
         log.info("%s: %d demonstrations recorded, %d new in the lake", s.name, len(bags), created)
-    summary["calibration"] = record_calibration(params, inc)
-    log.info("calibration recording: %s", summary["calibration"])
+    summary["calibrations"] = {}
+    for site in params.demos.sites():
+        summary["calibrations"][site] = record_calibration(params, site, inc)
+        log.info("calibration recording of %s: %s", site, summary["calibrations"][site])
     return summary

@@ -40,7 +40,7 @@ def pipeline_flow(
 
     demos = stage("demos", demos_flow, **common, lake_url=lake_url)
     stage("ingest", ingest_flow, **common, lake_url=lake_url)
-    stage("calibrate", calibrate_flow, **common, bags=[demos["calibration"]], lake_url=lake_url)
+    stage("calibrate", calibrate_flow, **common, sites=list(demos["calibrations"]), lake_url=lake_url)
     stage("assemble", assemble_flow, **common, lake_url=lake_url)
     stage("train", train_flow, **common, lake_url=lake_url)
     stage("execute", execute_flow, **common)

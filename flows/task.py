@@ -51,6 +51,37 @@ def push_request(params: Params, request: dict[str, Any], lake_url: str | None) 
 
 
 @task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
+def dataset_sites(params: Params, name: str, lake_url: str | None) -> list[str]:
+    """The sites of the lake's demonstrations in dataset ``name`` (each needs its own calibration)."""
+    from hil.federated import select_demos
+    from hil.lake import all_demos, store_from_params
+
+    records = select_demos(params, name, all_demos(store_from_params(params.lake, lake_url)))
+    return sorted({str(r.site) for r in records if getattr(r, "site", None)})
+
+
+def calibrate_missing_sites(
+    params: Params, sites: list[str], location: tuple[float, float, float], common: dict[str, Any]
+) -> list[str]:
+    """Record (simulated training environment) and calibrate every site in ``sites`` that has no
+    ``data/calibration/<site>.json`` yet, at the site's calibration location (a site with no demo
+    set, such as the one answering requests: the task's cell). Returns the sites calibrated."""
+    from hil.calibration import artifact_path
+    from hil.capture.record import record_calibration
+
+    done = []
+    for site in sites:
+        out = artifact_path(paths.calibration_dir(), site)
+        if out.is_file():
+            continue
+        where = params.demos.calibration_location(site, default=location)
+        bag = record_calibration(params, paths.incoming_dir() / "calibration", site, where)
+        calibrate_flow(**common, bags=[str(bag)], site=site, location=list(where), out=str(out))
+        done.append(site)
+    return done
+
+
+@task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
 def reuse(params: Params, content_hash: str, model_dir: str, lake_url: str | None) -> str | None:
     from hil.lake import store_from_params
     from hil.workflow import find_knowledge, reuse_knowledge
@@ -104,12 +135,11 @@ def task_flow(
     common = {"params_path": params_path, "overrides": ov, "lake_url": lake_url}
     ingested = str(root / "ingested")
     ingest_flow(**common, datasets=[name], out=ingested)
-    calibration = paths.calibration_dir() / "calibration.json"
-    if not calibration.is_file():
-        from hil.capture.record import record_calibration
-
-        bag = record_calibration(params, paths.incoming_dir() / "calibration")
-        calibrate_flow(**common, bags=[str(bag)], out=str(calibration))
+    calibration = paths.calibration_dir()  # <site>.json: each demo is calibrated with its own site's
+    sites = dataset_sites(params_for(params_path, ov), name, lake_url)
+    new_sites = calibrate_missing_sites(params, sites, loc, common)
+    if new_sites:
+        log.info("calibrated sites %s (no calibration of their rooms yet)", new_sites)
     assembled = assemble_flow(
         **common,
         datasets=[name],

@@ -25,7 +25,10 @@ rigid fit cannot absorb the tracker's smooth room distortion; the correction add
 positions in the world frame after the rigid map. Far from the reference points (beyond a few length
 scales) it fades to zero, i.e. to the rigid map. The room distortion is a displacement field, so
 orientations are mapped by the rigid rotation alone. The correction is a property of one room: it
-is fitted from readings in the calibration's room and only helps demonstrations recorded there.
+is fitted from readings in the calibration's room and only helps demonstrations recorded there:
+every site gets its own calibration (``site`` in the artifact; the ``calibrate`` stage writes
+``data/calibration/<site>.json``, one per site of ``demos.sets``) and assembly maps each
+demonstration with the calibration of its own site.
 Measured on simulated demonstrations against their noise-free ground truth (``bench/calibration.py``)
 it lowers the mean position error in the calibrated room (in most rooms, not all: where it loses,
 by a fraction of a millimetre) and, with no distortion, equals the rigid map within the jitter. ``correction: false`` gives the rigid fit alone (method ``"robust"``).
@@ -39,6 +42,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -72,6 +76,7 @@ _CHI3_Q999 = 4.03
 _MIN_SPAN_M = 0.01  # reference points closer than this to a line are "collinear"
 _MAX_ORIENTATION_DISAGREEMENT_DEG = 5.0  # jig + tracker orientation error is a fraction of a degree
 _MIN_KEEP_SHARE = 0.5  # a location losing more of its readings than this is inconsistent
+_SITE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a site name is also a file name
 
 
 class CalibrationError(ValueError):
@@ -84,7 +89,8 @@ class CalibrationReadings:
 
     ``pose_dtec (m, 7)`` tracker poses in the DTEC frame; ``point_name (m,)`` the reference point
     each reading belongs to; ``ref_points`` world positions ``(3,)`` by name; ``q_world_jig (4,)``
-    the jig's known orientation in the world (xyzw); ``sources`` where the readings came from.
+    the jig's known orientation in the world (xyzw); ``sources`` where the readings came from;
+    ``site`` the site (room) they were recorded at, if the recording says so.
     """
 
     pose_dtec: Array
@@ -92,6 +98,7 @@ class CalibrationReadings:
     ref_points: dict[str, Array]
     q_world_jig: Array
     sources: list[str] = field(default_factory=list)
+    site: str | None = None
 
     def __post_init__(self) -> None:
         if self.pose_dtec.ndim != 2 or self.pose_dtec.shape[1] != 7:
@@ -137,7 +144,45 @@ def readings_from_recording(rec: Any, task: Task) -> CalibrationReadings:
         ref_points=calibration_points(task),
         q_world_jig=jig_orientation(task),
         sources=["simulated"],
+        site=(getattr(rec, "meta", None) or {}).get("site"),
     )
+
+
+def check_site_name(site: str) -> str:
+    """``site`` if it can name a file (``data/calibration/<site>.json``), else :class:`CalibrationError`."""
+    if not isinstance(site, str) or not _SITE_NAME.fullmatch(site):
+        raise CalibrationError(
+            f"site {site!r}: a site name must be letters, digits, '.', '_' or '-' (it names the artifact file)"
+        )
+    return site
+
+
+def recorded_site(paths: Sequence[Path]) -> str | None:
+    """The site the calibration bags say they were recorded at (``/dtec/task`` JSON ``site``), or None.
+
+    Bags of different sites cannot make one calibration: :class:`CalibrationError` naming them.
+    """
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    sites: dict[str, str] = {}
+    for path in paths:
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: no such calibration bag")
+        with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+            conns = [c for c in reader.connections if c.topic == TASK_TOPIC]
+            for conn, _, raw in reader.messages(connections=conns):
+                try:
+                    site = json.loads(reader.deserialize(raw, conn.msgtype).data).get("site")  # type: ignore[attr-defined]
+                except (ValueError, AttributeError):
+                    continue  # a task message that is not ours says nothing about the site
+                if site:
+                    sites[str(path)] = str(site)
+                break
+    if len(set(sites.values())) > 1:
+        raise CalibrationError(f"calibration bags from different sites (one calibration per room): {sites}")
+    return next(iter(sites.values()), None)
 
 
 def read_calibration_bags(paths: Sequence[Path], task: Task) -> CalibrationReadings:
@@ -152,6 +197,7 @@ def read_calibration_bags(paths: Sequence[Path], task: Task) -> CalibrationReadi
     from rosbags.typesys import Stores, get_typestore
 
     ref = calibration_points(task)
+    site = recorded_site(paths)
     poses: list[Array] = []
     names: list[NDArray[np.str_]] = []
     for path in paths:
@@ -200,6 +246,7 @@ def read_calibration_bags(paths: Sequence[Path], task: Task) -> CalibrationReadi
         ref_points=ref,
         q_world_jig=jig_orientation(task),
         sources=[str(p) for p in paths],
+        site=site,
     )
 
 
@@ -465,8 +512,10 @@ def method_name(cfg: CalibrateParams) -> str:
     return "robust+gp" if cfg.method == "robust" and cfg.correction else cfg.method
 
 
-def _content_id(readings: CalibrationReadings, method: str, cfg: CalibrateParams) -> str:
+def _content_id(readings: CalibrationReadings, method: str, cfg: CalibrateParams, site: str | None) -> str:
     h = hashlib.sha256()
+    if site is not None:
+        h.update(f"site:{site}\n".encode())
     h.update(np.ascontiguousarray(readings.pose_dtec, dtype="<f8").tobytes())
     h.update("\n".join(readings.point_name.tolist()).encode())
     h.update(json.dumps({k: np.asarray(v).tolist() for k, v in sorted(readings.ref_points.items())}).encode())
@@ -484,10 +533,12 @@ _ERROR_KEYS = (
 )
 
 
-def calibrate(readings: CalibrationReadings, cfg: CalibrateParams) -> dict[str, Any]:
+def calibrate(readings: CalibrationReadings, cfg: CalibrateParams, site: str | None = None) -> dict[str, Any]:
     """Fit ``T_world_dtec`` by ``cfg.method`` and compare with the paper's method on the same readings.
 
-    Returns the artifact (JSON-able dict, see module docstring and the CLI): ``id``, ``method``
+    ``site`` (default ``readings.site``) is the room the readings were recorded in; it goes into the
+    artifact and its id. Returns the artifact (JSON-able dict, see module docstring and the CLI):
+    ``id``, ``site``, ``method``
     (:func:`method_name`), ``T_world_dtec`` (4x4 list), error fields in metres, ``residuals`` per
     location, ``n_used``, ``n_rejected``, ``correction`` (``{"points", "alpha", "length_m"}`` as
     lists, or null), ``comparison.paper_table1`` and, for ``"robust+gp"``, ``comparison.rigid`` (the
@@ -495,6 +546,9 @@ def calibrate(readings: CalibrationReadings, cfg: CalibrateParams) -> dict[str, 
     :class:`CalibrationError` for too few / collinear locations or a fit whose residual at any
     reference point exceeds ``cfg.outlier_threshold_m`` (readings that fit no rigid transform).
     """
+    site = site if site is not None else readings.site
+    if site is not None:
+        check_site_name(site)
     prep = _prepare(readings, cfg.outlier_threshold_m)
     method = method_name(cfg)
     ours = _errors(prep, _fitter(cfg.method, cfg))
@@ -528,7 +582,8 @@ def calibrate(readings: CalibrationReadings, cfg: CalibrateParams) -> dict[str, 
     keep = ours["keep"]
     T = ours["T_world_dtec"]
     return {
-        "id": _content_id(readings, method, cfg),
+        "id": _content_id(readings, method, cfg, site),
+        "site": site,
         "method": method,
         "T_world_dtec": np.asarray(T).tolist(),
         **{k: ours[k] for k in _ERROR_KEYS},
@@ -632,6 +687,52 @@ def write_artifact(artifact: dict[str, Any], out: Path) -> None:
     tmp.replace(out)
 
 
+def artifact_path(out_dir: Path, site: str) -> Path:
+    """``<out_dir>/<site>.json``: where the ``calibrate`` stage keeps ``site``'s calibration."""
+    return Path(out_dir) / f"{check_site_name(site)}.json"
+
+
+def load_calibrations(path: Path) -> dict[str, dict[str, Any]]:
+    """Calibrations by site: every ``*.json`` artifact in the directory ``path`` (the ``calibrate``
+    stage's ``data/calibration/<site>.json``), or the single artifact file ``path``.
+
+    Every artifact must name its ``site`` and no site may have two: :class:`CalibrationError` naming
+    the files. A missing path or an empty directory is a :class:`FileNotFoundError`.
+    """
+    path = Path(path)
+    if path.is_dir():
+        files = sorted(p for p in path.glob("*.json") if p.is_file())
+        if not files:
+            raise FileNotFoundError(f"{path}: no calibration artifact (run `hil calibrate` first)")
+    else:
+        files = [path]
+    out: dict[str, dict[str, Any]] = {}
+    where: dict[str, Path] = {}
+    for f in files:
+        art = load_calibration(f)
+        site = art.get("site")
+        if not site:
+            raise CalibrationError(
+                f"{f}: calibration {art['id']!r} names no site, so no demonstration can be matched to it "
+                "(re-run `hil calibrate ... --site SITE`)"
+            )
+        if site in out:
+            raise CalibrationError(f"two calibrations for site {site!r}: {where[site]} and {f}")
+        out[site], where[site] = art, f
+    return out
+
+
+def calibration_set_id(ids: dict[str, str]) -> str:
+    """One id for the calibrations ``{site: id}`` a dataset used: the id itself when there is one,
+    else a sha256 (16 hex) over the sorted ``site:id`` pairs; ``"none"`` for none."""
+    if not ids:
+        return "none"
+    if len(ids) == 1:
+        return next(iter(ids.values()))
+    text = "\n".join(f"{site}:{ids[site]}" for site in sorted(ids))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 def run_calibrate(
     params: Params,
     bags: Sequence[Path],
@@ -639,21 +740,40 @@ def run_calibrate(
     out: Path,
     tile: str | None = None,
     store: Any | None = None,
+    site: str | None = None,
 ) -> dict[str, Any]:
-    """Stage entry: calibration bags -> artifact JSON at ``out`` (and ``calibrations/<id>.json`` in ``store``).
+    """One recording: calibration bags -> artifact JSON at ``out`` (and ``calibrations/<id>.json`` in ``store``).
 
-    ``location`` (world, m) is the calibrated cell's upper-left corner (default
-    ``demos.calibration.location``); ``tile`` its size (default ``demos.calibration.tile``).
-    ``store`` is a lake store (``hil.lake``) or None to skip the lake copy. Returns a summary.
+    ``site`` is the room the bags were recorded in (default: what the bags' ``/dtec/task`` says; a
+    different ``site`` than the bags' is an error). ``location`` (world, m) is the calibrated cell's
+    upper-left corner (default: the site's calibration location,
+    :meth:`hil.config.DemosParams.calibration_location`); ``tile`` its size (default
+    ``demos.calibration.tile``). ``store`` is a lake store (``hil.lake``) or None to skip the lake
+    copy. Returns a summary.
     """
     if not bags:
         raise CalibrationError("no calibration bags given")
-    loc = tuple(location) if location is not None else params.demos.calibration.location
+    paths_ = [Path(b) for b in bags]
+    in_bags = recorded_site(paths_)
+    if site is not None and in_bags is not None and site != in_bags:
+        raise CalibrationError(
+            f"{paths_[0]}: recorded at site {in_bags!r}, not {site!r}: a calibration belongs to its own room"
+        )
+    site = site if site is not None else in_bags
+    if location is not None:
+        loc = tuple(location)
+    elif site is not None:
+        try:
+            loc = params.demos.calibration_location(site)
+        except ValueError as e:
+            raise CalibrationError(f"{e}: pass --location") from None
+    else:
+        raise CalibrationError(f"{paths_[0]}: the bags name no site; pass --site or --location")
     task = Task(
         location=(float(loc[0]), float(loc[1]), float(loc[2])), tile=tile or params.demos.calibration.tile
     )
-    readings = read_calibration_bags([Path(b) for b in bags], task)
-    artifact = calibrate(readings, params.calibrate)
+    readings = read_calibration_bags(paths_, task)
+    artifact = calibrate(readings, params.calibrate, site=site)
     write_artifact(artifact, out)
     result = summary(artifact, out)
     if store is not None:
@@ -679,6 +799,7 @@ def summary(artifact: dict[str, Any], out: Path | None = None) -> dict[str, Any]
     )
     return {
         "id": artifact["id"],
+        "site": artifact.get("site"),
         "method": artifact["method"],
         "out": str(out) if out is not None else None,
         "mean_error_mm": round(artifact["mean_error_m"] * 1000, 3),

@@ -66,13 +66,19 @@ class DemoSet(_Section):
 
 
 class CalibrationRecording(_Section):
-    location: Vec3 = (2.95, 1.5, 2.0)
+    """How each site's calibration recording is made: one per site that has demo sets.
+
+    A calibration belongs to the room it is recorded in (tracker distortion, training-environment
+    origin), so every site of ``demos.sets`` gets its own recording. It is made at the site's first
+    set location (the grid in that room) unless ``locations`` names another cell for that site.
+    """
+
     tile: TileName = "2x2"
     readings: int = Field(728, ge=5)
-    seed: int = 7
+    seed: int = 7  # combined with the site name: every site's recording has its own noise
     outlier_rate: float = Field(0.01, ge=0, le=0.5)
     hold_rotation_deg: float = Field(0.15, ge=0, le=5)  # jig orientation error per hold (std per axis)
-    site: str = "site-a"  # whose room (tracker distortion) the calibration is recorded in
+    locations: dict[str, Vec3] = {}  # site -> calibrated cell (upper-left corner, world m)
 
 
 class DemosParams(_Section):
@@ -84,10 +90,30 @@ class DemosParams(_Section):
     dtec: DtecFrame = DtecFrame()
     sets: list[DemoSet] = [
         DemoSet(name="d1", location=(2.95, 1.5, 2.0), tile="2x2", seed=1),
-        DemoSet(name="d2", location=(2.95, 1.5, 2.0), tile="1x1", seed=2),
-        DemoSet(name="d3", location=(3.5, 1.5, 2.0), tile="2x2", seed=3),
+        DemoSet(name="d2", location=(2.95, 1.5, 2.0), tile="1x1", seed=2, demonstrator="worker-2"),
+        DemoSet(
+            name="d3", location=(3.5, 1.5, 2.0), tile="2x2", seed=3, site="site-b", demonstrator="worker-3"
+        ),
     ]
     calibration: CalibrationRecording = CalibrationRecording()
+
+    def sites(self) -> list[str]:
+        """The sites of ``sets``, in order of first appearance: each gets one calibration recording."""
+        return list(dict.fromkeys(s.site for s in self.sets))
+
+    def calibration_location(self, site: str, default: Vec3 | None = None) -> Vec3:
+        """Where ``site``'s calibration is recorded: ``calibration.locations[site]``, else the site's
+        first set location, else ``default``; a site with none of these is a :class:`ValueError`."""
+        if site in self.calibration.locations:
+            return self.calibration.locations[site]
+        first = next((s.location for s in self.sets if s.site == site), None)
+        if first is not None:
+            return first
+        if default is not None:
+            return default
+        raise ValueError(
+            f"site {site!r} has no demo set and no demos.calibration.locations entry; sites: {self.sites()}"
+        )
 
 
 class LakeParams(_Section):
@@ -233,14 +259,24 @@ class Params(_Section):
     @model_validator(mode="after")
     def _names_resolve(self) -> Params:
         known = {s.name for s in self.demos.sets}
+        unknown_sites = sorted(set(self.demos.calibration.locations) - set(self.demos.sites()))
+        if unknown_sites:
+            raise ValueError(
+                f"demos.calibration.locations names sites without demo sets {unknown_sites}; "
+                f"sites: {self.demos.sites()}"
+            )
         for name, spec in self.assemble.datasets.items():
             missing = [s for s in spec.sets if s not in known]
             if missing:
-                raise ValueError(f"assemble.datasets.{name}.sets names unknown demo sets {missing}; known: {sorted(known)}")
+                raise ValueError(
+                    f"assemble.datasets.{name}.sets names unknown demo sets {missing}; known: {sorted(known)}"
+                )
         for section in ("train", "execute"):
             unknown = [d for d in getattr(self, section).datasets if d not in self.assemble.datasets]
             if unknown:
-                raise ValueError(f"{section}.datasets names undeclared datasets {unknown}; declared: {sorted(self.assemble.datasets)}")
+                raise ValueError(
+                    f"{section}.datasets names undeclared datasets {unknown}; declared: {sorted(self.assemble.datasets)}"
+                )
         return self
 
 

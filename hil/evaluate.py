@@ -33,7 +33,7 @@ PAPER_TABLE3 = {"D1": {"original": 0.8, "new": 0.0}, "D3": {"original": 1.0, "ne
 class ReportInputs:
     """Where the report reads from (defaults: the project's data layout)."""
 
-    calibration: Path = field(default_factory=lambda: paths.calibration_dir() / "calibration.json")
+    calibration: Path = field(default_factory=paths.calibration_dir)  # <site>.json per site, or one file
     train_metrics: Path = field(default_factory=lambda: paths.metrics_dir() / "train.json")
     train_curve: Path = field(default_factory=lambda: paths.plots_dir() / "train_error_vs_epochs.csv")
     execution_metrics: Path = field(default_factory=lambda: paths.metrics_dir() / "execution.json")
@@ -44,6 +44,12 @@ class ReportInputs:
 
 def _read_json(path: Path) -> Any | None:
     return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _read_calibrations(path: Path) -> list[dict[str, Any]]:
+    """The calibration artifacts at ``path``: every ``*.json`` of a directory (one per site), or one file."""
+    files = sorted(path.glob("*.json")) if path.is_dir() else [path]
+    return [c for c in (_read_json(f) for f in files) if isinstance(c, dict)]
 
 
 def _mm(v: Any, digits: int = 3) -> str:
@@ -322,9 +328,11 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
     ]
     parts.append("<h1>hil-cloud: teaching a KR120 to install ceiling tiles</h1>")
 
-    cal = _read_json(inp.calibration)
+    cals = _read_calibrations(inp.calibration)
     parts.append("<h2>Calibration (paper Table 1)</h2>")
-    if cal:
+    for cal in cals:
+        site = str(cal.get("site") or "calibration")
+        parts.append(f"<h3>{html.escape(site)} (calibration {html.escape(str(cal.get('id')))})</h3>")
         pt = (cal.get("comparison") or {}).get("paper_table1", {})
         parts.append(
             _table(
@@ -360,9 +368,9 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
                 ],
             )
         )
-        if plot_calibration(cal, img / "calibration.png"):
-            parts.append("<img src='img/calibration.png' alt='calibration residuals'>")
-    else:
+        if plot_calibration(cal, img / f"calibration-{site}.png"):
+            parts.append(f"<img src='img/calibration-{html.escape(site)}.png' alt='calibration residuals'>")
+    if not cals:
         parts.append(f"<p class='note'>No calibration yet ({inp.calibration}).</p>")
 
     train = _read_json(inp.train_metrics)

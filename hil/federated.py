@@ -17,7 +17,8 @@ Segments are stored in the target cell frame of the demo's own cell index, so a 
 not depend on where the cell is.
 
 Assembly per demo (vectorised over all demos of a dataset with numpy/pandas): ingested DTEC table ->
-calibration (``T_world_dtec``) -> world -> smoothing (``trajectory.filter``) -> segment by primitive
+calibration of the demo's own site (``T_world_dtec`` + correction of that room; the demo's ``site``
+comes from the lake catalog) -> world -> smoothing (``trajectory.filter``) -> segment by primitive
 label (with the cell index for multi-cell tasks) -> resample every segment to
 ``trajectory.steps_per_primitive`` steps -> target cell frame. Poor demos (any collision flag) are
 left out; a transformed demo is admitted only if the tile, inflated by ``assemble.clearance_m``
@@ -29,6 +30,12 @@ the full 1 cm would reject good demonstrations that passed within a few mm of th
 the flanges during ``lower``/``release`` is allowed ``assemble.contact_tol_m`` of penetration. Demos without primitive labels are labelled by a
 :class:`hil.trajectory.PrimitiveHMM` fitted on the dataset's labelled demos. Demos are processed in
 batches of 1,000 (bounded memory, linear cost).
+
+A demonstration that needs calibrating (every one that is not poor) from a site without a
+calibration, or without a site at all, is an :class:`AssemblyError` naming the demos and sites:
+another room's calibration would leave it several mm off (the room distortion differs), and leaving
+it out silently would change the dataset without anyone noticing. The manifest records each demo's
+calibration id and the calibrations used per site.
 """
 
 from __future__ import annotations
@@ -44,6 +51,7 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
+from hil.calibration import calibration_set_id
 from hil.config import DatasetSpec, Params
 from hil.geometry import (
     Array,
@@ -66,6 +74,63 @@ AdmitFn = Callable[[str, pd.DataFrame, Task], bool]
 
 class AssemblyError(ValueError):
     """A dataset that cannot be assembled; the message names the dataset, file or demos and why."""
+
+
+class SiteCalibrations:
+    """Maps each demo's DTEC poses to the world with the calibration of the demo's own site.
+
+    ``by_site`` are artifacts ``{site: artifact}`` (:func:`hil.calibration.load_calibrations`),
+    ``site_of`` the site of every demo to be calibrated.
+    """
+
+    def __init__(self, by_site: dict[str, dict[str, Any]], site_of: dict[str, str]) -> None:
+        self.by_site, self.site_of = by_site, site_of
+
+    def id_of(self, demo_id: str) -> str:
+        return str(self.by_site[self.site_of[demo_id]]["id"])
+
+    def used(self) -> dict[str, str]:
+        """``{site: calibration id}`` of every site with a demo here."""
+        return {site: str(self.by_site[site]["id"]) for site in sorted(set(self.site_of.values()))}
+
+    def apply(self, traj: pd.DataFrame) -> Array:
+        """World poses ``(n, 7)`` of the DTEC rows ``traj`` (``demo_id`` + pose columns)."""
+        from hil.calibration import apply_calibration
+
+        pose = traj[POSE_COLUMNS].to_numpy(dtype=float)
+        out = np.empty_like(pose)
+        site = traj["demo_id"].map(self.site_of).to_numpy()
+        for s in pd.unique(site):
+            rows = site == s
+            out[rows] = apply_calibration(self.by_site[s], pose[rows])
+        return out
+
+
+def site_calibrations(
+    name: str, demo_ids: Sequence[str], by_id: dict[str, Any], by_site: dict[str, dict[str, Any]]
+) -> SiteCalibrations:
+    """The calibration of each demo's site; :class:`AssemblyError` naming every demo whose site has
+    no calibration (or that has no site), and the sites that do."""
+    site_of: dict[str, str] = {}
+    missing: dict[str, list[str]] = {}
+    for d in demo_ids:
+        site = getattr(by_id[d], "site", None)
+        if site and site in by_site:
+            site_of[d] = str(site)
+        else:
+            missing.setdefault(str(site) if site else "", []).append(d)
+    if missing:
+        parts = [
+            f"{len(ids)} demo(s) of {'no site' if not site else f'site {site!r}'} ({', '.join(ids[:3])}"
+            f"{', ...' if len(ids) > 3 else ''})"
+            for site, ids in sorted(missing.items())
+        ]
+        raise AssemblyError(
+            f"dataset {name}: no calibration for {'; '.join(parts)}; calibrations exist for sites "
+            f"{sorted(by_site)}. Each demonstration needs its own room's calibration: record one there "
+            "and run `hil calibrate BAG --site SITE` (a demo without a site: push it with --site)"
+        )
+    return SiteCalibrations(by_site, site_of)
 
 
 # ------------------------------------------------------------------------------------ transforms
@@ -394,13 +459,14 @@ def assemble_dataset(
     name: str,
     records: Sequence[Any],
     ingested_dir: Path,
-    calibration: dict[str, Any],
+    calibrations: dict[str, dict[str, Any]],
     admit: AdmitFn | None = None,
 ) -> tuple[dict[str, bytes], dict[str, Any]]:
     """Build dataset ``name`` in memory: ``({file name: bytes}, manifest)`` (see module docstring).
 
-    ``records`` are the lake's demo records (:func:`hil.lake.all_demos`), ``calibration`` a
-    calibration artifact (:mod:`hil.calibration`). Nothing is written here.
+    ``records`` are the lake's demo records (:func:`hil.lake.all_demos`), ``calibrations`` the
+    calibration artifacts by site (:func:`hil.calibration.load_calibrations`); each demo is mapped
+    with its own site's. Nothing is written here.
     """
     spec = params.assemble.datasets[name]
     kind = params.assemble.transform
@@ -421,6 +487,7 @@ def assemble_dataset(
     src = {d: source_task(by_id[d], ing_demos.loc[d] if d in ing_demos.index else None) for d in good_ids}
     tgt = {d: target_task_for(src[d], spec) for d in good_ids}
     M = {d: task_transform(kind, src[d], tgt[d]) for d in good_ids}
+    calibration = site_calibrations(name, good_ids, by_id, calibrations)
     hmm = _hmm_if_needed(traj, src, calibration, params, name)
 
     # Demos are processed in batches of contiguous rows (the table is sorted by demo id), which
@@ -455,7 +522,9 @@ def assemble_dataset(
         "dataset": name,
         "spec": spec.model_dump(mode="json"),
         "transform_kind": kind,
-        "calibration_id": calibration["id"],
+        "calibration_id": calibration_set_id(calibration.used()),
+        "calibration_ids": calibration.used(),
+        "demo_calibration_ids": {d: calibration.id_of(d) for d in admitted},
         "demo_ids": admitted,
         "transforms": {d: transform_record(kind, src[d], tgt[d]) for d in admitted},
         "rejected": rejected,
@@ -483,12 +552,10 @@ _BATCH_DEMOS = 1000
 _HMM_TRAIN_DEMOS = 50
 
 
-def _world_smoothed(traj: pd.DataFrame, calibration: dict[str, Any], params: Params) -> pd.DataFrame:
-    """DTEC rows -> world (the calibration's map) -> smoothed per demo (``trajectory.filter``)."""
-    from hil.calibration import apply_calibration
-
+def _world_smoothed(traj: pd.DataFrame, calibration: SiteCalibrations, params: Params) -> pd.DataFrame:
+    """DTEC rows -> world (each demo's site calibration) -> smoothed per demo (``trajectory.filter``)."""
     out = traj.copy()
-    out[POSE_COLUMNS] = apply_calibration(calibration, traj[POSE_COLUMNS].to_numpy(dtype=float))
+    out[POSE_COLUMNS] = calibration.apply(traj)
     return smooth_table(out, params.trajectory)
 
 
@@ -499,7 +566,7 @@ def _cell_view(traj: pd.DataFrame, d: str, task: Task) -> tuple[Array, Array, ND
 
 
 def _hmm_if_needed(
-    traj: pd.DataFrame, src: dict[str, Task], calibration: dict[str, Any], params: Params, name: str
+    traj: pd.DataFrame, src: dict[str, Task], calibration: SiteCalibrations, params: Params, name: str
 ) -> Any | None:
     """A :class:`hil.trajectory.PrimitiveHMM` fitted on up to 50 labelled demos, if any demo lacks labels.
 
@@ -523,7 +590,7 @@ def _process_batch(
     src: dict[str, Task],
     tgt: dict[str, Task],
     M: dict[str, Array],
-    calibration: dict[str, Any],
+    calibration: SiteCalibrations,
     params: Params,
     hmm: Any | None,
     admit: AdmitFn | None,
@@ -642,7 +709,7 @@ def _demo_rows(
     src: dict[str, Task],
     tgt: dict[str, Task],
     kind: str,
-    calibration: dict[str, Any],
+    calibration: SiteCalibrations,
     segs: pd.DataFrame,
     ing_demos: pd.DataFrame,
 ) -> pd.DataFrame:
@@ -667,7 +734,7 @@ def _demo_rows(
                 "target_location_x": tgt[d].location[0],
                 "target_location_y": tgt[d].location[1],
                 "target_location_z": tgt[d].location[2],
-                "calibration_id": calibration["id"],
+                "calibration_id": calibration.id_of(d),
                 "transform": json.dumps(transform_record(kind, s, tgt[d]), sort_keys=True),
                 "sequence": json.dumps(list(seq.get(d, []))),
             }
@@ -707,26 +774,28 @@ def run_assemble(
     name: str,
     out: Path,
     ingested_dir: Path,
-    calibration_path: Path,
+    calibration: Path,
     store: Any | None = None,
     records: Sequence[Any] | None = None,
     admit: AdmitFn | None = None,
 ) -> dict[str, Any]:
     """Stage entry: assemble dataset ``name`` into ``out/`` (segments, demos, stats, manifest).
 
-    Demo records come from ``records`` if given, else from ``store`` (a lake, :mod:`hil.lake`).
-    Returns a summary: counts, admission rate, content hash.
+    ``calibration`` is the directory of per-site artifacts (``data/calibration``) or one artifact
+    file (:func:`hil.calibration.load_calibrations`). Demo records come from ``records`` if given,
+    else from ``store`` (a lake, :mod:`hil.lake`). Returns a summary: counts, admission rate,
+    calibration ids, content hash.
     """
-    from hil.calibration import load_calibration
+    from hil.calibration import load_calibrations
 
-    calibration = load_calibration(Path(calibration_path))
+    calibrations = load_calibrations(Path(calibration))
     if records is None:
         if store is None:
             raise AssemblyError("run_assemble needs a lake store or the demo records")
         from hil.lake import all_demos
 
         records = all_demos(store)
-    files, manifest = assemble_dataset(params, name, records, Path(ingested_dir), calibration, admit=admit)
+    files, manifest = assemble_dataset(params, name, records, Path(ingested_dir), calibrations, admit=admit)
     write_dataset(files, manifest, Path(out))
     return {
         "dataset": name,
@@ -734,5 +803,6 @@ def run_assemble(
         **manifest["counts"],
         "admission_rate": manifest["admission_rate"],
         "calibration_id": manifest["calibration_id"],
+        "calibration_ids": manifest["calibration_ids"],
         "content_hash": manifest["content_hash"],
     }

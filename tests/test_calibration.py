@@ -13,10 +13,13 @@ from hil.calibration import (
     CalibrationError,
     CalibrationReadings,
     apply_calibration,
+    artifact_path,
     average_quaternions,
     calibrate,
+    calibration_set_id,
     kabsch,
     load_calibration,
+    load_calibrations,
     read_calibration_bags,
     readings_from_recording,
     run_calibrate,
@@ -267,6 +270,46 @@ def test_bag_round_trip_and_lake_copy(tmp_path: Path) -> None:
     art = load_calibration(out)
     assert summary["id"] == art["id"] and summary["lake"]["written"]
     assert get_json(store, f"calibrations/{art['id']}.json") == json.loads(out.read_text())
+    # The bag says where it was recorded; the artifact carries that site, and it enters the id.
+    assert art["site"] == summary["site"] == "site-a"
+    relabelled = readings_from_recording(rec, TASK)
+    assert calibrate(relabelled, Params().calibrate, site="site-q")["id"] != art["id"]
+    with pytest.raises(CalibrationError, match="recorded at site 'site-a', not 'site-b'"):
+        run_calibrate(Params(), [bag], ORIGINAL_LOCATION, tmp_path / "b.json", site="site-b")
+    assert not (tmp_path / "b.json").exists()
+    # Without --location the site's calibration location is used (site-a: its first set, d1's cell).
+    again = run_calibrate(Params(), [bag], None, tmp_path / "a.json")
+    assert again["id"] == art["id"]
+
+
+def test_calibrations_by_site_and_their_combined_id(tmp_path: Path) -> None:
+    arts = {}
+    for site, loc in (("site-a", ORIGINAL_LOCATION), ("site-b", NEW_LOCATION)):
+        task = Task(loc)
+        rec = simulate_calibration(task, readings=60, seed=3, site=site)
+        arts[site] = calibrate(readings_from_recording(rec, task), Params().calibrate)
+        write_artifact(arts[site], artifact_path(tmp_path / "cal", site))
+    assert arts["site-a"]["site"] == "site-a" and arts["site-b"]["site"] == "site-b"
+    got = load_calibrations(tmp_path / "cal")
+    assert {s: a["id"] for s, a in got.items()} == {s: a["id"] for s, a in arts.items()}
+    assert list(load_calibrations(artifact_path(tmp_path / "cal", "site-b"))) == ["site-b"]
+    ids = {s: a["id"] for s, a in arts.items()}
+    assert calibration_set_id({"site-a": ids["site-a"]}) == ids["site-a"]
+    both = calibration_set_id(ids)
+    assert len(both) == 16 and both not in ids.values()
+    assert calibration_set_id(dict(reversed(list(ids.items())))) == both
+    # Two artifacts of one site, an artifact naming no site, a bad site name, an empty directory.
+    write_artifact(arts["site-a"], tmp_path / "cal" / "copy.json")
+    with pytest.raises(CalibrationError, match="two calibrations for site 'site-a'"):
+        load_calibrations(tmp_path / "cal")
+    write_artifact({**arts["site-a"], "site": None}, tmp_path / "nosite.json")
+    with pytest.raises(CalibrationError, match=r"nosite\.json.*names no site"):
+        load_calibrations(tmp_path / "nosite.json")
+    with pytest.raises(CalibrationError, match="a site name must be"):
+        artifact_path(tmp_path, "../elsewhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no calibration artifact"):
+        load_calibrations(tmp_path / "empty")
 
 
 def test_wrong_location_is_named_and_leaves_the_old_artifact(tmp_path: Path) -> None:
@@ -310,3 +353,66 @@ def test_cli_runs_the_calibrate_flow(tmp_path: Path, monkeypatch: pytest.MonkeyP
     bad = CliRunner().invoke(app, ["calibrate", str(tmp_path / "missing.bag"), "--out", str(out)])
     assert bad.exit_code != 0 and "missing.bag" in bad.output
     assert os.path.exists(out)
+
+
+@pytest.mark.flow
+def test_calibrate_stage_writes_one_artifact_per_site(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from typer.testing import CliRunner
+
+    from hil.capture.record import record_calibrations
+    from hil.cli import app
+    from hil.config import load_params
+
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+    monkeypatch.setenv("PREFECT_API_URL", "")
+    monkeypatch.setenv("HIL_ROOT", str(tmp_path))
+    # The default sets: d1, d2 at site-a (2.95, 1.5, 2.0), d3 at site-b (3.5, 1.5, 2.0).
+    small = ["--set", "demos.calibration.readings=60", "--params", str(tmp_path / "none.yaml")]
+    params = load_params(tmp_path / "none.yaml", ["demos.calibration.readings=60"])
+    bags = record_calibrations(params, tmp_path / "incoming")
+    assert sorted(p.name for p in bags.values()) == ["site-a.bag", "site-b.bag"]
+    metrics = tmp_path / "metrics.json"
+    res = CliRunner().invoke(
+        app,
+        [
+            "calibrate",
+            "--incoming",
+            str(tmp_path / "incoming"),
+            "--out",
+            str(tmp_path / "cal"),
+            "--metrics",
+            str(metrics),
+            "--no-lake",
+            *small,
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    arts = load_calibrations(tmp_path / "cal")
+    assert sorted(arts) == ["site-a", "site-b"] and arts["site-a"]["id"] != arts["site-b"]["id"]
+    # Each site from its own room's recording, at its own set's cell.
+    assert arts["site-b"]["sources"] == [str(bags["site-b"])]
+    centre_b = np.asarray(arts["site-b"]["correction"]["points"]).mean(axis=0)
+    assert np.linalg.norm(centre_b[:2] - Task(NEW_LOCATION).cell_center()[:2]) < 0.01
+    summary = json.loads(metrics.read_text())
+    assert {s: v["id"] for s, v in summary.items()} == {s: a["id"] for s, a in arts.items()}
+    # One recording: the site comes from the bag; the default --out is data/calibration/<site>.json.
+    one = CliRunner().invoke(app, ["calibrate", str(bags["site-b"]), "--no-lake", *small])
+    assert one.exit_code == 0, one.output
+    assert load_calibration(tmp_path / "data" / "calibration" / "site-b.json")["id"] == arts["site-b"]["id"]
+    # A site's recording missing: the stage names the file and the site.
+    bags["site-b"].unlink()
+    bad = CliRunner().invoke(
+        app,
+        [
+            "calibrate",
+            "--incoming",
+            str(tmp_path / "incoming"),
+            "--out",
+            str(tmp_path / "cal2"),
+            "--no-lake",
+            *small,
+        ],
+    )
+    assert bad.exit_code == 1 and "site-b.bag" in bad.output and "'site-b'" in bad.output

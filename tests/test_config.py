@@ -21,7 +21,7 @@ NOT_OUTPUT_AFFECTING = {
     "lake.near_radius_m",
 }
 # Values that are mappings but are one parameter each.
-MAPPING_LEAVES = {"assemble.datasets", "execute.locations"}
+MAPPING_LEAVES = {"assemble.datasets", "execute.locations", "demos.calibration.locations"}
 
 
 def leaves(d: dict[str, Any], prefix: str = "") -> list[str]:

@@ -11,8 +11,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from hil.calibration import calibrate, readings_from_recording, write_artifact
-from hil.capture.demonstrator import Demonstration, room_seed_for, simulate_calibration, simulate_demo
+from hil.calibration import (
+    artifact_path,
+    calibrate,
+    calibration_set_id,
+    readings_from_recording,
+    write_artifact,
+)
+from hil.capture.demonstrator import Demonstration, simulate_calibration, simulate_demo
+from hil.capture.record import calibration_seed
 from hil.config import Params, params_from_dict
 from hil.federated import (
     AssemblyError,
@@ -144,7 +151,8 @@ PARAMS = params_from_dict(
 
 @pytest.fixture(scope="module")
 def lake(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """Per set: 2 good demos + 1 poor one (simulated, half speed), ingested tables, a calibration."""
+    """Per set: 2 good demos + 1 poor one (simulated, half speed, each in its own site's room),
+    ingested tables, one calibration per site (``cal``: the directory of ``<site>.json``)."""
     root = tmp_path_factory.mktemp("fed")
     store = LocalStore(root / "lake")
     tables, truth, demos, ids = [], [], [], {}
@@ -159,7 +167,6 @@ def lake(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                 poor=k == s.count,
                 demonstrator=s.demonstrator,
                 site=s.site,
-                room_seed=room_seed_for("site-a"),
                 time_scale=0.5,
             )
             did = _demo_id(f"{s.name}-{k}")
@@ -176,11 +183,18 @@ def lake(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     ing_truth.mkdir()
     pd.concat(truth, ignore_index=True).to_parquet(ing_truth / "trajectories.parquet")
     pd.DataFrame(demos).to_parquet(ing_truth / "demos.parquet")
-    cal_task = Task(ORIGINAL_LOCATION)
-    rec = simulate_calibration(cal_task, seed=7, room_seed=room_seed_for("site-a"))
-    cal = root / "calibration.json"
-    write_artifact(calibrate(readings_from_recording(rec, cal_task), PARAMS.calibrate), cal)
+    cal = root / "calibration"
+    for site in PARAMS.demos.sites():  # site-a at (2.95, 1.5, 2.0), site-b at (3.5, 1.5, 2.0)
+        cal_task = Task(PARAMS.demos.calibration_location(site))
+        rec = simulate_calibration(cal_task, seed=calibration_seed(7, site), site=site)
+        write_artifact(
+            calibrate(readings_from_recording(rec, cal_task), PARAMS.calibrate), artifact_path(cal, site)
+        )
     return {"root": root, "store": store, "ing": ing, "ing_truth": ing_truth, "cal": cal, "ids": ids}
+
+
+def _cal_ids(lake: dict[str, Any]) -> dict[str, str]:
+    return {p.stem: json.loads(p.read_text())["id"] for p in sorted(lake["cal"].glob("*.json"))}
 
 
 def _assemble(
@@ -200,7 +214,13 @@ def test_datasets_d1_d2_d3(lake: dict[str, Any]) -> None:
         assert summary["admitted"] == 2 * n_sets and summary["admission_rate"] == 1.0
         manifest = json.loads((out / "manifest.json").read_text())
         assert set(manifest["poor_ids"]) == {lake["ids"][f"d{i}-2"] for i in range(1, n_sets + 1)}
-        assert manifest["calibration_id"] == json.loads(lake["cal"].read_text())["id"]
+        # Each demo is calibrated with its own site's calibration; the dataset id combines those used.
+        used = {"site-a": _cal_ids(lake)["site-a"]} if n_sets < 3 else _cal_ids(lake)
+        assert manifest["calibration_ids"] == used == summary["calibration_ids"]
+        assert manifest["calibration_id"] == calibration_set_id(used) == summary["calibration_id"]
+        demos_n = pd.read_parquet(out / "demos.parquet").set_index("demo_id")
+        for d, cid in manifest["demo_calibration_ids"].items():
+            assert cid == used[demos_n.loc[d, "site"]] == demos_n.loc[d, "calibration_id"]
         sizes[name] = summary["admitted"]
     assert sizes == {"D1": 2, "D2": 4, "D3": 6}
 
@@ -230,37 +250,105 @@ def test_datasets_d1_d2_d3(lake: dict[str, Any]) -> None:
     assert d3["source_location_x"] == 3.5 and d3["target_location_x"] == 2.95
 
 
-def test_assembly_applies_the_calibration_correction(lake: dict[str, Any]) -> None:
-    # The default calibration (robust+gp) against the same fit without its correction and against the
-    # ground truth (noise-free world poses through an identity calibration), all through assembly.
-    art = json.loads(lake["cal"].read_text())
-    assert art["method"] == "robust+gp" and art["correction"] is not None
-    rigid = lake["root"] / "calibration-rigid.json"
-    write_artifact({**art, "id": art["id"] + "-rigid", "method": "robust", "correction": None}, rigid)
-    identity = lake["root"] / "calibration-identity.json"
-    write_artifact({"id": "identity", "method": "robust", "T_world_dtec": np.eye(4).tolist()}, identity)
-    segs = {}
-    for key, ing, cal in (
-        ("corr", lake["ing"], lake["cal"]),
-        ("rigid", lake["ing"], rigid),
-        ("truth", lake["ing_truth"], identity),
-    ):
-        out = lake["root"] / "out" / f"D3-{key}"
-        summary = run_assemble(PARAMS, "D3", out, ing, cal, store=lake["store"])
-        assert summary["calibration_id"] == json.loads(cal.read_text())["id"]
-        segs[key] = (
-            pd.read_parquet(out / "segments.parquet").set_index(["demo_id", "seg", "step"]).sort_index()
-        )
-    common = segs["corr"].index.intersection(segs["rigid"].index).intersection(segs["truth"].index)
-    assert len(common) > 0.9 * len(segs["truth"])
-    xyz = ["x", "y", "z"]
-    err = {
-        k: np.linalg.norm(
-            segs[k].loc[common, xyz].to_numpy() - segs["truth"].loc[common, xyz].to_numpy(), axis=1
-        )
-        for k in ("corr", "rigid")
+def _cal_dir(lake: dict[str, Any], key: str, arts: dict[str, dict[str, Any]]) -> Path:
+    d = lake["root"] / f"calibration-{key}"
+    for site, art in arts.items():
+        write_artifact({**art, "site": site}, artifact_path(d, site))
+    return d
+
+
+def _d3_segments(lake: dict[str, Any], key: str, ing: Path, cal: Path) -> pd.DataFrame:
+    out = lake["root"] / "out" / f"D3-{key}"
+    summary = run_assemble(PARAMS, "D3", out, ing, cal, store=lake["store"])
+    assert summary["calibration_ids"] == {
+        site: json.loads(p.read_text())["id"] for site, p in ((p.stem, p) for p in cal.glob("*.json"))
     }
+    return pd.read_parquet(out / "segments.parquet").set_index(["demo_id", "seg", "step"]).sort_index()
+
+
+def _errors_vs_truth(
+    segs: dict[str, pd.DataFrame], demo_ids: list[str] | None = None
+) -> dict[str, np.ndarray]:
+    """Per-step position error (m) of each assembly against the ground-truth assembly ``"truth"``."""
+    common = segs["truth"].index
+    for v in segs.values():
+        common = common.intersection(v.index)
+    if demo_ids is not None:
+        common = common[common.get_level_values("demo_id").isin(demo_ids)]
+    assert len(common) > 0
+    xyz = ["x", "y", "z"]
+    truth = segs["truth"].loc[common, xyz].to_numpy()
+    return {
+        k: np.linalg.norm(v.loc[common, xyz].to_numpy() - truth, axis=1)
+        for k, v in segs.items()
+        if k != "truth"
+    }
+
+
+def test_assembly_applies_the_calibration_correction(lake: dict[str, Any]) -> None:
+    # The default calibrations (robust+gp) against the same fits without their correction and against
+    # the ground truth (noise-free world poses through identity calibrations), all through assembly.
+    arts = {p.stem: json.loads(p.read_text()) for p in lake["cal"].glob("*.json")}
+    assert all(a["method"] == "robust+gp" and a["correction"] is not None for a in arts.values())
+    rigid = _cal_dir(
+        lake,
+        "rigid",
+        {s: {**a, "id": a["id"] + "-rigid", "method": "robust", "correction": None} for s, a in arts.items()},
+    )
+    identity = _cal_dir(
+        lake,
+        "identity",
+        {s: {"id": f"identity-{s}", "method": "robust", "T_world_dtec": np.eye(4).tolist()} for s in arts},
+    )
+    segs = {
+        "corr": _d3_segments(lake, "corr", lake["ing"], lake["cal"]),
+        "rigid": _d3_segments(lake, "rigid", lake["ing"], rigid),
+        "truth": _d3_segments(lake, "truth", lake["ing_truth"], identity),
+    }
+    err = _errors_vs_truth(segs)
+    assert len(err["corr"]) > 0.9 * len(segs["truth"])
     assert err["corr"].mean() < 0.85 * err["rigid"].mean(), {k: v.mean() for k, v in err.items()}
+
+
+def test_each_site_is_calibrated_with_its_own_room(lake: dict[str, Any]) -> None:
+    # site-b's demonstrations (d3) through site-b's own calibration against through site-a's (the one
+    # calibration the pipeline used to make), measured against their noise-free ground truth.
+    arts = {p.stem: json.loads(p.read_text()) for p in lake["cal"].glob("*.json")}
+    borrowed = _cal_dir(lake, "borrowed", {"site-a": arts["site-a"], "site-b": arts["site-a"]})
+    identity = _cal_dir(
+        lake,
+        "identity-b",
+        {s: {"id": f"identity-{s}", "method": "robust", "T_world_dtec": np.eye(4).tolist()} for s in arts},
+    )
+    segs = {
+        "own": _d3_segments(lake, "own", lake["ing"], lake["cal"]),
+        "borrowed": _d3_segments(lake, "borrowed", lake["ing"], borrowed),
+        "truth": _d3_segments(lake, "truth-b", lake["ing_truth"], identity),
+    }
+    d3 = [lake["ids"]["d3-0"], lake["ids"]["d3-1"]]
+    site_a = [lake["ids"][f"d{i}-{k}"] for i in (1, 2) for k in (0, 1)]
+    err_b = {k: float(v.mean()) for k, v in _errors_vs_truth(segs, d3).items()}
+    err_a = {k: float(v.mean()) for k, v in _errors_vs_truth(segs, site_a).items()}
+    # Measured on this fixture: own 1.6 mm, borrowed (site-a's calibration) 4.7 mm.
+    assert err_b["own"] < 0.003, err_b
+    assert err_b["borrowed"] > 2.5 * err_b["own"], err_b
+    assert err_a["own"] == pytest.approx(err_a["borrowed"], abs=1e-12)  # site-a's demos: same calibration
+
+
+def test_a_site_without_calibration_is_an_error_naming_demos_and_site(lake: dict[str, Any]) -> None:
+    only_a = _cal_dir(
+        lake, "only-a", {"site-a": json.loads(artifact_path(lake["cal"], "site-a").read_text())}
+    )
+    out = lake["root"] / "out" / "D3-only-a"
+    with pytest.raises(AssemblyError, match="site 'site-b'") as e:
+        run_assemble(PARAMS, "D3", out, lake["ing"], only_a, store=lake["store"])
+    assert lake["ids"]["d3-0"] in str(e.value) and "['site-a']" in str(e.value)
+    assert not out.exists()
+    # A dataset of site-a's demos alone needs only site-a's calibration.
+    summary = run_assemble(
+        PARAMS, "D1", lake["root"] / "out" / "D1-only-a", lake["ing"], only_a, store=lake["store"]
+    )
+    assert summary["admitted"] == 2 and list(summary["calibration_ids"]) == ["site-a"]
 
 
 def test_assembly_is_reproducible_and_hash_tracks_content(lake: dict[str, Any]) -> None:

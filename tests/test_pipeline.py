@@ -101,11 +101,17 @@ def test_hil_run_produces_the_report_with_measured_numbers(tmp_path: Path) -> No
     page = (tmp_path / "reports" / "index.html").read_text()
     train = json.loads((tmp_path / "data" / "metrics" / "train.json").read_text())
     execution = json.loads((tmp_path / "data" / "metrics" / "execution.json").read_text())["table3"]
-    cal = json.loads((tmp_path / "data" / "calibration" / "calibration.json").read_text())
+    # One calibration per site, each from its own room; D3 used both (d3 is site-b's).
+    cal = {
+        s: json.loads((tmp_path / "data" / "calibration" / f"{s}.json").read_text())
+        for s in ("site-a", "site-b")
+    }
+    d3 = json.loads((tmp_path / "data" / "datasets" / "D3" / "manifest.json").read_text())
+    assert d3["calibration_ids"] == {s: c["id"] for s, c in cal.items()}
     assert set(train) == {"D1", "D3"}
     # The report's tables carry the measured numbers, formatted as the report formats them.
     assert f"{1000 * train['D3']['reactive']['train_rmse_m']:.3f}" in page
-    assert f"{1000 * cal['mean_error_m']:.3f}" in page
+    assert all(f"{1000 * c['mean_error_m']:.3f}" in page for c in cal.values())
     rate = execution["D3"]["original"]["success_rate"]
     assert f"{100 * rate:.0f}%" in page
     assert execution["D3"]["original"]["trials"] == 2

@@ -2,12 +2,13 @@
 
 This is the embedded stand-in for workers demonstrating in the training environment: each declared
 set (``demos.sets``) is simulated, written as bags under ``incoming/<set>/`` and pushed to the lake
-(write-once, content-addressed, so re-running pushes nothing new). The calibration recording goes to
-``incoming/calibration/``.
+(write-once, content-addressed, so re-running pushes nothing new). Every site of the sets gets its
+own calibration recording, in that site's room, at ``incoming/calibration/<site>.bag``.
 """
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 from hil.config import DemoSet, Params
@@ -43,23 +44,45 @@ def record_set(params: Params, s: DemoSet, out_dir: Path, count: int | None = No
     return paths
 
 
-def record_calibration(params: Params, out_dir: Path) -> Path:
-    """Simulate the calibration recording (4 corners + centre) and write it as one bag."""
+def calibration_seed(seed: int, site: str) -> int:
+    """The recording seed of ``site``'s calibration: ``demos.calibration.seed`` combined with the site
+    name, so two sites' recordings never share their noise."""
+    return zlib.crc32(f"{seed}:{site}".encode())
+
+
+def calibration_bag_path(params: Params, out_dir: Path, site: str) -> Path:
+    """Where ``site``'s calibration recording is written under ``out_dir``: ``<site>.bag`` (ros1) or
+    the ``<site>`` directory (ros2, mcap)."""
+    return Path(out_dir) / (f"{site}.bag" if params.demos.format == "ros1" else site)
+
+
+def record_calibration(
+    params: Params, out_dir: Path, site: str, location: tuple[float, float, float] | None = None
+) -> Path:
+    """Simulate ``site``'s calibration recording (4 corners + centre, in that site's room) as one bag.
+
+    ``location`` (world, m) defaults to :meth:`hil.config.DemosParams.calibration_location`.
+    """
     from hil.capture.bags import write_calibration_bag
     from hil.capture.demonstrator import simulate_calibration
 
     d = params.demos
     c = d.calibration
+    loc = location if location is not None else d.calibration_location(site)
     rec = simulate_calibration(
-        Task(location=c.location, tile=c.tile),
+        Task(location=loc, tile=c.tile),
         readings=c.readings,
-        seed=c.seed,
+        seed=calibration_seed(c.seed, site),
         noise=d.noise,
         dtec=d.dtec,
         outlier_rate=c.outlier_rate,
         hold_rotation_deg=c.hold_rotation_deg,
-        site=c.site,
+        site=site,
     )
     out_dir.mkdir(parents=True, exist_ok=True)
-    suffix = ".bag" if d.format == "ros1" else ""
-    return write_calibration_bag(rec, out_dir / f"calibration{suffix}", d.format, overwrite=True)
+    return write_calibration_bag(rec, calibration_bag_path(params, out_dir, site), d.format, overwrite=True)
+
+
+def record_calibrations(params: Params, out_dir: Path) -> dict[str, Path]:
+    """One calibration recording per site of ``demos.sets`` into ``out_dir``: ``{site: bag path}``."""
+    return {site: record_calibration(params, out_dir, site) for site in params.demos.sites()}

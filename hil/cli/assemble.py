@@ -23,7 +23,9 @@ def assemble(
         None, "--ingested", help="ingested tables dir (default: data/ingested)"
     ),
     calibration: Path | None = typer.Option(
-        None, "--calibration", help="calibration artifact (default: data/calibration/calibration.json)"
+        None,
+        "--calibration",
+        help="directory of per-site calibrations <site>.json, or one artifact (default: data/calibration)",
     ),
     lake: str | None = typer.Option(None, "--lake", help="lake URL (default: $HIL_LAKE_URL or lake.url)"),
     params_path: Path | None = ParamsOpt,

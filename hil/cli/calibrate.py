@@ -1,4 +1,8 @@
-"""``hil calibrate BAG... --location X Y Z --out FILE.json``: fit the DTEC -> world transform."""
+"""``hil calibrate [BAG...] [--site S] [--location X Y Z] [--out FILE.json | DIR]``: fit DTEC -> world.
+
+With bags: one recording -> one artifact. Without: the pipeline stage, one artifact per site of
+``demos.sets`` from ``data/incoming/calibration/<site>.bag`` into ``data/calibration/<site>.json``.
+"""
 
 from __future__ import annotations
 
@@ -11,45 +15,62 @@ from hil.cli._common import ParamsOpt, SetOpt, get_params, user_errors
 
 
 def calibrate(
-    bags: list[Path] = typer.Argument(
-        ..., help="calibration bags (tracker held at the cell's corners + centre)"
+    bags: list[Path] | None = typer.Argument(
+        None,
+        help="calibration bags of one site (tracker held at the cell's corners + centre); "
+        "none: every site's recording under --incoming",
+    ),
+    site: str | None = typer.Option(
+        None, "--site", help="site (room) the bags were recorded at (default: what the bags say)"
     ),
     location: tuple[float, float, float] | None = typer.Option(
         None,
         "--location",
-        help="upper-left corner of the calibrated cell, world m (default: demos.calibration.location)",
+        help="upper-left corner of the calibrated cell, world m (default: the site's first demo set "
+        "location, or demos.calibration.locations)",
     ),
     tile: str | None = typer.Option(
         None, "--tile", help="tile size of the calibrated cell (default: demos.calibration.tile)"
     ),
     out: Path | None = typer.Option(
-        None, "--out", help="artifact JSON (default: data/calibration/calibration.json)"
+        None,
+        "--out",
+        help="with bags: the artifact JSON (default: data/calibration/<site>.json); "
+        "without: the directory of <site>.json (default: data/calibration)",
+    ),
+    incoming: Path | None = typer.Option(
+        None, "--incoming", help="without bags: where <site>.bag are (default: data/incoming/calibration)"
+    ),
+    metrics: Path | None = typer.Option(
+        None, "--metrics", help="without bags: per-site summaries (default: data/metrics/calibration.json)"
     ),
     lake: str | None = typer.Option(None, "--lake", help="lake URL (default: $HIL_LAKE_URL or lake.url)"),
-    no_lake: bool = typer.Option(False, "--no-lake", help="do not copy the artifact to the lake"),
+    no_lake: bool = typer.Option(False, "--no-lake", help="do not copy the artifacts to the lake"),
     params_path: Path | None = ParamsOpt,
     overrides: list[str] | None = SetOpt,
 ) -> None:
     """Fit T_world_dtec (calibrate.method) and report both methods' errors; exit 1 on a bad fit."""
-    from hil import paths
-
     get_params(params_path, overrides)  # validate before the (slow) flow starts
-    out_path = out if out is not None else paths.calibration_dir() / "calibration.json"
     with user_errors():
-        for b in bags:
+        for b in bags or []:
             if not b.exists():
                 raise FileNotFoundError(f"{b}: no such calibration bag")
+        if not bags and (site is not None or location is not None):
+            raise ValueError("--site / --location describe given calibration bags; none given")
         from flows.calibrate import calibrate_flow
 
         summary = calibrate_flow(
             params_path=str(params_path) if params_path else None,
             overrides=list(overrides or []),
-            bags=[str(b) for b in bags],
+            bags=[str(b) for b in bags] if bags else None,
             location=list(location) if location is not None else None,
             tile=tile,
-            out=str(out_path),
+            out=str(out) if out is not None else None,
             lake_url=lake,
             publish_to_lake=not no_lake,
+            site=site,
+            incoming=str(incoming) if incoming is not None else None,
+            metrics_path=str(metrics) if metrics is not None else None,
         )
     typer.echo(json.dumps(summary, indent=2))
 

@@ -101,7 +101,7 @@ def calibration(
     location: tuple[float, float, float] | None = typer.Option(
         None,
         "--location",
-        help="upper-left corner X Y Z of the calibration cell (default: demos.calibration)",
+        help="upper-left corner X Y Z of the calibration cell (default: the site's calibration location)",
     ),
     seed: int | None = typer.Option(None, "--seed", help="seed (default: demos.calibration.seed)"),
     out: Path = typer.Option(..., "--out", help="directory to write the bag to"),
@@ -113,7 +113,7 @@ def calibration(
     site: str | None = typer.Option(
         None,
         "--site",
-        help="site name, selects the room's tracker distortion (default: demos.calibration.site)",
+        help="site name, selects the room's tracker distortion (default: the first site of demos.sets)",
     ),
     overwrite: bool = typer.Option(
         False, "--overwrite", help="replace a bag that exists with different content"
@@ -130,9 +130,11 @@ def calibration(
         from hil.task import Task
 
         bag_fmt = _check_format(fmt or p.demos.format)
-        task = Task(location=location or c.location, tile=tile or c.tile)
+        if site is None and not p.demos.sites():
+            raise ValueError("demos.sets is empty: pass --site")
+        where = site or p.demos.sites()[0]
+        task = Task(location=location or p.demos.calibration_location(where), tile=tile or c.tile)
         s = c.seed if seed is None else seed
-        where = site or c.site
         rec = simulate_calibration(
             task,
             readings=c.readings if readings is None else readings,
