@@ -1,0 +1,73 @@
+"""Demonstrated strategies: grouping demos, conditioning a skill on the group, rolling one out."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hil.skills import ReactiveSkill
+from hil.skills.strategies import find_strategies, one_hot, pairwise_rms
+
+
+def _demo(rng: np.random.Generator, corner: tuple[float, float], n: int = 16) -> dict[str, np.ndarray]:
+    """A 'tilt' and an 'insert' segment going from ``corner`` towards the opposite one, with cm noise."""
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    c = np.array([*corner, -0.2])
+    a = c + rng.normal(0.0, 0.01, 3)
+    b = -0.5 * c + rng.normal(0.0, 0.01, 3)
+    return {"tilt": np.repeat(a[None], n, axis=0), "insert": a + s * (b - a), "lift": rng.normal(size=(n, 3))}
+
+
+def test_demos_of_the_same_way_group_together_and_labels_follow_group_size() -> None:
+    rng = np.random.default_rng(0)
+    corners = [(0.3, 0.3), (0.3, 0.3), (0.3, 0.3), (-0.3, 0.3), (-0.3, 0.3), (0.3, -0.3)]
+    segs = {f"d{i}": _demo(rng, c) for i, c in enumerate(corners)}
+    labels = find_strategies(segs, ("tilt", "insert"), threshold_m=0.15)
+    assert [labels[f"d{i}"] for i in range(6)] == [0, 0, 0, 1, 1, 2]
+    # 'lift' is noise of a metre: comparing it would split every demo into its own group.
+    assert len(set(find_strategies(segs, ("lift",), threshold_m=0.15).values())) == 6
+    assert set(find_strategies(segs, ("tilt", "insert"), threshold_m=0.0).values()) == {0}
+    # A primitive some demo lacks is not compared; with none left every demo is one strategy.
+    del segs["d5"]["tilt"], segs["d5"]["insert"]
+    assert set(find_strategies(segs, ("tilt", "insert"), threshold_m=0.15).values()) == {0}
+
+
+def test_complete_linkage_does_not_chain_two_ways_through_intermediate_demos() -> None:
+    # Ten demos spaced 5 cm apart along a line: any two neighbours are close, the ends 45 cm apart.
+    n = 8
+    segs = {f"d{i}": {"tilt": np.tile([0.05 * i, 0.0, 0.0], (n, 1))} for i in range(10)}
+    labels = find_strategies(segs, ("tilt",), threshold_m=0.15)
+    assert len(set(labels.values())) >= 3
+    d = pairwise_rms(np.stack([segs[k]["tilt"] for k in segs]))
+    for a in segs:
+        for b in segs:
+            if labels[a] == labels[b]:
+                assert d[int(a[1:]), int(b[1:])] <= 0.15 + 1e-12
+
+
+def test_one_hot_columns_and_bad_labels() -> None:
+    assert one_hot(0, 1).shape == (0,)
+    assert one_hot(2, 3).tolist() == [0.0, 0.0, 1.0]
+    with pytest.raises(ValueError, match="strategy 3"):
+        one_hot(3, 3)
+
+
+def test_skill_conditioned_on_the_strategy_generates_that_way_not_the_average() -> None:
+    """Two ways, 2 and 1 demos: with the one-hot as free (unshrunk) context columns each one-hot
+    generates its own way; the average of the two would be 0.4 m from both."""
+    rng = np.random.default_rng(1)
+    n_steps = 16
+    s = np.linspace(0.0, 1.0, n_steps)[:, None]
+    ends = {0: np.array([0.3, 0.3, 0.1]), 1: np.array([-0.3, -0.3, 0.1])}
+    trajs, ctx = [], []
+    for way in (0, 0, 1):
+        start = rng.normal(0.0, 0.02, 3)
+        end = ends[way] + rng.normal(0.0, 0.01, 3)
+        trajs.append(start + s * (end - start))
+        ctx.append(np.concatenate([start, one_hot(way, 2)]))
+    trajs, ctx = np.array(trajs), np.array(ctx)
+    skill = ReactiveSkill.fit(trajs, ctx, epochs=150, seed=0, start_cols=(0, 1, 2), free_cols=(3, 4))
+    for way in (0, 1):
+        c = np.concatenate([np.zeros(3), one_hot(way, 2)])
+        end = skill.generate(c)[-1]
+        assert np.linalg.norm(end - ends[way]) < 0.05, (way, end)
