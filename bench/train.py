@@ -75,10 +75,12 @@ def multitile_sequences(n_per: int, seed: int) -> tuple[list[list[str]], list[np
         names = [p for _, p in d.primitives]
         rows = [observation(n_cells, transform_poses(task.T_cell_world(0), d.pose_world[:1])[0])]
         for j in range(len(names)):
-            last = int(np.flatnonzero(d.t < starts[j + 1])[-1])
-            c = int(d.cell[last])
+            # The end of primitive j is the next one's first sample (or the closing sample), seen in
+            # the frame of the cell primitive j worked on, as the assembled segments are.
+            end = int(np.searchsorted(d.t, starts[j + 1])) if j + 1 < len(names) else len(d.t) - 1
+            c = int(d.cell[end - 1])
             rows.append(
-                observation(n_cells, transform_poses(task.T_cell_world(c), d.pose_world[last : last + 1])[0])
+                observation(n_cells, transform_poses(task.T_cell_world(c), d.pose_world[end : end + 1])[0])
             )
         seqs.append(names)
         feats.append(np.stack(rows))
@@ -87,7 +89,9 @@ def multitile_sequences(n_per: int, seed: int) -> tuple[list[list[str]], list[np
 
 
 def sequencer_experiment(tp: Any, n_per: int = 8) -> dict[str, Any]:
-    """k-fold GRU vs HMM on multi-tile sequences; also how often the next token is a coin flip."""
+    """k-fold GRU vs HMM on multi-tile sequences; also the choice points: after ``level`` (adjust or
+    lower: the observed offset decides) and after ``release`` (next tile or end: the same observation,
+    only the history tells them apart)."""
     from hil.skills.sequential import HMMSequencer, SequentialSkill
     from hil.train import demo_folds
 
@@ -110,16 +114,17 @@ def sequencer_experiment(tp: Any, n_per: int = 8) -> dict[str, Any]:
         hits["gru"] += gru.accuracy([seqs[i] for i in te], [feats[i] for i in te]) * n
         hits["hmm"] += hmm.accuracy([seqs[i] for i in te]) * n
         total += n
-    # After `lower` the demonstrator releases with probability 0.85 whatever it observes: no
-    # sequencer can predict those positions; count them to bound the reachable accuracy.
-    after_lower = sum(s[:-1].count("lower") + (s[-1] == "lower") for s in seqs)
-    positions = sum(len(s) + 1 for s in seqs)
+    nxt = [(p, q) for s in seqs for p, q in zip(s, [*s[1:], "<end>"], strict=True)]
     return {
         "demos": len(seqs),
         "cells": sorted(set(cells)),
         "gru_accuracy": hits["gru"] / total,
         "hmm_accuracy": hits["hmm"] / total,
-        "coin_flip_share": after_lower / positions,
+        "positions": sum(len(s) + 1 for s in seqs),
+        "after_level": sum(p == "level" for p, _ in nxt),
+        "adjusts": sum(p == "level" and q == "adjust" for p, q in nxt),
+        "after_release": sum(p == "release" for p, _ in nxt),
+        "next_tile": sum(p == "release" and q == "approach" for p, q in nxt),
     }
 
 
@@ -199,7 +204,9 @@ def main() -> None:
         )
     print(
         f"\nMulti-tile sequences ({seq['demos']} simulated demos, {seq['cells']} cells, k-fold): GRU {seq['gru_accuracy']:.3f}, "
-        f"HMM {seq['hmm_accuracy']:.3f}; {100 * seq['coin_flip_share']:.1f}% of positions follow `lower` (release drawn at random, p=0.85)"
+        f"HMM {seq['hmm_accuracy']:.3f} over {seq['positions']} positions; choice points: {seq['after_level']} after `level` "
+        f"({seq['adjusts']} adjust, caused by the observed offset), {seq['after_release']} after `release` "
+        f"({seq['next_tile']} next tile, the rest end: same observation, told apart by the history)"
     )
     d3 = per["D3"]
     checks = {
@@ -212,7 +219,8 @@ def main() -> None:
             r["gru_accuracy"] > r["hmm_accuracy"] for r in per.values()
         )
         and seq["gru_accuracy"] > seq["hmm_accuracy"],
-        "GRU 100% on held-out (D3, multi-tile)": d3["gru_accuracy"] == 1.0 and seq["gru_accuracy"] == 1.0,
+        "GRU 100% on held-out (D1-D3, multi-tile)": all(r["gru_accuracy"] == 1.0 for r in per.values())
+        and seq["gru_accuracy"] == 1.0,
         "D3 all primitives 500 epochs <= 60 s": d3["train_time_s"] <= 60.0,
         "training error falls D1 > D2 > D3": per["D1"]["train_rmse_m"]
         > per["D2"]["train_rmse_m"]

@@ -90,11 +90,10 @@ def test_primitives_follow_the_contract_order(tile: str) -> None:
         (seq,) = _cells_sequences(d)
         assert [n for n in seq if n not in ("adjust", "release")] == list(PRIMITIVES)
         assert set(seq) <= set(ALL_PRIMITIVES)
-        if "release" in seq:
-            assert seq[-1] == "release"
+        assert seq[-1] == "release" and seq.count("release") == 1  # the worker always lets go
         for k, name in enumerate(seq):
-            if name == "adjust":  # a correction after transport or before lower only
-                assert seq[k - 1] in ("transport", "level") and seq[k + 1] in ("tilt", "lower")
+            if name == "adjust":  # a correction of the levelled tile, before lowering it
+                assert seq[k - 1] == "level" and seq[k + 1] == "lower"
         seen_optional |= set(seq) & {"adjust", "release"}
         starts = [t for t, _ in d.primitives]
         assert starts[0] == 0.0 and np.all(np.diff(starts) > 0)
@@ -317,3 +316,45 @@ def test_bad_inputs_are_refused() -> None:
         simulate_demo(Task((2.95, 1.5, 1.2)), 0)
     with pytest.raises(ValueError, match="lead"):
         plan_insert(TILES["2x2"], 0.5, 0.0, lead=0)
+
+
+def _level_end_offsets(d: Demonstration) -> list[tuple[float, str]]:
+    """Per cell: the tile's horizontal offset (m) from the cell centre at the end of ``level``, and
+    the primitive that follows."""
+    names = [n for _, n in d.primitives]
+    starts = [t for t, _ in d.primitives]
+    out = []
+    for k, name in enumerate(names):
+        if name == "level":
+            last = int(np.flatnonzero(d.t < starts[k + 1])[-1]) + 1  # the next primitive's first sample
+            off = d.pose_world[last, :2] - d.task.cell_center(int(d.cell[last]))[:2]
+            out.append((float(np.linalg.norm(off)), names[k + 1]))
+    return out
+
+
+@pytest.mark.parametrize("tile", ["2x2", "1x1"])
+def test_adjust_happens_exactly_when_the_levelled_tile_is_visibly_off(tile: str) -> None:
+    limit = dm.adjust_threshold(TILES[tile])
+    assert 0.0015 < limit < 0.0025  # half the slack between the webs
+    seen = set()
+    for seed in range(8):
+        d = _demo(tile, seed, n_cells=2)
+        for off, nxt in _level_end_offsets(d):
+            assert nxt == ("adjust" if off > limit else "lower"), (seed, off)
+            seen.add(nxt)
+        # After an adjust the tile is lowered from straight above the cell centre.
+        names = [n for _, n in d.primitives]
+        for k in np.flatnonzero(np.array(names) == "adjust"):
+            first = int(np.searchsorted(d.t, d.primitives[k + 1][0]))
+            centre = d.task.cell_center(int(d.cell[first]))
+            assert np.linalg.norm(d.pose_world[first, :2] - centre[:2]) < 1e-3
+    assert seen == {"adjust", "lower"}
+    # A fussier worker (a lower threshold) also corrects some everyday sub-slack placements.
+    strict = [_demo(tile, s, n_cells=2, adjust_threshold_m=0.001) for s in range(8)]
+    loose = [_demo(tile, s, n_cells=2) for s in range(8)]
+    n_adj = [sum(n == "adjust" for d in ds for _, n in d.primitives) for ds in (strict, loose)]
+    assert n_adj[0] > n_adj[1]
+    with pytest.raises(ValueError, match="adjust_threshold_m"):
+        _demo(tile, 0, adjust_threshold_m=0.01)
+    with pytest.raises(ValueError, match="adjust_threshold_m"):
+        _demo(tile, 0, adjust_threshold_m=0.0)

@@ -165,7 +165,7 @@ def test_gru_multitile_perfect_and_beats_hmm(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     tr_s, tr_f = sequence_set(rng, 24, (1, 2, 3))
     te_s, te_f = sequence_set(rng, 12, (1, 2, 3))
-    gru = SequentialSkill.fit(tr_s, tr_f, epochs=250, seed=0, hidden=32)
+    gru = SequentialSkill.fit(tr_s, tr_f, epochs=1000, seed=0, hidden=32)
     hmm = HMMSequencer.fit(tr_s, seed=0)
     acc, hacc = gru.accuracy(te_s, te_f), hmm.accuracy(te_s)
     assert acc == 1.0

@@ -64,7 +64,9 @@ from hil.task import (
 PRIMITIVES: tuple[str, ...] = ("approach", "grasp", "lift", "transport", "tilt", "insert", "level", "lower")
 """The eight contract primitives, in the order a demonstration visits them (per cell)."""
 OPTIONAL_PRIMITIVES: tuple[str, ...] = ("adjust", "release")
-"""Primitives a demonstrator may add: a corrective re-alignment and a closing dwell."""
+"""Primitives a demonstrator may add: a corrective re-alignment and a closing dwell. The simulated
+worker adjusts exactly when the levelled tile is visibly off the cell centre (see
+:func:`adjust_threshold`) and always releases; other demonstrators may omit ``release``."""
 ALL_PRIMITIVES: tuple[str, ...] = PRIMITIVES + OPTIONAL_PRIMITIVES
 
 COLLIDER_INFLATE_M = 0.01
@@ -102,6 +104,20 @@ _YAW_ERR_MAX = np.deg2rad(1.0)
 _CHORD_ERR_MAX = 0.003
 _SAFETY_M = 0.003
 _START_EPOCH = datetime(2025, 1, 6, 8, 0, 0, tzinfo=UTC)
+# Placing the levelled tile over the cell centre: every placement is off by up to PLACEMENT_ERROR_M
+# (uniform over that disc); MISPLACE_SHARE of the tiles are instead misplaced by 1-3 cm in a random
+# direction. The worker lowers straight when the offset is within adjust_threshold (the tile drops
+# between the webs) and otherwise first corrects it with an ``adjust``.
+PLACEMENT_ERROR_M = 0.0015
+MISPLACE_SHARE = 0.35
+MISPLACE_RANGE_M: tuple[float, float] = (0.01, 0.03)
+
+
+def adjust_threshold(spec: TileSpec) -> float:
+    """Default lateral offset (m) of the levelled tile from the cell centre above which the worker
+    adjusts: half the slack between the webs (``pitch - web thickness - side``); a tile further off
+    would be lowered onto a web instead of between them (2.3 mm for a 2x2, 1.9 mm for a 1x1)."""
+    return (spec.pitch - WEB_THICKNESS - spec.side) / 2
 
 
 # ----------------------------------------------------------------------------------------------
@@ -536,9 +552,10 @@ class _CellBuilder:
         poor: str | None,
         rate: float,
         scale: float,
+        adjust_above: float,
     ) -> None:
         self.task, self.cell, self.rng, self.style, self.poor = task, cell, rng, style, poor
-        self.rate, self.scale = rate, scale
+        self.rate, self.scale, self.adjust_above = rate, scale, adjust_above
         self.T = task.T_world_cell(cell)
         self.R = self.T[:3, :3]
         self.segments: list[_Segment] = []
@@ -625,16 +642,14 @@ class _CellBuilder:
 
         plan = self._plan()
         p_pre, q_pre = self._cell_p(plan.c_pre), self._cell_q(plan.R_pre)
-        adjust_where = rng.choice(["none", "after_transport", "before_lower"], p=[0.65, 0.175, 0.175])
-        p_transport = p_pre.copy()
-        if adjust_where == "after_transport":
-            p_transport = p_pre + self._lateral_offset()
-        seg = p_transport - p_lift
+        # Transport ends at the staging pose; there is no adjust here: that pose's offset from the
+        # cell centre is set by the tilt the worker is about to use (0.35-0.43 m for a 2x2 over
+        # passing_tilt_range, 0.08-0.12 m for a 1x1), so a 1-3 cm miss could not be told from another
+        # tilt by anyone watching the tile, and no sequencer could predict the correction.
+        seg = p_pre - p_lift
         side = np.cross(seg, [0.0, 0.0, 1.0])
         side = side / max(np.linalg.norm(side), 1e-9) * rng.uniform(-0.06, 0.06)
-        self._add("transport", _move(p_lift, q_lift, p_transport, q_pre, self._kappa(), side))
-        if adjust_where == "after_transport":
-            self._add("adjust", _move(p_transport, q_pre, p_pre, q_pre, self._kappa()))
+        self._add("transport", _move(p_lift, q_lift, p_pre, q_pre, self._kappa(), side))
 
         axis_w = self.R @ plan.u
         self._add(
@@ -654,22 +669,32 @@ class _CellBuilder:
         target = task.target_pose(self.cell)
         z_above = p_flat[2] - self.T[2, 3] + rng.uniform(0.0, 0.015)
         p_above = self._cell_p(np.array([0.0, 0.0, z_above]))
-        p_level = p_above + (self._lateral_offset() if adjust_where == "before_lower" else 0.0)
+        miss = self._placement_error()
+        p_level = p_above + miss
         turn = _pivot(p_turn, q_tilt, pivot_w, axis_w, lean, self._kappa())
         q_flat = turn(np.array([1.0]))[0, 3:]
         carry = _move(p_flat, q_flat, p_level, target[3:], self._kappa())
         self._add("level", _chain(turn, carry, float(rng.uniform(0.45, 0.6))))
-        if adjust_where == "before_lower":
+        # The worker sees how far the tile is off the cell centre (what the sequencer observes at
+        # this boundary, hil.skills.policy.observation) and corrects it only when it is too far.
+        lower_from = p_level
+        if float(np.linalg.norm(miss)) > self.adjust_above:
             self._add("adjust", _move(p_level, target[3:], p_above, target[3:], self._kappa()))
-        self._add("lower", _move(p_above, target[3:], target[:3], target[3:], self._kappa()))
-        if rng.random() < 0.85:
-            self._add("release", _move(target[:3], target[3:], target[:3], target[3:], 0.0))
+            lower_from = p_above
+        self._add("lower", _move(lower_from, target[3:], target[:3], target[3:], self._kappa()))
+        self._add("release", _move(target[:3], target[3:], target[:3], target[3:], 0.0))
         return target
 
-    def _lateral_offset(self) -> Array:
-        """A 1-3 cm horizontal mis-placement the worker then corrects (world frame)."""
-        ang = self.rng.uniform(0, 2 * np.pi)
-        return self.rng.uniform(0.01, 0.03) * np.array([np.cos(ang), np.sin(ang), 0.0])
+    def _placement_error(self) -> Array:
+        """Horizontal offset (m, world) of the levelled tile from the cell centre: 1-3 cm in a random
+        direction for a share :data:`MISPLACE_SHARE` of tiles, else within :data:`PLACEMENT_ERROR_M`."""
+        rng = self.rng
+        ang = rng.uniform(0, 2 * np.pi)
+        if rng.random() < MISPLACE_SHARE:
+            r = rng.uniform(*MISPLACE_RANGE_M)
+        else:
+            r = PLACEMENT_ERROR_M * np.sqrt(rng.random())
+        return r * np.array([np.cos(ang), np.sin(ang), 0.0])
 
 
 def _sample(
@@ -766,6 +791,8 @@ def simulate_demo(
     site: str = "site-a",
     room_seed: int | None = None,
     time_scale: float = 1.0,
+    *,
+    adjust_threshold_m: float | None = None,
 ) -> Demonstration:
     """Simulate one demonstration of ``task`` (all cells in order), seeded.
 
@@ -774,10 +801,22 @@ def simulate_demo(
     primitive's duration (tests use < 1 for fewer samples). ``room_seed`` selects the room's tracker
     distortion; None (default) means :func:`room_seed_for` ``(site)``, so demos and calibrations of one
     site share it unless told otherwise.
+
+    Per cell the sequence is ``approach grasp lift transport tilt insert level [adjust] lower release``:
+    ``adjust`` follows ``level`` exactly when the levelled tile is more than ``adjust_threshold_m``
+    (None: :func:`adjust_threshold` of the tile) off the cell centre, which happens for the tiles the
+    worker misplaces by 1-3 cm (a share :data:`MISPLACE_SHARE`).
     """
     if time_scale <= 0:
         raise ValueError(f"time_scale must be > 0, got {time_scale}")
     _check_task(task)
+    slack = adjust_threshold(task.spec)
+    adjust_above = slack if adjust_threshold_m is None else float(adjust_threshold_m)
+    if not 0.0 < adjust_above <= slack:
+        raise ValueError(
+            f"adjust_threshold_m={adjust_threshold_m}: must be in (0, {slack:.4f}] m for a {task.tile} tile; "
+            "a tile lowered from further off the cell centre lands on a web instead of between them"
+        )
     rng_motion, rng_noise, rng_clock = _rngs(seed)
     rate = noise.rate_hz
     for _attempt in range(50):
@@ -786,7 +825,7 @@ def simulate_demo(
         segments: list[_Segment] = []
         end: Array | None = None
         for i in range(task.n_cells):
-            b = _CellBuilder(task, i, rng_motion, style, poor_kind, rate, time_scale)
+            b = _CellBuilder(task, i, rng_motion, style, poor_kind, rate, time_scale, adjust_above)
             end = b.build(end)
             segments.extend(b.segments)
         t, pose_world, starts, cells = _sample(segments, rate)
@@ -844,11 +883,14 @@ def simulate_set(
     site: str = "site-a",
     room_seed: int | None = None,
     time_scale: float = 1.0,
+    *,
+    adjust_threshold_m: float | None = None,
 ) -> list[Demonstration]:
     """``count`` good demonstrations plus ``round(poor_share * count)`` poor ones (good first).
 
     Each demo gets its own seed from :func:`demo_seeds` (stored in ``meta["seed"]``, so any one can be
-    re-simulated alone). ``room_seed`` defaults to :func:`room_seed_for` ``(site)``.
+    re-simulated alone). ``room_seed`` defaults to :func:`room_seed_for` ``(site)``;
+    ``adjust_threshold_m`` as in :func:`simulate_demo`.
     """
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
@@ -859,7 +901,18 @@ def simulate_set(
     seeds = demo_seeds(seed, count + n_poor)
     out = []
     for k, s in enumerate(seeds):
-        d = simulate_demo(task, s, noise, dtec, k >= count, demonstrator, site, room, time_scale)
+        d = simulate_demo(
+            task,
+            s,
+            noise,
+            dtec,
+            k >= count,
+            demonstrator,
+            site,
+            room,
+            time_scale,
+            adjust_threshold_m=adjust_threshold_m,
+        )
         d.meta["set_seed"] = seed
         d.meta["index"] = k
         out.append(d)

@@ -135,7 +135,7 @@ class SequentialSkill:
         *,
         hidden: int = 32,
         lr: float = 1e-2,
-        feature_noise: float = 0.3,
+        feature_noise: float = 0.2,
     ) -> SequentialSkill:
         """Train by teacher forcing (cross-entropy over every next-token position incl. END).
 
@@ -143,7 +143,9 @@ class SequentialSkill:
         ``(n_feat,)``, or ``None``. Full-batch Adam; seeded (torch RNG forked, nothing global).
         ``feature_noise``: std of Gaussian noise added to the standardised features each epoch (why:
         with a dozen sequences the GRU otherwise keys on incidental feature values, e.g. a tile's
-        sub-millimetre offset, instead of counting tiles in its history).
+        sub-millimetre offset, instead of counting tiles in its history; small enough, about a quarter
+        of a decade of the log10 offset, that a tile off by a few millimetres and one off by a
+        centimetre stay apart).
         """
         import torch
 
