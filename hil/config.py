@@ -200,11 +200,6 @@ class TrainParams(_Section):
     samples: int = Field(16, ge=1)
     gmr_components: int = Field(6, ge=1)
     ridge: float | Literal["auto"] = "auto"
-    workers: int = Field(2, ge=1)  # cores for the held-out fits (the results do not depend on it)
-    # Demonstrated strategies (hil.skills.strategies): demos whose tilt/insert paths lie within this RMS
-    # distance of each other are one way of doing the task; 0 = one strategy for all.
-    strategy_primitives: list[str] = ["tilt", "insert"]
-    strategy_threshold_m: float = Field(0.15, ge=0)
 
 
 class RobotParams(_Section):
@@ -231,7 +226,6 @@ class ExecuteParams(_Section):
     trials: int = Field(50, ge=1)
     seed: int = 0
     workers: int = Field(2, ge=1)
-    key_frames: int = Field(3, ge=0)  # failed trials per task with a rendered key frame (report)
     locations: dict[str, Vec3] = {"original": (2.95, 1.5, 2.0), "new": (3.5, 1.5, 2.0)}
     tile: TileName = "2x2"
     pickup_noise_m: float = Field(0.01, ge=0)
@@ -247,9 +241,6 @@ class ExecuteParams(_Section):
     control_rate_hz: float = Field(80.0, gt=0)
     approach_m: float = Field(0.12, gt=0)  # the tool comes up to the tile (and retracts) this far, along z
     approach_s: float = Field(1.0, gt=0)
-    # Tile-to-grid clearance the path is pushed out to during tilt/insert/level (0 = off; see
-    # hil.robot.execute.clear_grid): a learned path is millimetres off the demonstrations.
-    clearance_m: float = Field(0.003, ge=0)
     robot: RobotParams = RobotParams()
 
 
