@@ -172,6 +172,7 @@ stages:
       - execute.datasets
       - execute.trials
       - execute.seed
+      - execute.key_frames
       - execute.locations
       - execute.tile
       - execute.pickup_noise_m

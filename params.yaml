@@ -81,12 +81,14 @@ train:
   samples: 16             # K samples per primitive for the rollout's uncertainty
   gmr_components: 6        # Gaussians of the GMR baseline
   ridge: auto              # ridge on the linear context trend (VAE prior mean, PPCA latent): auto = leave-one-out
+  workers: 2               # processes for the held-out k-fold fits, incl. this one (results do not depend on it)
 
 execute:
   datasets: [D1, D3]
   trials: 50
   seed: 0
   workers: 2
+  key_frames: 3            # failed trials per task rendered (pybullet) at the moment of failure, for the report
   locations:
     original: [2.95, 1.5, 2.0]
     new: [3.5, 1.5, 2.0]

@@ -1,8 +1,12 @@
 """End-to-end pipeline timing: `hil run` on the default params (D1-D3, 8 primitives, 500 epochs,
 50 trials per location), per stage, then a second `dvc repro` (after `dvc commit` records the run).
 
-Runs in a temporary copy of the project, so the working tree's data/ is untouched.
+Runs in a temporary copy of the project (its own hil/ and flows/ on PYTHONPATH, fresh data/, the
+default local lake, MLflow in a local sqlite file, Prefect without a server), so the working tree's
+data/ is untouched. The load average before and after is recorded: the machine may be shared.
 Target: `hil run` <= 5 minutes on this 2-core machine; the second `dvc repro` < 10 s.
+
+Run: ``.venv/bin/python bench/pipeline.py``; prints a table, writes ``bench/results/pipeline.json``.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ def main() -> None:
         env.update(
             {
                 "PATH": f"{BIN}{os.pathsep}{env['PATH']}",
+                "PYTHONPATH": str(root),  # the copied code, not the (editable) install's working tree
                 "HIL_ROOT": str(root),
                 "PREFECT_HOME": str(root / ".prefect"),
                 "MLFLOW_TRACKING_URI": f"sqlite:///{root / 'mlflow.db'}",
@@ -50,9 +55,11 @@ def main() -> None:
                 raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stdout[-4000:]}\n{p.stderr[-4000:]}")
             return dt, p.stdout
 
+        load_before = os.getloadavg()
         sh(["git", "init", "-q"])
         sh([str(BIN / "dvc"), "init", "-q"])
         total, out = sh([str(BIN / "hil"), "run"])
+        load_after = os.getloadavg()
         stages = {m.group(1): float(m.group(2)) for m in re.finditer(r"^(\w+)\s+([\d.]+) s$", out, re.M)}
         sh([str(BIN / "dvc"), "commit", "-f", "-q"])
         second, rep = sh([str(BIN / "dvc"), "repro"])
@@ -70,6 +77,9 @@ def main() -> None:
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
+    print(
+        f"machine: {os.cpu_count()} cpus; load average (1/5/15 min) before {_load(load_before)}, after hil run {_load(load_after)}"
+    )
     print(f"{'stage':<12}{'seconds':>10}")
     for name, secs in stages.items():
         print(f"{name:<12}{secs:>10.1f}")
@@ -105,11 +115,19 @@ def main() -> None:
                 "second_dvc_repro_s": second,
                 "second_repro_stages_run": ran,
                 "trials": trials,
+                "success_rate": success,
+                "cpus": os.cpu_count(),
+                "load_before": list(load_before),
+                "load_after_hil_run": list(load_after),
             },
             indent=1,
         )
     )
     print(f"wrote {RESULTS}")
+
+
+def _load(avg: tuple[float, float, float]) -> str:
+    return " / ".join(f"{v:.2f}" for v in avg)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ from prefect.cache_policies import NONE
 
 from flows._common import params_for
 from hil.config import Params
+from hil.parallel import shutdown as shutdown_workers
 
 
 @task(cache_policy=NONE)
@@ -62,11 +63,29 @@ def train_flow(
 ) -> dict[str, Any]:
     """Train ``datasets`` (default ``train.datasets``) from ``<datasets_dir>/<name>/`` into
     ``<out>/<name>/``; returns ``{name: summary}``."""
-    from hil.train import summarize
-
     log = get_run_logger()
     params = params_for(params_path, overrides)
     names = list(datasets or params.train.datasets)
+    try:
+        summary, results = _train_all(params, names, datasets_dir, out, lake_url, push, track, log)
+    finally:
+        shutdown_workers()  # the held-out workers are kept from one dataset to the next, not longer
+    write_outputs_task(results, metrics_path, plots_path)
+    return summary
+
+
+def _train_all(
+    params: Params,
+    names: list[str],
+    datasets_dir: str | None,
+    out: str | None,
+    lake_url: str | None,
+    push: bool,
+    track: bool,
+    log: Any,
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    from hil.train import summarize
+
     results, summary = [], {}
     for name in names:
         r = train_dataset_task(params, name, datasets_dir, out)
@@ -85,5 +104,4 @@ def train_flow(
             s["hmm_accuracy"],
             s["model_id"],
         )
-    write_outputs_task(results, metrics_path, plots_path)
-    return summary
+    return summary, results

@@ -200,6 +200,7 @@ class TrainParams(_Section):
     samples: int = Field(16, ge=1)
     gmr_components: int = Field(6, ge=1)
     ridge: float | Literal["auto"] = "auto"
+    workers: int = Field(2, ge=1)  # cores for the held-out fits (the results do not depend on it)
 
 
 class RobotParams(_Section):
@@ -226,6 +227,7 @@ class ExecuteParams(_Section):
     trials: int = Field(50, ge=1)
     seed: int = 0
     workers: int = Field(2, ge=1)
+    key_frames: int = Field(3, ge=0)  # failed trials per task with a rendered key frame (report)
     locations: dict[str, Vec3] = {"original": (2.95, 1.5, 2.0), "new": (3.5, 1.5, 2.0)}
     tile: TileName = "2x2"
     pickup_noise_m: float = Field(0.01, ge=0)

@@ -287,25 +287,52 @@ def plot_rollout_timeline(
     return {k: float(v) for k, v in ro.uncertainty.items()}
 
 
-def failed_trials(evals: Path, limit: int = 12) -> list[dict[str, Any]]:
-    """Failed trials across every execution.json under ``evals``: dataset, location, reason, frame."""
+def failed_trials(evals: Path, limit: int | None = None) -> list[dict[str, Any]]:
+    """Failed trials of every ``execution.json`` under ``evals``, task by task in trial order (at most
+    ``limit``): dataset, location, trial, reason, detail, and the key frame the execute stage rendered
+    for it (``frames/trialNNN_failure.png``, else the last ``--render`` frame of that trial) or None."""
     out: list[dict[str, Any]] = []
     for f in sorted(evals.glob("*/*/execution.json")):
         doc = json.loads(f.read_text())
         for r in doc.get("records", []):
             if not r.get("success"):
-                shots = sorted((f.parent / "frames").glob(f"trial{int(r['trial']):03d}_*.png"))
+                n = int(r["trial"])
+                key = f.parent / "frames" / f"trial{n:03d}_failure.png"
+                shots = [key] if key.is_file() else sorted((f.parent / "frames").glob(f"trial{n:03d}_*.png"))
                 out.append(
                     {
                         "dataset": f.parent.parent.name,
                         "location": f.parent.name,
-                        "trial": r["trial"],
+                        "trial": n,
                         "reason": r.get("reason"),
                         "detail": r.get("detail", ""),
                         "frame": shots[-1] if shots else None,
                     }
                 )
-    return out[:limit]
+    return out if limit is None else out[:limit]
+
+
+def failed_trials_html(fails: list[dict[str, Any]], img: Path) -> list[str]:
+    """The report's failed-trials section: per task a table of every failed trial and its reason,
+    then the key frames (copied into ``img``), each captioned with its trial and reason."""
+    if not fails:
+        return ["<p>None.</p>"]
+    parts: list[str] = []
+    tasks = sorted({(f["dataset"], f["location"]) for f in fails})
+    for ds, loc in tasks:
+        mine = [f for f in fails if (f["dataset"], f["location"]) == (ds, loc)]
+        parts.append(f"<h4>{html.escape(ds)} / {html.escape(loc)}: {len(mine)} failed trials</h4>")
+        rows = [[f["trial"], f["reason"], f["detail"], "below" if f["frame"] else "-"] for f in mine]
+        parts.append(_table(["trial", "reason", "detail", "key frame"], rows))
+        for f in [f for f in mine if f["frame"] is not None]:
+            dest = img / f"fail_{ds}_{loc}_{f['trial']:03d}.png"
+            shutil.copyfile(f["frame"], dest)
+            caption = f"{ds} / {loc}, trial {f['trial']}: {f['reason']} {f['detail']}".strip()
+            parts.append(
+                f"<figure><img src='img/{html.escape(dest.name)}' alt='key frame of trial {f['trial']}'"
+                f" style='max-width:420px'><figcaption>{html.escape(caption)}</figcaption></figure>"
+            )
+    return parts
 
 
 CSS = """
@@ -428,19 +455,8 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
                 if unc is not None:
                     parts.append(f"<h3>Rollout of the {name} policy: primitive timeline and uncertainty</h3>")
                     parts.append(f"<img src='img/rollout_{name}.png' alt='rollout timeline'>")
-        fails = failed_trials(inp.evals)
         parts.append("<h3>Failed trials</h3>")
-        if not fails:
-            parts.append("<p>None.</p>")
-        for f in fails:
-            parts.append(
-                f"<p><b>{html.escape(f['dataset'])} / {html.escape(f['location'])}, trial {f['trial']}</b>: "
-                f"{html.escape(str(f['reason']))} {html.escape(f['detail'])}</p>"
-            )
-            if f["frame"] is not None:
-                dest = img / f"fail_{f['dataset']}_{f['location']}_{f['trial']:03d}.png"
-                shutil.copyfile(f["frame"], dest)
-                parts.append(f"<img src='img/{dest.name}' alt='key frame' style='max-width:420px'>")
+        parts += failed_trials_html(failed_trials(inp.evals), img)
     else:
         parts.append(f"<p class='note'>No execution metrics yet ({inp.execution_metrics}).</p>")
     parts.append("</body></html>")

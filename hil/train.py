@@ -17,6 +17,7 @@ one MLflow run per dataset with nested runs per primitive (through :mod:`hil.tra
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -29,6 +30,8 @@ from numpy.typing import NDArray
 
 from hil import paths
 from hil.config import Params, TrainParams
+from hil.parallel import Jobs, single_threaded
+from hil.parallel import shutdown as shutdown_workers
 from hil.skills.policy import MIRROR_DIMS, QUAT_SLICE, START_COLS, HILPolicy, observation, primitive_context
 from hil.skills.policy import model_id as policy_model_id
 
@@ -230,32 +233,83 @@ class _SqErr:
         return float(np.sqrt(sum(self.sum[k] for k in keys) / sum(self.n[k] for k in keys)))
 
 
-def heldout_reactive(
-    ds: Dataset, tp: TrainParams, kinds: Sequence[str], progress: Progress | None = None
+def _heldout_fit(
+    data: PrimitiveData, held: Sequence[str], kinds: Sequence[str], tp: TrainParams, val: bool
+) -> tuple[dict[str, Array], list[float] | None]:
+    """One (fold, primitive) of :func:`heldout_reactive`: the held-out segments as predicted by the
+    nearest training demo and by each model kind trained on the rest; with ``val``, also the VAE's
+    per-epoch validation loss (it does not change the fit: no gradient, no random draw)."""
+    test = np.isin(data.demo_ids, held)
+    train = ~test
+    xt, ct = data.trajs[test], data.context[test]
+    d = np.sqrt(np.mean(np.sum((xt[:, None, :, :3] - data.trajs[train][None, :, :, :3]) ** 2, -1), -1))
+    preds = {"nearest_demo": data.trajs[train][np.argmin(d, axis=1)]}
+    curve = None
+    for kind in kinds:
+        extra = {"val": (xt, ct)} if kind == "vae" and val else {}
+        model = fit_model(kind, data, np.flatnonzero(train), tp, **extra)
+        preds[kind] = model.generate(ct)
+        if kind == "vae" and val:
+            curve = list(model.history.get("val_loss", []))
+    return preds, curve
+
+
+def _c_order(ds: Dataset) -> Dataset:
+    """``ds`` with its arrays in C order, the layout a worker process receives them in: the float
+    reductions then run in the same order in this process and in a worker (bit-identical results)."""
+    prims = {
+        n: dataclasses.replace(
+            d, trajs=np.ascontiguousarray(d.trajs), context=np.ascontiguousarray(d.context)
+        )
+        for n, d in ds.primitives.items()
+    }
+    return dataclasses.replace(ds, primitives=prims, features=[np.ascontiguousarray(f) for f in ds.features])
+
+
+def _submit_heldout(
+    jobs: Jobs, ds: Dataset, tp: TrainParams, kinds: Sequence[str], folds: Sequence[Sequence[str]]
+) -> list[tuple[int, str, int]]:
+    """Queue every (fold, primitive) fit on ``jobs``; returns ``(fold, primitive, job)`` in fold order.
+    The validation curve is kept for each primitive's first fold only, so only that fit records it."""
+    out: list[tuple[int, str, int]] = []
+    curved: set[str] = set()
+    prims = _c_order(ds).primitives
+    for fi, held in enumerate(folds):
+        for name, data in prims.items():
+            test = np.isin(data.demo_ids, held)
+            if not test.any() or (~test).sum() < 2:
+                continue  # this primitive has no held-out segment here, or too few to train on
+            out.append(
+                (fi, name, jobs.submit(_heldout_fit, data, list(held), list(kinds), tp, name not in curved))
+            )
+            curved.add(name)
+    return out
+
+
+def _collect_heldout(
+    jobs: Jobs,
+    submitted: Sequence[tuple[int, str, int]],
+    ds: Dataset,
+    kinds: Sequence[str],
+    folds: Sequence[Sequence[str]],
+    progress: Progress | None = None,
 ) -> dict[str, Any]:
-    """k-fold (over demos) held-out position RMSE (m) per model kind and primitive, plus the
-    nearest-demo reference; also the VAE's per-epoch validation loss of the first fold."""
-    folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
+    """Combine the fits of :func:`_submit_heldout` in fold order (the same sums whatever ran them)."""
     err = {k: _SqErr() for k in [*kinds, "nearest_demo"]}
     val_curves: dict[str, list[float]] = {}
-    for fi, held in enumerate(folds):
-        for name, data in ds.primitives.items():
-            test = np.isin(data.demo_ids, held)
-            train = ~test
-            if not test.any() or train.sum() < 2:
-                continue  # this primitive has no held-out segment here, or too few to train on
-            xt, ct = data.trajs[test], data.context[test]
-            d = np.sqrt(
-                np.mean(np.sum((xt[:, None, :, :3] - data.trajs[train][None, :, :, :3]) ** 2, -1), -1)
-            )
-            err["nearest_demo"].add(name, data.trajs[train][np.argmin(d, axis=1)], xt)
-            for kind in kinds:
-                extra = {"val": (xt, ct)} if kind == "vae" else {}
-                model = fit_model(kind, data, np.flatnonzero(train), tp, **extra)
-                err[kind].add(name, model.generate(ct), xt)
-                if kind == "vae" and name not in val_curves:
-                    val_curves[name] = list(model.history.get("val_loss", []))
-        if progress:
+    left = {fi: sum(1 for f, _, _ in submitted if f == fi) for fi in range(len(folds))}
+    for fi in [f for f, n in left.items() if n == 0 and progress]:
+        progress(f"{ds.name}: fold {fi + 1}/{len(folds)} done")
+    for fi, name, job in submitted:
+        preds, curve = jobs.result(job)
+        data = ds.primitives[name]
+        xt = data.trajs[np.isin(data.demo_ids, folds[fi])]
+        for k in ["nearest_demo", *kinds]:
+            err[k].add(name, preds[k], xt)
+        if curve is not None:
+            val_curves[name] = curve
+        left[fi] -= 1
+        if progress and left[fi] == 0:
             progress(f"{ds.name}: fold {fi + 1}/{len(folds)} done")
     names = [n for n in ds.primitives if n in err["nearest_demo"].n]
     if not names:
@@ -266,6 +320,18 @@ def heldout_reactive(
         "per_primitive_m": {k: {n: e.rmse(n) for n in names} for k, e in err.items()},
         "val_loss": val_curves,
     }
+
+
+def heldout_reactive(
+    ds: Dataset, tp: TrainParams, kinds: Sequence[str], progress: Progress | None = None
+) -> dict[str, Any]:
+    """k-fold (over demos) held-out position RMSE (m) per model kind and primitive, plus the
+    nearest-demo reference; also the VAE's per-epoch validation loss of the first fold.
+    The (fold, primitive) fits run on ``tp.workers`` cores (:class:`hil.parallel.Jobs`)."""
+    folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
+    jobs = Jobs(tp.workers)
+    with single_threaded():
+        return _collect_heldout(jobs, _submit_heldout(jobs, ds, tp, kinds, folds), ds, kinds, folds, progress)
 
 
 def heldout_sequential(ds: Dataset, tp: TrainParams) -> dict[str, float]:
@@ -349,11 +415,22 @@ def train_dataset(
     from hil.skills.baselines import MODELS
 
     kinds = list(kinds or MODELS)
-    policy, fit = train_policy(ds, tp)
-    if progress:
-        progress(f"{ds.name}: trained {len(ds.primitives)} primitives in {fit['train_time_s']:.1f} s")
-    ho = heldout_reactive(ds, tp, kinds, progress)
-    seq = heldout_sequential(ds, tp)
+    # The held-out fits go to the other cores first; this process fits the final policy meanwhile,
+    # then takes queued fits too (hil.parallel.Jobs). Results combine in a fixed order.
+    folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
+    jobs = Jobs(tp.workers)
+    try:
+        with single_threaded():
+            seq_job = jobs.submit(heldout_sequential, _c_order(ds), tp)
+            submitted = _submit_heldout(jobs, ds, tp, kinds, folds)
+            policy, fit = train_policy(ds, tp)
+            if progress:
+                progress(f"{ds.name}: trained {len(ds.primitives)} primitives in {fit['train_time_s']:.1f} s")
+            ho = _collect_heldout(jobs, submitted, ds, kinds, folds, progress)
+            seq = jobs.result(seq_job)
+    except BaseException:
+        jobs.cancel()
+        raise
     curve = np.asarray(fit["train_rmse_vs_epoch_m"])
     metrics = {
         "n_demos": len(ds.demo_ids),
@@ -519,12 +596,15 @@ def run_train(
         load_dataset(ddir / n, n)  # fail before any training if one is bad
     results = []
     summary: dict[str, Any] = {}
-    for n in names:
-        r = train_one(params, n, ddir, out, progress)
-        keys = push_policy(params, r["policy_dir"], r["model_id"], lake_url) if push else []
-        version = track_training(params, r) if track else None
-        summary[n] = {**summarize(r), "lake_keys": len(keys), "registry_version": version}
-        results.append(r)
+    try:
+        for n in names:
+            r = train_one(params, n, ddir, out, progress)
+            keys = push_policy(params, r["policy_dir"], r["model_id"], lake_url) if push else []
+            version = track_training(params, r) if track else None
+            summary[n] = {**summarize(r), "lake_keys": len(keys), "registry_version": version}
+            results.append(r)
+    finally:
+        shutdown_workers()  # the held-out workers are kept from one dataset to the next, not longer
     write_train_outputs(results, metrics_path, plots_path)
     return summary
 

@@ -17,6 +17,7 @@ NOT_OUTPUT_AFFECTING = {
     "lake.workers",
     "lake.cache_dir",
     "execute.workers",
+    "train.workers",
     "lake.min_demos",
     "lake.near_radius_m",
 }

@@ -241,6 +241,54 @@ def test_demo_folds_partition_the_demos() -> None:
         demo_folds(["a"], 3, 0)
 
 
+def _pid_after(seconds: float) -> int:
+    import os
+    import time
+
+    time.sleep(seconds)
+    return os.getpid()
+
+
+def test_jobs_run_in_a_worker_and_the_caller_and_keep_their_order() -> None:
+    import os
+
+    from hil.parallel import Jobs, shutdown
+
+    try:
+        jobs = Jobs(2)
+        ids = [jobs.submit(_pid_after, 0.2) for _ in range(8)]
+        pids = [jobs.result(i) for i in ids]
+        # The pool's queue holds calls a worker has claimed; the caller takes the rest while it waits.
+        assert os.getpid() in pids and len(set(pids)) == 2
+        bad = jobs.submit(int, "not a number")
+        with pytest.raises(ValueError, match="invalid literal"):
+            jobs.result(bad)
+        serial = Jobs(1)
+        assert [serial.result(serial.submit(_pid_after, 0.0)) for _ in range(2)] == [os.getpid()] * 2
+    finally:
+        shutdown()
+
+
+def test_metrics_do_not_depend_on_the_worker_count(datasets_dir: Path) -> None:
+    from hil.parallel import shutdown
+    from hil.train import load_dataset, train_dataset
+
+    ds = load_dataset(datasets_dir / "D1")
+    runs = {}
+    try:
+        for workers in (1, 2):
+            policy, res = train_dataset(ds, fast_params(workers=workers, epochs=30, gru_epochs=30).train)
+            m = res["metrics"]
+            m["reactive"].pop("train_time_s")  # wall clock
+            runs[workers] = (m, res["details"]["heldout"], policy.metrics["reactive"]["heldout_rmse_m"])
+    finally:
+        shutdown()
+    assert runs[1] == runs[2]  # bit for bit: same fits, combined in the same order
+    ho = runs[2][1]
+    assert ho["folds"] == 2 and set(ho["val_loss"]) == set(ds.primitives)
+    assert all(len(v) == 30 for v in ho["val_loss"].values())  # one validation curve per primitive
+
+
 def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_path: Path) -> None:
     from hil.lake.store import open_store
     from hil.skills import HILPolicy

@@ -18,9 +18,10 @@ import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,7 @@ from hil.geometry import Array, matrix_to_quat, quat_mul, quat_to_matrix, rot_z
 from hil.robot.sim import (
     FAILURE_REASONS,
     JOINT_LIMIT,
+    ROBOT_COLLISION,
     UNREACHABLE,
     CeilingScene,
     failure_reason,
@@ -187,6 +189,7 @@ class Plan:
     singular: int = 0
     stretched: int = 0
     ik_residual_max: float = 0.0
+    failed_at: int | None = None  # first waypoint of ``q`` without an executable solution
 
 
 def _linear_tcp(T_from: Array, dz: float, n: int) -> Array:
@@ -242,6 +245,7 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
         seed = traj.q[i - 1] if i else kin.seed
         free = kin.ik(T_all[i], seed, tol=robot.ik_tolerance_m, respect_limits=False, restarts=6, rng=rng)
         plan.reason = JOINT_LIMIT if free.success else UNREACHABLE
+        plan.failed_at = int(i)
         where = "approach" if i < grasp else ("retract" if i > release else str(path.primitive[i - grasp]))
         plan.detail = (
             f"{len(traj.failed)} waypoints without IK solution, first at {where} (t={t_all[i]:.2f} s)"
@@ -249,6 +253,7 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
         return plan
     if traj.jumps:
         plan.reason = UNREACHABLE
+        plan.failed_at = int(traj.jumps[0])
         plan.detail = f"branch jump at {len(traj.jumps)} waypoints (first t={t_all[traj.jumps[0]]:.2f} s)"
         return plan
     plan.t, plan.stretched = kin.time_parameterize(traj.q, t_all, robot.velocity_scale)
@@ -269,6 +274,8 @@ class TrialSpec:
     pickup_pose: Array
     params: dict[str, Any]
     render_dir: str | None = None
+    key_frame: str | None = None  # PNG of the moment of failure (see key_frames)
+    key_frame_t: float | None = None  # its simulation time (s); None = the final pose
 
 
 @dataclass
@@ -297,6 +304,7 @@ class TrialRecord:
     max_tracking_error_rad: float = 0.0
     wall_s: float = 0.0
     final_tile_pose: list[float] | None = None
+    first_contact_t: float | None = None  # simulation time (s) of the first robot-grid contact
 
 
 # One kinematic model per worker process: loading the URDF costs more than a trial's IK.
@@ -327,6 +335,8 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     rec = TrialRecord(trial=spec.trial, seed=spec.seed, success=False, reason=plan.reason, detail=plan.detail)
     rec.wrist_singular_waypoints, rec.limit_margin_waypoints = plan.singular, plan.limit_hits
     if plan.reason is not None:
+        if spec.key_frame:
+            _plan_failure_frame(spec, task, ep, plan)
         rec.wall_s = time.perf_counter() - wall0
         return rec
     jerk = joint_jerk(plan.q, plan.t)
@@ -343,6 +353,9 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
         if lvl is not None:
             snapshots[plan.grasp + lvl] = d / f"trial{spec.trial:03d}_2_level.png"
         snapshots[plan.release] = d / f"trial{spec.trial:03d}_3_release.png"
+    if spec.key_frame and spec.key_frame_t is not None:
+        k = int(np.searchsorted(plan.t - plan.t[0], spec.key_frame_t, side="right")) - 1
+        snapshots[max(k, 0)] = Path(spec.key_frame)
     with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
         res = scene.execute(
             plan.q,
@@ -354,6 +367,8 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
         )
         if spec.render_dir:
             scene.render(Path(spec.render_dir) / f"trial{spec.trial:03d}_4_final.png")
+        if spec.key_frame and spec.key_frame_t is None:
+            scene.render(spec.key_frame)
     pl = score_placement(res.final_tile_pose, task, 0, ep.success_tolerance_m, ep.level_tolerance_deg)
     rec.reason = failure_reason(res, pl)
     rec.success = rec.reason is None
@@ -367,10 +382,63 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     rec.tile_grid_transit_contacts = len(res.tile_grid_transit_contacts)
     rec.max_tracking_error_rad = res.max_tracking_error_rad
     rec.final_tile_pose = [float(v) for v in res.final_tile_pose]
+    rec.first_contact_t = res.robot_grid_contacts[0].t if res.robot_grid_contacts else None
     if rec.reason is not None and not rec.detail:
         rec.detail = _describe(rec)
     rec.wall_s = time.perf_counter() - wall0
     return rec
+
+
+def _pose_matrix(pose: Array) -> Array:
+    M = np.eye(4)
+    M[:3, :3] = quat_to_matrix(pose[3:7])
+    M[:3, 3] = pose[:3]
+    return M
+
+
+def _plan_failure_frame(spec: TrialSpec, task: Task, ep: ExecuteParams, plan: Plan) -> None:
+    """Key frame of a trial without an executable plan: the arm at the last waypoint it can reach
+    (holding the tile as grasped on the stand once past the grasp), rendered to ``spec.key_frame``."""
+    i = max((plan.failed_at if plan.failed_at is not None else len(plan.q)) - 1, 0)
+    with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
+        tool = scene.p.getJointInfo(scene.robot, scene.tool, physicsClientId=scene.client)[12].decode()
+        if i > plan.grasp:
+            scene.set_robot(plan.q[plan.grasp])
+            grip = np.linalg.inv(_pose_matrix(scene.link_pose(tool))) @ _pose_matrix(scene.tile_pose())
+            scene.set_robot(plan.q[i])
+            held = _pose_matrix(scene.link_pose(tool)) @ grip
+            scene.place_tile(np.r_[held[:3, 3], matrix_to_quat(held[:3, :3])])
+        else:
+            scene.set_robot(plan.q[i])
+        scene.render(spec.key_frame)  # type: ignore[arg-type]
+
+
+def key_frames(
+    specs: Sequence[TrialSpec], records: Sequence[TrialRecord], frames: Path, limit: int
+) -> list[Path]:
+    """Render the first ``limit`` failed trials at their moment of failure: ``frames/trialNNN_failure.png``.
+
+    Each is re-run (same plan, same physics: a trial is deterministic in its spec) with a snapshot at
+    the first robot-grid contact, at the final pose for a jammed or misplaced tile, or with the arm
+    at its last reachable waypoint when there was no plan. Failure frames of earlier runs are removed.
+    """
+    for old in frames.glob("trial*_failure.png"):
+        old.unlink()
+    by_trial = {s.trial: s for s in specs}
+    out = []
+    for r in [r for r in records if not r.success][:limit]:
+        png = frames / f"trial{r.trial:03d}_failure.png"
+        t = r.first_contact_t if r.reason == ROBOT_COLLISION else None
+        again = run_trial(replace(by_trial[r.trial], render_dir=None, key_frame=str(png), key_frame_t=t))
+        if again.reason != r.reason:  # not the same trial after all: no frame rather than a wrong one
+            png.unlink(missing_ok=True)
+            warnings.warn(
+                f"trial {r.trial}: its re-run for the key frame ended {again.reason}, not {r.reason}; no frame",
+                stacklevel=2,
+            )
+            continue
+        out.append(png)
+    return out
 
 
 def _describe(rec: TrialRecord) -> str:
@@ -562,6 +630,8 @@ def execute_run(
     t0 = time.perf_counter()
     specs = trial_specs(params, task, make_path, n, s, out / "frames" if render else None)
     records = run_trials(specs, ep.workers)
+    if not render:  # (with render every trial has its frames already)
+        key_frames(specs, records, out / "frames", ep.key_frames)
     summary = summarize(records)
     summary["wall_s"] = time.perf_counter() - t0
     doc = {

@@ -1,0 +1,81 @@
+"""The report's failed-trials section: every failed trial with its reason and a key frame the execute
+stage rendered (pybullet) at the moment of failure, capped per task."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.config import load_params
+from hil.robot import execute as ex
+from hil.task import ORIGINAL_LOCATION, Task
+
+pytest.importorskip("pybullet")
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+def test_a_failed_trial_is_in_the_report_with_its_reason_and_key_frame(tmp_path: Path) -> None:
+    from hil.evaluate import ReportInputs, failed_trials, write_report
+
+    params = load_params(None, ["execute.workers=1", "execute.key_frames=1"])
+    task = Task(location=ORIGINAL_LOCATION)
+    replay = ex.replay_source(params, task, "sim:1")
+
+    def too_low(pickup: np.ndarray, seed: int) -> ex.ObjectPath:
+        """The demonstrated path, but aimed 3 cm under the grid: the tile never seats."""
+        return ex.offset_after_pickup(replay(pickup, seed), np.array([0.0, 0.0, -0.03]))
+
+    out = tmp_path / "eval" / "D1" / "original"
+    stale = out / "frames" / "trial007_failure.png"
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"old")
+    summary = ex.execute_run(params, task, too_low, out, trials=2, seed=3, source={"kind": "replay"})
+    assert summary["successes"] == 0 and summary["failures"]["tile_jammed"] == 2
+    doc = json.loads((out / ex.EXECUTION_FILE).read_text())
+    assert [r["reason"] for r in doc["records"]] == ["tile_jammed", "tile_jammed"]
+    # Only the first failed trial (key_frames=1) is rendered; frames of an earlier run are gone.
+    frames = sorted(p.name for p in (out / "frames").iterdir())
+    assert frames == ["trial000_failure.png"]
+    assert _png_size(out / "frames" / "trial000_failure.png") == (480, 360)
+
+    metrics = tmp_path / "execution.json"
+    metrics.write_text(json.dumps({"table3": {"D1": {"original": {**summary, "source": "replay"}}}}))
+    missing = tmp_path / "missing"
+    inputs = ReportInputs(
+        calibration=missing,
+        train_metrics=missing / "train.json",
+        train_curve=missing / "curve.csv",
+        execution_metrics=metrics,
+        datasets=missing,
+        models=missing,
+        evals=tmp_path / "eval",
+    )
+    fails = failed_trials(tmp_path / "eval")
+    assert [(f["trial"], f["reason"], f["frame"] is not None) for f in fails] == [
+        (0, "tile_jammed", True),
+        (1, "tile_jammed", False),
+    ]
+    page = write_report(tmp_path / "report", inputs)
+    text = page.read_text()
+    section = text[text.index("<h3>Failed trials</h3>") :]
+    assert "D1 / original: 2 failed trials" in section
+    assert section.count("<td>tile_jammed</td>") == 2
+    detail = doc["records"][0]["detail"]
+    assert detail.startswith("tile at") and detail in section
+    img = page.parent / "img" / "fail_D1_original_000.png"
+    assert "src='img/fail_D1_original_000.png'" in section and img.is_file()
+    assert img.read_bytes() == (out / "frames" / "trial000_failure.png").read_bytes()
+    assert "fail_D1_original_001.png" not in section
+    # The frame shows the scene, not a blank image: several distinct colours.
+    import matplotlib.image as mpimg
+
+    pixels = mpimg.imread(img)[..., :3].reshape(-1, 3)
+    assert len(np.unique(np.round(pixels, 2), axis=0)) > 20
