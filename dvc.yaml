@@ -118,6 +118,7 @@ stages:
       - hil/skills/sequential.py
       - hil/skills/baselines.py
       - hil/skills/policy.py
+      - hil/skills/strategies.py
       - hil/geometry.py
       - hil/task.py
       - hil/lake/store.py
@@ -138,6 +139,8 @@ stages:
       - train.samples
       - train.gmr_components
       - train.ridge
+      - train.strategy_primitives
+      - train.strategy_threshold_m
     outs:
       - data/models
       - data/lake/knowledge:
@@ -183,6 +186,7 @@ stages:
       - execute.control_rate_hz
       - execute.approach_m
       - execute.approach_s
+      - execute.clearance_m
       - execute.robot.urdf
       - execute.robot.base
       - execute.robot.base_yaw_deg

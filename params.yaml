@@ -82,6 +82,8 @@ train:
   gmr_components: 6        # Gaussians of the GMR baseline
   ridge: auto              # ridge on the linear context trend (VAE prior mean, PPCA latent): auto = leave-one-out
   workers: 2               # processes for the held-out k-fold fits, incl. this one (results do not depend on it)
+  strategy_primitives: [tilt, insert]  # demos grouped by how they pass the grid (hil/skills/strategies.py)
+  strategy_threshold_m: 0.15           # RMS distance within one demonstrated strategy (0 = one for all)
 
 execute:
   datasets: [D1, D3]
@@ -101,6 +103,7 @@ execute:
   control_rate_hz: 80.0    # IK waypoints per second of object path (at 20 Hz the level's wrist roll near A5 ~ -7 deg steps > max_jump_deg)
   approach_m: 0.12         # tool comes up to the tile from below, and retracts, this far
   approach_s: 1.0
+  clearance_m: 0.003        # the tile's path is pushed this far clear of the T-bars in tilt/insert/level (0 = off)
   robot:
     urdf: null             # null = the shipped KUKA KR120 R2500 PRO
     base: [3.6, -0.6, 0.0]  # 1.8-1.9 m from the cells: elbow low and forearm clear of the grid; at (3.2, 0.7) the wrist/forearm hit it

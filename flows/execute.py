@@ -52,7 +52,8 @@ def single_task(
 
     t = Task(location=(float(location[0]), float(location[1]), float(location[2])), tile=tile)
     if model:
-        make, source = policy_source(Path(model))(t), {"kind": "policy", "model": model}
+        make = policy_source(Path(model), params)(t)
+        source = {"kind": "policy", "model": model, "strategy": make.strategy}
     else:
         make, source = replay_source(params, t, demo or "sim"), {"kind": "replay", "demo": demo or "sim"}
     return execute_run(params, t, make, Path(out), trials=trials, seed=seed, render=render, source=source)

@@ -201,6 +201,10 @@ class TrainParams(_Section):
     gmr_components: int = Field(6, ge=1)
     ridge: float | Literal["auto"] = "auto"
     workers: int = Field(2, ge=1)  # cores for the held-out fits (the results do not depend on it)
+    # Demonstrated strategies (hil.skills.strategies): demos whose tilt/insert paths lie within this RMS
+    # distance of each other are one way of doing the task; 0 = one strategy for all.
+    strategy_primitives: list[str] = ["tilt", "insert"]
+    strategy_threshold_m: float = Field(0.15, ge=0)
 
 
 class RobotParams(_Section):
@@ -243,6 +247,9 @@ class ExecuteParams(_Section):
     control_rate_hz: float = Field(80.0, gt=0)
     approach_m: float = Field(0.12, gt=0)  # the tool comes up to the tile (and retracts) this far, along z
     approach_s: float = Field(1.0, gt=0)
+    # Tile-to-grid clearance the path is pushed out to during tilt/insert/level (0 = off; see
+    # hil.robot.execute.clear_grid): a learned path is millimetres off the demonstrations.
+    clearance_m: float = Field(0.003, ge=0)
     robot: RobotParams = RobotParams()
 
 

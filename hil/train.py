@@ -21,7 +21,7 @@ import dataclasses
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,8 @@ from hil.parallel import Jobs, single_threaded
 from hil.parallel import shutdown as shutdown_workers
 from hil.skills.policy import MIRROR_DIMS, QUAT_SLICE, START_COLS, HILPolicy, observation, primitive_context
 from hil.skills.policy import model_id as policy_model_id
+from hil.skills.strategies import DEFAULT_PRIMITIVES as DEFAULT_STRATEGY_PRIMITIVES
+from hil.skills.strategies import find_strategies, one_hot
 
 Array = NDArray[np.float64]
 POSE_COLS = ["x", "y", "z", "qx", "qy", "qz", "qw"]
@@ -66,6 +68,8 @@ class Dataset:
     features: list[Array]  # per demo (len(sequence) + 1, 2): see hil.skills.policy.observation
     manifest: dict[str, Any]
     stats: dict[str, Any]
+    strategies: dict[str, int] = field(default_factory=dict)  # demo id -> demonstrated strategy
+    n_strategies: int = 1
 
     @property
     def content_hash(self) -> str:
@@ -78,11 +82,18 @@ class Dataset:
         return str(self.manifest.get("calibration_id", "unknown"))
 
 
-def load_dataset(directory: str | Path, name: str | None = None) -> Dataset:
+def load_dataset(
+    directory: str | Path,
+    name: str | None = None,
+    strategy_primitives: Sequence[str] = DEFAULT_STRATEGY_PRIMITIVES,
+    strategy_threshold_m: float = 0.15,
+) -> Dataset:
     """Read ``segments.parquet``, ``demos.parquet``, ``stats.json``, ``manifest.json`` from ``directory``.
 
     Errors name the file and the problem (missing file or columns, ragged segments, a demo whose
-    ``sequence`` disagrees with its segments).
+    ``sequence`` disagrees with its segments). Demos are grouped into demonstrated strategies
+    (:func:`hil.skills.strategies.find_strategies` over ``strategy_primitives``, cut at
+    ``strategy_threshold_m``); each context ends with the one-hot of its demo's strategy.
     """
     import pandas as pd
 
@@ -108,7 +119,8 @@ def load_dataset(directory: str | Path, name: str | None = None) -> Dataset:
             f"{d / 'segments.parquet'}: segments have differing step counts {sorted(steps.unique())}"
         )
     n_steps = int(steps.iloc[0])
-    prim_rows: dict[str, list[tuple[Array, Array, str, float]]] = {}
+    prim_rows: dict[str, list[tuple[Array, Any, str, float]]] = {}
+    demo_segments: dict[str, dict[str, Array]] = {}
     sequences, features, demo_ids = [], [], []
     order = [i for i in demos["demo_id"].astype(str) if i in set(seg["demo_id"].astype(str))]
     by_demo = {str(k): g for k, g in seg.groupby("demo_id", sort=False)}
@@ -133,10 +145,19 @@ def load_dataset(directory: str | Path, name: str | None = None) -> Dataset:
         sequences.append(names)
         features.append(np.stack(obs))
         demo_ids.append(demo_id)
+        demo_segments[demo_id] = {}
         for prim, traj, dur in zip(names, poses, durs, strict=True):
-            prim_rows.setdefault(prim, []).append(
-                (traj, primitive_context(side, traj[0]), demo_id, float(dur))
-            )
+            demo_segments[demo_id].setdefault(prim, traj)
+            prim_rows.setdefault(prim, []).append((traj, side, demo_id, float(dur)))
+    strategies = find_strategies(demo_segments, strategy_primitives, strategy_threshold_m)
+    n_strategies = max(strategies.values(), default=0) + 1
+    prim_rows = {
+        prim: [
+            (traj, primitive_context(side, traj[0], one_hot(strategies[i], n_strategies)), i, dur)
+            for traj, side, i, dur in rows
+        ]
+        for prim, rows in prim_rows.items()
+    }
     prims = {
         prim: PrimitiveData(
             prim,
@@ -147,7 +168,9 @@ def load_dataset(directory: str | Path, name: str | None = None) -> Dataset:
         )
         for prim, rows in prim_rows.items()
     }
-    return Dataset(name or d.name, d, prims, demo_ids, sequences, features, manifest, stats)
+    return Dataset(
+        name or d.name, d, prims, demo_ids, sequences, features, manifest, stats, strategies, n_strategies
+    )
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -190,8 +213,13 @@ def fit_model(kind: str, data: PrimitiveData, idx: Array, tp: TrainParams, **ext
     """Fit ``MODELS[kind]`` on the segments ``idx`` of ``data``."""
     from hil.skills.baselines import model_class
 
+    # Context columns after the tile side and start pose are the strategy one-hot: group indicators.
+    free = tuple(range(1 + len(START_COLS), data.context.shape[1]))
     return model_class(kind).fit(
-        data.trajs[idx], data.context[idx], seed=tp.seed, **{**model_kwargs(kind, tp), **extra}
+        data.trajs[idx],
+        data.context[idx],
+        seed=tp.seed,
+        **{**model_kwargs(kind, tp), "free_cols": free, **extra},
     )
 
 
@@ -389,13 +417,27 @@ def train_policy(
         ds.sequences, ds.features, epochs=tp.gru_epochs, seed=tp.seed, hidden=tp.gru_hidden
     )
     durations = {n: float(np.mean(d.durations)) for n, d in ds.primitives.items()}
-    mean_ctx = {n: d.context.mean(axis=0).tolist() for n, d in ds.primitives.items()}
+    # The mean trajectories (trajectories.csv) are those of the most demonstrated strategy (0).
+    main = [i for i, k in ds.strategies.items() if k == 0]
+    mean_ctx = {
+        n: d.context[np.isin(d.demo_ids, main) if np.isin(d.demo_ids, main).any() else slice(None)]
+        .mean(axis=0)
+        .tolist()
+        for n, d in ds.primitives.items()
+    }
+    counts = [sum(k == s for k in ds.strategies.values()) for s in range(ds.n_strategies)]
     max_len = 2 * max(len(s) for s in ds.sequences) + 2
     policy = HILPolicy(
         gru,
         models,
         durations,
-        {"max_len": max_len, "samples": tp.samples, "mean_context": mean_ctx, "dataset": ds.name},
+        {
+            "max_len": max_len,
+            "samples": tp.samples,
+            "mean_context": mean_ctx,
+            "dataset": ds.name,
+            "strategies": counts,
+        },
     )
     report = {
         "train_rmse_m": sq.total(list(ds.primitives)),
@@ -486,7 +528,8 @@ def train_one(
             f"train: dataset {name!r} is not declared in assemble.datasets {sorted(params.assemble.datasets)}"
         )
     ddir = Path(datasets_dir) if datasets_dir is not None else paths.datasets_dir()
-    ds = load_dataset(ddir / name, name)
+    tp = params.train
+    ds = load_dataset(ddir / name, name, tp.strategy_primitives, tp.strategy_threshold_m)
     policy, res = train_dataset(ds, params.train, progress=progress)
     pdir = (Path(out) if out is not None else paths.models_dir()) / name
     policy.save(pdir)

@@ -104,6 +104,80 @@ def test_replay_admissible_accepts_a_reachable_lowering(tmp_path: Path) -> None:
         ex.replay_admissible(np.zeros((3, 6)), task)
 
 
+def _swing_path(kin: object, q_a: np.ndarray, dq: np.ndarray, n: int = 3) -> ex.ObjectPath:
+    """TCP poses along a joint-space motion from ``q_a`` by ``dq``, sampled at only ``n`` waypoints."""
+    from hil.geometry import matrix_to_quat
+
+    qs = np.linspace(q_a, q_a + dq, n)
+    T = [kin.fk(q) for q in qs]  # type: ignore[attr-defined]
+    poses = np.array([[*t[:3, 3], *matrix_to_quat(t[:3, :3])] for t in T])
+    return ex.ObjectPath(np.arange(n) * 0.05, poses, np.array(["level"] * n))
+
+
+def test_a_fast_wrist_swing_near_the_singularity_is_planned_not_called_a_branch_jump() -> None:
+    """Near A5 = 0, A4 and A6 turn 50 deg against each other while the tool moves 2 cm: sampled
+    coarsely that is a 25 deg step per waypoint (more than max_jump_deg) but a continuous motion."""
+    params = Params()
+    kin = ex._kinematics(params)
+    q_a = np.radians([-95.0, -10.0, -90.0, -60.0, -3.0, 20.0])
+    path = _swing_path(kin, q_a, np.radians([0, 0, 0, 50.0, 0, -50.0]))
+    raw = kin.ik_path(path.pose_world, q_a, max_jump_rad=math.radians(params.execute.robot.max_jump_deg))
+    assert raw.jumps, "the coarse path should step further than max_jump_deg"
+    plan = ex.plan_path(kin, path, params.execute, np.random.default_rng(0))
+    assert plan.reason is None, plan.detail
+    assert plan.jumps == 0
+    steps = np.abs(np.diff(plan.q, axis=0)).max(axis=1)
+    assert steps.max() <= math.radians(params.execute.robot.max_jump_deg)
+    assert np.all(np.diff(plan.t) > 0)
+    # The inserted waypoints follow the tool path: the tile is released where the path ends.
+    T_end = kin.fk(plan.q[plan.release])
+    assert np.linalg.norm(T_end[:3, 3] - path.pose_world[-1, :3]) < 1e-4
+
+
+def test_flipped_wrist_and_turned_starts_reach_the_same_pose() -> None:
+    params = Params()
+    kin = ex._kinematics(params)
+    q0 = np.radians([-95.0, -10.0, -90.0, 100.0, -30.0, 20.0])
+    alts = ex._turned_starts(kin, q0, params.execute.robot.wrist_joint)
+    assert alts, "a KR120 start has other joint solutions of the same pose"
+    flipped = [q for q in alts if np.sign(q[4]) != np.sign(q0[4])]
+    assert flipped
+    for q in alts:
+        assert kin.within_limits(q)
+        assert np.abs(kin.fk(q) - kin.fk(q0)).max() <= 1e-6
+
+
+def test_clear_grid_pushes_a_touching_path_clear_and_leaves_the_rest() -> None:
+    params = Params()
+    task = Task(location=ORIGINAL_LOCATION)
+    c = task.cell_center(0)
+    n = 55
+    pose = np.zeros((n, 7))
+    pose[:, :3] = [c[0] + 0.25, c[1], c[2] - 0.04]  # under a T-bar, level
+    pose[:, 6] = 1.0
+    prim = np.array(["transport"] * 5 + ["insert"] * 30 + ["lower"] * 20)
+    far = ex.ObjectPath(np.arange(n) * 0.05, pose, prim)
+    gap = ex.transit_clearance(far, task, params, every=1)
+    assert 0.01 < gap < 0.05
+    pose_touch = pose.copy()
+    pose_touch[5:35, 2] += gap + 0.001  # the insert part goes 1 mm into the flange
+    path = ex.ObjectPath(far.t, pose_touch, prim)
+    assert ex.transit_clearance(path, task, params, every=1) == pytest.approx(-0.001, abs=2e-4)
+    out, info = ex.clear_grid(path, task, params, margin_m=0.003)
+    assert info["before_m"] == pytest.approx(-0.001, abs=2e-4)
+    assert info["after_m"] >= 0.003 - 2e-4
+    assert ex.transit_clearance(out, task, params, every=1) >= 0.003 - 2e-4
+    assert 0.003 < info["max_shift_m"] < 0.01
+    # The push fades out within 3 sigma (0.45 s) into lower: its end, the placement, is untouched.
+    assert np.array_equal(out.pose_world[45:], path.pose_world[45:])
+    assert np.array_equal(out.pose_world[:, 3:], path.pose_world[:, 3:])  # translation only
+    # Far from the grid nothing moves; margin 0 turns it off.
+    same, info = ex.clear_grid(far, task, params, margin_m=0.003)
+    assert np.array_equal(same.pose_world, far.pose_world) and info["max_shift_m"] == 0.0
+    off, _ = ex.clear_grid(path, task, params, margin_m=0.0)
+    assert np.array_equal(off.pose_world, path.pose_world)
+
+
 @pytest.mark.flow
 def test_execute_flow_single_task(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))

@@ -226,9 +226,34 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
     lower = path.first("lower")
     transit_end = grasp + (lower if lower is not None else len(path.t) - 1)
     release = grasp + len(path.t) - 1
-    traj = kin.ik_path(
-        T_all, tol=robot.ik_tolerance_m, max_jump_rad=math.radians(robot.max_jump_deg), rng=rng
-    )
+    max_jump = math.radians(robot.max_jump_deg)
+
+    def solve(q_start: Array | None) -> tuple[Any, Array, Array, NDArray[np.int64]]:
+        T, t, key = T_all, t_all, np.arange(len(T_all))
+        traj = kin.ik_path(T, q_start, tol=robot.ik_tolerance_m, max_jump_rad=max_jump, rng=rng)
+        # A large joint step between two waypoints is either a fast swing (near the wrist
+        # singularity A4 and A6 turn against each other while the tool barely moves) or a branch
+        # switch. Put interpolated tool poses into the step and solve again: a swing becomes a
+        # continuous motion (re-timed within the velocity limits below), a switch stays a jump.
+        for _ in range(_REFINE_ROUNDS):
+            if not traj.jumps or traj.failed:
+                break
+            T, t, key = _refine_steps(T, t, key, traj, max_jump)
+            traj = kin.ik_path(T, traj.q[0], tol=robot.ik_tolerance_m, max_jump_rad=max_jump, rng=rng)
+        return traj, T, t, key
+
+    traj, T_all, t_all, key = solve(None)
+    # Near the wrist singularity A4 and A6 may have to turn through most of a circle; from one start
+    # configuration that runs into a limit, from another with the same start pose (the wrist
+    # flipped, or a joint turned by 360 deg) it may not: try those.
+    if traj.failed:
+        for q0 in _turned_starts(kin, traj.q[0], robot.wrist_joint):
+            alt = solve(q0)
+            if len(alt[0].failed) < len(traj.failed):
+                traj, T_all, t_all, key = alt
+            if not traj.failed:
+                break
+    grasp, transit_end, release = (int(np.flatnonzero(key == k)[0]) for k in (grasp, transit_end, release))
     plan = Plan(
         q=traj.q,
         t=t_all,
@@ -246,7 +271,8 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
         free = kin.ik(T_all[i], seed, tol=robot.ik_tolerance_m, respect_limits=False, restarts=6, rng=rng)
         plan.reason = JOINT_LIMIT if free.success else UNREACHABLE
         plan.failed_at = int(i)
-        where = "approach" if i < grasp else ("retract" if i > release else str(path.primitive[i - grasp]))
+        k = int(key[: i + 1][key[: i + 1] >= 0][-1]) - (n_app - 1)  # index into the object path
+        where = "approach" if i < grasp else ("retract" if i > release else str(path.primitive[k]))
         plan.detail = (
             f"{len(traj.failed)} waypoints without IK solution, first at {where} (t={t_all[i]:.2f} s)"
         )
@@ -258,6 +284,68 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
         return plan
     plan.t, plan.stretched = kin.time_parameterize(traj.q, t_all, robot.velocity_scale)
     return plan
+
+
+_REFINE_ROUNDS = 3
+
+
+def _turned_starts(kin: Any, q0: Array, wrist: int | None) -> list[Array]:
+    """Other joint solutions of the same start pose: the wrist flipped (A4 + 180, -A5, A6 + 180 deg
+    for a spherical wrist with bend joint ``wrist``) and joints of more than a full turn of range
+    turned by +-360 deg. Kept only within the limits and when FK gives the same pose."""
+    cands: list[Array] = []
+    q0 = np.array(q0, dtype=float)
+    bases = [q0]
+    if wrist is not None and 1 <= wrist < len(q0) - 1:
+        for a in (-math.pi, math.pi):
+            for b in (-math.pi, math.pi):
+                q = q0.copy()
+                q[wrist - 1] += a
+                q[wrist] = -q[wrist]
+                q[wrist + 1] += b
+                bases.append(q)
+                cands.append(q)
+    for base in bases:
+        for j in range(len(q0)):
+            if kin.upper[j] - kin.lower[j] <= 2 * math.pi:
+                continue
+            for k in (-1.0, 1.0):
+                q = base.copy()
+                q[j] += k * 2 * math.pi
+                cands.append(q)
+    T0 = kin.fk(q0)
+    return [q for q in cands if kin.within_limits(q) and np.abs(kin.fk(q) - T0).max() <= 1e-6]
+
+
+_MAX_SUBSTEPS = 32
+
+
+def _refine_steps(
+    T: Array, t: Array, key: NDArray[np.int64], traj: Any, max_jump: float
+) -> tuple[Array, Array, NDArray[np.int64]]:
+    """Insert interpolated TCP poses (and times) before every jump waypoint of ``traj``: enough that
+    the joint step would be at most half ``max_jump`` if the motion is continuous. ``key`` maps each
+    waypoint to its index in the original path (-1 for inserted ones)."""
+    from hil.geometry import slerp
+
+    out_T, out_t, out_k = [T[0][None]], [t[:1]], [key[:1]]
+    jumps = set(traj.jumps)
+    for i in range(1, len(T)):
+        if i in jumps:
+            step = float(np.max(np.abs(traj.q[i] - traj.q[i - 1])))
+            m = int(min(_MAX_SUBSTEPS, math.ceil(step / (0.5 * max_jump))))
+            s = np.arange(1, m) / m
+            q0, q1 = matrix_to_quat(T[i - 1][:3, :3]), matrix_to_quat(T[i][:3, :3])
+            mid = np.repeat(np.eye(4)[None], m - 1, axis=0)
+            mid[:, :3, 3] = T[i - 1][:3, 3] + s[:, None] * (T[i][:3, 3] - T[i - 1][:3, 3])
+            mid[:, :3, :3] = quat_to_matrix(slerp(q0, q1, s))
+            out_T.append(mid)
+            out_t.append(t[i - 1] + s * (t[i] - t[i - 1]))
+            out_k.append(np.full(m - 1, -1))
+        out_T.append(T[i][None])
+        out_t.append(t[i : i + 1])
+        out_k.append(key[i : i + 1])
+    return np.concatenate(out_T), np.concatenate(out_t), np.concatenate(out_k)
 
 
 # ---------------------------------------------------------------------------------- one trial
@@ -304,6 +392,9 @@ class TrialRecord:
     max_tracking_error_rad: float = 0.0
     wall_s: float = 0.0
     final_tile_pose: list[float] | None = None
+    clearance_before_m: float | None = None  # tile-grid clearance of the path in tilt/insert/level
+    clearance_after_m: float | None = None  # ... after clear_grid
+    clearance_shift_m: float = 0.0  # the largest push clear_grid made
     first_contact_t: float | None = None  # simulation time (s) of the first robot-grid contact
 
 
@@ -329,11 +420,14 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     ep = params.execute
     task = Task.from_dict(spec.task)
     path = ObjectPath(spec.path_t, spec.path_pose, np.asarray(spec.path_primitive))
+    path, clear = clear_grid(path, task, params, ep.clearance_m)
     kin = _kinematics(params)
     rng = np.random.default_rng(spec.seed)
     plan = plan_path(kin, path, ep, rng)
     rec = TrialRecord(trial=spec.trial, seed=spec.seed, success=False, reason=plan.reason, detail=plan.detail)
     rec.wrist_singular_waypoints, rec.limit_margin_waypoints = plan.singular, plan.limit_hits
+    rec.clearance_before_m, rec.clearance_after_m = clear["before_m"], clear["after_m"]
+    rec.clearance_shift_m = clear["max_shift_m"]
     if plan.reason is not None:
         if spec.key_frame:
             _plan_failure_frame(spec, task, ep, plan)
@@ -581,27 +675,194 @@ def _bag_path(bag: Path) -> ObjectPath:
     )
 
 
-def policy_source(model_dir: Path) -> Any:
-    """``make_path`` rolling a saved :class:`HILPolicy` out with a fresh latent sample per trial."""
-    from hil.capture.demonstrator import STAND_POSITION
+def policy_source(model_dir: Path, params: Params | None = None) -> Any:
+    """``make_for(task)`` -> ``make_path`` rolling a saved :class:`HILPolicy` out with a fresh latent
+    sample per trial, along the demonstrated strategy the robot can execute at ``task``
+    (:func:`choose_strategy`; ``make_path.strategy`` holds the choice and its checks)."""
     from hil.skills.policy import HILPolicy
 
     policy = HILPolicy.load(model_dir)
+    params = params or Params()
 
     def make_for(task: Task) -> Any:
-        def make(pickup: Array, trial_seed: int) -> ObjectPath:
-            # The skills were learned from demonstrations picked up at the worker's stand; a start
-            # state far from it is outside what they know. Roll out from there (with this trial's
-            # pick-up orientation), then move the pick-up to the robot's stand exactly as a replay
-            # does: the installation part of the learned path is untouched.
-            worker = np.asarray(pickup, dtype=float).copy()
-            worker[:3] = STAND_POSITION
-            learned = rollout_path(policy.rollout(task, worker, seed=trial_seed, sample=True))
-            return retarget_start(learned.held(), pickup)
+        choice = choose_strategy(policy, task, params)
+        way = int(choice["strategy"])
 
+        def make(pickup: Array, trial_seed: int) -> ObjectPath:
+            return _policy_path(policy, task, pickup, trial_seed, way, sample=True)
+
+        make.strategy = choice  # type: ignore[attr-defined]
         return make
 
     return make_for
+
+
+def _policy_path(
+    policy: Any, task: Task, pickup: Array, seed: int, strategy: int, sample: bool
+) -> ObjectPath:
+    from hil.capture.demonstrator import STAND_POSITION
+
+    # The skills were learned from demonstrations picked up at the worker's stand; a start state far
+    # from it is outside what they know. Roll out from there (with this trial's pick-up orientation),
+    # then move the pick-up to the robot's stand exactly as a replay does: the installation part of
+    # the learned path is untouched.
+    worker = np.asarray(pickup, dtype=float).copy()
+    worker[:3] = STAND_POSITION
+    learned = rollout_path(policy.rollout(task, worker, seed=seed, sample=sample, strategy=strategy))
+    return retarget_start(learned.held(), pickup)
+
+
+def transit_clearance(path: ObjectPath, task: Task, params: Params, every: int = 2) -> float:
+    """Smallest tile-to-grid distance (m, negative = penetration) over ``path`` before ``lower``
+    (kinematic: the tile box against the T-bar boxes, pybullet closest points)."""
+    end = path.first("lower")
+    poses = path.pose_world[: end if end is not None else len(path.t)][::every]
+    with CeilingScene(task, params.execute.robot, None) as scene:
+        p, c = scene.p, scene.client
+        best = math.inf
+        for pose in poses:
+            scene.place_tile(pose)
+            for cp in p.getClosestPoints(scene.tile, scene.grid, 0.05, physicsClientId=c):
+                best = min(best, float(cp[8]))
+    return best if math.isfinite(best) else 0.05
+
+
+_CLEAR_PRIMITIVES = ("tilt", "insert", "level")
+
+
+def clear_grid(
+    path: ObjectPath,
+    task: Task,
+    params: Params,
+    margin_m: float,
+    rounds: int = 6,
+    max_shift_m: float = 0.03,
+) -> tuple[ObjectPath, dict[str, float]]:
+    """Move the tile's path out of the T-bars where it passes closer than ``margin_m`` (m).
+
+    A learned path is a few millimetres off a demonstrated one; where the grid leaves 1-3 cm of
+    room that can be a touch that jams the tile or pulls the wrist into a bar. The robot knows the
+    grid of its task, so during ``tilt``/``insert``/``level`` each waypoint closer than the margin is
+    pushed along the contact normals by the missing distance (translation only), the push is
+    smoothed along the path (Gaussian, 0.15 s) so the motion stays smooth, and that is repeated
+    ``rounds`` times. ``lower``/``release`` (resting on the flanges is intended) are not checked;
+    a push next to them fades out within 0.45 s into them.
+    A path that would need a push of more than ``max_shift_m``, or that ends no clearer, is
+    returned unchanged. Returns the path and ``{before_m, after_m, max_shift_m}`` (smallest
+    clearance, largest push).
+    """
+    idx = np.flatnonzero(np.isin(path.primitive, _CLEAR_PRIMITIVES))
+    if margin_m <= 0 or len(idx) == 0:
+        return path, {"before_m": math.nan, "after_m": math.nan, "max_shift_m": 0.0}
+    dt = float(np.median(np.diff(path.t)))
+    sigma = max(1.0, 0.15 / dt)
+    k = np.arange(-math.ceil(3 * sigma), math.ceil(3 * sigma) + 1)
+    kernel = np.exp(-0.5 * (k / sigma) ** 2)
+    kernel /= kernel.max()  # peak-preserving: a lone waypoint's push is kept in full
+    pose = path.pose_world.copy()
+    shift = np.zeros((len(path.t), 3))
+    before = after = math.inf
+    with CeilingScene(task, params.execute.robot, None) as scene:
+        p, c = scene.p, scene.client
+
+        def pushes() -> tuple[Array, float]:
+            need = np.zeros((len(path.t), 3))
+            worst = math.inf
+            for i in idx:
+                scene.place_tile(pose[i] + np.r_[shift[i], 0, 0, 0, 0])
+                cps = p.getClosestPoints(scene.tile, scene.grid, margin_m, physicsClientId=c)
+                if not cps:
+                    continue
+                # The deepest point only (box-box pairs report several points of one touch).
+                cp = min(cps, key=lambda q: q[8])
+                worst = min(worst, float(cp[8]))
+                n = np.asarray(cp[7], dtype=float)  # on the grid (B), pointing to the tile (A)
+                need[i] = (margin_m - float(cp[8])) * n
+            return need, worst
+
+        for r in range(rounds + 1):
+            need, worst = pushes()
+            if r == 0:
+                before = worst
+            after = worst
+            if r == rounds or not np.any(need):
+                break
+            # Spread each push over its neighbours (max over the kernel, so pushes never shrink).
+            spread = np.zeros_like(need)
+            for j, w in zip(k, kernel, strict=True):
+                rolled = np.roll(need, j, axis=0)
+                if j > 0:
+                    rolled[:j] = 0
+                elif j < 0:
+                    rolled[j:] = 0
+                bigger = np.linalg.norm(w * rolled, axis=1) > np.linalg.norm(spread, axis=1)
+                spread[bigger] = w * rolled[bigger]
+            shift += spread
+            if np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
+                break  # wedged: more than a small correction would be a different path
+    if not after >= min(before, 0.0) or np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
+        # Never hand on a path made worse, or moved further than a small correction.
+        return path, {"before_m": before, "after_m": before, "max_shift_m": 0.0}
+    out = path.pose_world.copy()
+    out[:, :3] += shift
+    info = {
+        "before_m": before if math.isfinite(before) else margin_m,
+        "after_m": after if math.isfinite(after) else margin_m,
+        "max_shift_m": float(np.max(np.linalg.norm(shift, axis=1))),
+    }
+    return ObjectPath(path.t, out, path.primitive), info
+
+
+def choose_strategy(policy: Any, task: Task, params: Params) -> dict[str, Any]:
+    """Pick the demonstrated strategy to execute at ``task``: the most demonstrated one whose mean
+    rollout (from the nominal pick-up) the robot can plan (IK on one branch, within the limits),
+    whose tile clears the grid in transit and whose links stay 1 cm from it (kinematic checks);
+    if none passes all three, the one with the largest smallest margin.
+
+    Returns ``{strategy, strategies (demos per strategy), checks: [{strategy, plan, clearance_m,
+    robot_clearance_m}]}``.
+    """
+    counts = policy.strategies
+    checks: list[dict[str, Any]] = []
+    if len(counts) == 1:
+        return {"strategy": 0, "strategies": counts, "checks": checks}
+    ep = params.execute
+    pickup = stand_pose(ep, task)
+    kin = _kinematics(params)
+    for way in range(len(counts)):
+        path = _policy_path(policy, task, pickup, ep.seed, way, sample=False)
+        if params.trajectory.filter != "none":
+            path = smooth_path(path, params.trajectory)
+        path = path.resample(ep.control_rate_hz)
+        plan = plan_path(kin, path, ep, np.random.default_rng(ep.seed))
+        clearance = transit_clearance(path, task, params)
+        robot_clear = math.nan
+        if plan.reason is None:
+            with CeilingScene(task, ep.robot, None) as scene:
+                robot_clear = scene.robot_grid_clearance(plan.q[:: max(1, len(plan.q) // 400)])[0]
+        checks.append(
+            {
+                "strategy": way,
+                "plan": plan.reason or "ok",
+                "clearance_m": clearance,
+                "robot_clearance_m": robot_clear,
+            }
+        )
+        if plan.reason is None and clearance >= 0.0 and robot_clear >= _ROBOT_MARGIN_M:
+            return {"strategy": way, "strategies": counts, "checks": checks}
+    best = max(
+        checks,
+        key=lambda c: (
+            c["plan"] == "ok",
+            min(c["clearance_m"], (c["robot_clearance_m"] if c["plan"] == "ok" else -1.0) - _ROBOT_MARGIN_M),
+            -c["strategy"],
+        ),
+    )
+    return {"strategy": best["strategy"], "strategies": counts, "checks": checks}
+
+
+# The robot's own margin to the grid a strategy's mean path must keep (trials add their variation).
+_ROBOT_MARGIN_M = 0.01
 
 
 # ---------------------------------------------------------------------------------- entry points
@@ -685,12 +946,13 @@ def run_execute(
         has_model = (model_dir / "policy.json").exists()
         if not has_model and not replay_fallback:
             raise FileNotFoundError(f"execute.datasets: no trained model for {name} at {model_dir}")
-        make_for = policy_source(model_dir) if has_model else None
+        make_for = policy_source(model_dir, params) if has_model else None
         table[name] = {}
         for loc_name, loc in ep.locations.items():
             task = Task(location=tuple(loc), tile=ep.tile)  # type: ignore[arg-type]
             if make_for is not None:
-                make, source = make_for(task), {"kind": "policy", "model": str(model_dir)}
+                make = make_for(task)
+                source = {"kind": "policy", "model": str(model_dir), "strategy": make.strategy}
             else:
                 make, source = replay_source(params, task, "sim"), {"kind": "replay", "demo": "sim"}
             summary = execute_run(params, task, make, Path(out) / name / loc_name, source=source)

@@ -186,6 +186,7 @@ class PPCATrajectory(_CodecModel):
         quat_slice: tuple[int, int] | None = None,
         context_stats: dict[str, ArrayLike] | None = None,
         mirror_dims: Sequence[int] | None = None,
+        free_cols: Sequence[int] = (),
         **_: Any,
     ) -> PPCATrajectory:
         """Closed-form ML fit; ``latent_dim`` clipped to ``n_demos - 1``; ridge ``ridge * n`` on A
@@ -201,7 +202,7 @@ class PPCATrajectory(_CodecModel):
         M = W.T @ W + s2 * np.eye(q)
         z = np.linalg.solve(M, W.T @ (y - mu).T).T  # posterior means (n, q)
         X = np.concatenate([c, np.ones((n, 1))], axis=1)
-        A, ridge = ridge_fit(c, z, ridge)  # (n_ctx + 1, q); leave-one-out lambda with "auto"
+        A, ridge = ridge_fit(c, z, ridge, free=free_cols)  # (n_ctx + 1, q); leave-one-out lambda with "auto"
         res = z - X @ A
         S_res = res.T @ res / max(n - 1, 1) + s2 * np.linalg.inv(M)
         arrays = {"mu": mu, "W": W, "A": A, "S_res": S_res, "s2": np.array([s2]), "M": M}

@@ -2,7 +2,8 @@
 
 Frames: each primitive's trajectory lives in its target cell frame (``hil.task.Task.T_world_cell``),
 poses ``(x, y, z, qx, qy, qz, qw)`` in metres, quaternions scalar-last. A primitive's context is
-:func:`primitive_context` = ``[tile_side_m, start pose in the cell frame (7)]``; the sequencer's
+:func:`primitive_context` = ``[tile_side_m, start pose in the cell frame (7), one-hot of the
+demonstrated strategy (k, none for k = 1)]`` (:mod:`hil.skills.strategies`); the sequencer's
 observation row is :func:`observation` = ``[n_cells, log10(xy offset of the tile from its cell centre
 + 1e-4 m)]`` (log scale: the offsets that call for an ``adjust`` are millimetres, those in transit
 metres).
@@ -28,6 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from hil.geometry import normalize_quat, transform_poses
 from hil.skills.reactive import prefixed, unprefixed
 from hil.skills.sequential import END, SEQUENCERS
+from hil.skills.strategies import one_hot
 from hil.task import Task
 
 Array = NDArray[np.float64]
@@ -48,10 +50,14 @@ class ManifestError(ValueError):
     """A stored policy whose files do not match its manifest (tampered, truncated or incomplete)."""
 
 
-def primitive_context(tile_side: float, start_pose_cell: ArrayLike) -> Array:
-    """Context ``(8,)`` of a primitive: tile side (m) and the start pose ``(7,)`` in the cell frame."""
+def primitive_context(
+    tile_side: float, start_pose_cell: ArrayLike, strategy: ArrayLike | None = None
+) -> Array:
+    """Context ``(8 + k,)`` of a primitive: tile side (m), the start pose ``(7,)`` in the cell frame
+    and the one-hot ``(k,)`` of the demonstrated strategy (:mod:`hil.skills.strategies`; none for one)."""
     p = np.asarray(start_pose_cell, dtype=float).reshape(7)
-    return np.concatenate([[float(tile_side)], p])
+    extra = np.zeros(0) if strategy is None else np.asarray(strategy, dtype=float).ravel()
+    return np.concatenate([[float(tile_side)], p, extra])
 
 
 def observation(n_cells: int, pose_cell: ArrayLike) -> Array:
@@ -159,10 +165,23 @@ class HILPolicy:
             raise ValueError(f"no duration for primitives {missing}")
 
     # -- rollout ----------------------------------------------------------------------------
+    @property
+    def strategies(self) -> list[int]:
+        """Demonstrations per demonstrated strategy (index = strategy; 0 is the most demonstrated)."""
+        return [int(c) for c in self.config.get("strategies") or [1]]
+
     def rollout(
-        self, task: Task, start_pose_world: ArrayLike, seed: int | None = None, sample: bool = False
+        self,
+        task: Task,
+        start_pose_world: ArrayLike,
+        seed: int | None = None,
+        sample: bool = False,
+        strategy: int = 0,
     ) -> Rollout:
         """Roll the hierarchy out on ``task`` from the tile's pick-up pose ``start_pose_world (7,)``.
+
+        ``strategy`` picks which demonstrated way of doing the task to follow (see
+        :attr:`strategies`); every primitive model is conditioned on it.
 
         The sequencer picks each next primitive (bounded by ``config["max_len"]``); the primitive's
         model generates its trajectory from the current state (its prior mean, or one sample when
@@ -170,6 +189,10 @@ class HILPolicy:
         the segment's end is kept. After a ``release`` an ``approach`` starts the next tile (next
         cell) from ``start_pose_world`` again.
         """
+        n_strat = len(self.strategies)
+        if not 0 <= int(strategy) < n_strat:
+            raise ValueError(f"strategy {strategy} is not one of the policy's 0..{n_strat - 1}")
+        way = one_hot(int(strategy), n_strat)
         rng = np.random.default_rng(seed)
         start = np.asarray(start_pose_world, dtype=float).reshape(7)
         start = np.concatenate([start[:3], normalize_quat(start[3:])])
@@ -197,7 +220,7 @@ class HILPolicy:
                 raise ValueError(
                     f"the sequencer chose {nxt!r} but the policy has no model for it; have {sorted(self.primitives)}"
                 )
-            ctx = primitive_context(side, pose)
+            ctx = primitive_context(side, pose, way)
             traj = (
                 model.sample(ctx, n=1, seed=int(rng.integers(2**31 - 1)))[0]
                 if sample

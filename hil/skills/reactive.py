@@ -464,7 +464,9 @@ def check_context(context: ArrayLike | None, n: int, n_ctx: int | None = None) -
 RIDGE_GRID = tuple(10.0**k for k in range(-5, 7))
 
 
-def ridge_fit(c: Array, y: Array, ridge: float | str, weights: Array | None = None) -> tuple[Array, float]:
+def ridge_fit(
+    c: Array, y: Array, ridge: float | str, weights: Array | None = None, free: Sequence[int] = ()
+) -> tuple[Array, float]:
     """Ridge regression ``y ~ [c, 1] @ B``: ``c (n, n_ctx)``, ``y (n, k)`` -> ``(B (n_ctx + 1, k), lambda)``.
 
     Penalty ``lambda * n`` on the slopes (not the intercept): few demos, many context columns.
@@ -473,11 +475,16 @@ def ridge_fit(c: Array, y: Array, ridge: float | str, weights: Array | None = No
     with the one-standard-error rule: the largest lambda whose leave-one-out error exceeds the
     minimum by less than a standard error of the paired per-demo differences (a context trend that
     a handful of demos supports only by chance is not taken).
+    ``free`` context columns are group indicators (e.g. the demonstrated strategy's one-hot): like
+    the intercept they are (almost) not shrunk (a millionth of the penalty resolves their
+    collinearity with the intercept).
     """
     n = c.shape[0]
     X = np.concatenate([c, np.ones((n, 1))], axis=1)
     pen = np.eye(X.shape[1])
     pen[-1, -1] = 0.0
+    for j in free:
+        pen[int(j), int(j)] = 1e-6
 
     def solve(lam: float) -> tuple[Array, Array]:
         """Slopes+intercept ``(n_ctx + 1, k)`` and the hat-matrix factor for lambda."""
@@ -629,6 +636,7 @@ class ReactiveSkill:
         quat_slice: tuple[int, int] | None = None,
         context_stats: dict[str, ArrayLike] | None = None,
         mirror_dims: Sequence[int] | None = None,
+        free_cols: Sequence[int] = (),
         val: tuple[ArrayLike, ArrayLike | None] | None = None,
         eval_epochs: Sequence[int] = (),
         pos_dims: int | None = None,
@@ -642,7 +650,8 @@ class ReactiveSkill:
         ``quat_slice`` is set, else all) in ``history["train_rmse"]`` at those epochs.
         ``ridge`` (default ``"auto"``: chosen by leave-one-out) fits the linear context trend in closed
         form (ridge regression on the standardised context) and centres the decoder on it: the prior mean is that trend and the
-        latent models the demos' variation around it. ``ridge=None`` instead learns the context
+        latent models the demos' variation around it; ``free_cols`` (group indicators, e.g. the
+        demonstrated strategy) are not shrunk. ``ridge=None`` instead learns the context
         path and adds a ``mean_weight`` loss pulling the decoded prior mean to the data.
         Same ``seed`` -> identical weights and outputs (torch RNG forked, nothing global touched).
         """
@@ -664,6 +673,7 @@ class ReactiveSkill:
                 codec.encode(x, context).reshape(n, s * d),
                 ridge,
                 w.reshape(-1),
+                free_cols,
             )
         config = {
             "kind": cls.kind,
