@@ -145,6 +145,9 @@ def table3_rows(execution: dict[str, Any]) -> list[list[Any]]:
                     _mm(pe.get("max"), 2),
                     _pct(r.get("paper_success_rate"))
                     + (f" of {r.get('paper_trials')}" if r.get("paper_trials") else ""),
+                    "-"
+                    if r.get("strategy") is None
+                    else f"{r['strategy']} ({(r.get('strategies') or [])[r['strategy']]} demos) of {len(r.get('strategies') or [])}",
                 ]
             )
     return rows
@@ -243,10 +246,11 @@ def plot_demos_vs_learned(dataset_dir: Path, model_dir: Path, out_png: Path) -> 
 
 
 def plot_rollout_timeline(
-    model_dir: Path, location: tuple[float, float, float], out_png: Path
+    model_dir: Path, location: tuple[float, float, float], out_png: Path, strategy: int = 0
 ) -> dict[str, float] | None:
-    """A rollout of the saved policy at ``location``: height and tilt over time, primitive bands and
-    per-primitive uncertainty (mm, spread of K samples). Returns the uncertainties, or None."""
+    """A rollout of the saved policy at ``location`` along demonstrated ``strategy``: height and tilt
+    over time, primitive bands and per-primitive uncertainty (mm, spread of K samples). Returns the
+    uncertainties, or None."""
     if not (model_dir / "policy.json").is_file():
         return None
     from hil.capture.demonstrator import STAND_POSITION
@@ -257,7 +261,7 @@ def plot_rollout_timeline(
     policy = HILPolicy.load(model_dir)
     task = Task(location=location, tile="2x2")
     # Roll out from the stand the skills were demonstrated at (as the execute stage does).
-    ro = policy.rollout(task, np.array([*STAND_POSITION, 0.0, 0.0, 0.0, 1.0]), seed=0)
+    ro = policy.rollout(task, np.array([*STAND_POSITION, 0.0, 0.0, 0.0, 1.0]), seed=0, strategy=strategy)
     plt = _plt()
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(8, 4.4), sharex=True)
     ax.plot(ro.t, ro.pose_world[:, 2], color="k", lw=1.2)
@@ -442,6 +446,7 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
                     "placement median (mm)",
                     "placement max (mm)",
                     "paper",
+                    "strategy",
                 ],
                 table3_rows(execution),
             )
@@ -451,9 +456,13 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
                 from hil.config import ExecuteParams
 
                 loc = tuple(ExecuteParams().locations["original"])
-                unc = plot_rollout_timeline(inp.models / name, loc, img / f"rollout_{name}.png")  # type: ignore[arg-type]
+                way = int(execution[name]["original"].get("strategy") or 0)
+                unc = plot_rollout_timeline(inp.models / name, loc, img / f"rollout_{name}.png", way)  # type: ignore[arg-type]
                 if unc is not None:
-                    parts.append(f"<h3>Rollout of the {name} policy: primitive timeline and uncertainty</h3>")
+                    parts.append(
+                        f"<h3>Rollout of the {name} policy (demonstrated strategy {way}, the one executed): "
+                        "primitive timeline and uncertainty</h3>"
+                    )
                     parts.append(f"<img src='img/rollout_{name}.png' alt='rollout timeline'>")
         parts.append("<h3>Failed trials</h3>")
         parts += failed_trials_html(failed_trials(inp.evals), img)

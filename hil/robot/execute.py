@@ -964,6 +964,8 @@ def run_execute(
                 "failures": summary["failures"],
                 "placement_error_m": summary["placement_error_m"],
                 "source": source["kind"],
+                "strategy": (source.get("strategy") or {}).get("strategy"),
+                "strategies": (source.get("strategy") or {}).get("strategies"),
                 "paper_success_rate": paper,
                 "paper_trials": PAPER_TRIALS if paper is not None else None,
             }
