@@ -230,7 +230,9 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
 
     def solve(q_start: Array | None) -> tuple[Any, Array, Array, NDArray[np.int64]]:
         T, t, key = T_all, t_all, np.arange(len(T_all))
-        traj = kin.ik_path(T, q_start, tol=robot.ik_tolerance_m, max_jump_rad=max_jump, rng=rng)
+        traj = kin.ik_path(
+            T, q_start, tol=robot.ik_tolerance_m, max_jump_rad=max_jump, rng=rng, max_failures=_MAX_FAILURES
+        )
         # A large joint step between two waypoints is either a fast swing (near the wrist
         # singularity A4 and A6 turn against each other while the tool barely moves) or a branch
         # switch. Put interpolated tool poses into the step and solve again: a swing becomes a
@@ -239,15 +241,22 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
             if not traj.jumps or traj.failed:
                 break
             T, t, key = _refine_steps(T, t, key, traj, max_jump)
-            traj = kin.ik_path(T, traj.q[0], tol=robot.ik_tolerance_m, max_jump_rad=max_jump, rng=rng)
+            traj = kin.ik_path(
+                T,
+                traj.q[0],
+                tol=robot.ik_tolerance_m,
+                max_jump_rad=max_jump,
+                rng=rng,
+                max_failures=_MAX_FAILURES,
+            )
         return traj, T, t, key
 
     traj, T_all, t_all, key = solve(None)
     # Near the wrist singularity A4 and A6 may have to turn through most of a circle; from one start
     # configuration that runs into a limit, from another with the same start pose (the wrist
-    # flipped, or a joint turned by 360 deg) it may not: try those.
-    if traj.failed:
-        for q0 in _turned_starts(kin, traj.q[0], robot.wrist_joint):
+    # flipped, or a joint turned by 360 deg) it may not: try those, when a limit is what failed.
+    if traj.failed and _limit_blocks(kin, T_all[traj.failed[0]], traj, robot, rng):
+        for q0 in _turned_starts(kin, traj.q[0], robot.wrist_joint)[:_MAX_STARTS]:
             alt = solve(q0)
             if len(alt[0].failed) < len(traj.failed):
                 traj, T_all, t_all, key = alt
@@ -273,9 +282,8 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
         plan.failed_at = int(i)
         k = int(key[: i + 1][key[: i + 1] >= 0][-1]) - (n_app - 1)  # index into the object path
         where = "approach" if i < grasp else ("retract" if i > release else str(path.primitive[k]))
-        plan.detail = (
-            f"{len(traj.failed)} waypoints without IK solution, first at {where} (t={t_all[i]:.2f} s)"
-        )
+        count = f"{len(traj.failed)}" if len(traj.failed) < _MAX_FAILURES else f">= {_MAX_FAILURES}"
+        plan.detail = f"{count} waypoints without IK solution, first at {where} (t={t_all[i]:.2f} s)"
         return plan
     if traj.jumps:
         plan.reason = UNREACHABLE
@@ -287,6 +295,15 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
 
 
 _REFINE_ROUNDS = 3
+_MAX_FAILURES = 5  # a plan stops at this many failed waypoints (it fails either way)
+_MAX_STARTS = 6  # other start configurations tried when a joint limit blocks the path
+
+
+def _limit_blocks(kin: Any, T: Array, traj: Any, robot: Any, rng: np.random.Generator | None) -> bool:
+    """Whether the first failed waypoint of ``traj`` (pose ``T``) is solvable with the limits lifted."""
+    i = traj.failed[0]
+    seed = traj.q[i - 1] if i else kin.seed
+    return bool(kin.ik(T, seed, tol=robot.ik_tolerance_m, respect_limits=False, restarts=6, rng=rng).success)
 
 
 def _turned_starts(kin: Any, q0: Array, wrist: int | None) -> list[Array]:

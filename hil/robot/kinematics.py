@@ -326,8 +326,13 @@ class Kinematics:
         max_jump_rad: float = math.radians(15.0),
         respect_limits: bool = True,
         rng: np.random.Generator | None = None,
+        max_failures: int | None = None,
     ) -> JointTrajectory:
         """IK along a TCP path ``(n, 4, 4)`` (or poses ``(n, 7)``), warm-started waypoint to waypoint.
+
+        ``max_failures``: stop solving after that many failed waypoints (the rest are reported
+        failed, unsolved); a planner that only needs to know that and where a path fails saves the
+        retries of every later waypoint.
 
         The first waypoint is seeded with ``q_start`` (default: :meth:`ik_global`, the solution closest
         to the nominal elbow-down seed); every later one with the previous solution, which keeps the
@@ -343,7 +348,11 @@ class Kinematics:
         residual = np.zeros(n)
         prev = self.seed if q_start is None else np.asarray(q_start, dtype=float)
         jumps: list[int] = []
+        n_failed = 0
         for i in range(n):
+            if max_failures is not None and n_failed >= max_failures:
+                q[i], residual[i] = prev, math.inf
+                continue
             # Warm starts need no restarts; a restart from a random seed could switch branch.
             if i == 0 and q_start is None and respect_limits:
                 r = self.ik_global(T[i], tol=tol, rng=rng)
@@ -356,6 +365,7 @@ class Kinematics:
                     T[i], prev, tol=tol, max_iter=200, restarts=2, respect_limits=respect_limits, rng=rng
                 )
             q[i], success[i], residual[i] = r.q, r.success, r.residual
+            n_failed += not r.success
             if i and r.success and float(np.max(np.abs(r.q - prev))) > max_jump_rad:
                 jumps.append(i)
             if r.success:
