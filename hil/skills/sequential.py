@@ -94,19 +94,41 @@ def _build_gru(n_in: int, hidden: int, n_out: int) -> Any:
 
 
 class SequentialSkill:
-    """GRU over (previous token one-hot, observation features) -> logits of the next token."""
+    """GRU over (previous token one-hot, observation features) -> logits of the next token.
+
+    A small ensemble: ``members`` GRUs trained alike from different seeds, their next-token
+    probabilities averaged (with a dozen demonstrations one GRU's decision boundary, e.g. where a
+    tile's offset calls for an ``adjust``, or when its tile count says "end", depends on its seed).
+    """
 
     kind = "gru"
 
     def __init__(
-        self, net: Any, vocab: list[str], feat_mean: Array, feat_std: Array, config: dict[str, Any]
+        self,
+        net: Any,
+        vocab: list[str],
+        feat_mean: Array,
+        feat_std: Array,
+        config: dict[str, Any],
     ) -> None:
-        self.net = net
+        self.nets: list[Any] = list(net) if isinstance(net, (list, tuple)) else [net]
         self.vocab = vocab
         self.feat_mean = np.asarray(feat_mean, dtype=float)
         self.feat_std = np.asarray(feat_std, dtype=float)
         self.config = config
         self.history: dict[str, list[float]] = {}
+
+    @property
+    def net(self) -> Any:
+        """The first member network."""
+        return self.nets[0]
+
+    def _proba(self, x: Any) -> Any:
+        """Mean over members of the softmax next-token probabilities ``(batch, steps, vocab)``."""
+        import torch
+
+        with torch.no_grad():
+            return torch.stack([torch.softmax(n(x), dim=-1) for n in self.nets]).mean(dim=0)
 
     @property
     def n_in_tokens(self) -> int:
@@ -136,6 +158,7 @@ class SequentialSkill:
         hidden: int = 32,
         lr: float = 1e-2,
         feature_noise: float = 0.2,
+        members: int = 3,
     ) -> SequentialSkill:
         """Train by teacher forcing (cross-entropy over every next-token position incl. END).
 
@@ -145,12 +168,15 @@ class SequentialSkill:
         with a dozen sequences the GRU otherwise keys on incidental feature values, e.g. a tile's
         sub-millimetre offset, instead of counting tiles in its history; small enough, about a quarter
         of a decade of the log10 offset, that a tile off by a few millimetres and one off by a
-        centimetre stay apart).
+        centimetre stay apart). ``members``: GRUs in the ensemble; member ``m`` is built and noised
+        from ``seed + 7919 m`` (member 0 from ``seed``).
         """
         import torch
 
         if not sequences:
             raise ValueError("no sequences to fit")
+        if members < 1:
+            raise ValueError(f"members must be >= 1, got {members}")
         feats = _features_for(sequences, features)
         allf = np.concatenate(feats, axis=0)
         mean = allf.mean(axis=0)
@@ -164,30 +190,34 @@ class SequentialSkill:
             "lr": float(lr),
             "n_feat": int(allf.shape[1]),
             "feature_noise": float(feature_noise),
+            "members": int(members),
         }
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            net = _build_gru(len(vocab) + allf.shape[1], hidden, len(vocab))
-        model = cls(net, vocab, mean, std, config)
+        nets = []
+        for m in range(members):
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed + 7919 * m)
+                nets.append(_build_gru(len(vocab) + allf.shape[1], hidden, len(vocab)))
+        model = cls(nets, vocab, mean, std, config)
         x, y, mask = model._batch(sequences, feats)
-        opt = torch.optim.Adam(net.parameters(), lr=lr)
-        gen = torch.Generator().manual_seed(seed + 1)
         n_tok = model.n_in_tokens
-        losses = []
-        for _ in range(epochs):
-            xi = x
-            if feature_noise > 0 and x.shape[2] > n_tok:
-                noise = torch.zeros_like(x)
-                noise[..., n_tok:] = feature_noise * torch.randn(x[..., n_tok:].shape, generator=gen)
-                xi = x + noise * mask[..., None]
-            logits = net(xi)
-            loss = torch.nn.functional.cross_entropy(logits[mask], y[mask])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(float(loss.detach()))
-        net.eval()
-        model.history = {"loss": losses}
+        losses = np.zeros(epochs)
+        for m, net in enumerate(nets):
+            opt = torch.optim.Adam(net.parameters(), lr=lr)
+            gen = torch.Generator().manual_seed(seed + 7919 * m + 1)
+            for e in range(epochs):
+                xi = x
+                if feature_noise > 0 and x.shape[2] > n_tok:
+                    noise = torch.zeros_like(x)
+                    noise[..., n_tok:] = feature_noise * torch.randn(x[..., n_tok:].shape, generator=gen)
+                    xi = x + noise * mask[..., None]
+                logits = net(xi)
+                loss = torch.nn.functional.cross_entropy(logits[mask], y[mask])
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                losses[e] += float(loss.detach()) / members
+            net.eval()
+        model.history = {"loss": losses.tolist()}  # mean over members, per epoch
         return model
 
     def _batch(self, sequences: Sequence[Sequence[str]], feats: list[Array]) -> tuple[Any, Any, Any]:
@@ -213,8 +243,7 @@ class SequentialSkill:
         if f.shape[1] != self.config["n_feat"]:
             raise ValueError(f"features must have {self.config['n_feat']} columns, got {f.shape[1]}")
         x = torch.as_tensor(self._inputs(history, f)[None], dtype=torch.float32)
-        with torch.no_grad():
-            p = torch.softmax(self.net(x)[0, -1], dim=0).double().numpy()
+        p = self._proba(x)[0, -1].double().numpy()
         return dict(zip(self.vocab, p.tolist(), strict=True))
 
     def predict_next(self, history: Sequence[str], features: ArrayLike | None = None) -> str:
@@ -226,17 +255,18 @@ class SequentialSkill:
         self, sequences: Sequence[Sequence[str]], features: Sequence[ArrayLike] | None = None
     ) -> float:
         """Share of next-token positions (incl. END) predicted right by teacher forcing, in [0, 1]."""
-        import torch
-
         feats = _features_for(sequences, features)
         x, y, mask = self._batch(sequences, feats)
-        with torch.no_grad():
-            pred = self.net(x).argmax(dim=-1)
+        pred = self._proba(x).argmax(dim=-1)
         return float((pred[mask] == y[mask]).double().mean())
 
     def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Arrays and JSON config to store the model (no pickle)."""
-        out = {f"net.{k}": v.detach().cpu().numpy().copy() for k, v in self.net.state_dict().items()}
+        out = {
+            f"net.{m}.{k}": v.detach().cpu().numpy().copy()
+            for m, net in enumerate(self.nets)
+            for k, v in net.state_dict().items()
+        }
         out["feat_mean"] = self.feat_mean
         out["feat_std"] = self.feat_std
         return out, {**self.config, "vocab": self.vocab}
@@ -249,13 +279,22 @@ class SequentialSkill:
         if config.get("kind") != cls.kind:
             raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
         vocab = list(config["vocab"])
-        net = _build_gru(len(vocab) + config["n_feat"], config["hidden"], len(vocab))
-        net.load_state_dict(
-            {k[4:]: torch.from_numpy(np.array(v)) for k, v in tensors.items() if k.startswith("net.")}
-        )
-        net.eval()
+        members = int(config.get("members", 0))  # 0: a single-GRU model stored before ensembles
+        nets = []
+        for m in range(max(members, 1)):
+            prefix = f"net.{m}." if members else "net."
+            net = _build_gru(len(vocab) + config["n_feat"], config["hidden"], len(vocab))
+            net.load_state_dict(
+                {
+                    k[len(prefix) :]: torch.from_numpy(np.array(v))
+                    for k, v in tensors.items()
+                    if k.startswith(prefix)
+                }
+            )
+            net.eval()
+            nets.append(net)
         cfg = {k: v for k, v in config.items() if k != "vocab"}
-        return cls(net, vocab, tensors["feat_mean"], tensors["feat_std"], cfg)
+        return cls(nets, vocab, tensors["feat_mean"], tensors["feat_std"], cfg)
 
     def save(self, directory: str | Path) -> None:
         """Write ``model.safetensors`` + ``model.json`` to ``directory``."""
