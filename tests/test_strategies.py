@@ -66,8 +66,12 @@ def test_skill_conditioned_on_the_strategy_generates_that_way_not_the_average() 
         trajs.append(start + s * (end - start))
         ctx.append(np.concatenate([start, one_hot(way, 2)]))
     trajs, ctx = np.array(trajs), np.array(ctx)
-    skill = ReactiveSkill.fit(trajs, ctx, epochs=150, seed=0, start_cols=(0, 1, 2), free_cols=(3, 4))
-    for way in (0, 1):
-        c = np.concatenate([np.zeros(3), one_hot(way, 2)])
-        end = skill.generate(c)[-1]
-        assert np.linalg.norm(end - ends[way]) < 0.05, (way, end)
+    # Also under the heaviest ridge on the other context columns: the one-hot is not shrunk with them.
+    for ridge in ("auto", 1e6):
+        skill = ReactiveSkill.fit(
+            trajs, ctx, epochs=150, seed=0, start_cols=(0, 1, 2), free_cols=(3, 4), ridge=ridge
+        )
+        for way in (0, 1):
+            c = np.concatenate([np.zeros(3), one_hot(way, 2)])
+            end = skill.generate(c)[-1]
+            assert np.linalg.norm(end - ends[way]) < 0.05, (ridge, way, end)

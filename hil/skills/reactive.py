@@ -476,19 +476,21 @@ def ridge_fit(
     minimum by less than a standard error of the paired per-demo differences (a context trend that
     a handful of demos supports only by chance is not taken).
     ``free`` context columns are group indicators (e.g. the demonstrated strategy's one-hot): like
-    the intercept they are (almost) not shrunk (a millionth of the penalty resolves their
+    the intercept they are (almost) not shrunk, whatever lambda (a fixed 1e-6 * n resolves their
     collinearity with the intercept).
     """
     n = c.shape[0]
     X = np.concatenate([c, np.ones((n, 1))], axis=1)
     pen = np.eye(X.shape[1])
     pen[-1, -1] = 0.0
+    fixed = np.zeros(X.shape[1])  # the free columns' own small penalty, whatever lambda
     for j in free:
-        pen[int(j), int(j)] = 1e-6
+        pen[int(j), int(j)] = 0.0
+        fixed[int(j)] = 1e-6
 
     def solve(lam: float) -> tuple[Array, Array]:
         """Slopes+intercept ``(n_ctx + 1, k)`` and the hat-matrix factor for lambda."""
-        A = X.T @ X + lam * n * pen + 1e-12 * np.eye(X.shape[1])
+        A = X.T @ X + lam * n * pen + n * np.diag(fixed) + 1e-12 * np.eye(X.shape[1])
         return np.linalg.solve(A, X.T @ y), np.linalg.solve(A, X.T)
 
     if ridge != "auto":
