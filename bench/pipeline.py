@@ -6,7 +6,8 @@ default local lake, MLflow in a local sqlite file, Prefect without a server), so
 data/ is untouched. The load average before and after is recorded: the machine may be shared.
 Target: `hil run` <= 5 minutes on this 2-core machine; the second `dvc repro` < 10 s.
 
-Run: ``.venv/bin/python bench/pipeline.py``; prints a table, writes ``bench/results/pipeline.json``.
+Run: ``.venv/bin/python bench/pipeline.py [--keep]``; prints a table, writes ``bench/results/pipeline.json``
+(``--keep`` leaves the run's project copy in place and prints where).
 """
 
 from __future__ import annotations
@@ -75,7 +76,10 @@ def main() -> None:
         train = json.loads((root / "data" / "metrics" / "train.json").read_text())
         calib = json.loads((root / "data" / "calibration" / "site-a.json").read_text())
     finally:
-        shutil.rmtree(root, ignore_errors=True)
+        if "--keep" in sys.argv:
+            print(f"kept the run's project copy at {root} (HIL_ROOT={root} bench/execute.py uses its models)")
+        else:
+            shutil.rmtree(root, ignore_errors=True)
 
     print(
         f"machine: {os.cpu_count()} cpus; load average (1/5/15 min) before {_load(load_before)}, after hil run {_load(load_after)}"
