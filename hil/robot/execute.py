@@ -199,12 +199,20 @@ def _linear_tcp(T_from: Array, dz: float, n: int) -> Array:
     return out
 
 
-def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Generator | None = None) -> Plan:
+def plan_path(
+    kin: Any,
+    path: ObjectPath,
+    ep: ExecuteParams,
+    rng: np.random.Generator | None = None,
+    q_start: Array | None = None,
+) -> Plan:
     """IK along approach (from below) + object path + retract (down); time-parameterised.
 
     ``kin`` is a :class:`hil.robot.kinematics.Kinematics`. Failed waypoints are diagnosed: if the same
     pose is solvable with the joint limits lifted, the reason is ``joint_limit``, else ``unreachable``;
-    a branch jump (no continuous motion on one branch) is ``unreachable`` too.
+    a branch jump (no continuous motion on one branch) is ``unreachable`` too. ``q_start``: joints
+    to start the IK from (e.g. those of a nearby path already planned), instead of the solution
+    closest to the nominal seed; if the path fails from there it is planned afresh.
     """
     from hil.geometry import pose_to_matrix
 
@@ -240,6 +248,8 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
         for _ in range(_REFINE_ROUNDS):
             if not traj.jumps or traj.failed:
                 break
+            # Waypoints before the first jump are unchanged by the refinement: reuse their solutions.
+            same = traj.jumps[0]
             T, t, key = _refine_steps(T, t, key, traj, max_jump)
             traj = kin.ik_path(
                 T,
@@ -248,10 +258,14 @@ def plan_path(kin: Any, path: ObjectPath, ep: ExecuteParams, rng: np.random.Gene
                 max_jump_rad=max_jump,
                 rng=rng,
                 max_failures=_MAX_FAILURES,
+                keep=traj,
+                keep_n=same,
             )
         return traj, T, t, key
 
-    traj, T_all, t_all, key = solve(None)
+    traj, T_all, t_all, key = solve(None if q_start is None else np.asarray(q_start, dtype=float))
+    if traj.failed and q_start is not None:
+        traj, T_all, t_all, key = solve(None)  # the hint did not carry over: start afresh
     # Near the wrist singularity A4 and A6 may have to turn through most of a circle; from one start
     # configuration that runs into a limit, from another with the same start pose (the wrist
     # flipped, or a joint turned by 360 deg) it may not: try those, when a limit is what failed.
@@ -379,6 +393,7 @@ class TrialSpec:
     pickup_pose: Array
     params: dict[str, Any]
     render_dir: str | None = None
+    q_start: list[float] | None = None  # IK start joints (from the strategy check's plan), or None
     key_frame: str | None = None  # PNG of the moment of failure (see key_frames)
     key_frame_t: float | None = None  # its simulation time (s); None = the final pose
 
@@ -440,7 +455,7 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     path, clear = clear_grid(path, task, params, ep.clearance_m)
     kin = _kinematics(params)
     rng = np.random.default_rng(spec.seed)
-    plan = plan_path(kin, path, ep, rng)
+    plan = plan_path(kin, path, ep, rng, spec.q_start)
     rec = TrialRecord(trial=spec.trial, seed=spec.seed, success=False, reason=plan.reason, detail=plan.detail)
     rec.wrist_singular_waypoints, rec.limit_margin_waypoints = plan.singular, plan.limit_hits
     rec.clearance_before_m, rec.clearance_after_m = clear["before_m"], clear["after_m"]
@@ -633,6 +648,7 @@ def trial_specs(
                 pickup_pose=pickup,
                 params=params.model_dump(mode="json"),
                 render_dir=str(render_dir) if render_dir is not None else None,
+                q_start=(getattr(make_path, "strategy", None) or {}).get("q_start"),
             )
         )
     return specs
@@ -836,13 +852,12 @@ def choose_strategy(policy: Any, task: Task, params: Params) -> dict[str, Any]:
     whose tile clears the grid in transit and whose links stay 1 cm from it (kinematic checks);
     if none passes all three, the one with the largest smallest margin.
 
-    Returns ``{strategy, strategies (demos per strategy), checks: [{strategy, plan, clearance_m,
-    robot_clearance_m}]}``.
+    Returns ``{strategy, strategies (demos per strategy), q_start, checks: [{strategy, plan,
+    clearance_m, robot_clearance_m, q_start}]}`` (``q_start``: the chosen plan's start joints, from
+    which every trial's IK starts).
     """
     counts = policy.strategies
     checks: list[dict[str, Any]] = []
-    if len(counts) == 1:
-        return {"strategy": 0, "strategies": counts, "checks": checks}
     ep = params.execute
     pickup = stand_pose(ep, task)
     kin = _kinematics(params)
@@ -863,10 +878,14 @@ def choose_strategy(policy: Any, task: Task, params: Params) -> dict[str, Any]:
                 "plan": plan.reason or "ok",
                 "clearance_m": clearance,
                 "robot_clearance_m": robot_clear,
+                # The start joints of this plan: trials of this strategy (a few mm and a latent
+                # sample away) start their IK from them, on the same branch and wrist turn.
+                "q_start": plan.q[0].tolist() if plan.reason is None else None,
             }
         )
-        if plan.reason is None and clearance >= 0.0 and robot_clear >= _ROBOT_MARGIN_M:
-            return {"strategy": way, "strategies": counts, "checks": checks}
+        ok = plan.reason is None and clearance >= 0.0 and robot_clear >= _ROBOT_MARGIN_M
+        if ok or len(counts) == 1:
+            return {"strategy": way, "strategies": counts, "checks": checks, "q_start": checks[-1]["q_start"]}
     best = max(
         checks,
         key=lambda c: (
@@ -875,7 +894,7 @@ def choose_strategy(policy: Any, task: Task, params: Params) -> dict[str, Any]:
             -c["strategy"],
         ),
     )
-    return {"strategy": best["strategy"], "strategies": counts, "checks": checks}
+    return {"strategy": best["strategy"], "strategies": counts, "checks": checks, "q_start": best["q_start"]}
 
 
 # The robot's own margin to the grid a strategy's mean path must keep (trials add their variation).

@@ -327,12 +327,15 @@ class Kinematics:
         respect_limits: bool = True,
         rng: np.random.Generator | None = None,
         max_failures: int | None = None,
+        keep: JointTrajectory | None = None,
+        keep_n: int = 0,
     ) -> JointTrajectory:
         """IK along a TCP path ``(n, 4, 4)`` (or poses ``(n, 7)``), warm-started waypoint to waypoint.
 
         ``max_failures``: stop solving after that many failed waypoints (the rest are reported
         failed, unsolved); a planner that only needs to know that and where a path fails saves the
-        retries of every later waypoint.
+        retries of every later waypoint. ``keep``/``keep_n``: the first ``keep_n`` waypoints are the
+        same poses as in an earlier solve ``keep``; its solutions are reused, not solved again.
 
         The first waypoint is seeded with ``q_start`` (default: :meth:`ik_global`, the solution closest
         to the nominal elbow-down seed); every later one with the previous solution, which keeps the
@@ -350,6 +353,14 @@ class Kinematics:
         jumps: list[int] = []
         n_failed = 0
         for i in range(n):
+            if keep is not None and i < keep_n:
+                q[i], success[i], residual[i] = keep.q[i], keep.success[i], keep.residual[i]
+                n_failed += not success[i]
+                if i and success[i] and float(np.max(np.abs(q[i] - prev))) > max_jump_rad:
+                    jumps.append(i)
+                if success[i]:
+                    prev = q[i]
+                continue
             if max_failures is not None and n_failed >= max_failures:
                 q[i], residual[i] = prev, math.inf
                 continue
