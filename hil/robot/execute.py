@@ -167,6 +167,14 @@ def smooth_path(path: ObjectPath, cfg: TrajectoryParams) -> ObjectPath:
     return ObjectPath(path.t, smooth(path.t, path.pose_world, cfg), path.primitive)
 
 
+def control_path(path: ObjectPath, params: Params) -> ObjectPath:
+    """``path`` as the robot executes it: smoothed (unless ``trajectory.filter: none``), then
+    resampled at ``execute.control_rate_hz``."""
+    if params.trajectory.filter != "none":
+        path = smooth_path(path, params.trajectory)
+    return path.resample(params.execute.control_rate_hz)
+
+
 # ---------------------------------------------------------------------------------- planning
 @dataclass
 class Plan:
@@ -269,13 +277,17 @@ def plan_path(
     # Near the wrist singularity A4 and A6 may have to turn through most of a circle; from one start
     # configuration that runs into a limit, from another with the same start pose (the wrist
     # flipped, or a joint turned by 360 deg) it may not: try those, when a limit is what failed.
-    if traj.failed and _limit_blocks(kin, T_all[traj.failed[0]], traj, robot, rng):
+    blocked = bool(traj.failed) and _limit_blocks(kin, T_all, traj, robot, rng)
+    if blocked:
+        first = traj
         for q0 in _turned_starts(kin, traj.q[0], robot.wrist_joint)[:_MAX_STARTS]:
             alt = solve(q0)
             if len(alt[0].failed) < len(traj.failed):
                 traj, T_all, t_all, key = alt
             if not traj.failed:
                 break
+        if traj.failed and traj is not first:
+            blocked = _limit_blocks(kin, T_all, traj, robot, rng)
     grasp, transit_end, release = (int(np.flatnonzero(key == k)[0]) for k in (grasp, transit_end, release))
     plan = Plan(
         q=traj.q,
@@ -290,9 +302,7 @@ def plan_path(
     )
     if traj.failed:
         i = traj.failed[0]
-        seed = traj.q[i - 1] if i else kin.seed
-        free = kin.ik(T_all[i], seed, tol=robot.ik_tolerance_m, respect_limits=False, restarts=6, rng=rng)
-        plan.reason = JOINT_LIMIT if free.success else UNREACHABLE
+        plan.reason = JOINT_LIMIT if blocked else UNREACHABLE
         plan.failed_at = int(i)
         k = int(key[: i + 1][key[: i + 1] >= 0][-1]) - (n_app - 1)  # index into the object path
         where = "approach" if i < grasp else ("retract" if i > release else str(path.primitive[k]))
@@ -314,10 +324,12 @@ _MAX_STARTS = 6  # other start configurations tried when a joint limit blocks th
 
 
 def _limit_blocks(kin: Any, T: Array, traj: Any, robot: Any, rng: np.random.Generator | None) -> bool:
-    """Whether the first failed waypoint of ``traj`` (pose ``T``) is solvable with the limits lifted."""
+    """Whether the first failed waypoint of ``traj`` (of the TCP path ``T``) is solvable with the joint
+    limits lifted: a limit, not the reach, is what fails there."""
     i = traj.failed[0]
     seed = traj.q[i - 1] if i else kin.seed
-    return bool(kin.ik(T, seed, tol=robot.ik_tolerance_m, respect_limits=False, restarts=6, rng=rng).success)
+    free = kin.ik(T[i], seed, tol=robot.ik_tolerance_m, respect_limits=False, restarts=6, rng=rng)
+    return bool(free.success)
 
 
 def _turned_starts(kin: Any, q0: Array, wrist: int | None) -> list[Array]:
@@ -452,37 +464,41 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     ep = params.execute
     task = Task.from_dict(spec.task)
     path = ObjectPath(spec.path_t, spec.path_pose, np.asarray(spec.path_primitive))
-    path, clear = clear_grid(path, task, params, ep.clearance_m)
-    kin = _kinematics(params)
-    rng = np.random.default_rng(spec.seed)
-    plan = plan_path(kin, path, ep, rng, spec.q_start)
-    rec = TrialRecord(trial=spec.trial, seed=spec.seed, success=False, reason=plan.reason, detail=plan.detail)
-    rec.wrist_singular_waypoints, rec.limit_margin_waypoints = plan.singular, plan.limit_hits
-    rec.clearance_before_m, rec.clearance_after_m = clear["before_m"], clear["after_m"]
-    rec.clearance_shift_m = clear["max_shift_m"]
-    if plan.reason is not None:
-        if spec.key_frame:
-            _plan_failure_frame(spec, task, ep, plan)
-        rec.wall_s = time.perf_counter() - wall0
-        return rec
-    jerk = joint_jerk(plan.q, plan.t)
-    rec.jerk_rms, rec.jerk_max, rec.stretched_segments = jerk["rms"], jerk["max"], plan.stretched
-    rec.duration_s = float(plan.t[-1] - plan.t[0])
-    snapshots: dict[int, Path] = {}
-    if spec.render_dir:
-        d = Path(spec.render_dir)
-        ins = path.first("insert")
-        lvl = path.first("level")
-        snapshots = {plan.grasp: d / f"trial{spec.trial:03d}_0_grasp.png"}
-        if ins is not None:
-            snapshots[plan.grasp + ins] = d / f"trial{spec.trial:03d}_1_insert.png"
-        if lvl is not None:
-            snapshots[plan.grasp + lvl] = d / f"trial{spec.trial:03d}_2_level.png"
-        snapshots[plan.release] = d / f"trial{spec.trial:03d}_3_release.png"
-    if spec.key_frame and spec.key_frame_t is not None:
-        k = int(np.searchsorted(plan.t - plan.t[0], spec.key_frame_t, side="right")) - 1
-        snapshots[max(k, 0)] = Path(spec.key_frame)
+    # One scene per trial: the grid-clearance checks of the path use it before it runs the plan.
     with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
+        path, clear = clear_grid(path, task, params, ep.clearance_m, scene=scene)
+        scene.place_tile(np.asarray(spec.pickup_pose, dtype=float))  # the clearance checks moved it
+        kin = _kinematics(params)
+        rng = np.random.default_rng(spec.seed)
+        plan = plan_path(kin, path, ep, rng, spec.q_start)
+        rec = TrialRecord(
+            trial=spec.trial, seed=spec.seed, success=False, reason=plan.reason, detail=plan.detail
+        )
+        rec.wrist_singular_waypoints, rec.limit_margin_waypoints = plan.singular, plan.limit_hits
+        rec.clearance_before_m, rec.clearance_after_m = clear["before_m"], clear["after_m"]
+        rec.clearance_shift_m = clear["max_shift_m"]
+        if plan.reason is not None:
+            if spec.key_frame:
+                _plan_failure_frame(spec, task, ep, plan)
+            rec.wall_s = time.perf_counter() - wall0
+            return rec
+        jerk = joint_jerk(plan.q, plan.t)
+        rec.jerk_rms, rec.jerk_max, rec.stretched_segments = jerk["rms"], jerk["max"], plan.stretched
+        rec.duration_s = float(plan.t[-1] - plan.t[0])
+        snapshots: dict[int, Path] = {}
+        if spec.render_dir:
+            d = Path(spec.render_dir)
+            ins = path.first("insert")
+            lvl = path.first("level")
+            snapshots = {plan.grasp: d / f"trial{spec.trial:03d}_0_grasp.png"}
+            if ins is not None:
+                snapshots[plan.grasp + ins] = d / f"trial{spec.trial:03d}_1_insert.png"
+            if lvl is not None:
+                snapshots[plan.grasp + lvl] = d / f"trial{spec.trial:03d}_2_level.png"
+            snapshots[plan.release] = d / f"trial{spec.trial:03d}_3_release.png"
+        if spec.key_frame and spec.key_frame_t is not None:
+            k = int(np.searchsorted(plan.t - plan.t[0], spec.key_frame_t, side="right")) - 1
+            snapshots[max(k, 0)] = Path(spec.key_frame)
         res = scene.execute(
             plan.q,
             plan.t,
@@ -633,10 +649,7 @@ def trial_specs(
         pickup = stand_pose(ep, task, off, yaw=math.radians(float(rng.normal(0.0, 1.0))))
         trial_seed = int(rng.integers(0, 2**31 - 1))
         path = make_path(pickup, trial_seed).held()
-        path = offset_after_pickup(path, rng.normal(0.0, ep.calibration_noise_m, 3))
-        if params.trajectory.filter != "none":
-            path = smooth_path(path, params.trajectory)
-        path = path.resample(ep.control_rate_hz)
+        path = control_path(offset_after_pickup(path, rng.normal(0.0, ep.calibration_noise_m, 3)), params)
         specs.append(
             TrialSpec(
                 trial=i,
@@ -745,18 +758,23 @@ def _policy_path(
     return retarget_start(learned.held(), pickup)
 
 
-def transit_clearance(path: ObjectPath, task: Task, params: Params, every: int = 2) -> float:
+def transit_clearance(
+    path: ObjectPath, task: Task, params: Params, every: int = 2, scene: CeilingScene | None = None
+) -> float:
     """Smallest tile-to-grid distance (m, negative = penetration) over ``path`` before ``lower``
-    (kinematic: the tile box against the T-bar boxes, pybullet closest points)."""
+    (kinematic: the tile box against the T-bar boxes, pybullet closest points; in ``scene`` if
+    given, whose tile it moves, else in a scene of its own)."""
+    if scene is None:
+        with CeilingScene(task, params.execute.robot, None) as own:
+            return transit_clearance(path, task, params, every, own)
     end = path.first("lower")
     poses = path.pose_world[: end if end is not None else len(path.t)][::every]
-    with CeilingScene(task, params.execute.robot, None) as scene:
-        p, c = scene.p, scene.client
-        best = math.inf
-        for pose in poses:
-            scene.place_tile(pose)
-            for cp in p.getClosestPoints(scene.tile, scene.grid, 0.05, physicsClientId=c):
-                best = min(best, float(cp[8]))
+    p, c = scene.p, scene.client
+    best = math.inf
+    for pose in poses:
+        scene.place_tile(pose)
+        for cp in p.getClosestPoints(scene.tile, scene.grid, 0.05, physicsClientId=c):
+            best = min(best, float(cp[8]))
     return best if math.isfinite(best) else 0.05
 
 
@@ -770,6 +788,7 @@ def clear_grid(
     margin_m: float,
     rounds: int = 6,
     max_shift_m: float = 0.03,
+    scene: CeilingScene | None = None,
 ) -> tuple[ObjectPath, dict[str, float]]:
     """Move the tile's path out of the T-bars where it passes closer than ``margin_m`` (m).
 
@@ -782,11 +801,15 @@ def clear_grid(
     a push next to them fades out within 0.45 s into them.
     A path that would need a push of more than ``max_shift_m``, or that ends no clearer, is
     returned unchanged. Returns the path and ``{before_m, after_m, max_shift_m}`` (smallest
-    clearance, largest push).
+    clearance, largest push). The checks move the tile of ``scene`` if given (else of a scene of
+    their own): put it back before simulating.
     """
     idx = np.flatnonzero(np.isin(path.primitive, _CLEAR_PRIMITIVES))
     if margin_m <= 0 or len(idx) == 0:
         return path, {"before_m": math.nan, "after_m": math.nan, "max_shift_m": 0.0}
+    if scene is None:
+        with CeilingScene(task, params.execute.robot, None) as own:
+            return clear_grid(path, task, params, margin_m, rounds, max_shift_m, own)
     dt = float(np.median(np.diff(path.t)))
     sigma = max(1.0, 0.15 / dt)
     k = np.arange(-math.ceil(3 * sigma), math.ceil(3 * sigma) + 1)
@@ -795,44 +818,43 @@ def clear_grid(
     pose = path.pose_world.copy()
     shift = np.zeros((len(path.t), 3))
     before = after = math.inf
-    with CeilingScene(task, params.execute.robot, None) as scene:
-        p, c = scene.p, scene.client
+    p, c = scene.p, scene.client
 
-        def pushes() -> tuple[Array, float]:
-            need = np.zeros((len(path.t), 3))
-            worst = math.inf
-            for i in idx:
-                scene.place_tile(pose[i] + np.r_[shift[i], 0, 0, 0, 0])
-                cps = p.getClosestPoints(scene.tile, scene.grid, margin_m, physicsClientId=c)
-                if not cps:
-                    continue
-                # The deepest point only (box-box pairs report several points of one touch).
-                cp = min(cps, key=lambda q: q[8])
-                worst = min(worst, float(cp[8]))
-                n = np.asarray(cp[7], dtype=float)  # on the grid (B), pointing to the tile (A)
-                need[i] = (margin_m - float(cp[8])) * n
-            return need, worst
+    def pushes() -> tuple[Array, float]:
+        need = np.zeros((len(path.t), 3))
+        worst = math.inf
+        for i in idx:
+            scene.place_tile(pose[i] + np.r_[shift[i], 0, 0, 0, 0])
+            cps = p.getClosestPoints(scene.tile, scene.grid, margin_m, physicsClientId=c)
+            if not cps:
+                continue
+            # The deepest point only (box-box pairs report several points of one touch).
+            cp = min(cps, key=lambda q: q[8])
+            worst = min(worst, float(cp[8]))
+            n = np.asarray(cp[7], dtype=float)  # on the grid (B), pointing to the tile (A)
+            need[i] = (margin_m - float(cp[8])) * n
+        return need, worst
 
-        for r in range(rounds + 1):
-            need, worst = pushes()
-            if r == 0:
-                before = worst
-            after = worst
-            if r == rounds or not np.any(need):
-                break
-            # Spread each push over its neighbours (max over the kernel, so pushes never shrink).
-            spread = np.zeros_like(need)
-            for j, w in zip(k, kernel, strict=True):
-                rolled = np.roll(need, j, axis=0)
-                if j > 0:
-                    rolled[:j] = 0
-                elif j < 0:
-                    rolled[j:] = 0
-                bigger = np.linalg.norm(w * rolled, axis=1) > np.linalg.norm(spread, axis=1)
-                spread[bigger] = w * rolled[bigger]
-            shift += spread
-            if np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
-                break  # wedged: more than a small correction would be a different path
+    for r in range(rounds + 1):
+        need, worst = pushes()
+        if r == 0:
+            before = worst
+        after = worst
+        if r == rounds or not np.any(need):
+            break
+        # Spread each push over its neighbours (max over the kernel, so pushes never shrink).
+        spread = np.zeros_like(need)
+        for j, w in zip(k, kernel, strict=True):
+            rolled = np.roll(need, j, axis=0)
+            if j > 0:
+                rolled[:j] = 0
+            elif j < 0:
+                rolled[j:] = 0
+            bigger = np.linalg.norm(w * rolled, axis=1) > np.linalg.norm(spread, axis=1)
+            spread[bigger] = w * rolled[bigger]
+        shift += spread
+        if np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
+            break  # wedged: more than a small correction would be a different path
     if not after >= min(before, 0.0) or np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
         # Never hand on a path made worse, or moved further than a small correction.
         return path, {"before_m": before, "after_m": before, "max_shift_m": 0.0}
@@ -861,31 +883,33 @@ def choose_strategy(policy: Any, task: Task, params: Params) -> dict[str, Any]:
     ep = params.execute
     pickup = stand_pose(ep, task)
     kin = _kinematics(params)
-    for way in range(len(counts)):
-        path = _policy_path(policy, task, pickup, ep.seed, way, sample=False)
-        if params.trajectory.filter != "none":
-            path = smooth_path(path, params.trajectory)
-        path = path.resample(ep.control_rate_hz)
-        plan = plan_path(kin, path, ep, np.random.default_rng(ep.seed))
-        clearance = transit_clearance(path, task, params)
-        robot_clear = math.nan
-        if plan.reason is None:
-            with CeilingScene(task, ep.robot, None) as scene:
+    with CeilingScene(task, ep.robot, None) as scene:
+        for way in range(len(counts)):
+            path = control_path(_policy_path(policy, task, pickup, ep.seed, way, sample=False), params)
+            plan = plan_path(kin, path, ep, np.random.default_rng(ep.seed))
+            clearance = transit_clearance(path, task, params, scene=scene)
+            robot_clear = math.nan
+            if plan.reason is None:
                 robot_clear = scene.robot_grid_clearance(plan.q[:: max(1, len(plan.q) // 400)])[0]
-        checks.append(
-            {
-                "strategy": way,
-                "plan": plan.reason or "ok",
-                "clearance_m": clearance,
-                "robot_clearance_m": robot_clear,
-                # The start joints of this plan: trials of this strategy (a few mm and a latent
-                # sample away) start their IK from them, on the same branch and wrist turn.
-                "q_start": plan.q[0].tolist() if plan.reason is None else None,
-            }
-        )
-        ok = plan.reason is None and clearance >= 0.0 and robot_clear >= _ROBOT_MARGIN_M
-        if ok or len(counts) == 1:
-            return {"strategy": way, "strategies": counts, "checks": checks, "q_start": checks[-1]["q_start"]}
+            checks.append(
+                {
+                    "strategy": way,
+                    "plan": plan.reason or "ok",
+                    "clearance_m": clearance,
+                    "robot_clearance_m": robot_clear,
+                    # The start joints of this plan: trials of this strategy (a few mm and a latent
+                    # sample away) start their IK from them, on the same branch and wrist turn.
+                    "q_start": plan.q[0].tolist() if plan.reason is None else None,
+                }
+            )
+            ok = plan.reason is None and clearance >= 0.0 and robot_clear >= _ROBOT_MARGIN_M
+            if ok or len(counts) == 1:
+                return {
+                    "strategy": way,
+                    "strategies": counts,
+                    "checks": checks,
+                    "q_start": checks[-1]["q_start"],
+                }
     best = max(
         checks,
         key=lambda c: (

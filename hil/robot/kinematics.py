@@ -355,32 +355,27 @@ class Kinematics:
         for i in range(n):
             if keep is not None and i < keep_n:
                 q[i], success[i], residual[i] = keep.q[i], keep.success[i], keep.residual[i]
-                n_failed += not success[i]
-                if i and success[i] and float(np.max(np.abs(q[i] - prev))) > max_jump_rad:
-                    jumps.append(i)
-                if success[i]:
-                    prev = q[i]
-                continue
-            if max_failures is not None and n_failed >= max_failures:
+            elif max_failures is not None and n_failed >= max_failures:
                 q[i], residual[i] = prev, math.inf
                 continue
-            # Warm starts need no restarts; a restart from a random seed could switch branch.
-            if i == 0 and q_start is None and respect_limits:
-                r = self.ik_global(T[i], tol=tol, rng=rng)
             else:
-                r = self.ik(
-                    T[i], prev, tol=tol, restarts=0 if i else 4, respect_limits=respect_limits, rng=rng
-                )
-            if not r.success and i:
-                r = self.ik(
-                    T[i], prev, tol=tol, max_iter=200, restarts=2, respect_limits=respect_limits, rng=rng
-                )
-            q[i], success[i], residual[i] = r.q, r.success, r.residual
-            n_failed += not r.success
-            if i and r.success and float(np.max(np.abs(r.q - prev))) > max_jump_rad:
+                # Warm starts need no restarts; a restart from a random seed could switch branch.
+                if i == 0 and q_start is None and respect_limits:
+                    r = self.ik_global(T[i], tol=tol, rng=rng)
+                else:
+                    r = self.ik(
+                        T[i], prev, tol=tol, restarts=0 if i else 4, respect_limits=respect_limits, rng=rng
+                    )
+                if not r.success and i:
+                    r = self.ik(
+                        T[i], prev, tol=tol, max_iter=200, restarts=2, respect_limits=respect_limits, rng=rng
+                    )
+                q[i], success[i], residual[i] = r.q, r.success, r.residual
+            n_failed += not success[i]
+            if i and success[i] and float(np.max(np.abs(q[i] - prev))) > max_jump_rad:
                 jumps.append(i)
-            if r.success:
-                prev = r.q
+            if success[i]:
+                prev = q[i]
         m = self.limit_margin_rad
         near = np.any((q <= self.lower + m) | (q >= self.upper - m), axis=1)
         singular: list[int] = []
