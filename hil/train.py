@@ -419,12 +419,10 @@ def train_policy(
     durations = {n: float(np.mean(d.durations)) for n, d in ds.primitives.items()}
     # The mean trajectories (trajectories.csv) are those of the most demonstrated strategy (0).
     main = [i for i, k in ds.strategies.items() if k == 0]
-    mean_ctx = {
-        n: d.context[np.isin(d.demo_ids, main) if np.isin(d.demo_ids, main).any() else slice(None)]
-        .mean(axis=0)
-        .tolist()
-        for n, d in ds.primitives.items()
-    }
+    mean_ctx = {}
+    for n, d in ds.primitives.items():
+        of_main = np.isin(d.demo_ids, main)
+        mean_ctx[n] = d.context[of_main if of_main.any() else slice(None)].mean(axis=0).tolist()
     counts = [sum(k == s for k in ds.strategies.values()) for s in range(ds.n_strategies)]
     max_len = 2 * max(len(s) for s in ds.sequences) + 2
     policy = HILPolicy(

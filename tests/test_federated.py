@@ -257,6 +257,15 @@ def _cal_dir(lake: dict[str, Any], key: str, arts: dict[str, dict[str, Any]]) ->
     return d
 
 
+def _identity_cal_dir(lake: dict[str, Any], name: str, sites: Any) -> Path:
+    """Identity calibrations for ``sites`` (the noise-free truth goes through them unchanged)."""
+    return _cal_dir(
+        lake,
+        name,
+        {s: {"id": f"identity-{s}", "method": "robust", "T_world_dtec": np.eye(4).tolist()} for s in sites},
+    )
+
+
 def _d3_segments(lake: dict[str, Any], key: str, ing: Path, cal: Path) -> pd.DataFrame:
     out = lake["root"] / "out" / f"D3-{key}"
     summary = run_assemble(PARAMS, "D3", out, ing, cal, store=lake["store"])
@@ -295,11 +304,7 @@ def test_assembly_applies_the_calibration_correction(lake: dict[str, Any]) -> No
         "rigid",
         {s: {**a, "id": a["id"] + "-rigid", "method": "robust", "correction": None} for s, a in arts.items()},
     )
-    identity = _cal_dir(
-        lake,
-        "identity",
-        {s: {"id": f"identity-{s}", "method": "robust", "T_world_dtec": np.eye(4).tolist()} for s in arts},
-    )
+    identity = _identity_cal_dir(lake, "identity", arts)
     segs = {
         "corr": _d3_segments(lake, "corr", lake["ing"], lake["cal"]),
         "rigid": _d3_segments(lake, "rigid", lake["ing"], rigid),
@@ -315,11 +320,7 @@ def test_each_site_is_calibrated_with_its_own_room(lake: dict[str, Any]) -> None
     # calibration the pipeline used to make), measured against their noise-free ground truth.
     arts = {p.stem: json.loads(p.read_text()) for p in lake["cal"].glob("*.json")}
     borrowed = _cal_dir(lake, "borrowed", {"site-a": arts["site-a"], "site-b": arts["site-a"]})
-    identity = _cal_dir(
-        lake,
-        "identity-b",
-        {s: {"id": f"identity-{s}", "method": "robust", "T_world_dtec": np.eye(4).tolist()} for s in arts},
-    )
+    identity = _identity_cal_dir(lake, "identity-b", arts)
     segs = {
         "own": _d3_segments(lake, "own", lake["ing"], lake["cal"]),
         "borrowed": _d3_segments(lake, "borrowed", lake["ing"], borrowed),
