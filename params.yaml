@@ -104,6 +104,7 @@ execute:
   approach_m: 0.12         # tool comes up to the tile from below, and retracts, this far
   approach_s: 1.0
   clearance_m: 0.003        # the tile's path is pushed this far clear of the T-bars in tilt/insert/level (0 = off)
+  draws: 3                  # latent samples per policy trial: one the arm cannot plan, or whose tile still touches the grid, is replaced before anything moves (1 = never)
   robot:
     urdf: null             # null = the shipped KUKA KR120 R2500 PRO
     base: [3.6, -0.6, 0.0]  # 1.8-1.9 m from the cells: elbow low and forearm clear of the grid; at (3.2, 0.7) the wrist/forearm hit it

@@ -35,7 +35,7 @@ def main() -> None:
         f"Table 3 equivalent: {trials} trials per cell, {params.execute.workers} workers, {wall:.1f} s total"
     )
     print(
-        f"{'dataset':<8}{'location':<10}{'source':<8}{'success':>9}{'ci95':>16}{'paper':>8}  failures (non-zero)  median err mm"
+        f"{'dataset':<8}{'location':<10}{'source':<8}{'success':>9}{'ci95':>16}{'paper':>8}  failures (non-zero)  median err mm  redrawn"
     )
     for name, locs in table.items():
         for loc, r in locs.items():
@@ -45,7 +45,7 @@ def main() -> None:
             ci = f"[{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]%"
             print(
                 f"{name:<8}{loc:<10}{r['source']:<8}{100 * r['success_rate']:>8.0f}%{ci:>16}{paper:>8}  {fails:<20} "
-                f"{'-' if med is None else f'{1000 * med:.2f}'}"
+                f"{'-' if med is None else f'{1000 * med:.2f}':>13}  {r.get('redrawn', '-')}"
             )
     print(
         f"wall time per trial (incl. process start-up, {params.execute.workers} workers): {per_trial:.2f} s"

@@ -148,6 +148,8 @@ def table3_rows(execution: dict[str, Any]) -> list[list[Any]]:
                     "-"
                     if r.get("strategy") is None
                     else f"{r['strategy']} ({(r.get('strategies') or [])[r['strategy']]} demos) of {len(r.get('strategies') or [])}",
+                    # Trials whose first latent sample the robot rejected (kinematic checks) and redrew.
+                    r.get("redrawn", "-"),
                 ]
             )
     return rows
@@ -447,6 +449,7 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
                     "placement max (mm)",
                     "paper",
                     "strategy",
+                    "redrawn",
                 ],
                 table3_rows(execution),
             )

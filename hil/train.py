@@ -274,7 +274,12 @@ def _heldout_fit(
     preds = {"nearest_demo": data.trajs[train][np.argmin(d, axis=1)]}
     curve = None
     for kind in kinds:
-        extra = {"val": (xt, ct)} if kind == "vae" and val else {}
+        extra: dict[str, Any] = {"val": (xt, ct)} if kind == "vae" and val else {}
+        if kind == "vae" and not val:
+            # The VAE's prediction is its prior mean, which its centred decoder maps exactly to the
+            # closed-form context trend whatever the network weights: only the fold that records
+            # the validation curve trains the network (the others would give the same numbers).
+            extra["epochs"] = 0
         model = fit_model(kind, data, np.flatnonzero(train), tp, **extra)
         preds[kind] = model.generate(ct)
         if kind == "vae" and val:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import socket
@@ -95,3 +96,9 @@ def real_bags(shared_dir: Path) -> Path:
     if not d.is_dir():
         pytest.skip(f"no real bags at {d}")
     return d
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    # Prefect's temporary API server logs its shutdown at interpreter exit, after pytest has closed
+    # the captured streams; without this, logging prints a "Logging error" traceback for it.
+    logging.raiseExceptions = False

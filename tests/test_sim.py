@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -120,3 +122,19 @@ def test_out_of_reach_path_is_unreachable_not_a_crash(params: Params, kin: Kinem
     assert "without IK solution" in plan.detail
     task = Task(location=(8.7, 9.3, 2.0))
     assert ex.replay_admissible(poses, task, params) is False
+
+
+def test_an_unplannable_sample_is_replaced_by_the_next_before_anything_moves(params: Params) -> None:
+    """A trial whose first latent sample the arm cannot plan executes its next sample instead, and
+    says so (draws, rejected); with no further sample the trial stays unreachable."""
+    task = Task(location=ORIGINAL_LOCATION)
+    good = ex.trial_specs(params, task, ex.replay_source(params, task, "sim:0"), 1, 0)[0]
+    far = good.path_pose.copy()
+    far[len(far) // 2 :, :2] += 5.0  # the second half of the path is 5 m out of reach
+    bad = (good.path_t, far, good.path_primitive)
+    spec = replace(good, path_pose=far, redraws=[(good.path_t, good.path_pose, good.path_primitive)])
+    rec = ex.run_trial(spec)
+    assert rec.success, (rec.reason, rec.detail)
+    assert rec.draws == 2 and len(rec.rejected) == 1 and rec.rejected[0].startswith(UNREACHABLE)
+    alone = ex.run_trial(replace(good, path_pose=bad[1]))
+    assert alone.reason == UNREACHABLE and alone.draws == 1 and alone.rejected == []

@@ -408,6 +408,9 @@ class TrialSpec:
     q_start: list[float] | None = None  # IK start joints (from the strategy check's plan), or None
     key_frame: str | None = None  # PNG of the moment of failure (see key_frames)
     key_frame_t: float | None = None  # its simulation time (s); None = the final pose
+    # Further latent samples of the same trial (t, pose, primitive), tried in order when the path
+    # before them cannot be planned or still touches the grid (see execute.draws).
+    redraws: list[tuple[Array, Array, list[str]]] = field(default_factory=list)
 
 
 @dataclass
@@ -440,6 +443,8 @@ class TrialRecord:
     clearance_after_m: float | None = None  # ... after clear_grid
     clearance_shift_m: float = 0.0  # the largest push clear_grid made
     first_contact_t: float | None = None  # simulation time (s) of the first robot-grid contact
+    draws: int = 1  # latent samples drawn: the last one was executed (or failed to plan)
+    rejected: list[str] = field(default_factory=list)  # why each earlier sample was not executed
 
 
 # One kinematic model per worker process: loading the URDF costs more than a trial's IK.
@@ -463,17 +468,29 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     params = Params.model_validate(spec.params)
     ep = params.execute
     task = Task.from_dict(spec.task)
-    path = ObjectPath(spec.path_t, spec.path_pose, np.asarray(spec.path_primitive))
+    candidates = [(spec.path_t, spec.path_pose, spec.path_primitive), *spec.redraws]
+    rejected: list[str] = []
     # One scene per trial: the grid-clearance checks of the path use it before it runs the plan.
     with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
-        path, clear = clear_grid(path, task, params, ep.clearance_m, scene=scene)
-        scene.place_tile(np.asarray(spec.pickup_pose, dtype=float))  # the clearance checks moved it
         kin = _kinematics(params)
-        rng = np.random.default_rng(spec.seed)
-        plan = plan_path(kin, path, ep, rng, spec.q_start)
+        for draw, (t, pose, prim) in enumerate(candidates):
+            path = ObjectPath(np.asarray(t), np.asarray(pose), np.asarray(prim))
+            path, clear = clear_grid(path, task, params, ep.clearance_m, scene=scene)
+            rng = np.random.default_rng(spec.seed + draw)
+            plan = plan_path(kin, path, ep, rng, spec.q_start)
+            # What the robot checks before it moves: the arm can plan the path, and the tile's
+            # path clears the grid (kinematic, see clear_grid); otherwise the next sample, if any.
+            why = plan.reason or ("tile_grid_clearance" if clear["after_m"] < 0 else None)
+            if why is None or draw == len(candidates) - 1:
+                break
+            rejected.append(
+                f"{why}: {plan.detail}" if plan.reason else f"{why}: {1000 * clear['after_m']:.1f} mm"
+            )
+        scene.place_tile(np.asarray(spec.pickup_pose, dtype=float))  # the clearance checks moved it
         rec = TrialRecord(
             trial=spec.trial, seed=spec.seed, success=False, reason=plan.reason, detail=plan.detail
         )
+        rec.draws, rec.rejected = len(rejected) + 1, rejected
         rec.wrist_singular_waypoints, rec.limit_margin_waypoints = plan.singular, plan.limit_hits
         rec.clearance_before_m, rec.clearance_after_m = clear["before_m"], clear["after_m"]
         rec.clearance_shift_m = clear["max_shift_m"]
@@ -621,6 +638,8 @@ def summarize(records: Sequence[TrialRecord]) -> dict[str, Any]:
             "median": float(np.median(errs)) if errs else None,
             "max": float(np.max(errs)) if errs else None,
         },
+        # Trials whose first latent sample the robot rejected before moving (see execute.draws).
+        "redrawn": sum(r.draws > 1 for r in records),
         "jerk_rms": float(np.median([r.jerk_rms for r in records if r.duration_s > 0] or [0.0])),
         "wall_s_per_trial": float(np.median([r.wall_s for r in records])) if records else 0.0,
     }
@@ -648,8 +667,15 @@ def trial_specs(
         off = np.array([*rng.normal(0.0, ep.pickup_noise_m, 2), 0.0])
         pickup = stand_pose(ep, task, off, yaw=math.radians(float(rng.normal(0.0, 1.0))))
         trial_seed = int(rng.integers(0, 2**31 - 1))
-        path = make_path(pickup, trial_seed).held()
-        path = control_path(offset_after_pickup(path, rng.normal(0.0, ep.calibration_noise_m, 3)), params)
+        calib = rng.normal(0.0, ep.calibration_noise_m, 3)
+
+        # Draw k of this trial: its own latent sample, the same pick-up and calibration error.
+        n_draws = ep.draws if getattr(make_path, "samples", False) else 1
+        paths = [
+            control_path(offset_after_pickup(make_path(pickup, trial_seed + 7919 * k).held(), calib), params)
+            for k in range(n_draws)
+        ]
+        path, extra = paths[0], paths[1:]
         specs.append(
             TrialSpec(
                 trial=i,
@@ -662,6 +688,7 @@ def trial_specs(
                 params=params.model_dump(mode="json"),
                 render_dir=str(render_dir) if render_dir is not None else None,
                 q_start=(getattr(make_path, "strategy", None) or {}).get("q_start"),
+                redraws=[(p.t, p.pose_world, [str(v) for v in p.primitive]) for p in extra],
             )
         )
     return specs
@@ -738,6 +765,7 @@ def policy_source(model_dir: Path, params: Params | None = None) -> Any:
             return _policy_path(policy, task, pickup, trial_seed, way, sample=True)
 
         make.strategy = choice  # type: ignore[attr-defined]
+        make.samples = True  # type: ignore[attr-defined]  # each seed is a new latent sample (redraws)
         return make
 
     return make_for
@@ -1023,6 +1051,7 @@ def run_execute(
                 "trials": summary["trials"],
                 "failures": summary["failures"],
                 "placement_error_m": summary["placement_error_m"],
+                "redrawn": summary["redrawn"],
                 "source": source["kind"],
                 "strategy": (source.get("strategy") or {}).get("strategy"),
                 "strategies": (source.get("strategy") or {}).get("strategies"),

@@ -738,7 +738,9 @@ class ReactiveSkill:
         cfg = self.config
         epochs, bs = cfg["epochs"], cfg["batch_size"]
         opt = torch.optim.AdamW(self.net.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs, eta_min=0.05 * cfg["lr"])
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(
+            opt, T_max=max(epochs, 1), eta_min=0.05 * cfg["lr"]
+        )
         n = y.shape[0]
         hist: dict[str, list[float]] = {"loss": [], "val_loss": [], "train_rmse": [], "rmse_epoch": []}
         t0 = time.perf_counter()
