@@ -187,6 +187,7 @@ stages:
       - execute.approach_m
       - execute.approach_s
       - execute.clearance_m
+      - execute.final_approach_m
       - execute.draws
       - execute.robot.urdf
       - execute.robot.base

@@ -104,6 +104,7 @@ execute:
   approach_m: 0.12         # tool comes up to the tile from below, and retracts, this far
   approach_s: 1.0
   clearance_m: 0.003        # the tile's path is pushed this far clear of the T-bars in tilt/insert/level (0 = off)
+  final_approach_m: 0.05    # the last this far of the descent onto the flanges is vertical, at the path's own end pose (0 = off)
   draws: 3                  # latent samples per policy trial: one the arm cannot plan, or whose tile still touches the grid, is replaced before anything moves (1 = never)
   robot:
     urdf: null             # null = the shipped KUKA KR120 R2500 PRO

@@ -1,11 +1,10 @@
 """Training benchmark: the paper's Table 2 / Fig. 9 measures for D1, D2, D3, held-out comparisons, GRU vs HMM.
 
-Datasets: by default built here in seconds the way the pipeline builds them: the simulated
-demonstrator records 5 good + 1 poor demonstration per declared demo set (``bench/assembly.py``'s
-helpers: half-speed demos, tracker noise, DTEC frame), a calibration recording is calibrated with
-the project's method, and ``hil.federated.run_assemble`` assembles D1, D2, D3 (poor demos left
-out, SE(3) task transform to the target cell). ``--datasets DIR`` uses existing
-``DIR/<name>/`` datasets instead (e.g. ``data/datasets`` after ``dvc repro``).
+Datasets: by default built here by the pipeline's own stages on ``params.yaml`` (``hil demos``,
+``ingest``, ``calibrate``, ``assemble`` in a scratch project: the datasets ``hil run`` trains on,
+poor demos left out, each demo mapped with its site's calibration, SE(3) task transform to the
+target cell). ``--datasets DIR`` uses existing ``DIR/<name>/`` datasets instead (e.g.
+``data/datasets`` after ``dvc repro``).
 
 Per dataset, with ``params.yaml``'s ``train`` section: training (reconstruction) position RMSE
 after 500 epochs (the paper's measure) and its mean/variance over epochs 10..500 (Table 2),
@@ -41,21 +40,27 @@ PAPER = {
 
 
 def build_datasets(root: Path) -> Path:
-    """D1-D3 assembled from a freshly simulated lake (see module docstring); returns the datasets dir."""
-    sys.path.insert(0, str(HERE))
-    from assembly import base_demos, build_lake, calibration
+    """D1-D3 built by the pipeline's own stages in a scratch project at ``root`` (the project's
+    ``params.yaml``): ``hil demos``, ``hil ingest --from-lake``, ``hil calibrate`` (one calibration
+    per site), ``hil assemble``; the same datasets ``hil run`` trains on. Returns the datasets dir."""
+    import os
+    import shutil
+    import subprocess
 
-    from hil.config import Params
-    from hil.federated import run_assemble
-    from hil.lake import all_demos
-
-    tables, records = base_demos()
-    store, ing = build_lake(root, len(tables), tables, records)
-    cal = calibration(root)
-    recs = all_demos(store)
-    for name in ("D1", "D2", "D3"):
-        run_assemble(Params(), name, root / "datasets" / name, ing, cal, records=recs)
-    return root / "datasets"
+    shutil.copy(HERE.parent / "params.yaml", root / "params.yaml")
+    env = {**os.environ, "HIL_ROOT": str(root), "AWS_EC2_METADATA_DISABLED": "true"}
+    env.pop("HIL_LAKE_URL", None)
+    hil = str(Path(sys.executable).with_name("hil"))
+    for cmd in (
+        ["demos"],
+        ["ingest", "--from-lake", "--out", "data/ingested"],
+        ["calibrate"],
+        ["assemble", "--out", "data/datasets"],
+    ):
+        proc = subprocess.run([hil, *cmd], cwd=root, env=env, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise SystemExit(f"hil {' '.join(cmd)} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+    return root / "data" / "datasets"
 
 
 def multitile_sequences(n_per: int, seed: int) -> tuple[list[list[str]], list[np.ndarray], list[int]]:
@@ -128,6 +133,19 @@ def sequencer_experiment(tp: Any, n_per: int = 8) -> dict[str, Any]:
     }
 
 
+def paired(per_demo: dict[str, dict[str, float]]) -> dict[str, dict[str, float]]:
+    """Per baseline: mean over held-out demos of (VAE - baseline) per-demo RMSE (m) and its standard
+    error (the same demos, so the demo-to-demo spread cancels): is a gap more than fold noise?"""
+    out = {}
+    for k, errs in per_demo.items():
+        if k == "vae":
+            continue
+        d = np.array([per_demo["vae"][demo] - errs[demo] for demo in sorted(errs)])
+        se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+        out[k] = {"mean": float(d.mean()), "se": se, "n": len(d)}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
@@ -166,6 +184,7 @@ def main() -> None:
                     **{k: v["heldout_rmse_m"] for k, v in m["baselines"].items()},
                 },
                 "nearest_demo_rmse_m": m["reactive"]["nearest_demo_rmse_m"],
+                "vae_minus_m": paired(res["details"]["heldout"]["per_demo_m"]),
                 "gru_accuracy": m["sequential"]["accuracy"],
                 "hmm_accuracy": m["sequential"]["hmm_accuracy"],
                 "folds": m["folds"],
@@ -202,6 +221,13 @@ def main() -> None:
             + "".join(f"{r['heldout_rmse_m'][k] * mm:>9.1f}" for k in kinds)
             + f"{r['nearest_demo_rmse_m'] * mm:>9.1f}{r['gru_accuracy']:>9.3f}{r['hmm_accuracy']:>9.3f}"
         )
+    print("\nVAE minus each reference, per held-out demo (mm, mean +- standard error; < 0: VAE better)")
+    print(f"{'dataset':8}" + "".join(f"{k:>16}" for k in per["D1"]["vae_minus_m"]))
+    for n, r in per.items():
+        print(
+            f"{n:8}"
+            + "".join(f"{v['mean'] * mm:>+9.1f} +-{v['se'] * mm:>4.1f}" for v in r["vae_minus_m"].values())
+        )
     print(
         f"\nMulti-tile sequences ({seq['demos']} simulated demos, {seq['cells']} cells, k-fold): GRU {seq['gru_accuracy']:.3f}, "
         f"HMM {seq['hmm_accuracy']:.3f} over {seq['positions']} positions; choice points: {seq['after_level']} after `level` "
@@ -211,10 +237,15 @@ def main() -> None:
     d3 = per["D3"]
     checks = {
         "D3 training RMSE <= 0.9 mm": d3["train_rmse_m"] <= 0.0009,
-        "D3 VAE held-out below every baseline": all(
-            d3["heldout_rmse_m"]["vae"] < v for k, v in d3["heldout_rmse_m"].items() if k != "vae"
+        "VAE held-out below every baseline (D1-D3)": all(
+            r["heldout_rmse_m"]["vae"] < v
+            for r in per.values()
+            for k, v in r["heldout_rmse_m"].items()
+            if k != "vae"
         ),
-        "D3 VAE held-out below nearest-demo": d3["heldout_rmse_m"]["vae"] < d3["nearest_demo_rmse_m"],
+        "VAE held-out below nearest-demo (D1-D3)": all(
+            r["heldout_rmse_m"]["vae"] < r["nearest_demo_rmse_m"] for r in per.values()
+        ),
         "GRU beats HMM (D1-D3 and multi-tile)": all(
             r["gru_accuracy"] > r["hmm_accuracy"] for r in per.values()
         )

@@ -250,6 +250,9 @@ class ExecuteParams(_Section):
     # Tile-to-grid clearance the path is pushed out to during tilt/insert/level (0 = off; see
     # hil.robot.execute.clear_grid): a learned path is millimetres off the demonstrations.
     clearance_m: float = Field(0.003, ge=0)
+    # The last this far (m) of the tile's descent onto the flanges is vertical, at the path's own final
+    # pose (hil.robot.execute.final_approach): above the 38 mm T-bar webs, with margin. 0 = off.
+    final_approach_m: float = Field(0.05, ge=0)
     # Latent samples a policy trial may draw: a sample the arm cannot plan (IK) or whose tile path still
     # touches the grid after clear_grid is replaced by the next, before anything moves (1 = never).
     draws: int = Field(3, ge=1)

@@ -329,6 +329,7 @@ def _collect_heldout(
 ) -> dict[str, Any]:
     """Combine the fits of :func:`_submit_heldout` in fold order (the same sums whatever ran them)."""
     err = {k: _SqErr() for k in [*kinds, "nearest_demo"]}
+    by_demo = {k: _SqErr() for k in [*kinds, "nearest_demo"]}  # the same errors, per held-out demo
     val_curves: dict[str, list[float]] = {}
     left = {fi: sum(1 for f, _, _ in submitted if f == fi) for fi in range(len(folds))}
     for fi in [f for f, n in left.items() if n == 0 and progress]:
@@ -336,9 +337,13 @@ def _collect_heldout(
     for fi, name, job in submitted:
         preds, curve = jobs.result(job)
         data = ds.primitives[name]
-        xt = data.trajs[np.isin(data.demo_ids, folds[fi])]
+        test = np.isin(data.demo_ids, folds[fi])
+        xt = data.trajs[test]
         for k in ["nearest_demo", *kinds]:
             err[k].add(name, preds[k], xt)
+            for demo in np.unique(data.demo_ids[test]):
+                of = data.demo_ids[test] == demo
+                by_demo[k].add(str(demo), preds[k][of], xt[of])
         if curve is not None:
             val_curves[name] = curve
         left[fi] -= 1
@@ -351,6 +356,8 @@ def _collect_heldout(
         "folds": len(folds),
         "rmse_m": {k: e.total(names) for k, e in err.items()},
         "per_primitive_m": {k: {n: e.rmse(n) for n in names} for k, e in err.items()},
+        # Per held-out demo, over all its primitives: for paired comparisons of the models.
+        "per_demo_m": {k: {d: e.rmse(d) for d in sorted(e.n)} for k, e in by_demo.items()},
         "val_loss": val_curves,
     }
 

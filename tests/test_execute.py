@@ -57,6 +57,29 @@ def test_calibration_offset_fades_in_after_pickup() -> None:
     assert np.allclose(out.pose_world[-1, :3] - path.pose_world[-1, :3], d)
 
 
+def test_final_approach_makes_the_last_of_the_descent_vertical_at_the_end_pose() -> None:
+    n = 60
+    t = np.linspace(0, 3, n)
+    pose = np.zeros((n, 7))
+    pose[:, 0] = np.linspace(3.2, 3.206, n)  # a learned lower drifting 6 mm sideways ...
+    pose[:, 1] = 1.2
+    pose[:40, 2] = np.linspace(2.16, 2.008, 40)  # ... on its way down from 160 mm to rest
+    pose[40:, 2] = 2.008
+    yaw = np.radians(np.linspace(0.3, 0.0, n))  # and turning 0.3 deg
+    pose[:, 5], pose[:, 6] = np.sin(yaw / 2), np.cos(yaw / 2)
+    path = ex.ObjectPath(t, pose, np.array(["level"] * 10 + ["lower"] * 30 + ["release"] * 20))
+    out = ex.final_approach(path, 0.05)
+    low = np.flatnonzero(out.pose_world[:, 2] - out.pose_world[-1, 2] <= 0.05)
+    assert np.allclose(out.pose_world[low, :2], pose[-1, :2], atol=1e-12)  # vertical ...
+    assert np.allclose(out.pose_world[low, 3:7], pose[-1, 3:7], atol=1e-9)  # ... at the end pose
+    assert np.array_equal(out.pose_world[:, 2], pose[:, 2])  # heights untouched
+    assert np.array_equal(out.pose_world[:10], pose[:10])  # level untouched
+    high = np.flatnonzero(out.pose_world[:, 2] - out.pose_world[-1, 2] >= 0.1)
+    assert np.array_equal(out.pose_world[high], pose[high])  # 2 h above the end: untouched
+    assert np.all(np.abs(np.diff(out.pose_world[:, 0])) <= 0.006 / 4)  # the alignment is gradual
+    assert ex.final_approach(path, 0.0) is path
+
+
 def test_object_path_validates_shapes() -> None:
     with pytest.raises(ValueError, match="do not agree"):
         ex.ObjectPath(np.arange(3.0), np.zeros((4, 7)), np.array(["a"] * 3))

@@ -476,6 +476,7 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
         for draw, (t, pose, prim) in enumerate(candidates):
             path = ObjectPath(np.asarray(t), np.asarray(pose), np.asarray(prim))
             path, clear = clear_grid(path, task, params, ep.clearance_m, scene=scene)
+            path = final_approach(path, ep.final_approach_m)
             rng = np.random.default_rng(spec.seed + draw)
             plan = plan_path(kin, path, ep, rng, spec.q_start)
             # What the robot checks before it moves: the arm can plan the path, and the tile's
@@ -807,6 +808,38 @@ def transit_clearance(
 
 
 _CLEAR_PRIMITIVES = ("tilt", "insert", "level")
+_PLACE_PRIMITIVES = ("lower", "release")
+
+
+def final_approach(path: ObjectPath, height_m: float) -> ObjectPath:
+    """Make the last ``height_m`` (m) of the descent onto the flanges a straight vertical move.
+
+    Between the T-bar webs a 2x2 tile has ~2.3 mm of play per side, but a learned ``lower`` still
+    drifts a few millimetres (and a fraction of a degree of yaw) on its way down to its own end pose,
+    so a corner can meet a web's top edge and a stiff position-controlled arm then drives the tile
+    down onto it (the tile tilts in the grasp, is forced through the web, and on release ends up
+    wedged on it). As in any peg-in-hole insertion, the robot instead aligns first and then
+    inserts: in ``lower``/``release``, where the tile is less than ``height_m`` above the path's
+    final (release) pose, its horizontal position and orientation are those of that final pose;
+    over the next ``height_m`` above it they blend in smoothly (smoothstep in height, held monotone
+    in time), so the alignment happens above the webs. Only the path's own end pose is used (no
+    target, no grid measurement); heights are unchanged. ``height_m`` <= 0 returns the path as is.
+    """
+    from hil.geometry import slerp
+
+    idx = np.flatnonzero(np.isin(path.primitive, _PLACE_PRIMITIVES))
+    if height_m <= 0 or len(idx) == 0:
+        return path
+    pose = path.pose_world.copy()
+    end = pose[-1]
+    above = pose[idx, 2] - end[2]
+    s = np.clip((2.0 * height_m - above) / height_m, 0.0, 1.0)
+    w = np.maximum.accumulate(3 * s**2 - 2 * s**3)  # 0 at 2h above the end, 1 from h above it on
+    pose[idx, :2] += w[:, None] * (end[:2] - pose[idx, :2])
+    for j, wi in zip(idx, w, strict=True):
+        if wi > 0:
+            pose[j, 3:7] = slerp(pose[j, 3:7], end[3:7], np.array([wi]))[0]
+    return ObjectPath(path.t, pose, path.primitive)
 
 
 def clear_grid(
