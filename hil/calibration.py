@@ -65,6 +65,7 @@ from hil.geometry import (
     se3_inv,
     transform_points,
 )
+from hil.io import atomic_write_text
 from hil.task import Task, calibration_points
 
 POSE_TOPIC = "/dtec/tile/pose"
@@ -682,9 +683,7 @@ def write_artifact(artifact: dict[str, Any], out: Path) -> None:
     """Write the artifact atomically (tmp + rename): a failed run never leaves a half-written file."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_text(json.dumps(artifact, indent=2, sort_keys=True))
-    tmp.replace(out)
+    atomic_write_text(out, json.dumps(artifact, indent=2, sort_keys=True))
 
 
 def artifact_path(out_dir: Path, site: str) -> Path:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from hil import paths
+from hil.io import atomic_write_text
 
 # The paper's published figures (reference/PAPER-NOTES.md), for side-by-side tables.
 PAPER_TABLE2 = {
@@ -472,8 +473,4 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
     else:
         parts.append(f"<p class='note'>No execution metrics yet ({inp.execution_metrics}).</p>")
     parts.append("</body></html>")
-    page = out / "index.html"
-    tmp = out / ".index.html.tmp"
-    tmp.write_text("\n".join(parts))
-    tmp.replace(page)
-    return page
+    return atomic_write_text(out / "index.html", "\n".join(parts))

@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 
 from hil import paths
 from hil.config import Params, TrainParams
+from hil.io import atomic_write_text
 from hil.parallel import Jobs, single_threaded
 from hil.parallel import shutdown as shutdown_workers
 from hil.skills.policy import MIRROR_DIMS, QUAT_SLICE, START_COLS, HILPolicy, observation, primitive_context
@@ -592,7 +593,7 @@ def write_train_outputs(
             for e, v in zip(fit["epochs"], fit["train_rmse_vs_epoch_m"], strict=True)
         ]
     mpath.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(mpath, json.dumps(all_metrics, indent=1, sort_keys=True))
+    atomic_write_text(mpath, json.dumps(all_metrics, indent=1, sort_keys=True))
     names = {r["dataset"] for r in results}
     plot = pd.DataFrame(curves, columns=["dataset", "epoch", "train_rmse_m"])
     if ppath.is_file():
@@ -600,7 +601,7 @@ def write_train_outputs(
         old = old[~old["dataset"].isin(names)]
         plot = pd.concat([old, plot], ignore_index=True) if len(old) else plot
     ppath.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(ppath, plot.sort_values(["dataset", "epoch"]).to_csv(index=False, float_format="%.9g"))
+    atomic_write_text(ppath, plot.sort_values(["dataset", "epoch"]).to_csv(index=False, float_format="%.9g"))
     return {"metrics": str(mpath), "plots": str(ppath)}
 
 
@@ -660,9 +661,3 @@ def run_train(
         shutdown_workers()  # the held-out workers are kept from one dataset to the next, not longer
     write_train_outputs(results, metrics_path, plots_path)
     return summary
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 import warnings
 from collections.abc import Sequence
@@ -30,6 +29,7 @@ from numpy.typing import NDArray
 
 from hil.config import ExecuteParams, Params, TrajectoryParams
 from hil.geometry import Array, matrix_to_quat, quat_mul, quat_to_matrix, rot_z
+from hil.io import atomic_write_text
 from hil.robot.sim import (
     FAILURE_REASONS,
     JOINT_LIMIT,
@@ -1028,9 +1028,7 @@ def execute_run(
 
 
 def _write_json(path: Path, doc: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(doc, indent=2, default=_json_default))
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(doc, indent=2, default=_json_default))
 
 
 def _json_default(o: Any) -> Any:
