@@ -100,6 +100,17 @@ def test_vae_seed_matters_and_wrong_kind_refused(data: dict, tmp_path: Path) -> 
         MODELS["ppca"].load(tmp_path / "vae")
 
 
+def test_vae_prior_mean_does_not_depend_on_the_network(data: dict) -> None:
+    """The held-out folds rely on this: the prior mean (what ``generate`` returns) is the closed-form
+    context trend whatever the decoder's weights, so a fold that trains no network predicts the same;
+    samples and reconstructions do use the network."""
+    x, c, kw = data["pose7d"]
+    trained = _fit("vae", x, c, kw)
+    untrained = _fit("vae", x, c, {**kw, "epochs": 0})
+    np.testing.assert_array_equal(trained.generate(c), untrained.generate(c))
+    assert not np.allclose(trained.reconstruct(x, c), untrained.reconstruct(x, c))
+
+
 def test_vae_fits_and_generalises_to_new_starts() -> None:
     rng = np.random.default_rng(1)
     x, c = pose_demos(14, rng)
