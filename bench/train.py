@@ -187,6 +187,8 @@ def main() -> None:
                 "vae_minus_m": paired(res["details"]["heldout"]["per_demo_m"]),
                 "gru_accuracy": m["sequential"]["accuracy"],
                 "hmm_accuracy": m["sequential"]["hmm_accuracy"],
+                "gru_accuracy_seen": m["sequential"]["accuracy_seen"],
+                "unseen_positions": m["sequential"]["unseen_positions"],
                 "folds": m["folds"],
                 "epochs": fit["epochs"],
                 "train_rmse_vs_epoch_m": fit["train_rmse_vs_epoch_m"],
@@ -221,6 +223,14 @@ def main() -> None:
             + "".join(f"{r['heldout_rmse_m'][k] * mm:>9.1f}" for k in kinds)
             + f"{r['nearest_demo_rmse_m'] * mm:>9.1f}{r['gru_accuracy']:>9.3f}{r['hmm_accuracy']:>9.3f}"
         )
+    print(
+        "\nGRU on held-out positions up to the first step no training demo of that fold took "
+        "(from there on no sequencer can know): "
+        + ", ".join(
+            f"{n} {r['gru_accuracy_seen']:.3f} ({r['unseen_positions']:.0f} positions after such a step)"
+            for n, r in per.items()
+        )
+    )
     print("\nVAE minus each reference, per held-out demo (mm, mean +- standard error; < 0: VAE better)")
     print(f"{'dataset':8}" + "".join(f"{k:>16}" for k in per["D1"]["vae_minus_m"]))
     for n, r in per.items():

@@ -120,6 +120,11 @@ def comparison_rows(train: dict[str, Any]) -> list[list[Any]]:
         s = m.get("sequential", {})
         row.append(_pct(s.get("accuracy")))
         row.append(_pct(s.get("hmm_accuracy")))
+        # Up to the first held-out step that no training demo took (no sequencer can know it).
+        unseen = s.get("unseen_positions")
+        row.append(
+            "-" if unseen is None else f"{_pct(s.get('accuracy_seen'))} ({unseen:.0f} positions after)"
+        )
         rows.append(row)
     return rows
 
@@ -421,7 +426,14 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
         parts.append("<h3>Model comparison (held-out position RMSE, mm) and sequencing accuracy</h3>")
         parts.append(
             _table(
-                ["dataset", "VAE", *bnames, "GRU next-primitive", "HMM next-primitive"],
+                [
+                    "dataset",
+                    "VAE",
+                    *bnames,
+                    "GRU next-primitive",
+                    "HMM next-primitive",
+                    "GRU before an unseen step",
+                ],
                 comparison_rows(train),
             )
         )

@@ -382,7 +382,7 @@ def heldout_sequential(ds: Dataset, tp: TrainParams) -> dict[str, float]:
     folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
     idx = {d: i for i, d in enumerate(ds.demo_ids)}
     hits = {"gru": 0.0, "hmm": 0.0}
-    total = 0
+    total = seen_hits = unseen = 0
     for held in folds:
         te = [idx[d] for d in held]
         tr = [i for i in range(len(ds.demo_ids)) if i not in set(te)]
@@ -396,7 +396,34 @@ def heldout_sequential(ds: Dataset, tp: TrainParams) -> dict[str, float]:
         hits["gru"] += gru.accuracy(seq_te, [ds.features[i] for i in te]) * n_pos
         hits["hmm"] += hmm.accuracy(seq_te) * n_pos
         total += n_pos
-    return {"accuracy": hits["gru"] / total, "hmm_accuracy": hits["hmm"] / total, "folds": float(len(folds))}
+        # A step no training demo took (e.g. the only `adjust` of a dataset is held out) cannot be
+        # predicted by any sequencer, nor can what follows it (a history never seen): those
+        # positions are counted apart, beside the accuracy over the others.
+        known = {pair for s in seq_tr for pair in _transitions(s)}
+        for i in te:
+            s, f = ds.sequences[i], ds.features[i]
+            off = False
+            for k, pair in enumerate(_transitions(s)):
+                off = off or pair not in known
+                if off:
+                    unseen += 1
+                else:
+                    now = f if np.ndim(f) == 1 else f[: k + 1]  # static, or the observations so far
+                    seen_hits += gru.predict_next(s[:k], now) == pair[1]
+    return {
+        "accuracy": hits["gru"] / total,
+        "hmm_accuracy": hits["hmm"] / total,
+        "accuracy_seen": seen_hits / max(total - unseen, 1),
+        "unseen_positions": float(unseen),
+        "folds": float(len(folds)),
+    }
+
+
+def _transitions(seq: Sequence[str]) -> list[tuple[str, str]]:
+    """``(previous, next)`` per next-token position of ``seq``: from the start, to the end."""
+    from hil.skills.sequential import END, START
+
+    return list(zip([START, *seq], [*seq, END], strict=True))
 
 
 def train_policy(
@@ -507,6 +534,8 @@ def train_dataset(
         "sequential": {
             "accuracy": seq["accuracy"],
             "hmm_accuracy": seq["hmm_accuracy"],
+            "accuracy_seen": seq["accuracy_seen"],
+            "unseen_positions": seq["unseen_positions"],
             "train_accuracy": fit["gru_train_accuracy"],
         },
         "baselines": {k: {"heldout_rmse_m": ho["rmse_m"][k]} for k in kinds if k != "vae"},

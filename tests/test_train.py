@@ -289,6 +289,27 @@ def test_metrics_do_not_depend_on_the_worker_count(datasets_dir: Path) -> None:
     assert all(len(v) == 30 for v in ho["val_loss"].values())  # one validation curve per primitive
 
 
+def test_a_held_out_step_no_training_demo_took_is_counted_apart(tmp_path: Path) -> None:
+    """With the only `adjust` of a dataset held out, nothing can predict it, nor be sure of what
+    follows it: from there on positions count as unseen; the GRU is right on every other one."""
+    from hil.train import Dataset, heldout_sequential
+
+    plain = ["approach", "grasp", "lift", "transport", "tilt", "insert", "level", "lower", "release"]
+    odd = [*plain[:7], "adjust", *plain[7:]]
+    seqs = [plain] * 4 + [odd]
+    # Per position: (n_cells, log10 of the tile's offset from its cell); the odd demo's tile is
+    # visibly off after `level` (where the worker adjusted).
+    rng = np.random.default_rng(0)
+    feats = [np.c_[np.ones(len(s) + 1), -3.0 + 0.2 * rng.standard_normal(len(s) + 1)] for s in seqs]
+    feats[4][7, 1] = -1.5
+    ds = Dataset("D", tmp_path, {}, [f"d{i}" for i in range(5)], seqs, feats, {}, {})
+    tp = fast_params(folds=5, gru_epochs=150).train
+    out = heldout_sequential(ds, tp)
+    assert out["unseen_positions"] == 4  # level->adjust and the 3 positions after it
+    assert out["accuracy_seen"] == 1.0
+    assert (51 - 4) / 51 <= out["accuracy"] <= 50 / 51  # the adjust itself is always missed
+
+
 def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_path: Path) -> None:
     from hil.lake.store import open_store
     from hil.skills import HILPolicy
