@@ -28,7 +28,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil.config import ExecuteParams, Params, TrajectoryParams
-from hil.geometry import Array, matrix_to_quat, quat_mul, quat_to_matrix, rot_z
+from hil.geometry import (
+    Array,
+    matrix_to_pose,
+    matrix_to_quat,
+    pose_to_matrix,
+    quat_mul,
+    quat_to_matrix,
+    rot_z,
+)
 from hil.io import atomic_write_text
 from hil.robot.sim import (
     FAILURE_REASONS,
@@ -222,7 +230,6 @@ def plan_path(
     to start the IK from (e.g. those of a nearby path already planned), instead of the solution
     closest to the nominal seed; if the path fails from there it is planned afresh.
     """
-    from hil.geometry import pose_to_matrix
 
     robot = ep.robot
     T_obj = pose_to_matrix(path.pose_world)
@@ -549,13 +556,6 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     return rec
 
 
-def _pose_matrix(pose: Array) -> Array:
-    M = np.eye(4)
-    M[:3, :3] = quat_to_matrix(pose[3:7])
-    M[:3, 3] = pose[:3]
-    return M
-
-
 def _plan_failure_frame(spec: TrialSpec, task: Task, ep: ExecuteParams, plan: Plan) -> None:
     """Key frame of a trial without an executable plan: the arm at the last waypoint it can reach
     (holding the tile as grasped on the stand once past the grasp), rendered to ``spec.key_frame``."""
@@ -564,10 +564,9 @@ def _plan_failure_frame(spec: TrialSpec, task: Task, ep: ExecuteParams, plan: Pl
         tool = scene.p.getJointInfo(scene.robot, scene.tool, physicsClientId=scene.client)[12].decode()
         if i > plan.grasp:
             scene.set_robot(plan.q[plan.grasp])
-            grip = np.linalg.inv(_pose_matrix(scene.link_pose(tool))) @ _pose_matrix(scene.tile_pose())
+            grip = np.linalg.inv(pose_to_matrix(scene.link_pose(tool))) @ pose_to_matrix(scene.tile_pose())
             scene.set_robot(plan.q[i])
-            held = _pose_matrix(scene.link_pose(tool)) @ grip
-            scene.place_tile(np.r_[held[:3, 3], matrix_to_quat(held[:3, :3])])
+            scene.place_tile(matrix_to_pose(pose_to_matrix(scene.link_pose(tool)) @ grip))
         else:
             scene.set_robot(plan.q[i])
         scene.render(spec.key_frame)  # type: ignore[arg-type]

@@ -259,16 +259,12 @@ class TrajectoryCodec:
             ctx_std = np.asarray(context_stats["std"], dtype=float).reshape(-1)
             if ctx_mean.shape != (c.shape[1],) or ctx_std.shape != (c.shape[1],):
                 raise ValueError(f"context_stats shapes {ctx_mean.shape}/{ctx_std.shape} != ({c.shape[1]},)")
-        else:
-            cm = probe._mirror_context(c)
+        cm = probe._mirror_context(c)  # the context in the canonical (mirrored) frame
+        if context_stats is None:
             ctx_mean = cm.mean(axis=0) if c.shape[0] else np.zeros(c.shape[1])
             ctx_std = cm.std(axis=0) if c.shape[0] else np.ones(c.shape[1])
         ctx_std = np.maximum(ctx_std, 1e-6)
-        lo = c.min(axis=0) if c.shape[0] else None
-        hi = c.max(axis=0) if c.shape[0] else None
-        if c.shape[0]:
-            cm = probe._mirror_context(c)
-            lo, hi = cm.min(axis=0), cm.max(axis=0)
+        lo, hi = (cm.min(axis=0), cm.max(axis=0)) if c.shape[0] else (None, None)
         return cls(mean, std, ctx_mean, ctx_std, start_cols, quat_slice, A, lo, hi, mirror)
 
     def _start(self, c: Array) -> Array:
