@@ -393,23 +393,21 @@ def heldout_sequential(ds: Dataset, tp: TrainParams) -> dict[str, float]:
             seq_tr, [ds.features[i] for i in tr], epochs=tp.gru_epochs, seed=tp.seed, hidden=tp.gru_hidden
         )
         hmm = HMMSequencer.fit(seq_tr, seed=tp.seed)
-        hits["gru"] += gru.accuracy(seq_te, [ds.features[i] for i in te]) * n_pos
         hits["hmm"] += hmm.accuracy(seq_te) * n_pos
         total += n_pos
         # A step no training demo took (e.g. the only `adjust` of a dataset is held out) cannot be
         # predicted by any sequencer, nor can what follows it (a history never seen): those
         # positions are counted apart, beside the accuracy over the others.
         known = {pair for s in seq_tr for pair in _transitions(s)}
-        for i in te:
-            s, f = ds.sequences[i], ds.features[i]
+        for s, pred in zip(seq_te, gru.predictions(seq_te, [ds.features[i] for i in te]), strict=True):
             off = False
-            for k, pair in enumerate(_transitions(s)):
+            for pair, p in zip(_transitions(s), pred, strict=True):
+                hits["gru"] += p == pair[1]
                 off = off or pair not in known
                 if off:
                     unseen += 1
                 else:
-                    now = f if np.ndim(f) == 1 else f[: k + 1]  # static, or the observations so far
-                    seen_hits += gru.predict_next(s[:k], now) == pair[1]
+                    seen_hits += p == pair[1]
     return {
         "accuracy": hits["gru"] / total,
         "hmm_accuracy": hits["hmm"] / total,

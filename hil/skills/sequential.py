@@ -251,14 +251,26 @@ class SequentialSkill:
         p = self.predict_proba(history, features)
         return max(p, key=lambda k: p[k])
 
+    def predictions(
+        self, sequences: Sequence[Sequence[str]], features: Sequence[ArrayLike] | None = None
+    ) -> list[list[str]]:
+        """Per sequence, the predicted next token at each of its ``len + 1`` positions (teacher
+        forcing: position ``k`` sees the true history ``seq[:k]`` and the observations up to it)."""
+        feats = _features_for(sequences, features)
+        x, _, _ = self._batch(sequences, feats)
+        pred = self._proba(x).argmax(dim=-1).numpy()
+        return [[self.vocab[int(j)] for j in pred[i, : len(s) + 1]] for i, s in enumerate(sequences)]
+
     def accuracy(
         self, sequences: Sequence[Sequence[str]], features: Sequence[ArrayLike] | None = None
     ) -> float:
         """Share of next-token positions (incl. END) predicted right by teacher forcing, in [0, 1]."""
-        feats = _features_for(sequences, features)
-        x, y, mask = self._batch(sequences, feats)
-        pred = self._proba(x).argmax(dim=-1)
-        return float((pred[mask] == y[mask]).double().mean())
+        pairs = [
+            (p, want)
+            for s, pred in zip(sequences, self.predictions(sequences, features), strict=True)
+            for p, want in zip(pred, [*s, END], strict=True)
+        ]
+        return sum(p == want for p, want in pairs) / max(len(pairs), 1)
 
     def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Arrays and JSON config to store the model (no pickle)."""
