@@ -39,15 +39,21 @@ PAPER = {
 }
 
 
-def build_datasets(root: Path) -> Path:
+def build_datasets(root: Path, params: dict[str, Any] | None = None) -> Path:
     """D1-D3 built by the pipeline's own stages in a scratch project at ``root`` (the project's
-    ``params.yaml``): ``hil demos``, ``hil ingest --from-lake``, ``hil calibrate`` (one calibration
-    per site), ``hil assemble``; the same datasets ``hil run`` trains on. Returns the datasets dir."""
+    ``params.yaml``, or ``params`` as a mapping): ``hil demos``, ``hil ingest --from-lake``,
+    ``hil calibrate`` (one calibration per site), ``hil assemble``; the same datasets ``hil run``
+    trains on. Returns the datasets dir."""
     import os
     import shutil
     import subprocess
 
-    shutil.copy(HERE.parent / "params.yaml", root / "params.yaml")
+    if params is None:
+        shutil.copy(HERE.parent / "params.yaml", root / "params.yaml")
+    else:
+        import yaml
+
+        (root / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
     env = {**os.environ, "HIL_ROOT": str(root), "AWS_EC2_METADATA_DISABLED": "true"}
     env.pop("HIL_LAKE_URL", None)
     hil = str(Path(sys.executable).with_name("hil"))

@@ -74,6 +74,49 @@ def test_mirrored_corner_never_demonstrated_is_predicted() -> None:
     np.testing.assert_allclose(np.abs(q @ xt[:, -1, 3:7].T).diagonal(), 1.0, atol=2e-3)
 
 
+def test_start_on_a_side_no_demo_took_is_read_by_symmetry() -> None:
+    """Trained on demos that all start at y > 0 (nothing to measure a reflection in y by), a start at
+    y < 0 is read through the task's mirror symmetry: predicted to millimetres, not decimetres off
+    (the clamp to the training range would otherwise hold it on the demonstrated side)."""
+    rng = np.random.default_rng(5)
+    x, c = insert_demos([(1, 1), (-1, 1)] * 3, rng)
+    xt, ct = insert_demos([(1, -1), (-1, -1)], rng)
+    m = ReactiveSkill.fit(x, c, seed=0, mirror_dims=MIRROR_DIMS, **POSE, **FAST)
+    assert 1 in m.codec.mirror
+    assert position_rmse(m.generate(ct), xt) < 0.01
+    # The same when every demo starts at y < 0 and the new start is at y > 0.
+    m = ReactiveSkill.fit(xt, ct, seed=0, mirror_dims=MIRROR_DIMS, **POSE, **FAST)
+    assert 1 in m.codec.mirror
+    assert position_rmse(m.generate(c), x) < 0.01
+
+
+@pytest.mark.parametrize("kind", ["vae", "ppca"])
+def test_trend_is_followed_only_as_far_as_the_training_contexts_reach(kind: str, tmp_path: Path) -> None:
+    """Two context values that always moved together in the demos, and a path that depends on their
+    small difference (as a start orientation carries the tilt): a context where they part, each
+    value within its own training range, gets a trajectory within the demonstrated envelope, where
+    the plain linear trend lands ten times beyond it. At the training contexts nothing changes, and
+    the gate survives save/load."""
+    rng = np.random.default_rng(0)
+    n, s = 12, 8
+    c1 = rng.uniform(0.0, 1.0, n)
+    c2 = c1 + 0.01 * rng.standard_normal(n)
+    c = np.c_[c1, c2]
+    ramp = np.linspace(0.0, 1.0, s)[None, :, None]
+    x = ((c1 + c2) / 2 + 10.0 * (c2 - c1))[:, None, None] * ramp * np.ones((1, 1, 3))
+    x = x + 0.01 * rng.standard_normal((n, s, 3))
+    far = np.array([[1.0, 0.0], [0.0, 1.0]])
+    m = MODELS[kind].fit(x, c, seed=0, **(FAST if kind == "vae" else {}))
+    gated = m.generate(far)
+    assert np.abs(gated).max() <= np.abs(x).max()
+    if kind == "vae":
+        plain = ReactiveSkill(m.codec, m.net, m.config, m.trend, gate=None)
+        assert np.abs(plain.generate(far)).max() > 5 * np.abs(x).max()
+        np.testing.assert_array_equal(plain.generate(c), m.generate(c))
+    m.save(tmp_path / kind)
+    np.testing.assert_array_equal(MODELS[kind].load(tmp_path / kind).generate(far), gated)
+
+
 @pytest.mark.parametrize("kind", sorted(MODELS))
 def test_far_context_gives_bounded_trajectory_ending_at_the_cell(kind: str) -> None:
     """Every model, given a context far outside the training range (a start 3 m up, a tile 5 m wide),

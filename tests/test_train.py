@@ -337,8 +337,8 @@ def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_p
     assert all(v["heldout_rmse_m"] > 0 for v in m["baselines"].values())
     assert 0.0 <= m["sequential"]["hmm_accuracy"] <= 1.0 and 0.0 <= m["sequential"]["accuracy"] <= 1.0
     assert s["heldout_rmse_m"] == r["heldout_rmse_m"]
-    # The VAE's conditional mean follows the start state; the context-free mean cannot.
-    assert r["heldout_rmse_m"] < m["baselines"]["mean"]["heldout_rmse_m"]
+    # The conditional mean predicts a held-out demo better than replaying the closest recording.
+    assert r["heldout_rmse_m"] < r["nearest_demo_rmse_m"]
     import pandas as pd
 
     plot = pd.read_csv(tmp_path / "p.csv")

@@ -6,7 +6,8 @@ representation), so a comparison measures the model, not the preprocessing:
 - :class:`MeanTrajectory`: the mean trajectory; with context, the mean of the ``k`` nearest
   training demos in standardised context space. Samples add per-step Gaussian spread.
 - :class:`PPCATrajectory`: probabilistic PCA (Tipping & Bishop, closed form) on the flattened
-  trajectory; conditional on context by ridge regression of the latent posterior mean on context.
+  trajectory; conditional on context by ridge regression of the latent posterior mean on context
+  (gated to the training contexts' reach like the VAE's trend).
 - :class:`GMRTrajectory`: Gaussian mixture regression (``gmr`` package) of the per-step state on
   ``(phase, context)``: the classic LfD model (Calinon's GMM/GMR).
 
@@ -28,10 +29,12 @@ from hil.skills.reactive import (
     check_context,
     check_trajs,
     context_batch,
+    gated_trend,
     load_state,
     prefixed,
     ridge_fit,
     save_state,
+    trend_gate,
     unprefixed,
 )
 
@@ -206,15 +209,20 @@ class PPCATrajectory(_CodecModel):
         res = z - X @ A
         S_res = res.T @ res / max(n - 1, 1) + s2 * np.linalg.inv(M)
         arrays = {"mu": mu, "W": W, "A": A, "S_res": S_res, "s2": np.array([s2]), "M": M}
+        # The latent regression is gated like the VAE's trend (hil.skills.reactive.gated_trend).
+        arrays.update(prefixed(trend_gate(c, float(ridge), free_cols), "gate"))
         return cls(codec, arrays, {"kind": cls.kind, "latent_dim": q, "ridge": float(ridge), "n_train": n})
 
+    def _latent_mean(self, c: Array) -> Array:
+        """Latent mean ``(m, q)`` for standardised contexts ``c (m, n_ctx)``."""
+        gate = unprefixed(self.arrays, "gate") or None  # saved before the gate: the plain regression
+        return gated_trend(c, self.arrays["A"], gate)
+
     def _mean_y(self, c: Array) -> Array:
-        X = np.concatenate([c, np.ones((len(c), 1))], axis=1)
-        return self.arrays["mu"] + (X @ self.arrays["A"]) @ self.arrays["W"].T
+        return self.arrays["mu"] + self._latent_mean(c) @ self.arrays["W"].T
 
     def _sample_y(self, c: Array, n: int, rng: np.random.Generator) -> Array:
-        X = np.concatenate([c, np.ones((1, 1))], axis=1)
-        zm = (X @ self.arrays["A"])[0]
+        zm = self._latent_mean(c)[0]
         L = np.linalg.cholesky(self.arrays["S_res"] + 1e-12 * np.eye(len(zm)))
         z = zm + rng.standard_normal((n, len(zm))) @ L.T
         eps = rng.standard_normal((n, self.arrays["W"].shape[0])) * np.sqrt(self.arrays["s2"][0])

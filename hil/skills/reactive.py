@@ -114,7 +114,9 @@ class TrajectoryCodec:
       symmetric (the cell's x and y: a square tile in a square opening) and each demo is mapped into
       the frame where its start is on the positive side, before anything else (the quaternion
       follows the reflection, see :func:`mirror_signs`); the demonstrator's choice of corner for an
-      insert is then one mode, not four, and every demo informs it. Chosen per dim by leave-one-out.
+      insert is then one mode, not four, and every demo informs it. Chosen per dim by leave-one-out;
+      a dim along which every training start is on one side is mirrored (the training data are the
+      same either way, and a start on the other side is then read by the task's symmetry).
     - Standardisation per (step, dim): ``y = (rel - mean[s, d]) / std[s, d]``; std is floored at a
       tenth of the dim's typical spread (and 1e-9) so steps with no variation (e.g. the start of a
       relative trajectory) do not blow up.
@@ -235,6 +237,13 @@ class TrajectoryCodec:
                     gain = err - err_m
                     se = gain.std(axis=0, ddof=1) / np.sqrt(n) if n > 1 else np.zeros(k)
                     mirror = [i for i in cand if gain[:, i].mean() > se[i]]
+                    # Where every training start is on one side, mirroring leaves the training
+                    # data as it is (one global reflection: no gain to measure) and decides only
+                    # how a start on the other side is read; the task's symmetry then decides it.
+                    x0c = c[:, start_cols]
+                    mirror = sorted(
+                        {*mirror, *(i for i in cand if np.all(x0c[:, i] >= 0) or np.all(x0c[:, i] < 0))}
+                    )
                     if mirror:
                         A, _ = choose(mirror)
             elif anchor != "auto":
@@ -509,6 +518,56 @@ def ridge_fit(
     return solve(RIDGE_GRID[best])[0], RIDGE_GRID[best]
 
 
+def trend_gate(c: Array, lam: float, free: Sequence[int] = ()) -> dict[str, Array]:
+    """Where a ridge trend fitted on standardised contexts ``c (n, n_ctx)`` is trusted: the training
+    contexts' leverage envelope (for :func:`gated_trend`).
+
+    Leverage ``h(c) = (c - mean)^T (C^T C + lambda * n * I)^-1 (c - mean)`` over the non-``free``
+    columns (``C``: the training contexts centred on their mean), and its largest value over the
+    training contexts. Arrays: ``cols`` (the columns, as floats), ``mean``, ``G`` (the inverse),
+    ``h_max`` (one value).
+    """
+    n, m = c.shape
+    skip = {int(j) for j in free}
+    cols = np.array([j for j in range(m) if j not in skip], dtype=int)
+    C = c[:, cols]
+    mean = C.mean(axis=0) if n else np.zeros(len(cols))
+    Cc = C - mean
+    G = np.linalg.inv(Cc.T @ Cc + (float(lam) * n + 1e-12) * np.eye(len(cols)))
+    h = np.einsum("ij,jk,ik->i", Cc, G, Cc)
+    return {
+        "cols": cols.astype(float),
+        "mean": mean,
+        "G": G,
+        "h_max": np.array([float(h.max()) if n else 0.0]),
+    }
+
+
+def gated_trend(c: Array, B: Array, gate: dict[str, Array] | None) -> Array:
+    """``[c, 1] @ B`` for standardised contexts ``c (m, n_ctx)``, with the part of each row's value
+    owed to the non-free slopes shrunk by ``sqrt(h_max / h)`` where the row's leverage ``h`` (see
+    :func:`trend_gate`) exceeds every training context's: off the demonstrated contexts a linear
+    trend fitted on a handful of demos extrapolates without bound (a start-pose combination no demo
+    had, each value within its own range), so it is followed only as far as the training contexts
+    reach, in the metric it was fitted in. Group indicators (free columns) and the intercept are
+    kept. ``gate=None`` (models saved without one): the plain trend.
+    """
+    out = np.concatenate([c, np.ones((c.shape[0], 1))], axis=1) @ B
+    if gate is None or gate["cols"].size == 0:
+        return out
+    cols = gate["cols"].astype(int)
+    d = c[:, cols] - gate["mean"]
+    h = np.einsum("ij,jk,ik->i", d, gate["G"], d)
+    h_max = float(gate["h_max"][0])
+    scale = np.ones(len(h))
+    far = h > h_max
+    scale[far] = np.sqrt(h_max / h[far])
+    return out - (1.0 - scale)[:, None] * (d @ B[cols])
+
+
+GATE_KEYS = ("cols", "mean", "G", "h_max")
+
+
 def context_batch(context: ArrayLike | None) -> tuple[Array | None, bool]:
     """Split a generate/sample ``context`` into rows ``(m, n_ctx)`` and whether it was a batch."""
     if context is None:
@@ -589,19 +648,26 @@ class ReactiveSkill:
     kind = "vae"
 
     def __init__(
-        self, codec: TrajectoryCodec, net: Any, config: dict[str, Any], trend: Array | None = None
+        self,
+        codec: TrajectoryCodec,
+        net: Any,
+        config: dict[str, Any],
+        trend: Array | None = None,
+        gate: dict[str, Array] | None = None,
     ) -> None:
         self.codec = codec
         self.net = net
         self.config = config
         self.trend = None if trend is None else np.array(trend, dtype=float)
+        self.gate = None if gate is None else {k: np.array(v, dtype=float) for k, v in gate.items()}
         self.history: dict[str, list[float]] = {}
 
     def _trend(self, c_std: Array) -> Array:
-        """Linear context trend ``(m, n_steps * dim)`` in standardised space (0 without one)."""
+        """Linear context trend ``(m, n_steps * dim)`` in standardised space (0 without one), gated
+        to the training contexts' reach (:func:`gated_trend`)."""
         if self.trend is None:
             return np.zeros((c_std.shape[0], self.codec.n_steps * self.codec.dim))
-        return np.concatenate([c_std, np.ones((c_std.shape[0], 1))], axis=1) @ self.trend
+        return gated_trend(c_std, self.trend, self.gate)
 
     def _targets(self, x: Array, context: ArrayLike | None) -> tuple[Any, Any]:
         """Network targets ``(n, n_steps * dim)`` (standardised, trend removed) and context ``(n, n_ctx)``."""
@@ -661,18 +727,16 @@ class ReactiveSkill:
             x, context, start_cols, quat_slice, context_stats, mirror_dims=mirror_dims
         )
         pos_dims = pos_dims if pos_dims is not None else (3 if quat_slice is not None else d)
-        trend = None
+        trend, gate = None, None
         if ridge is not None:
             # Leave-one-out choice made on the position error in metres (std undoes the scaling).
             w = np.zeros((s, d))
             w[:, :pos_dims] = codec.std[:, :pos_dims]
+            c_std = codec.encode_context(context, n)
             trend, ridge = ridge_fit(
-                codec.encode_context(context, n),
-                codec.encode(x, context).reshape(n, s * d),
-                ridge,
-                w.reshape(-1),
-                free_cols,
+                c_std, codec.encode(x, context).reshape(n, s * d), ridge, w.reshape(-1), free_cols
             )
+            gate = trend_gate(c_std, float(ridge), free_cols)
         config = {
             "kind": cls.kind,
             "n_steps": s,
@@ -696,7 +760,7 @@ class ReactiveSkill:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             net = _build_net(s * d, codec.n_ctx, latent_dim, hidden, ctx_in_mlp, trend is not None)
-        skill = cls(codec, net, config, trend)
+        skill = cls(codec, net, config, trend, gate)
         y, c = skill._targets(x, context)
         gen = torch.Generator().manual_seed(seed + 1)
         val_t = skill._targets(check_trajs(val[0], s, d), val[1]) if val is not None else None
@@ -817,6 +881,8 @@ class ReactiveSkill:
             out[f"net.{k}"] = v.detach().cpu().numpy().copy()
         if self.trend is not None:
             out["trend"] = self.trend
+        if self.gate is not None:
+            out.update(prefixed(self.gate, "gate"))
         return out, {**self.config, "codec": codec_cfg}
 
     @classmethod
@@ -837,10 +903,13 @@ class ReactiveSkill:
         )
         weights = {k: torch.from_numpy(np.array(v)) for k, v in unprefixed(tensors, "net").items()}
         trend = tensors.get("trend")
+        gate = unprefixed(tensors, "gate") or None  # models saved before the gate: the plain trend
+        if gate is not None and set(gate) != set(GATE_KEYS):
+            raise ValueError(f"model gate arrays {sorted(gate)} != {sorted(GATE_KEYS)}")
         net.load_state_dict(weights, strict=True)
         net.eval()
         cfg = {k: v for k, v in config.items() if k != "codec"}
-        return cls(codec, net, cfg, trend)
+        return cls(codec, net, cfg, trend, gate)
 
     def save(self, directory: str | Path) -> None:
         """Write ``model.safetensors`` + ``model.json`` to ``directory``."""
