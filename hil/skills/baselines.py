@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hil.skills.reactive import (
+    GATE_KEYS,
     ReactiveSkill,
     TrajectoryCodec,
     check_context,
@@ -216,6 +217,8 @@ class PPCATrajectory(_CodecModel):
     def _latent_mean(self, c: Array) -> Array:
         """Latent mean ``(m, q)`` for standardised contexts ``c (m, n_ctx)``."""
         gate = unprefixed(self.arrays, "gate") or None  # saved before the gate: the plain regression
+        if gate is not None and set(gate) != set(GATE_KEYS):
+            raise ValueError(f"model gate arrays {sorted(gate)} != {sorted(GATE_KEYS)}")
         return gated_trend(c, self.arrays["A"], gate)
 
     def _mean_y(self, c: Array) -> Array:

@@ -240,10 +240,10 @@ class TrajectoryCodec:
                     # Where every training start is on one side, mirroring leaves the training
                     # data as it is (one global reflection: no gain to measure) and decides only
                     # how a start on the other side is read; the task's symmetry then decides it.
+                    # (A start that is always exactly on the plane says nothing of a side.)
                     x0c = c[:, start_cols]
-                    mirror = sorted(
-                        {*mirror, *(i for i in cand if np.all(x0c[:, i] >= 0) or np.all(x0c[:, i] < 0))}
-                    )
+                    one_side = (np.all(x0c >= 0, axis=0) | np.all(x0c < 0, axis=0)) & np.any(x0c != 0, axis=0)
+                    mirror = sorted({*mirror, *(i for i in cand if one_side[i])})
                     if mirror:
                         A, _ = choose(mirror)
             elif anchor != "auto":
