@@ -117,6 +117,39 @@ def test_trend_is_followed_only_as_far_as_the_training_contexts_reach(kind: str,
     np.testing.assert_array_equal(MODELS[kind].load(tmp_path / kind).generate(far), gated)
 
 
+def test_groups_share_a_mean_unless_they_differ() -> None:
+    """Strategy groups as context one-hots (free columns). Where the groups' moves are the same up
+    to noise, a group of two demos is predicted with the mean of all twelve (pooled, closer to the
+    truth than its own two-demo mean); where they differ by decimetres, or the tile turns the other
+    way along the same path, every group keeps its own."""
+    rng = np.random.default_rng(4)
+    n, s = 12, 8
+    groups = np.array([0] * 8 + [1] * 2 + [2] * 2)
+    onehot = np.eye(3)[groups]
+    ramp = np.linspace(0.0, 1.0, s)[None, :, None]
+
+    def demos(offsets: np.ndarray, k: int) -> np.ndarray:
+        return offsets[:, None, :] * ramp + 0.02 * rng.standard_normal((k, s, 3))
+
+    same = demos(np.zeros((n, 3)) + 0.3, n)
+    far = np.array([[0.3, 0, 0], [-0.3, 0, 0], [0, 0.3, 0]])
+    apart = demos(far[groups], n)
+    for x, kept in ((same, False), (apart, True)):
+        m = ReactiveSkill.fit(x, onehot, seed=0, free_cols=(0, 1, 2), **FAST)
+        f = m.config["group_factors"]
+        assert (min(f) > 0.9) if kept else (max(f[1:]) < 0.5), f
+    # The same positions, but the tile turns one way or the other by group: the groups differ.
+    yaw = np.array([0.6, -0.6, 0.0])[groups][:, None] * ramp[..., 0] + 0.01 * rng.standard_normal((n, s))
+    turning = np.concatenate([same, _yaw_quat(yaw)], axis=2)
+    m = ReactiveSkill.fit(turning, onehot, seed=0, free_cols=(0, 1, 2), quat_slice=QUAT_SLICE, **FAST)
+    assert min(m.config["group_factors"]) > 0.9, m.config["group_factors"]
+    truth = 0.3 * ramp[0] * np.ones((1, 3))  # the noise-free move of every group
+    m = ReactiveSkill.fit(same, onehot, seed=0, free_cols=(0, 1, 2), **FAST)
+    own = ReactiveSkill.fit(same, onehot, seed=0, free_cols=(0, 1, 2), pool=False, **FAST)
+    small = np.eye(3)[[1, 2]]
+    assert position_rmse(m.generate(small), truth[None]) < position_rmse(own.generate(small), truth[None])
+
+
 @pytest.mark.parametrize("kind", sorted(MODELS))
 def test_far_context_gives_bounded_trajectory_ending_at_the_cell(kind: str) -> None:
     """Every model, given a context far outside the training range (a start 3 m up, a tile 5 m wide),

@@ -518,6 +518,63 @@ def ridge_fit(
     return solve(RIDGE_GRID[best])[0], RIDGE_GRID[best]
 
 
+def pool_groups(
+    c: Array, y: Array, B: Array, free: Sequence[int], weights: Sequence[Array] | Array | None = None
+) -> tuple[Array, list[float]]:
+    """Partial pooling of the group offsets of a ridge trend ``B`` (from :func:`ridge_fit` with
+    group indicators ``free``): each group's offset is shrunk towards the demos' mean offset by
+    ``n_g tau2 / (n_g tau2 + s2)``, a one-way random-effects estimate with ``s2`` the spread of the
+    demos about the trend and ``tau2`` the spread of the group offsets beyond what ``s2 / n_g``
+    explains (method of moments over the output columns, weighted by ``weights**2``: one ratio per
+    primitive and weight set, e.g. the per-step std of the positions, so it is done in metres, and
+    of the orientation; a group keeps the most that any set gives it: a tilt whose positions
+    hardly differ between the ways of doing it still differs in how the tile turns).
+
+    Why: a group of two or three demos has a noisy mean of its own. Where the groups really differ
+    (the ways of inserting a tile) ``tau2`` dwarfs that noise and the offsets stay; where they do
+    not (the hand reaches for the tile the same way whichever way it will insert it) the groups
+    share the mean of all their demos. The trend's mean over the training contexts is kept.
+    ``c (n, n_ctx)`` standardised contexts, ``y (n, k)`` targets. Returns the pooled ``B`` and the
+    per-group factors (1: kept, 0: pooled; 1 for a column no training demo is in).
+    """
+    free = [int(j) for j in free]
+    n = c.shape[0]
+    factors = [1.0] * len(free)
+    if not free or n < 3:
+        return B, factors
+    lo, hi = c[:, free].min(axis=0), c[:, free].max(axis=0)
+    member = c[:, free] > lo + 1e-9 * np.maximum(hi - lo, 1.0)
+    counts = member.sum(axis=0)
+    seen = (counts > 0) & (hi > lo)
+    if seen.sum() < 2:
+        return B, factors
+    X = np.concatenate([c, np.ones((n, 1))], axis=1)
+    res = y - X @ B
+    eff = (hi - lo)[:, None] * B[free]  # each group's offset (indicator 0 -> 1), (groups, k)
+    m = (counts[seen, None] * eff[seen]).sum(axis=0) / counts[seen].sum()
+    sets = [np.ones(y.shape[1])] if weights is None else weights
+    sets = [sets] if isinstance(sets, np.ndarray) and sets.ndim == 1 else list(sets)
+    f = np.zeros(len(free))
+    for wset in sets:  # a group keeps as much of its offset as the column set that tells it apart most
+        ww = np.asarray(wset, dtype=float) ** 2
+        total = float(ww.sum())
+        if total <= 0:
+            continue
+        s2 = float(np.sum(res**2 * ww)) / max(n - int(seen.sum()) - 1, 1) / total
+        between = float(np.sum((eff[seen] - m) ** 2 * ww)) / (int(seen.sum()) - 1) / total
+        tau2 = max(0.0, between - s2 * float(np.mean(1.0 / counts[seen])))
+        den = counts * tau2 + s2
+        f = np.maximum(f, np.where(den > 0, counts * tau2 / np.where(den > 0, den, 1.0), 1.0))
+    out = B.copy()
+    for j, col in enumerate(free):
+        if not seen[j]:
+            continue
+        factors[j] = float(f[j])
+        out[col] = (m + f[j] * (eff[j] - m)) / (hi[j] - lo[j])
+    out[-1] += (X @ B - X @ out).mean(axis=0)  # the same mean over the training contexts
+    return out, factors
+
+
 def trend_gate(c: Array, lam: float, free: Sequence[int] = ()) -> dict[str, Array]:
     """Where a ridge trend fitted on standardised contexts ``c (n, n_ctx)`` is trusted: the training
     contexts' leverage envelope (for :func:`gated_trend`).
@@ -701,6 +758,7 @@ class ReactiveSkill:
         context_stats: dict[str, ArrayLike] | None = None,
         mirror_dims: Sequence[int] | None = None,
         free_cols: Sequence[int] = (),
+        pool: bool = True,
         val: tuple[ArrayLike, ArrayLike | None] | None = None,
         eval_epochs: Sequence[int] = (),
         pos_dims: int | None = None,
@@ -715,7 +773,8 @@ class ReactiveSkill:
         ``ridge`` (default ``"auto"``: chosen by leave-one-out) fits the linear context trend in closed
         form (ridge regression on the standardised context) and centres the decoder on it: the prior mean is that trend and the
         latent models the demos' variation around it; ``free_cols`` (group indicators, e.g. the
-        demonstrated strategy) are not shrunk. ``ridge=None`` instead learns the context
+        demonstrated strategy) are not shrunk by the ridge but partially pooled (``pool``, :func:`pool_groups`:
+        groups that do not differ share the mean of all demos). ``ridge=None`` instead learns the context
         path and adds a ``mean_weight`` loss pulling the decoded prior mean to the data.
         Same ``seed`` -> identical weights and outputs (torch RNG forked, nothing global touched).
         """
@@ -727,15 +786,21 @@ class ReactiveSkill:
             x, context, start_cols, quat_slice, context_stats, mirror_dims=mirror_dims
         )
         pos_dims = pos_dims if pos_dims is not None else (3 if quat_slice is not None else d)
-        trend, gate = None, None
+        trend, gate, group_factors = None, None, []
         if ridge is not None:
             # Leave-one-out choice made on the position error in metres (std undoes the scaling).
             w = np.zeros((s, d))
             w[:, :pos_dims] = codec.std[:, :pos_dims]
             c_std = codec.encode_context(context, n)
-            trend, ridge = ridge_fit(
-                c_std, codec.encode(x, context).reshape(n, s * d), ridge, w.reshape(-1), free_cols
-            )
+            y_std = codec.encode(x, context).reshape(n, s * d)
+            trend, ridge = ridge_fit(c_std, y_std, ridge, w.reshape(-1), free_cols)
+            if pool:
+                sets = [w.reshape(-1)]
+                if quat_slice is not None:
+                    wq = np.zeros((s, d))
+                    wq[:, quat_slice[0] : quat_slice[1]] = codec.std[:, quat_slice[0] : quat_slice[1]]
+                    sets.append(wq.reshape(-1))
+                trend, group_factors = pool_groups(c_std, y_std, trend, free_cols, sets)
             gate = trend_gate(c_std, float(ridge), free_cols)
         config = {
             "kind": cls.kind,
@@ -752,6 +817,7 @@ class ReactiveSkill:
             "mean_weight": float(mean_weight),
             "weight_decay": float(weight_decay),
             "ridge": None if trend is None else float(ridge),
+            "group_factors": [float(f) for f in group_factors],
             "ctx_in_mlp": bool(ctx_in_mlp),
             "centered": trend is not None,
             "pos_dims": int(pos_dims),
