@@ -531,8 +531,8 @@ def pool_groups(
     hardly differ between the ways of doing it still differs in how the tile turns).
 
     Why: a group of two or three demos has a noisy mean of its own. Where the groups really differ
-    (the ways of inserting a tile) ``tau2`` dwarfs that noise and the offsets stay; where they do
-    not (the hand reaches for the tile the same way whichever way it will insert it) the groups
+    (the tile is tilted one way or the other) ``tau2`` dwarfs that noise and the offsets stay; where
+    they do not (the hand lifts the tile the same way whichever way it will insert it) the groups
     share the mean of all their demos. The trend's mean over the training contexts is kept.
     ``c (n, n_ctx)`` standardised contexts, ``y (n, k)`` targets. Returns the pooled ``B`` and the
     per-group factors (1: kept, 0: pooled; 1 for a column no training demo is in).
@@ -555,16 +555,20 @@ def pool_groups(
     sets = [np.ones(y.shape[1])] if weights is None else weights
     sets = [sets] if isinstance(sets, np.ndarray) and sets.ndim == 1 else list(sets)
     f = np.zeros(len(free))
+    used = False
     for wset in sets:  # a group keeps as much of its offset as the column set that tells it apart most
         ww = np.asarray(wset, dtype=float) ** 2
         total = float(ww.sum())
         if total <= 0:
             continue
+        used = True
         s2 = float(np.sum(res**2 * ww)) / max(n - int(seen.sum()) - 1, 1) / total
         between = float(np.sum((eff[seen] - m) ** 2 * ww)) / (int(seen.sum()) - 1) / total
         tau2 = max(0.0, between - s2 * float(np.mean(1.0 / counts[seen])))
         den = counts * tau2 + s2
         f = np.maximum(f, np.where(den > 0, counts * tau2 / np.where(den > 0, den, 1.0), 1.0))
+    if not used:  # no column to judge by: nothing is pooled
+        return B, factors
     out = B.copy()
     for j, col in enumerate(free):
         if not seen[j]:
