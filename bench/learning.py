@@ -73,34 +73,33 @@ def subset(ds: Any, keep: set[str]) -> dict[str, Any]:
 
 def heldout(prims: dict[str, Any], test: list[str], tp: Any, kinds: tuple[str, ...]) -> dict[str, float]:
     """Position RMSE (m) on the ``test`` demos, pooled over primitives, per model and nearest demo."""
-    from hil.train import _heldout_fit
+    from hil.train import _heldout_fit, _SqErr
 
-    se: dict[str, float] = {}
-    count = 0
-    for data in prims.values():
+    err = {k: _SqErr() for k in [*kinds, "nearest_demo"]}
+    names = []
+    for name, data in prims.items():
         te = np.isin(data.demo_ids, test)
         if not te.any() or (~te).sum() < 2:
             continue
         preds, _ = _heldout_fit(data, test, kinds, tp, val=False)
         for k, p in preds.items():
-            se[k] = se.get(k, 0.0) + float(np.sum((p[..., :3] - data.trajs[te][..., :3]) ** 2))
-        count += int(te.sum()) * data.trajs.shape[1]
-    return {k: float(np.sqrt(v / count)) for k, v in se.items()}
+            err[k].add(name, p, data.trajs[te])
+        names.append(name)
+    return {k: e.total(names) for k, e in err.items()}
 
 
 def train_rmse(prims: dict[str, Any], tp: Any) -> tuple[float, float]:
     """The VAE's reconstruction RMSE (m) over all primitives after ``tp.epochs`` and the time (s)."""
-    from hil.train import fit_model
+    from hil.train import _SqErr, fit_model
 
-    se, count, t0 = 0.0, 0, time.perf_counter()
-    for data in prims.values():
+    err, names, t0 = _SqErr(), [], time.perf_counter()
+    for name, data in prims.items():
         if len(data.trajs) < 2:
             continue
         m = fit_model("vae", data, np.arange(len(data.trajs)), tp)
-        r = m.reconstruct(data.trajs, data.context)
-        se += float(np.sum((r[..., :3] - data.trajs[..., :3]) ** 2))
-        count += r.shape[0] * r.shape[1]
-    return float(np.sqrt(se / count)), time.perf_counter() - t0
+        err.add(name, m.reconstruct(data.trajs, data.context), data.trajs)
+        names.append(name)
+    return err.total(names), time.perf_counter() - t0
 
 
 def std_err(a: np.ndarray) -> float:

@@ -340,11 +340,12 @@ def _collect_heldout(
         data = ds.primitives[name]
         test = np.isin(data.demo_ids, folds[fi])
         xt = data.trajs[test]
+        ids = data.demo_ids[test]
+        of_demo = {str(demo): ids == demo for demo in np.unique(ids)}
         for k in ["nearest_demo", *kinds]:
             err[k].add(name, preds[k], xt)
-            for demo in np.unique(data.demo_ids[test]):
-                of = data.demo_ids[test] == demo
-                by_demo[k].add(str(demo), preds[k][of], xt[of])
+            for demo, of in of_demo.items():
+                by_demo[k].add(demo, preds[k][of], xt[of])
         if curve is not None:
             val_curves[name] = curve
         left[fi] -= 1

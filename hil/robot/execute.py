@@ -36,6 +36,7 @@ from hil.geometry import (
     quat_mul,
     quat_to_matrix,
     rot_z,
+    slerp,
 )
 from hil.io import atomic_write_text
 from hil.robot.sim import (
@@ -376,8 +377,6 @@ def _refine_steps(
     """Insert interpolated TCP poses (and times) before every jump waypoint of ``traj``: enough that
     the joint step would be at most half ``max_jump`` if the motion is continuous. ``key`` maps each
     waypoint to its index in the original path (-1 for inserted ones)."""
-    from hil.geometry import slerp
-
     out_T, out_t, out_k = [T[0][None]], [t[:1]], [key[:1]]
     jumps = set(traj.jumps)
     for i in range(1, len(T)):
@@ -824,8 +823,6 @@ def final_approach(path: ObjectPath, height_m: float) -> ObjectPath:
     in time), so the alignment happens above the webs. Only the path's own end pose is used (no
     target, no grid measurement); heights are unchanged. ``height_m`` <= 0 returns the path as is.
     """
-    from hil.geometry import slerp
-
     idx = np.flatnonzero(np.isin(path.primitive, _PLACE_PRIMITIVES))
     if height_m <= 0 or len(idx) == 0:
         return path

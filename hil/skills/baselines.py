@@ -24,7 +24,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hil.skills.reactive import (
-    GATE_KEYS,
     ReactiveSkill,
     TrajectoryCodec,
     check_context,
@@ -35,6 +34,7 @@ from hil.skills.reactive import (
     prefixed,
     ridge_fit,
     save_state,
+    stored_gate,
     trend_gate,
     unprefixed,
 )
@@ -216,10 +216,7 @@ class PPCATrajectory(_CodecModel):
 
     def _latent_mean(self, c: Array) -> Array:
         """Latent mean ``(m, q)`` for standardised contexts ``c (m, n_ctx)``."""
-        gate = unprefixed(self.arrays, "gate") or None  # saved before the gate: the plain regression
-        if gate is not None and set(gate) != set(GATE_KEYS):
-            raise ValueError(f"model gate arrays {sorted(gate)} != {sorted(GATE_KEYS)}")
-        return gated_trend(c, self.arrays["A"], gate)
+        return gated_trend(c, self.arrays["A"], stored_gate(self.arrays))
 
     def _mean_y(self, c: Array) -> Array:
         return self.arrays["mu"] + self._latent_mean(c) @ self.arrays["W"].T

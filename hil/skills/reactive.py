@@ -519,7 +519,7 @@ def ridge_fit(
 
 
 def pool_groups(
-    c: Array, y: Array, B: Array, free: Sequence[int], weights: Sequence[Array] | Array | None = None
+    c: Array, y: Array, B: Array, free: Sequence[int], weights: Sequence[Array] | None = None
 ) -> tuple[Array, list[float]]:
     """Partial pooling of the group offsets of a ridge trend ``B`` (from :func:`ridge_fit` with
     group indicators ``free``): each group's offset is shrunk towards the demos' mean offset by
@@ -552,11 +552,11 @@ def pool_groups(
     res = y - X @ B
     eff = (hi - lo)[:, None] * B[free]  # each group's offset (indicator 0 -> 1), (groups, k)
     m = (counts[seen, None] * eff[seen]).sum(axis=0) / counts[seen].sum()
-    sets = [np.ones(y.shape[1])] if weights is None else weights
-    sets = [sets] if isinstance(sets, np.ndarray) and sets.ndim == 1 else list(sets)
     f = np.zeros(len(free))
     used = False
-    for wset in sets:  # a group keeps as much of its offset as the column set that tells it apart most
+    for wset in (
+        [np.ones(y.shape[1])] if weights is None else weights
+    ):  # a group keeps as much of its offset as the column set that tells it apart most
         ww = np.asarray(wset, dtype=float) ** 2
         total = float(ww.sum())
         if total <= 0:
@@ -627,6 +627,17 @@ def gated_trend(c: Array, B: Array, gate: dict[str, Array] | None) -> Array:
 
 
 GATE_KEYS = ("cols", "mean", "G", "h_max")
+
+
+def stored_gate(arrays: dict[str, Array]) -> dict[str, Array] | None:
+    """The gate stored under ``gate.`` in a model's ``arrays`` (:func:`trend_gate`), or ``None`` for a
+    model saved before the gate (its trend is then followed as is); a clear error if incomplete."""
+    gate = unprefixed(arrays, "gate")
+    if not gate:
+        return None
+    if set(gate) != set(GATE_KEYS):
+        raise ValueError(f"model gate arrays {sorted(gate)} != {sorted(GATE_KEYS)}")
+    return gate
 
 
 def context_batch(context: ArrayLike | None) -> tuple[Array | None, bool]:
@@ -973,9 +984,7 @@ class ReactiveSkill:
         )
         weights = {k: torch.from_numpy(np.array(v)) for k, v in unprefixed(tensors, "net").items()}
         trend = tensors.get("trend")
-        gate = unprefixed(tensors, "gate") or None  # models saved before the gate: the plain trend
-        if gate is not None and set(gate) != set(GATE_KEYS):
-            raise ValueError(f"model gate arrays {sorted(gate)} != {sorted(GATE_KEYS)}")
+        gate = stored_gate(tensors)
         net.load_state_dict(weights, strict=True)
         net.eval()
         cfg = {k: v for k, v in config.items() if k != "codec"}
