@@ -10,11 +10,12 @@ seed and the calibration seed moved by ``100 k`` (new recordings of the same tas
 simulated demonstrators, same noise model). Everything else is ``params.yaml``.
 
 Per build and dataset: the k-fold held-out position RMSE of the VAE and every baseline beside the
-nearest-demonstration reference (``hil.train.heldout_reactive``, the figures of ``hil train``), and
-the GRU's and HMM's held-out next-primitive accuracy with the number of positions after a step no
-training demo of the fold took (``hil.train.heldout_sequential``). Summary per dataset: the mean
-over builds, in how many builds the VAE is below each reference, and the VAE's paired gap to each
-(mean over builds and its standard error).
+nearest-demonstration reference (``hil.train.heldout_reactive``, the figures of ``hil train``), the
+VAE's training (reconstruction) RMSE (``hil.train.train_policy``), and the GRU's and HMM's held-out
+next-primitive accuracy with the number of positions after a step no training demo of the fold
+took (``hil.train.heldout_sequential``). Summary per dataset: the mean over builds, in how many
+builds the VAE is below each reference, the VAE's paired gap to each (mean over builds and its
+standard error), and in how many builds the training error falls from D1 to D2 to D3.
 
 Run: ``.venv/bin/python bench/robustness.py [--builds 7] [--keep DIR]`` (``--keep`` keeps the builds
 under ``DIR`` and reuses those already there); prints a table and writes
@@ -65,15 +66,17 @@ def datasets_of(root: Path, k: int) -> Path:
 def evaluate(ddir: Path, tp: Any) -> dict[str, Any]:
     """Held-out reactive and sequential figures of D1-D3 in ``ddir``."""
     from hil.skills.baselines import MODELS
-    from hil.train import heldout_reactive, heldout_sequential, load_dataset
+    from hil.train import heldout_reactive, heldout_sequential, load_dataset, train_policy
 
     out = {}
     for name in DATASETS:
         ds = load_dataset(ddir / name, name)
         rea = heldout_reactive(ds, tp, list(MODELS))
         seq = heldout_sequential(ds, tp)
+        _, fit = train_policy(ds, tp)
         out[name] = {
             "n_demos": len(ds.demo_ids),
+            "train_rmse_m": fit["train_rmse_m"],
             "heldout_rmse_m": rea["rmse_m"],
             "adjusts": sum("adjust" in s for s in ds.sequences),
             **{k: seq[k] for k in ("accuracy", "hmm_accuracy", "accuracy_seen", "unseen_positions")},
@@ -105,8 +108,15 @@ def summary(builds: list[dict[str, Any]]) -> dict[str, Any]:
             "gru_perfect_seen": int(sum(r["accuracy_seen"] == 1.0 for r in rows)),
             "hmm_accuracy_mean": float(np.mean([r["hmm_accuracy"] for r in rows])),
             "builds_with_lone_adjust": int(sum(r["adjusts"] == 1 for r in rows)),
+            "train_rmse_mean_m": float(np.mean([r["train_rmse_m"] for r in rows])),
         }
-    return out
+    falls = [
+        b["datasets"]["D1"]["train_rmse_m"]
+        > b["datasets"]["D2"]["train_rmse_m"]
+        > b["datasets"]["D3"]["train_rmse_m"]
+        for b in builds
+    ]
+    return {"datasets": out, "train_rmse_falls_d1_d2_d3": int(sum(falls))}
 
 
 def main() -> None:
@@ -145,7 +155,7 @@ def main() -> None:
     kinds = list(builds[0]["datasets"]["D1"]["heldout_rmse_m"])
     print(f"\nHeld-out position RMSE (mm) over {len(builds)} builds of D1-D3 (demo seeds + 100 k)\n")
     hdr = f"{'build':>5} {'dataset':8}{'demos':>6}" + "".join(f"{k:>13}" for k in kinds)
-    hdr += f"{'GRU acc':>9}{'HMM acc':>9}{'adjusts':>8}"
+    hdr += f"{'train mm':>9}{'GRU acc':>9}{'HMM acc':>9}{'adjusts':>8}"
     print(hdr)
     print("-" * len(hdr))
     for b in builds:
@@ -153,7 +163,7 @@ def main() -> None:
             print(
                 f"{b['build']:>5} {name:8}{r['n_demos']:>6}"
                 + "".join(f"{r['heldout_rmse_m'][k] * mm:>13.1f}" for k in kinds)
-                + f"{r['accuracy']:>9.3f}{r['hmm_accuracy']:>9.3f}{r['adjusts']:>8}"
+                + f"{r['train_rmse_m'] * mm:>9.3f}{r['accuracy']:>9.3f}{r['hmm_accuracy']:>9.3f}{r['adjusts']:>8}"
             )
     refs = [k for k in kinds if k != "vae"]
     print(
@@ -163,7 +173,7 @@ def main() -> None:
     hdr = f"{'dataset':8}{'vae':>7}" + "".join(f"{k:>26}" for k in refs)
     print(hdr)
     print("-" * len(hdr))
-    for name, s in summ.items():
+    for name, s in summ["datasets"].items():
         m = s["models"]
         cells = "".join(
             f"{m[k]['mean_m'] * mm:>7.1f} {m[k]['vae_lower']:>2}/{len(builds)} "
@@ -172,13 +182,18 @@ def main() -> None:
         )
         print(f"{name:8}{m['vae']['mean_m'] * mm:>7.1f}{cells}")
     print("\nSequencers over builds")
-    for name, s in summ.items():
+    for name, s in summ["datasets"].items():
         print(
             f"  {name}: GRU mean {s['gru_accuracy_mean']:.3f} (100 % in {s['gru_perfect']}/{len(builds)} builds, "
             f"100 % up to an unseen step in {s['gru_perfect_seen']}/{len(builds)}), HMM mean "
             f"{s['hmm_accuracy_mean']:.3f}; builds with a single `adjust` demo (unseen by the fold that holds "
             f"it out): {s['builds_with_lone_adjust']}"
         )
+    print(
+        "\nTraining (reconstruction) RMSE after train.epochs, mean over builds: "
+        + ", ".join(f"{n} {s['train_rmse_mean_m'] * mm:.3f} mm" for n, s in summ["datasets"].items())
+        + f"; falls D1 > D2 > D3 in {summ['train_rmse_falls_d1_d2_d3']}/{len(builds)} builds"
+    )
     out = {
         "machine": {"python": platform.python_version(), "cpus_used": tp.workers, "torch_threads": 1},
         "params": tp.model_dump(mode="json"),
