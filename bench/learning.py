@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import json
 import platform
 import sys
 import tempfile
@@ -37,7 +36,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from train import build_datasets  # noqa: E402
+from train import build_datasets, write_results  # noqa: E402
 
 KINDS = ("vae", "ppca", "mean", "gmr")
 
@@ -199,9 +198,7 @@ def main() -> None:
         "rows": rows,
         "params": tp.model_dump(mode="json"),
     }
-    (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / "learning.json").write_text(json.dumps(out, indent=1))
-    print(f"\nwrote {HERE / 'results' / 'learning.json'}")
+    write_results("learning", out)
 
 
 if __name__ == "__main__":

@@ -25,7 +25,6 @@ under ``DIR`` and reuses those already there); prints a table and writes
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import tempfile
@@ -37,7 +36,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from train import build_datasets  # noqa: E402
+from train import build_datasets, write_results  # noqa: E402
 
 DATASETS = ("D1", "D2", "D3")
 SEED_STEP = 100
@@ -201,9 +200,7 @@ def main() -> None:
         "builds": builds,
         "summary": summ,
     }
-    (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / "robustness.json").write_text(json.dumps(out, indent=1))
-    print(f"\nwrote {HERE / 'results' / 'robustness.json'}")
+    write_results("robustness", out)
 
 
 if __name__ == "__main__":

@@ -39,6 +39,15 @@ PAPER = {
 }
 
 
+def write_results(name: str, out: dict[str, Any]) -> Path:
+    """Write a benchmark's figures to ``bench/results/<name>.json`` and say where."""
+    path = HERE / "results" / f"{name}.json"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(json.dumps(out, indent=1))
+    print(f"\nwrote {path}")
+    return path
+
+
 def build_datasets(root: Path, params: dict[str, Any] | None = None) -> Path:
     """D1-D3 built by the pipeline's own stages in a scratch project at ``root`` (the project's
     ``params.yaml``, or ``params`` as a mapping): ``hil demos``, ``hil ingest --from-lake``,
@@ -285,9 +294,7 @@ def main() -> None:
         "checks": checks,
         "dataset_build_s": build_s,
     }
-    (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / "train.json").write_text(json.dumps(out, indent=1))
-    print(f"\nwrote {HERE / 'results' / 'train.json'}")
+    write_results("train", out)
 
 
 if __name__ == "__main__":
