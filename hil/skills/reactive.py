@@ -554,9 +554,8 @@ def pool_groups(
     m = (counts[seen, None] * eff[seen]).sum(axis=0) / counts[seen].sum()
     f = np.zeros(len(free))
     used = False
-    for wset in (
-        [np.ones(y.shape[1])] if weights is None else weights
-    ):  # a group keeps as much of its offset as the column set that tells it apart most
+    sets = [np.ones(y.shape[1])] if weights is None else weights
+    for wset in sets:  # a group keeps as much of its offset as the column set that tells it apart most
         ww = np.asarray(wset, dtype=float) ** 2
         total = float(ww.sum())
         if total <= 0:
