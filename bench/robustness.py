@@ -17,15 +17,18 @@ took (``hil.train.heldout_sequential``). Summary per dataset: the mean over buil
 builds the VAE is below each reference, the VAE's paired gap to each (mean over builds and its
 standard error), and in how many builds the training error falls from D1 to D2 to D3.
 
-Run: ``.venv/bin/python bench/robustness.py [--builds 7] [--keep DIR]`` (``--keep`` keeps the builds
-under ``DIR`` and reuses those already there); prints a table and writes
-``bench/results/robustness.json``.
+Run: ``.venv/bin/python bench/robustness.py [--builds 7] [--keep DIR] [--set train.KEY=VALUE ...]``
+(``--keep`` keeps the builds under ``DIR`` and reuses those already there; ``--set`` tries a change
+of the ``train`` section over the same builds before it goes into ``params.yaml``); prints a table
+and writes ``bench/results/robustness.json`` (with ``--set``: ``robustness-<key>-<value>....json``,
+so the figures of ``params.yaml`` are not overwritten).
 """
 
 from __future__ import annotations
 
 import argparse
 import platform
+import re
 import sys
 import tempfile
 import time
@@ -122,16 +125,28 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--builds", type=int, default=7, help="dataset builds (build 0 = params.yaml)")
     ap.add_argument("--keep", type=Path, default=None, help="keep (and reuse) the builds under this dir")
+    ap.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="train.KEY=VALUE",
+        help="override a train parameter for the evaluation (repeatable)",
+    )
     args = ap.parse_args()
     if args.builds < 2:
         raise SystemExit("--builds must be at least 2 (a spread over one build is not defined)")
+    for o in args.overrides:
+        # Builds are reused by --keep whatever made them, so only the evaluation may change here.
+        if not o.startswith("train.") or "=" not in o:
+            raise SystemExit(f"--set {o!r}: only train.KEY=VALUE overrides (the data side is the builds')")
 
     import torch
 
     torch.set_num_threads(1)
     from hil.config import load_params
 
-    tp = load_params(HERE.parent / "params.yaml").train
+    tp = load_params(HERE.parent / "params.yaml", args.overrides).train
     builds: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="hil-bench-robustness-") as tmp:
         root = args.keep or Path(tmp)
@@ -196,11 +211,12 @@ def main() -> None:
     out = {
         "machine": {"python": platform.python_version(), "cpus_used": tp.workers, "torch_threads": 1},
         "params": tp.model_dump(mode="json"),
+        "overrides": args.overrides,
         "seed_step": SEED_STEP,
         "builds": builds,
         "summary": summ,
     }
-    write_results("robustness", out)
+    write_results("-".join(["robustness", *(re.sub(r"[^\w.]+", "-", o[6:]) for o in args.overrides)]), out)
 
 
 if __name__ == "__main__":
