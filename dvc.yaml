@@ -137,6 +137,7 @@ stages:
       - train.gru_hidden
       - train.gru_epochs
       - train.samples
+      - train.sample_prior
       - train.gmr_components
       - train.ridge
       - train.strategy_primitives

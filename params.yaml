@@ -69,7 +69,7 @@ assemble:
 train:
   datasets: [D1, D2, D3]
   epochs: 500
-  latent_dim: 4
+  latent_dim: 8             # VAE and PPCA latent size (the VAE's held-out prior mean does not depend on it)
   hidden: 128
   lr: 0.003
   beta: 0.001
@@ -79,6 +79,7 @@ train:
   gru_hidden: 32
   gru_epochs: 1000         # full-batch Adam steps of the sequencer (counting tiles in a 3-cell task needs ~1000)
   samples: 16             # K samples per primitive for the rollout's uncertainty
+  sample_prior: aggregate  # VAE samples: z about the prior mean with the demos' posterior spread | standard = N(0, I)
   gmr_components: 6        # Gaussians of the GMR baseline
   ridge: auto              # ridge on the linear context trend (VAE prior mean, PPCA latent): auto = leave-one-out
   workers: 2               # processes for the held-out k-fold fits, incl. this one (results do not depend on it)
@@ -105,7 +106,7 @@ execute:
   approach_s: 1.0
   clearance_m: 0.003        # the tile's path is pushed this far clear of the T-bars in tilt/insert/level (0 = off)
   final_approach_m: 0.05    # the last this far of the descent onto the flanges is vertical, at the path's own end pose (0 = off)
-  draws: 3                  # latent samples per policy trial: one the arm cannot plan, or whose tile still touches the grid, is replaced before anything moves (1 = never)
+  draws: 8                  # latent samples per policy trial: one the arm cannot plan, or whose tile still touches the grid, is replaced before anything moves (1 = never)
   robot:
     urdf: null             # null = the shipped KUKA KR120 R2500 PRO
     base: [3.6, -0.6, 0.0]  # 1.8-1.9 m from the cells: elbow low and forearm clear of the grid; at (3.2, 0.7) the wrist/forearm hit it

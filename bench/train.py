@@ -194,6 +194,8 @@ def main() -> None:
                 "train_rmse_epoch_mean_m": m["reactive"]["train_rmse_epoch_mean_m"],
                 "train_rmse_epoch_var_m2": m["reactive"]["train_rmse_epoch_var_m2"],
                 "train_time_s": m["reactive"]["train_time_s"],
+                "sample_spread_m": m["reactive"]["sample_spread_m"],
+                "demo_spread_m": m["reactive"]["demo_spread_m"],
                 "heldout_rmse_m": {
                     "vae": m["reactive"]["heldout_rmse_m"],
                     **{k: v["heldout_rmse_m"] for k, v in m["baselines"].items()},
@@ -244,6 +246,13 @@ def main() -> None:
         + ", ".join(
             f"{n} {r['gru_accuracy_seen']:.3f} ({r['unseen_positions']:.0f} positions after such a step)"
             for n, r in per.items()
+        )
+    )
+    print(
+        f"\nVAE samples ({tp.samples} per demo context, train.sample_prior={tp.sample_prior}): RMS spread about "
+        "the prior mean beside the demos' own (mm): "
+        + ", ".join(
+            f"{n} {r['sample_spread_m'] * mm:.1f} vs {r['demo_spread_m'] * mm:.1f}" for n, r in per.items()
         )
     )
     print("\nVAE minus each reference, per held-out demo (mm, mean +- standard error; < 0: VAE better)")

@@ -188,7 +188,7 @@ class AssembleParams(_Section):
 class TrainParams(_Section):
     datasets: list[str] = ["D1", "D2", "D3"]
     epochs: int = Field(500, ge=1)
-    latent_dim: int = Field(4, ge=1)
+    latent_dim: int = Field(8, ge=1)
     hidden: int = Field(128, ge=1)
     lr: float = Field(3e-3, gt=0)
     beta: float = Field(1e-3, ge=0)
@@ -198,6 +198,7 @@ class TrainParams(_Section):
     gru_hidden: int = Field(32, ge=1)
     gru_epochs: int = Field(1000, ge=1)
     samples: int = Field(16, ge=1)
+    sample_prior: Literal["aggregate", "standard"] = "aggregate"  # what VAE samples draw z from
     gmr_components: int = Field(6, ge=1)
     ridge: float | Literal["auto"] = "auto"
     workers: int = Field(2, ge=1)  # cores for the held-out fits (the results do not depend on it)
@@ -255,7 +256,7 @@ class ExecuteParams(_Section):
     final_approach_m: float = Field(0.05, ge=0)
     # Latent samples a policy trial may draw: a sample the arm cannot plan (IK) or whose tile path still
     # touches the grid after clear_grid is replaced by the next, before anything moves (1 = never).
-    draws: int = Field(3, ge=1)
+    draws: int = Field(8, ge=1)
     robot: RobotParams = RobotParams()
 
 

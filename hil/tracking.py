@@ -187,6 +187,8 @@ class Tracker:
                         "train_rmse_m": per["train_rmse_m"],
                         "heldout_rmse_m": per["heldout_rmse_m"],
                         "nearest_demo_rmse_m": per["nearest_demo_rmse_m"],
+                        "sample_spread_m": per["sample_spread_m"],
+                        "demo_spread_m": per["demo_spread_m"],
                         "train_time_s": rep["train_time_s"],
                     },
                 )

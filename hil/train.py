@@ -202,6 +202,7 @@ def model_kwargs(kind: str, tp: TrainParams) -> dict[str, Any]:
             "beta": tp.beta,
             "batch_size": tp.batch_size,
             "ridge": tp.ridge,
+            "sample_prior": tp.sample_prior,
         }
     if kind == "ppca":
         return {**common, "latent_dim": tp.latent_dim, "ridge": tp.ridge}
@@ -434,7 +435,7 @@ def train_policy(
 
     grid = sorted({e for e in eval_epochs if e <= tp.epochs} | {tp.epochs})
     models, report_prims = {}, {}
-    sq = _SqErr()
+    sq, spread, demo_spread = _SqErr(), _SqErr(), _SqErr()
     curve_sum = np.zeros(len(grid))
     curve_n = 0
     t0 = time.perf_counter()
@@ -442,11 +443,19 @@ def train_policy(
         model = fit_model("vae", data, np.arange(len(data.trajs)), tp, eval_epochs=grid)
         models[name] = model
         sq.add(name, model.reconstruct(data.trajs, data.context), data.trajs)
+        # How far samples vary about the prior mean at the demos' contexts, beside how far the demos
+        # do: the rollout's uncertainty is calibrated when the two agree.
+        mean = model.generate(data.context)
+        smp = model.sample(data.context, n=tp.samples, seed=tp.seed)
+        spread.add(name, smp, np.broadcast_to(mean[:, None], smp.shape))
+        demo_spread.add(name, data.trajs, mean)
         n_pts = data.trajs.shape[0] * data.trajs.shape[1]
         curve_sum += np.asarray(model.history["train_rmse"]) ** 2 * n_pts
         curve_n += n_pts
         report_prims[name] = {
             "train_rmse_m": sq.rmse(name),
+            "sample_spread_m": spread.rmse(name),
+            "demo_spread_m": demo_spread.rmse(name),
             "n_segments": len(data.trajs),
             "train_time_s": model.config["train_time_s"],
             "loss": model.history["loss"],
@@ -478,6 +487,8 @@ def train_policy(
     )
     report = {
         "train_rmse_m": sq.total(list(ds.primitives)),
+        "sample_spread_m": spread.total(list(ds.primitives)),
+        "demo_spread_m": demo_spread.total(list(ds.primitives)),
         "train_time_s": train_time,
         "gru_train_accuracy": gru.accuracy(ds.sequences, ds.features),
         "epochs": grid,
@@ -519,6 +530,8 @@ def train_dataset(
             "heldout_rmse_m": ho["rmse_m"]["vae"],
             "nearest_demo_rmse_m": ho["rmse_m"]["nearest_demo"],
             "train_time_s": fit["train_time_s"],
+            "sample_spread_m": fit["sample_spread_m"],
+            "demo_spread_m": fit["demo_spread_m"],
             "train_rmse_epoch_mean_m": float(curve.mean()),
             "train_rmse_epoch_var_m2": float(curve.var()),
             "per_primitive": {
@@ -526,6 +539,8 @@ def train_dataset(
                     "train_rmse_m": fit["primitives"][n]["train_rmse_m"],
                     "heldout_rmse_m": ho["per_primitive_m"]["vae"].get(n),
                     "nearest_demo_rmse_m": ho["per_primitive_m"]["nearest_demo"].get(n),
+                    "sample_spread_m": fit["primitives"][n]["sample_spread_m"],
+                    "demo_spread_m": fit["primitives"][n]["demo_spread_m"],
                 }
                 for n in ds.primitives
             },

@@ -117,7 +117,8 @@ def test_hil_run_produces_the_report_with_measured_numbers(tmp_path: Path) -> No
     assert execution["D3"]["original"]["trials"] == 2
     # A policy trial may draw further latent samples (execute.draws); each record says how many it drew.
     records = json.loads((tmp_path / "data" / "eval" / "D3" / "original" / "execution.json").read_text())
-    assert all(1 <= r["draws"] <= 3 and len(r["rejected"]) == r["draws"] - 1 for r in records["records"])
+    draws = yaml.safe_load((tmp_path / "params.yaml").read_text())["execute"]["draws"]
+    assert all(1 <= r["draws"] <= draws and len(r["rejected"]) == r["draws"] - 1 for r in records["records"])
     # Knowledge went back to the lake, as safetensors + JSON with a manifest.
     knowledge = list((tmp_path / "data" / "lake" / "knowledge").glob("*/MANIFEST.sha256"))
     assert len(knowledge) == 2

@@ -111,6 +111,24 @@ def test_vae_prior_mean_does_not_depend_on_the_network(data: dict) -> None:
     assert not np.allclose(trained.reconstruct(x, c), untrained.reconstruct(x, c))
 
 
+def test_vae_samples_vary_as_much_as_the_demos() -> None:
+    """The rollout's per-primitive uncertainty and every execution trial's path are VAE samples: they
+    must vary about the prior mean as the demos do, not a third as much (``N(0, I)`` with a small KL
+    weight); the standard prior stays available."""
+    rng = np.random.default_rng(4)
+    x = handwriting(12, rng)
+    spread = {}
+    for prior in ("aggregate", "standard"):
+        m = ReactiveSkill.fit(x, None, epochs=200, seed=0, hidden=32, sample_prior=prior)
+        g, smp = m.generate(), m.sample(n=400, seed=1)
+        spread[prior] = position_rmse(smp, np.broadcast_to(g, smp.shape), dims=2)
+    demos = position_rmse(x, np.broadcast_to(g, x.shape), dims=2)
+    assert 0.75 * demos < spread["aggregate"] < 1.25 * demos
+    assert spread["standard"] < 0.75 * spread["aggregate"]
+    with pytest.raises(ValueError, match="sample_prior"):
+        ReactiveSkill.fit(x, None, epochs=1, sample_prior="wide")
+
+
 def test_vae_fits_and_generalises_to_new_starts() -> None:
     rng = np.random.default_rng(1)
     x, c = pose_demos(14, rng)

@@ -333,6 +333,10 @@ def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_p
     # Training error is the reconstruction error: well below the held-out error of the same model.
     assert 0 < r["train_rmse_m"] < r["heldout_rmse_m"]
     assert r["nearest_demo_rmse_m"] > 0 and r["train_time_s"] > 0
+    # The samples' spread about the prior mean is reported beside the demos' (calibration of the
+    # rollout's uncertainty; tests/test_skills.py checks that they agree on a fully trained model).
+    assert r["sample_spread_m"] > 0 and r["demo_spread_m"] > 0
+    assert r["per_primitive"]["transport"]["demo_spread_m"] > 0
     assert set(m["baselines"]) == {"mean", "ppca", "gmr"}
     assert all(v["heldout_rmse_m"] > 0 for v in m["baselines"].values())
     assert 0.0 <= m["sequential"]["hmm_accuracy"] <= 1.0 and 0.0 <= m["sequential"]["accuracy"] <= 1.0

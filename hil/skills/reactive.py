@@ -654,6 +654,27 @@ def context_batch(context: ArrayLike | None) -> tuple[Array | None, bool]:
 # ----------------------------------------------------------------------------------------------
 
 
+SAMPLE_PRIORS = ("aggregate", "standard")
+
+
+def aggregate_scale(mu: Array, logvar: Array) -> Array:
+    """Lower Cholesky factor ``(latent, latent)`` of the aggregate posterior's second moment about
+    the prior mean, ``mean_i(mu_i mu_i^T + diag(exp(logvar_i)))``, from the training demos'
+    posteriors ``mu, logvar (n, latent)``.
+
+    Why: with the small KL weight that reconstruction needs, the demos' posteriors do not fill
+    ``N(0, I)``; sampling from it gives trajectories that vary far less (about 3x in the datasets'
+    transport and insert) than the demos vary around the prior mean. Drawing from the aggregate
+    posterior instead (ex-post density estimation, as in Ghosh et al. 2020, "From variational to
+    deterministic autoencoders") keeps the samples centred on the prior mean (the conditional mean
+    that :meth:`ReactiveSkill.generate` gives) with the demos' own spread.
+    """
+    mu = np.asarray(mu, dtype=float)
+    m2 = mu.T @ mu / mu.shape[0] + np.diag(np.exp(np.asarray(logvar, dtype=float)).mean(axis=0))
+    # The posterior variances keep m2 positive definite; the jitter guards float round-off.
+    return np.linalg.cholesky(m2 + 1e-12 * np.trace(m2) * np.eye(m2.shape[0]))
+
+
 def _build_net(
     flat: int, n_ctx: int, latent: int, hidden: int, ctx_in_mlp: bool = False, centered: bool = True
 ) -> Any:
@@ -725,12 +746,15 @@ class ReactiveSkill:
         config: dict[str, Any],
         trend: Array | None = None,
         gate: dict[str, Array] | None = None,
+        z_scale: Array | None = None,
     ) -> None:
         self.codec = codec
         self.net = net
         self.config = config
         self.trend = None if trend is None else np.array(trend, dtype=float)
         self.gate = None if gate is None else {k: np.array(v, dtype=float) for k, v in gate.items()}
+        # Sampling draws z = z_scale @ eps, eps ~ N(0, I); None: the standard prior (z_scale = I).
+        self.z_scale = None if z_scale is None else np.array(z_scale, dtype=float)
         self.history: dict[str, list[float]] = {}
 
     def _trend(self, c_std: Array) -> Array:
@@ -773,6 +797,7 @@ class ReactiveSkill:
         mirror_dims: Sequence[int] | None = None,
         free_cols: Sequence[int] = (),
         pool: bool = True,
+        sample_prior: str = "aggregate",
         val: tuple[ArrayLike, ArrayLike | None] | None = None,
         eval_epochs: Sequence[int] = (),
         pos_dims: int | None = None,
@@ -790,6 +815,9 @@ class ReactiveSkill:
         demonstrated strategy) are not shrunk by the ridge but partially pooled (``pool``, :func:`pool_groups`:
         groups that do not differ share the mean of all demos). ``ridge=None`` instead learns the context
         path and adds a ``mean_weight`` loss pulling the decoded prior mean to the data.
+        ``sample_prior`` sets what :meth:`sample` draws ``z`` from: ``"aggregate"`` (default) a
+        Gaussian about the prior mean ``z = 0`` with the second moment of the training demos'
+        posteriors (:func:`aggregate_scale`), ``"standard"`` ``N(0, I)``.
         Same ``seed`` -> identical weights and outputs (torch RNG forked, nothing global touched).
         """
         import torch
@@ -816,6 +844,8 @@ class ReactiveSkill:
                     sets.append(wq.reshape(-1))
                 trend, group_factors = pool_groups(c_std, y_std, trend, free_cols, sets)
             gate = trend_gate(c_std, float(ridge), free_cols)
+        if sample_prior not in SAMPLE_PRIORS:
+            raise ValueError(f"sample_prior must be one of {SAMPLE_PRIORS}, got {sample_prior!r}")
         config = {
             "kind": cls.kind,
             "n_steps": s,
@@ -836,6 +866,7 @@ class ReactiveSkill:
             "centered": trend is not None,
             "pos_dims": int(pos_dims),
             "n_train": int(n),
+            "sample_prior": sample_prior,
         }
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -845,6 +876,10 @@ class ReactiveSkill:
         gen = torch.Generator().manual_seed(seed + 1)
         val_t = skill._targets(check_trajs(val[0], s, d), val[1]) if val is not None else None
         skill._train(y, c, gen, val_t, set(int(e) for e in eval_epochs), x, context, on_epoch)
+        if sample_prior == "aggregate":
+            with torch.no_grad():
+                mu, logvar = skill.net.encode(y, c)
+            skill.z_scale = aggregate_scale(mu.double().numpy(), logvar.double().numpy())
         return skill
 
     def _loss(self, y: Any, c: Any, gen: Any | None) -> Any:
@@ -932,11 +967,14 @@ class ReactiveSkill:
         return out if batched else out[0]
 
     def sample(self, context: ArrayLike | None = None, n: int = 16, seed: int | None = 0) -> Array:
-        """``n`` draws with ``z ~ N(0, I)``: ``(n, n_steps, dim)``; ``(m, n, n_steps, dim)`` for ``(m, n_ctx)``."""
+        """``n`` draws of ``z`` (see ``sample_prior`` in :meth:`fit`) decoded: ``(n, n_steps, dim)``;
+        ``(m, n, n_steps, dim)`` for context ``(m, n_ctx)``."""
         rng = np.random.default_rng(seed)
         rows, batched = context_batch(context)
         m = 1 if rows is None else rows.shape[0]
         z = rng.standard_normal((m * n, self.config["latent_dim"]))
+        if self.z_scale is not None:
+            z = z @ self.z_scale.T
         ctx = None if rows is None else np.repeat(rows, n, axis=0)
         out = self._decode(z, ctx).reshape(m, n, self.codec.n_steps, self.codec.dim)
         return out if batched else out[0]
@@ -963,6 +1001,8 @@ class ReactiveSkill:
             out["trend"] = self.trend
         if self.gate is not None:
             out.update(prefixed(self.gate, "gate"))
+        if self.z_scale is not None:
+            out["z_scale"] = self.z_scale
         return out, {**self.config, "codec": codec_cfg}
 
     @classmethod
@@ -987,7 +1027,7 @@ class ReactiveSkill:
         net.load_state_dict(weights, strict=True)
         net.eval()
         cfg = {k: v for k, v in config.items() if k != "codec"}
-        return cls(codec, net, cfg, trend, gate)
+        return cls(codec, net, cfg, trend, gate, tensors.get("z_scale"))
 
     def save(self, directory: str | Path) -> None:
         """Write ``model.safetensors`` + ``model.json`` to ``directory``."""
