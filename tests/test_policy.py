@@ -158,3 +158,33 @@ def test_push_pull_through_s3(policy: HILPolicy, tmp_path: Path, s3_endpoint: st
     write_manifest(d)
     with pytest.raises(ValueError, match="different bytes"):
         HILPolicy.push(d, store, "d1-test")
+
+
+def test_a_trials_further_draws_are_rolled_out_where_needed_and_as_up_front(
+    policy: HILPolicy, tmp_path: Path
+) -> None:
+    """A policy trial carries only its first sample; draw k, rolled out by the worker when the ones
+    before it are rejected, is the path drawing every sample up front gives."""
+    from hil.config import load_params
+    from hil.robot import execute as ex
+
+    policy.save(tmp_path / "pol")
+    params = load_params(None, ["execute.draws=3", "execute.workers=1"])
+    task = Task(ORIGINAL, "2x2")
+    lazy = ex.policy_source(tmp_path / "pol", params)(task)
+
+    def eager(pickup: np.ndarray, seed: int) -> ex.ObjectPath:
+        return lazy(pickup, seed)
+
+    eager.samples = True  # type: ignore[attr-defined]
+    a, b = ex.trial_specs(params, task, lazy, 2, 4)[1], ex.trial_specs(params, task, eager, 2, 4)[1]
+    assert a.redraws == [] and a.more_draws == 2 and a.redraw is not None
+    assert b.more_draws == 0 and len(b.redraws) == 2
+    np.testing.assert_array_equal(a.path_pose, b.path_pose)
+    calib = np.asarray(a.calibration_offset)
+    for k, (t, pose, prim) in enumerate(b.redraws, start=1):
+        path = a.redraw.path(task, a.pickup_pose, a.seed, k, calib, params)
+        np.testing.assert_array_equal(path.pose_world, pose)
+        np.testing.assert_array_equal(path.t, t)
+        assert list(path.primitive) == prim
+    assert not np.allclose(b.redraws[0][1][: len(b.path_pose)], b.path_pose[: len(b.redraws[0][1])])

@@ -398,6 +398,42 @@ def _refine_steps(
 
 
 # ---------------------------------------------------------------------------------- one trial
+_POLICY_CACHE: dict[tuple[str, bytes], Any] = {}  # one loaded policy per worker process
+
+
+@dataclass(frozen=True)
+class PolicyDraws:
+    """Draw ``k`` of a policy trial, rolled out where it is needed (plain data: it crosses process
+    boundaries; each worker loads the policy once). Why: most trials execute their first sample, so
+    rolling every further one out up front (``execute.draws`` of them per trial, in the parent
+    process) costs more than the trials that use them."""
+
+    model_dir: str
+    strategy: int
+
+    def path(
+        self, task: Task, pickup: Array, trial_seed: int, k: int, calib: Array, params: Params
+    ) -> ObjectPath:
+        """The control path of draw ``k`` (the same as :func:`trial_specs` builds for draw 0)."""
+        from hil.parallel import single_threaded
+        from hil.skills.policy import MANIFEST, HILPolicy
+
+        # Keyed by the manifest too: a policy re-trained into the same directory is loaded again.
+        key = (self.model_dir, (Path(self.model_dir) / MANIFEST).read_bytes())
+        if key not in _POLICY_CACHE:
+            _POLICY_CACHE.clear()
+            _POLICY_CACHE[key] = HILPolicy.load(self.model_dir)
+        policy = _POLICY_CACHE[key]
+        with single_threaded():  # two trial workers on two cores: no torch thread pools on top
+            learned = _policy_path(
+                policy, task, pickup, trial_seed + DRAW_SEED_STEP * k, self.strategy, sample=True
+            )
+        return control_path(offset_after_pickup(learned.held(), calib), params)
+
+
+DRAW_SEED_STEP = 7919  # draw k of a trial rolls the policy out with seed trial_seed + 7919 k
+
+
 @dataclass
 class TrialSpec:
     """Everything a worker needs for one trial (plain data, so it crosses process boundaries)."""
@@ -417,6 +453,10 @@ class TrialSpec:
     # Further latent samples of the same trial (t, pose, primitive), tried in order when the path
     # before them cannot be planned or still touches the grid (see execute.draws).
     redraws: list[tuple[Array, Array, list[str]]] = field(default_factory=list)
+    # After those, up to ``more_draws`` samples rolled out by the worker only when needed.
+    redraw: PolicyDraws | None = None
+    calibration_offset: list[float] | None = None
+    more_draws: int = 0
 
 
 @dataclass
@@ -474,25 +514,37 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     params = Params.model_validate(spec.params)
     ep = params.execute
     task = Task.from_dict(spec.task)
-    candidates = [(spec.path_t, spec.path_pose, spec.path_primitive), *spec.redraws]
+    given = [(spec.path_t, spec.path_pose, spec.path_primitive), *spec.redraws]
+    n_candidates = len(given) + (spec.more_draws if spec.redraw is not None else 0)
+
+    def candidate(draw: int) -> ObjectPath:
+        if draw < len(given):
+            t, pose, prim = given[draw]
+            return ObjectPath(np.asarray(t), np.asarray(pose), np.asarray(prim))
+        assert spec.redraw is not None
+        calib = np.asarray(spec.calibration_offset if spec.calibration_offset is not None else np.zeros(3))
+        return spec.redraw.path(task, np.asarray(spec.pickup_pose), spec.seed, draw, calib, params)
+
     rejected: list[str] = []
     # One scene per trial: the grid-clearance checks of the path use it before it runs the plan.
     with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
         kin = _kinematics(params)
-        for draw, (t, pose, prim) in enumerate(candidates):
-            path = ObjectPath(np.asarray(t), np.asarray(pose), np.asarray(prim))
+        for draw in range(n_candidates):
+            path = candidate(draw)
             path, clear = clear_grid(path, task, params, ep.clearance_m, scene=scene)
             path = final_approach(path, ep.final_approach_m)
+            last = draw == n_candidates - 1
+            # What the robot checks before it moves: the tile's path clears the grid (kinematic,
+            # see clear_grid) and the arm can plan the path; otherwise the next sample, if any.
+            # A path that touches the grid is rejected before its IK is solved (the costly part).
+            if clear["after_m"] < 0 and not last:
+                rejected.append(f"tile_grid_clearance: {1000 * clear['after_m']:.1f} mm")
+                continue
             rng = np.random.default_rng(spec.seed + draw)
             plan = plan_path(kin, path, ep, rng, spec.q_start)
-            # What the robot checks before it moves: the arm can plan the path, and the tile's
-            # path clears the grid (kinematic, see clear_grid); otherwise the next sample, if any.
-            why = plan.reason or ("tile_grid_clearance" if clear["after_m"] < 0 else None)
-            if why is None or draw == len(candidates) - 1:
+            if plan.reason is None or last:
                 break
-            rejected.append(
-                f"{why}: {plan.detail}" if plan.reason else f"{why}: {1000 * clear['after_m']:.1f} mm"
-            )
+            rejected.append(f"{plan.reason}: {plan.detail}")
         scene.place_tile(np.asarray(spec.pickup_pose, dtype=float))  # the clearance checks moved it
         rec = TrialRecord(
             trial=spec.trial, seed=spec.seed, success=False, reason=plan.reason, detail=plan.detail
@@ -669,10 +721,15 @@ def trial_specs(
         calib = rng.normal(0.0, ep.calibration_noise_m, 3)
 
         # Draw k of this trial: its own latent sample, the same pick-up and calibration error.
+        # Draw 0 here; the others, when the make_path says how (``redraw``), by the worker only
+        # if the draws before them are rejected, else here.
         n_draws = ep.draws if getattr(make_path, "samples", False) else 1
+        redraw = getattr(make_path, "redraw", None)
         paths = [
-            control_path(offset_after_pickup(make_path(pickup, trial_seed + 7919 * k).held(), calib), params)
-            for k in range(n_draws)
+            control_path(
+                offset_after_pickup(make_path(pickup, trial_seed + DRAW_SEED_STEP * k).held(), calib), params
+            )
+            for k in range(1 if redraw is not None else n_draws)
         ]
         path, extra = paths[0], paths[1:]
         specs.append(
@@ -688,6 +745,9 @@ def trial_specs(
                 render_dir=str(render_dir) if render_dir is not None else None,
                 q_start=(getattr(make_path, "strategy", None) or {}).get("q_start"),
                 redraws=[(p.t, p.pose_world, [str(v) for v in p.primitive]) for p in extra],
+                redraw=redraw,
+                calibration_offset=[float(v) for v in calib],
+                more_draws=n_draws - 1 if redraw is not None else 0,
             )
         )
     return specs
@@ -765,6 +825,7 @@ def policy_source(model_dir: Path, params: Params | None = None) -> Any:
 
         make.strategy = choice  # type: ignore[attr-defined]
         make.samples = True  # type: ignore[attr-defined]  # each seed is a new latent sample (redraws)
+        make.redraw = PolicyDraws(str(model_dir), way)  # type: ignore[attr-defined]  # ... rolled out in the worker
         return make
 
     return make_for
