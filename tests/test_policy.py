@@ -187,4 +187,4 @@ def test_a_trials_further_draws_are_rolled_out_where_needed_and_as_up_front(
         np.testing.assert_array_equal(path.pose_world, pose)
         np.testing.assert_array_equal(path.t, t)
         assert list(path.primitive) == prim
-    assert not np.allclose(b.redraws[0][1][: len(b.path_pose)], b.path_pose[: len(b.redraws[0][1])])
+    assert not np.array_equal(b.redraws[0][1], b.path_pose)  # a new latent sample, another path

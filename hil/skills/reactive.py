@@ -822,6 +822,8 @@ class ReactiveSkill:
         """
         import torch
 
+        if sample_prior not in SAMPLE_PRIORS:
+            raise ValueError(f"sample_prior must be one of {SAMPLE_PRIORS}, got {sample_prior!r}")
         x = check_trajs(trajs)
         n, s, d = x.shape
         codec = TrajectoryCodec.fit(
@@ -844,8 +846,6 @@ class ReactiveSkill:
                     sets.append(wq.reshape(-1))
                 trend, group_factors = pool_groups(c_std, y_std, trend, free_cols, sets)
             gate = trend_gate(c_std, float(ridge), free_cols)
-        if sample_prior not in SAMPLE_PRIORS:
-            raise ValueError(f"sample_prior must be one of {SAMPLE_PRIORS}, got {sample_prior!r}")
         config = {
             "kind": cls.kind,
             "n_steps": s,
