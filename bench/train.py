@@ -9,7 +9,8 @@ target cell). ``--datasets DIR`` uses existing ``DIR/<name>/`` datasets instead 
 Per dataset, with ``params.yaml``'s ``train`` section: training (reconstruction) position RMSE
 after 500 epochs (the paper's measure) and its mean/variance over epochs 10..500 (Table 2),
 training time for all primitives, k-fold held-out RMSE of the VAE and every baseline beside the
-nearest-demonstration reference, GRU and HMM next-primitive accuracy on held-out demos. A second
+nearest-demonstration reference, GRU and HMM next-primitive accuracy on held-out demos, and the VAE
+samples' spread in and out of sample beside the demos' own (:func:`heldout_spread`). A second
 experiment runs the sequencers on simulated multi-tile tasks (1-3 cells).
 
 Run: ``.venv/bin/python bench/train.py [--datasets DIR] [--folds K]``; prints a table and writes
@@ -46,6 +47,29 @@ def write_results(name: str, out: dict[str, Any]) -> Path:
     path.write_text(json.dumps(out, indent=1))
     print(f"\nwrote {path}")
     return path
+
+
+def heldout_spread(ds: Any, tp: Any) -> dict[str, float]:
+    """The VAE's sample spread out of sample: per fold and primitive the full VAE (``tp.epochs``)
+    trained on the other folds draws ``tp.samples`` samples at each held-out demo's context; their RMS
+    position spread about the prior mean, beside that prior mean's held-out error (m). Samples whose
+    spread matched the held-out error would cover where a new demonstration goes; the in-sample
+    figures (``sample_spread_m`` vs ``demo_spread_m``) only say they vary as the training demos do."""
+    from hil.train import _SqErr, demo_folds, fit_model
+
+    spread, err = _SqErr(), _SqErr()
+    for held in demo_folds(ds.demo_ids, tp.folds, tp.seed):
+        for name, data in ds.primitives.items():
+            test = np.isin(data.demo_ids, held)
+            if not test.any() or (~test).sum() < 2:
+                continue
+            model = fit_model("vae", data, np.flatnonzero(~test), tp)
+            mean = model.generate(data.context[test])
+            smp = model.sample(data.context[test], n=tp.samples, seed=tp.seed)
+            spread.add(name, smp, np.broadcast_to(mean[:, None], smp.shape))
+            err.add(name, mean, data.trajs[test])
+    names = list(err.n)
+    return {"sample_spread_m": spread.total(names), "heldout_rmse_m": err.total(names)}
 
 
 def build_datasets(root: Path, params: dict[str, Any] | None = None) -> Path:
@@ -173,6 +197,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from hil.config import load_params
+    from hil.parallel import single_threaded
     from hil.train import load_dataset, train_dataset
 
     params = load_params(HERE.parent / "params.yaml", [f"train.folds={args.folds}"] if args.folds else None)
@@ -212,6 +237,8 @@ def main() -> None:
                 "per_primitive": m["reactive"]["per_primitive"],
                 "wall_s": time.perf_counter() - t,
             }
+            with single_threaded():
+                per[name]["heldout_sample_spread_m"] = heldout_spread(ds, tp)["sample_spread_m"]
         seq = sequencer_experiment(tp)
 
     mm = 1e3
@@ -253,6 +280,11 @@ def main() -> None:
         "the prior mean beside the demos' own (mm): "
         + ", ".join(
             f"{n} {r['sample_spread_m'] * mm:.1f} vs {r['demo_spread_m'] * mm:.1f}" for n, r in per.items()
+        )
+        + "\nout of sample (the VAE trained per fold, samples at the held-out contexts) beside the held-out error: "
+        + ", ".join(
+            f"{n} {r['heldout_sample_spread_m'] * mm:.1f} vs {r['heldout_rmse_m']['vae'] * mm:.1f}"
+            for n, r in per.items()
         )
     )
     print("\nVAE minus each reference, per held-out demo (mm, mean +- standard error; < 0: VAE better)")
