@@ -129,6 +129,26 @@ def test_vae_samples_vary_as_much_as_the_demos() -> None:
         ReactiveSkill.fit(x, None, epochs=1, sample_prior="wide")
 
 
+def test_vae_samples_vary_as_their_own_group_of_demos_does(tmp_path: Path) -> None:
+    """Demos of one strategy vary along x, those of the other along y: a sample for a strategy varies
+    as that strategy's demos do, not as the two pooled (which would swing one onto the other's path)."""
+    rng = np.random.default_rng(5)
+    s = np.sin(np.linspace(0, np.pi, N_STEPS))[:, None]
+    n = 10
+    group = np.repeat([0.0, 1.0], n)
+    amp = 0.1 * rng.standard_normal(2 * n)[:, None, None]
+    axis = np.where(group[:, None, None] == 0, [1.0, 0.0], [0.0, 1.0])
+    x = np.stack([s, 0.5 * s], axis=-1)[..., 0] + amp * s[None] * axis
+    ctx = group[:, None]
+    m = ReactiveSkill.fit(x, ctx, epochs=300, seed=0, hidden=32, free_cols=(0,))
+    for g, along, across in ((0.0, 0, 1), (1.0, 1, 0)):
+        d = m.sample(np.array([g]), n=400, seed=2) - m.generate(np.array([g]))
+        assert np.sqrt(np.mean(d[..., across] ** 2)) < 0.3 * np.sqrt(np.mean(d[..., along] ** 2))
+    m.save(tmp_path / "vae")
+    again = ReactiveSkill.load(tmp_path / "vae")
+    np.testing.assert_array_equal(again.sample(ctx[:3], n=4, seed=1), m.sample(ctx[:3], n=4, seed=1))
+
+
 def test_vae_fits_and_generalises_to_new_starts() -> None:
     rng = np.random.default_rng(1)
     x, c = pose_demos(14, rng)

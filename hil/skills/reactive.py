@@ -675,6 +675,29 @@ def aggregate_scale(mu: Array, logvar: Array) -> Array:
     return np.linalg.cholesky(m2 + 1e-12 * np.trace(m2) * np.eye(m2.shape[0]))
 
 
+def group_scales(
+    context: Array, free_cols: Sequence[int], mu: Array, logvar: Array, min_members: int = 2
+) -> tuple[Array, Array]:
+    """Per group of the ``free_cols`` context values (e.g. the demonstrated strategy) with at least
+    ``min_members`` training segments: its values ``(G, len(free_cols))`` and the
+    :func:`aggregate_scale` of its members' posteriors ``(G, latent, latent)``.
+
+    Why: each strategy's demos vary about that strategy's mean in their own directions (how far the
+    tile swings out before it tilts one way or the other); the spread pooled over strategies puts
+    one strategy's swing on the other's path, and about half of D1's samples then pass through a
+    T-bar. A group with fewer members samples with the pooled spread.
+    """
+    free = list(free_cols)
+    latent = mu.shape[1]
+    if not free:
+        return np.zeros((0, 0)), np.zeros((0, latent, latent))
+    keys, inverse = np.unique(np.asarray(context, dtype=float)[:, free], axis=0, return_inverse=True)
+    inverse = np.asarray(inverse).reshape(-1)
+    kept = [g for g in range(len(keys)) if np.sum(inverse == g) >= min_members]
+    scales = [aggregate_scale(mu[inverse == g], logvar[inverse == g]) for g in kept]
+    return keys[kept], np.array(scales).reshape(len(kept), latent, latent)
+
+
 def _build_net(
     flat: int, n_ctx: int, latent: int, hidden: int, ctx_in_mlp: bool = False, centered: bool = True
 ) -> Any:
@@ -747,6 +770,7 @@ class ReactiveSkill:
         trend: Array | None = None,
         gate: dict[str, Array] | None = None,
         z_scale: Array | None = None,
+        z_groups: tuple[Array, Array] | None = None,
     ) -> None:
         self.codec = codec
         self.net = net
@@ -755,6 +779,8 @@ class ReactiveSkill:
         self.gate = None if gate is None else {k: np.array(v, dtype=float) for k, v in gate.items()}
         # Sampling draws z = z_scale @ eps, eps ~ N(0, I); None: the standard prior (z_scale = I).
         self.z_scale = None if z_scale is None else np.array(z_scale, dtype=float)
+        # ... or, for a context whose group columns equal keys[g], z = scales[g] @ eps (group_scales).
+        self.z_groups = None if z_groups is None else tuple(np.array(a, dtype=float) for a in z_groups)
         self.history: dict[str, list[float]] = {}
 
     def _trend(self, c_std: Array) -> Array:
@@ -817,7 +843,8 @@ class ReactiveSkill:
         path and adds a ``mean_weight`` loss pulling the decoded prior mean to the data.
         ``sample_prior`` sets what :meth:`sample` draws ``z`` from: ``"aggregate"`` (default) a
         Gaussian about the prior mean ``z = 0`` with the second moment of the training demos'
-        posteriors (:func:`aggregate_scale`), ``"standard"`` ``N(0, I)``.
+        posteriors (:func:`aggregate_scale`), per group of ``free_cols`` values where the group has
+        two or more demos (:func:`group_scales`); ``"standard"`` ``N(0, I)``.
         Same ``seed`` -> identical weights and outputs (torch RNG forked, nothing global touched).
         """
         import torch
@@ -878,8 +905,12 @@ class ReactiveSkill:
         skill._train(y, c, gen, val_t, set(int(e) for e in eval_epochs), x, context, on_epoch)
         if sample_prior == "aggregate":
             with torch.no_grad():
-                mu, logvar = skill.net.encode(y, c)
-            skill.z_scale = aggregate_scale(mu.double().numpy(), logvar.double().numpy())
+                mu_t, logvar_t = skill.net.encode(y, c)
+            mu, logvar = mu_t.double().numpy(), logvar_t.double().numpy()
+            skill.z_scale = aggregate_scale(mu, logvar)
+            if free_cols:
+                skill.z_groups = group_scales(check_context(context, n), free_cols, mu, logvar)
+                skill.config["free_cols"] = [int(f) for f in free_cols]
         return skill
 
     def _loss(self, y: Any, c: Any, gen: Any | None) -> Any:
@@ -973,11 +1004,24 @@ class ReactiveSkill:
         rows, batched = context_batch(context)
         m = 1 if rows is None else rows.shape[0]
         z = rng.standard_normal((m * n, self.config["latent_dim"]))
-        if self.z_scale is not None:
-            z = z @ self.z_scale.T
+        z = np.einsum("mij,mnj->mni", self._z_scales(rows, m), z.reshape(m, n, -1)).reshape(m * n, -1)
         ctx = None if rows is None else np.repeat(rows, n, axis=0)
         out = self._decode(z, ctx).reshape(m, n, self.codec.n_steps, self.codec.dim)
         return out if batched else out[0]
+
+    def _z_scales(self, rows: Array | None, m: int) -> Array:
+        """Per context row, the ``(latent, latent)`` factor its samples' ``z`` is drawn with."""
+        latent = self.config["latent_dim"]
+        pooled = np.eye(latent) if self.z_scale is None else self.z_scale
+        out = np.repeat(pooled[None], m, axis=0)
+        if self.z_groups is not None and rows is not None and len(self.z_groups[0]):
+            keys, scales = self.z_groups
+            vals = check_context(rows, m, self.codec.n_ctx)[:, self.config["free_cols"]]
+            for i, v in enumerate(vals):
+                hit = np.flatnonzero(np.all(np.isclose(keys, v), axis=1))
+                if hit.size:
+                    out[i] = scales[hit[0]]
+        return out
 
     def reconstruct(self, trajs: ArrayLike, context: ArrayLike | None = None) -> Array:
         """Posterior-mean reconstruction ``(n, n_steps, dim)`` of ``trajs (n, n_steps, dim)``."""
@@ -1003,6 +1047,8 @@ class ReactiveSkill:
             out.update(prefixed(self.gate, "gate"))
         if self.z_scale is not None:
             out["z_scale"] = self.z_scale
+        if self.z_groups is not None:
+            out["z_group_keys"], out["z_group_scales"] = self.z_groups
         return out, {**self.config, "codec": codec_cfg}
 
     @classmethod
@@ -1027,7 +1073,8 @@ class ReactiveSkill:
         net.load_state_dict(weights, strict=True)
         net.eval()
         cfg = {k: v for k, v in config.items() if k != "codec"}
-        return cls(codec, net, cfg, trend, gate, tensors.get("z_scale"))
+        groups = (tensors["z_group_keys"], tensors["z_group_scales"]) if "z_group_scales" in tensors else None
+        return cls(codec, net, cfg, trend, gate, tensors.get("z_scale"), groups)
 
     def save(self, directory: str | Path) -> None:
         """Write ``model.safetensors`` + ``model.json`` to ``directory``."""
