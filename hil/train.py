@@ -18,6 +18,7 @@ one MLflow run per dataset with nested runs per primitive (through :mod:`hil.tra
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -498,6 +499,14 @@ def train_policy(
     return policy, report
 
 
+def train_params_hash(tp: TrainParams) -> str:
+    """Short sha256 of the ``train`` params a policy is learned with (all but ``workers``, which does
+    not change results, and ``datasets``, which names what to train): knowledge in the lake is reused
+    for a task only when its dataset and these match."""
+    doc = {k: v for k, v in tp.model_dump(mode="json").items() if k not in ("workers", "datasets")}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
 def train_dataset(
     ds: Dataset, tp: TrainParams, kinds: Sequence[str] | None = None, progress: Progress | None = None
 ) -> tuple[HILPolicy, dict[str, Any]]:
@@ -525,6 +534,7 @@ def train_dataset(
     metrics = {
         "n_demos": len(ds.demo_ids),
         "content_hash": ds.content_hash,
+        "train_params_hash": train_params_hash(tp),
         "reactive": {
             "train_rmse_m": fit["train_rmse_m"],
             "heldout_rmse_m": ho["rmse_m"]["vae"],

@@ -211,6 +211,9 @@ def test_task_workflow_requests_demos_then_reuses_the_lake(tmp_path: Path) -> No
     second = _last_json(run(cmd, tmp_path, env).stdout)
     assert second["lookup"]["enough"] is True and "request" not in second
     assert second["knowledge"]["reused"] is True
+    # Other training params: the same dataset's knowledge is not what they would learn.
+    third = _last_json(run([*cmd, "--set", "train.epochs=11"], tmp_path, env).stdout)
+    assert third["knowledge"]["reused"] is False
     assert (tmp_path / "data" / "tasks" / "task-2x2-3500-1500-2000" / "report" / "index.html").is_file()
 
 
