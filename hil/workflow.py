@@ -5,8 +5,8 @@ if there are not enough, requests new ones from a training environment (on the e
 simulated one records and pushes them; the request and who answered it are stored in the lake under
 ``requests/``) -> assembles a federated dataset for this task from every demonstration near it
 (any tile size: heterogeneous but related) -> trains, unless the lake already holds knowledge learned
-from exactly this dataset (same content hash) with the same ``train`` params, which is then reused -> executes -> reports ->
-pushes the knowledge back to the lake.
+from exactly this dataset (same content hash) with the same ``train`` params, which is then reused
+-> executes -> reports -> pushes the knowledge back to the lake.
 
 Everything for one task lives under ``data/tasks/<name>/`` so it never overwrites the pipeline's
 own stage outputs.
