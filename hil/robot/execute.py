@@ -424,14 +424,24 @@ class PolicyDraws:
             _POLICY_CACHE.clear()
             _POLICY_CACHE[key] = HILPolicy.load(self.model_dir)
         policy = _POLICY_CACHE[key]
+
+        def make(pick: Array, seed: int) -> ObjectPath:
+            return _policy_path(policy, task, pick, seed, self.strategy, sample=True)
+
         with single_threaded():  # two trial workers on two cores: no torch thread pools on top
-            learned = _policy_path(
-                policy, task, pickup, trial_seed + DRAW_SEED_STEP * k, self.strategy, sample=True
-            )
-        return control_path(offset_after_pickup(learned.held(), calib), params)
+            return draw_path(make, pickup, trial_seed, k, calib, params)
 
 
 DRAW_SEED_STEP = 7919  # draw k of a trial rolls the policy out with seed trial_seed + 7919 k
+
+
+def draw_path(
+    make_path: Any, pickup: Array, trial_seed: int, k: int, calib: Array, params: Params
+) -> ObjectPath:
+    """Draw ``k`` of a trial as the controller follows it: ``make_path``'s tile path for seed
+    ``trial_seed + 7919 k``, with the trial's calibration offset after the pick-up."""
+    path = make_path(pickup, trial_seed + DRAW_SEED_STEP * k)
+    return control_path(offset_after_pickup(path.held(), calib), params)
 
 
 @dataclass
@@ -453,10 +463,17 @@ class TrialSpec:
     # Further latent samples of the same trial (t, pose, primitive), tried in order when the path
     # before them cannot be planned or still touches the grid (see execute.draws).
     redraws: list[tuple[Array, Array, list[str]]] = field(default_factory=list)
-    # After those, up to ``more_draws`` samples rolled out by the worker only when needed.
+    # After those, with ``redraw``, the worker rolls out the trial's further samples (up to
+    # execute.draws in all) only when needed, with the trial's calibration offset.
     redraw: PolicyDraws | None = None
-    calibration_offset: list[float] | None = None
-    more_draws: int = 0
+    calibration_offset: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+    @property
+    def more_draws(self) -> int:
+        """Samples the worker may still roll out after the first one and ``redraws``."""
+        if self.redraw is None:
+            return 0
+        return max(0, int(self.params["execute"]["draws"]) - 1 - len(self.redraws))
 
 
 @dataclass
@@ -515,14 +532,14 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     ep = params.execute
     task = Task.from_dict(spec.task)
     given = [(spec.path_t, spec.path_pose, spec.path_primitive), *spec.redraws]
-    n_candidates = len(given) + (spec.more_draws if spec.redraw is not None else 0)
+    n_candidates = len(given) + spec.more_draws
 
     def candidate(draw: int) -> ObjectPath:
         if draw < len(given):
             t, pose, prim = given[draw]
             return ObjectPath(np.asarray(t), np.asarray(pose), np.asarray(prim))
-        assert spec.redraw is not None
-        calib = np.asarray(spec.calibration_offset if spec.calibration_offset is not None else np.zeros(3))
+        assert spec.redraw is not None  # more_draws > 0 only with a redraw
+        calib = np.asarray(spec.calibration_offset, dtype=float)
         return spec.redraw.path(task, np.asarray(spec.pickup_pose), spec.seed, draw, calib, params)
 
     rejected: list[str] = []
@@ -726,9 +743,7 @@ def trial_specs(
         n_draws = ep.draws if getattr(make_path, "samples", False) else 1
         redraw = getattr(make_path, "redraw", None)
         paths = [
-            control_path(
-                offset_after_pickup(make_path(pickup, trial_seed + DRAW_SEED_STEP * k).held(), calib), params
-            )
+            draw_path(make_path, pickup, trial_seed, k, calib, params)
             for k in range(1 if redraw is not None else n_draws)
         ]
         path, extra = paths[0], paths[1:]
@@ -747,7 +762,6 @@ def trial_specs(
                 redraws=[(p.t, p.pose_world, [str(v) for v in p.primitive]) for p in extra],
                 redraw=redraw,
                 calibration_offset=[float(v) for v in calib],
-                more_draws=n_draws - 1 if redraw is not None else 0,
             )
         )
     return specs
