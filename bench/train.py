@@ -55,13 +55,13 @@ def heldout_spread(ds: Any, tp: Any) -> dict[str, float]:
     position spread about the prior mean, beside that prior mean's held-out error (m). Samples whose
     spread matched the held-out error would cover where a new demonstration goes; the in-sample
     figures (``sample_spread_m`` vs ``demo_spread_m``) only say they vary as the training demos do."""
-    from hil.train import _SqErr, demo_folds, fit_model
+    from hil.train import _SqErr, demo_folds, fit_model, fold_mask
 
     spread, err = _SqErr(), _SqErr()
     for held in demo_folds(ds.demo_ids, tp.folds, tp.seed):
         for name, data in ds.primitives.items():
-            test = np.isin(data.demo_ids, held)
-            if not test.any() or (~test).sum() < 2:
+            test = fold_mask(data, held)
+            if test is None:
                 continue
             model = fit_model("vae", data, np.flatnonzero(~test), tp)
             mean = model.generate(data.context[test])

@@ -264,6 +264,13 @@ class _SqErr:
         return float(np.sqrt(sum(self.sum[k] for k in keys) / sum(self.n[k] for k in keys)))
 
 
+def fold_mask(data: PrimitiveData, held: Sequence[str]) -> Array | None:
+    """The segments of ``data`` held out by the fold ``held`` (demo ids), or ``None`` when that fold
+    holds out none of this primitive or leaves fewer than two to train on (the fold skips it)."""
+    test = np.isin(data.demo_ids, held)
+    return None if not test.any() or (~test).sum() < 2 else test
+
+
 def _heldout_fit(
     data: PrimitiveData, held: Sequence[str], kinds: Sequence[str], tp: TrainParams, val: bool
 ) -> tuple[dict[str, Array], list[float] | None]:
@@ -312,9 +319,8 @@ def _submit_heldout(
     prims = _c_order(ds).primitives
     for fi, held in enumerate(folds):
         for name, data in prims.items():
-            test = np.isin(data.demo_ids, held)
-            if not test.any() or (~test).sum() < 2:
-                continue  # this primitive has no held-out segment here, or too few to train on
+            if fold_mask(data, held) is None:
+                continue
             out.append(
                 (fi, name, jobs.submit(_heldout_fit, data, list(held), list(kinds), tp, name not in curved))
             )
