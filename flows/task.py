@@ -84,11 +84,11 @@ def calibrate_missing_sites(
 @task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
 def reuse(params: Params, content_hash: str, model_dir: str, lake_url: str | None) -> str | None:
     from hil.lake import store_from_params
-    from hil.train import train_params_hash
+    from hil.train import model_code_hash, train_params_hash
     from hil.workflow import find_knowledge, reuse_knowledge
 
     store = store_from_params(params.lake, lake_url)
-    model_id = find_knowledge(store, content_hash, train_params_hash(params.train))
+    model_id = find_knowledge(store, content_hash, train_params_hash(params.train), model_code_hash())
     if model_id is not None:
         reuse_knowledge(store, model_id, Path(model_dir))
     return model_id

@@ -513,6 +513,34 @@ def train_params_hash(tp: TrainParams) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
+# The modules whose code decides what a policy learns (a subset of the DVC train stage's deps;
+# tests/test_train.py checks that): knowledge learned by other code of these is not reused.
+MODEL_SOURCES = (
+    "hil.train",
+    "hil.geometry",
+    "hil.task",
+    "hil.skills.reactive",
+    "hil.skills.sequential",
+    "hil.skills.baselines",
+    "hil.skills.policy",
+    "hil.skills.strategies",
+)
+
+
+def model_code_hash() -> str:
+    """Short sha256 of the source of :data:`MODEL_SOURCES`: knowledge in the lake is reused for a task
+    only when it was learned by this code too (as ``dvc repro`` retrains when one of them changes)."""
+    import importlib.util
+
+    h = hashlib.sha256()
+    for name in MODEL_SOURCES:
+        spec = importlib.util.find_spec(name)
+        if spec is None or spec.origin is None:
+            raise RuntimeError(f"cannot find the source of {name} to hash")
+        h.update(name.encode() + b"\0" + Path(spec.origin).read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
 def train_dataset(
     ds: Dataset, tp: TrainParams, kinds: Sequence[str] | None = None, progress: Progress | None = None
 ) -> tuple[HILPolicy, dict[str, Any]]:
@@ -541,6 +569,7 @@ def train_dataset(
         "n_demos": len(ds.demo_ids),
         "content_hash": ds.content_hash,
         "train_params_hash": train_params_hash(tp),
+        "model_code_hash": model_code_hash(),
         "reactive": {
             "train_rmse_m": fit["train_rmse_m"],
             "heldout_rmse_m": ho["rmse_m"]["vae"],

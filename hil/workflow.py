@@ -5,7 +5,7 @@ if there are not enough, requests new ones from a training environment (on the e
 simulated one records and pushes them; the request and who answered it are stored in the lake under
 ``requests/``) -> assembles a federated dataset for this task from every demonstration near it
 (any tile size: heterogeneous but related) -> trains, unless the lake already holds knowledge learned
-from exactly this dataset (same content hash) with the same ``train`` params, which is then reused
+from exactly this dataset (same content hash) with the same ``train`` params and model code, which is then reused
 -> executes -> reports -> pushes the knowledge back to the lake.
 
 Everything for one task lives under ``data/tasks/<name>/`` so it never overwrites the pipeline's
@@ -106,10 +106,11 @@ def record_request(
     )
 
 
-def find_knowledge(store: Any, content_hash: str, params_hash: str) -> str | None:
+def find_knowledge(store: Any, content_hash: str, params_hash: str, code_hash: str) -> str | None:
     """The lake's ``knowledge/<model_id>`` learned from a dataset with ``content_hash`` with the same
-    ``train`` params (``hil.train.train_params_hash``), if any: after a change of the training
-    params (``--set train.epochs=...``) a task is trained again, not served the old knowledge."""
+    ``train`` params (``hil.train.train_params_hash``) by the same model code
+    (``hil.train.model_code_hash``), if any: after a change of the training params (``--set
+    train.epochs=...``) or of the model code a task is trained again, not served the old knowledge."""
     from hil.lake import get_json
 
     for key in store.list("knowledge/"):
@@ -119,6 +120,7 @@ def find_knowledge(store: Any, content_hash: str, params_hash: str) -> str | Non
                 isinstance(metrics, dict)
                 and metrics.get("content_hash") == content_hash
                 and metrics.get("train_params_hash") == params_hash
+                and metrics.get("model_code_hash") == code_hash
             ):
                 return key[len("knowledge/") : -len("/metrics.json")]
     return None

@@ -356,6 +356,14 @@ def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_p
     assert len(keys) == 5 and s["lake_keys"] == 5
     pulled = HILPolicy.pull(store, s["model_id"], tmp_path / "pulled")
     assert pulled.metrics["reactive"]["heldout_rmse_m"] == r["heldout_rmse_m"]
+    # A task reuses this knowledge only for the same data, train params and model code.
+    from hil.train import model_code_hash, train_params_hash
+    from hil.workflow import find_knowledge
+
+    same = (m["content_hash"], train_params_hash(params.train), model_code_hash())
+    assert find_knowledge(store, *same) == s["model_id"]
+    assert find_knowledge(store, same[0], same[1], "0" * 16) is None
+    assert find_knowledge(store, same[0], "0" * 16, same[2]) is None
     # Re-writing keeps the other datasets' metrics and replaces this one's.
     from hil.train import write_train_outputs
 
@@ -448,3 +456,28 @@ def test_train_flow_runs(datasets_dir: Path, tmp_path: Path, monkeypatch: pytest
     assert out["D1"]["lake_keys"] == 5
     assert (tmp_path / "models" / "D1" / "MANIFEST.sha256").is_file()
     assert "D1" in json.loads((tmp_path / "m.json").read_text())
+
+
+def test_model_code_hash_follows_the_model_sources(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Knowledge is keyed by the code that learned it: every module in the key is a dependency of
+    the DVC train stage (so `dvc repro` retrains whenever reuse is refused), and editing one changes
+    the key."""
+    import yaml
+
+    import hil.train as train
+
+    repo = Path(__file__).resolve().parents[1]
+    stage = yaml.safe_load((repo / "dvc.yaml").read_text())["stages"]["train"]
+    files = {name.replace(".", "/") + ".py" for name in train.MODEL_SOURCES}
+    assert files <= set(stage["deps"]), sorted(files - set(stage["deps"]))
+    assert train.model_code_hash() == train.model_code_hash()
+
+    (tmp_path / "hil_keyed_model.py").write_text("A = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(train, "MODEL_SOURCES", ("hil_keyed_model",))
+    before = train.model_code_hash()
+    (tmp_path / "hil_keyed_model.py").write_text("A = 2\n")
+    assert train.model_code_hash() != before
+    monkeypatch.setattr(train, "MODEL_SOURCES", ("hil_no_such_model_module",))
+    with pytest.raises(RuntimeError, match="hil_no_such_model_module"):
+        train.model_code_hash()
