@@ -398,7 +398,20 @@ def _refine_steps(
 
 
 # ---------------------------------------------------------------------------------- one trial
-_POLICY_CACHE: dict[tuple[str, bytes], Any] = {}  # one loaded policy per worker process
+_POLICY_CACHE: dict[tuple[str, bytes], Any] = {}  # one loaded policy per process
+
+
+def cached_policy(model_dir: str | Path) -> Any:
+    """The :class:`HILPolicy` saved in ``model_dir``, loaded once per process (trials run in-process
+    with ``execute.workers=1`` share the one :func:`policy_source` loaded). Keyed by the manifest
+    too: a policy re-trained into the same directory is loaded again."""
+    from hil.skills.policy import MANIFEST, HILPolicy
+
+    key = (str(model_dir), (Path(model_dir) / MANIFEST).read_bytes())
+    if key not in _POLICY_CACHE:
+        _POLICY_CACHE.clear()
+        _POLICY_CACHE[key] = HILPolicy.load(model_dir)
+    return _POLICY_CACHE[key]
 
 
 @dataclass(frozen=True)
@@ -416,14 +429,8 @@ class PolicyDraws:
     ) -> ObjectPath:
         """The control path of draw ``k`` (the same as :func:`trial_specs` builds for draw 0)."""
         from hil.parallel import single_threaded
-        from hil.skills.policy import MANIFEST, HILPolicy
 
-        # Keyed by the manifest too: a policy re-trained into the same directory is loaded again.
-        key = (self.model_dir, (Path(self.model_dir) / MANIFEST).read_bytes())
-        if key not in _POLICY_CACHE:
-            _POLICY_CACHE.clear()
-            _POLICY_CACHE[key] = HILPolicy.load(self.model_dir)
-        policy = _POLICY_CACHE[key]
+        policy = cached_policy(self.model_dir)
 
         def make(pick: Array, seed: int) -> ObjectPath:
             return _policy_path(policy, task, pick, seed, self.strategy, sample=True)
@@ -825,9 +832,7 @@ def policy_source(model_dir: Path, params: Params | None = None) -> Any:
     """``make_for(task)`` -> ``make_path`` rolling a saved :class:`HILPolicy` out with a fresh latent
     sample per trial, along the demonstrated strategy the robot can execute at ``task``
     (:func:`choose_strategy`; ``make_path.strategy`` holds the choice and its checks)."""
-    from hil.skills.policy import HILPolicy
-
-    policy = HILPolicy.load(model_dir)
+    policy = cached_policy(model_dir)
     params = params or Params()
 
     def make_for(task: Task) -> Any:
