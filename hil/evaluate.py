@@ -129,6 +129,28 @@ def comparison_rows(train: dict[str, Any]) -> list[list[Any]]:
     return rows
 
 
+def primitive_rows(train: dict[str, Any]) -> list[list[Any]]:
+    """Per dataset and primitive (mm): training and held-out RMSE, nearest-demo reference, and the
+    samples' spread beside the demos' own: which step of the hierarchy is hard to learn, and whether
+    its samples vary as the demonstrations did."""
+    rows = []
+    for name in sorted(train):
+        per = train[name].get("reactive", {}).get("per_primitive", {})
+        for prim, r in per.items():
+            rows.append(
+                [
+                    name,
+                    prim,
+                    _mm(r.get("train_rmse_m")),
+                    _mm(r.get("heldout_rmse_m")),
+                    _mm(r.get("nearest_demo_rmse_m")),
+                    _mm(r.get("sample_spread_m")),
+                    _mm(r.get("demo_spread_m")),
+                ]
+            )
+    return rows
+
+
 def table3_rows(execution: dict[str, Any]) -> list[list[Any]]:
     """Rows: dataset, location, success (CI), trials, failures, placement error, paper."""
     rows = []
@@ -437,6 +459,28 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
                 comparison_rows(train),
             )
         )
+        prims = primitive_rows(train)
+        if prims:
+            parts.append("<h3>Per primitive (position, mm)</h3>")
+            parts.append(
+                _table(
+                    [
+                        "dataset",
+                        "primitive",
+                        "train RMSE",
+                        "held-out RMSE",
+                        "nearest-demo RMSE",
+                        "sample spread",
+                        "demos' spread",
+                    ],
+                    prims,
+                )
+            )
+            parts.append(
+                "<p class='note'>Spreads are RMS about the prior mean over the training contexts: the "
+                "samples (each execution trial's path is one) beside the demonstrations themselves. "
+                "Held-out is where a new demonstration lands from the prior mean.</p>"
+            )
         if plot_error_curves(inp.train_curve, img / "error_vs_epochs.png"):
             parts.append("<img src='img/error_vs_epochs.png' alt='error against epochs'>")
         for name in sorted(train):

@@ -111,6 +111,8 @@ def test_hil_run_produces_the_report_with_measured_numbers(tmp_path: Path) -> No
     assert set(train) == {"D1", "D3"}
     # The report's tables carry the measured numbers, formatted as the report formats them.
     assert f"{1000 * train['D3']['reactive']['train_rmse_m']:.3f}" in page
+    transport = train["D3"]["reactive"]["per_primitive"]["transport"]
+    assert f"<td>transport</td><td>{1000 * transport['train_rmse_m']:.3f}</td>" in page
     assert all(f"{1000 * c['mean_error_m']:.3f}" in page for c in cal.values())
     rate = execution["D3"]["original"]["success_rate"]
     assert f"{100 * rate:.0f}%" in page
