@@ -51,13 +51,15 @@ def write_results(name: str, out: dict[str, Any]) -> Path:
 
 def heldout_spread(ds: Any, tp: Any) -> dict[str, float]:
     """The VAE's sample spread out of sample: per fold and primitive the full VAE (``tp.epochs``)
-    trained on the other folds draws ``tp.samples`` samples at each held-out demo's context; their RMS
-    position spread about the prior mean, beside that prior mean's held-out error (m). Samples whose
-    spread matched the held-out error would cover where a new demonstration goes; the in-sample
+    trained on the other folds draws ``tp.samples`` samples at each held-out demo's context, plain
+    (they vary as the training demos did) and predictive (``sample(predictive=True)``: the trend's own
+    error too, what the rollout's ``uncertainty`` is the spread of); their RMS position spread about
+    the prior mean, beside that prior mean's held-out error (m), overall and per primitive. Samples
+    whose spread matches the held-out error cover where a new demonstration goes; the in-sample
     figures (``sample_spread_m`` vs ``demo_spread_m``) only say they vary as the training demos do."""
     from hil.train import _SqErr, demo_folds, fit_model, fold_mask
 
-    spread, err = _SqErr(), _SqErr()
+    spread, pred, err = _SqErr(), _SqErr(), _SqErr()
     for held in demo_folds(ds.demo_ids, tp.folds, tp.seed):
         for name, data in ds.primitives.items():
             test = fold_mask(data, held)
@@ -65,11 +67,24 @@ def heldout_spread(ds: Any, tp: Any) -> dict[str, float]:
                 continue
             model = fit_model("vae", data, np.flatnonzero(~test), tp)
             mean = model.generate(data.context[test])
-            smp = model.sample(data.context[test], n=tp.samples, seed=tp.seed)
-            spread.add(name, smp, np.broadcast_to(mean[:, None], smp.shape))
+            for acc, predictive in ((spread, False), (pred, True)):
+                smp = model.sample(data.context[test], n=tp.samples, seed=tp.seed, predictive=predictive)
+                acc.add(name, smp, np.broadcast_to(mean[:, None], smp.shape))
             err.add(name, mean, data.trajs[test])
     names = list(err.n)
-    return {"sample_spread_m": spread.total(names), "heldout_rmse_m": err.total(names)}
+    return {
+        "sample_spread_m": spread.total(names),
+        "predictive_spread_m": pred.total(names),
+        "heldout_rmse_m": err.total(names),
+        "per_primitive": {
+            n: {
+                "sample_spread_m": spread.rmse(n),
+                "predictive_spread_m": pred.rmse(n),
+                "heldout_rmse_m": err.rmse(n),
+            }
+            for n in names
+        },
+    }
 
 
 def build_datasets(root: Path, params: dict[str, Any] | None = None) -> Path:
@@ -238,7 +253,10 @@ def main() -> None:
                 "wall_s": time.perf_counter() - t,
             }
             with single_threaded():
-                per[name]["heldout_sample_spread_m"] = heldout_spread(ds, tp)["sample_spread_m"]
+                oos = heldout_spread(ds, tp)
+            per[name]["heldout_sample_spread_m"] = oos["sample_spread_m"]
+            per[name]["heldout_predictive_spread_m"] = oos["predictive_spread_m"]
+            per[name]["heldout_spread_per_primitive"] = oos["per_primitive"]
         seq = sequencer_experiment(tp)
 
     mm = 1e3
@@ -281,12 +299,27 @@ def main() -> None:
         + ", ".join(
             f"{n} {r['sample_spread_m'] * mm:.1f} vs {r['demo_spread_m'] * mm:.1f}" for n, r in per.items()
         )
-        + "\nout of sample (the VAE trained per fold, samples at the held-out contexts) beside the held-out error: "
+        + "\nout of sample (the VAE trained per fold, samples at the held-out contexts), plain / predictive "
+        "(+ the trend's own error: the rollout's uncertainty) beside the held-out error: "
         + ", ".join(
-            f"{n} {r['heldout_sample_spread_m'] * mm:.1f} vs {r['heldout_rmse_m']['vae'] * mm:.1f}"
+            f"{n} {r['heldout_sample_spread_m'] * mm:.1f} / {r['heldout_predictive_spread_m'] * mm:.1f} "
+            f"vs {r['heldout_rmse_m']['vae'] * mm:.1f}"
             for n, r in per.items()
         )
     )
+    print("\nOut of sample per primitive (mm): plain / predictive spread vs held-out error")
+    prims = sorted({p for r in per.values() for p in r["heldout_spread_per_primitive"]})
+    print(f"{'primitive':10}" + "".join(f"{n:>22}" for n in per))
+    for p in prims:
+        cells = []
+        for r in per.values():
+            v = r["heldout_spread_per_primitive"].get(p)
+            cells.append(
+                f"{'-':>22}"
+                if v is None
+                else f"{v['sample_spread_m'] * mm:>7.1f} /{v['predictive_spread_m'] * mm:>6.1f} vs{v['heldout_rmse_m'] * mm:>6.1f}"
+            )
+        print(f"{p:10}" + "".join(cells))
     print("\nVAE minus each reference, per held-out demo (mm, mean +- standard error; < 0: VAE better)")
     print(f"{'dataset':8}" + "".join(f"{k:>16}" for k in per["D1"]["vae_minus_m"]))
     for n, r in per.items():

@@ -79,6 +79,24 @@ def test_sampled_rollouts_are_seeded(policy: HILPolicy) -> None:
     assert not np.array_equal(a.pose_world, c.pose_world)
 
 
+def test_rollout_uncertainty_includes_the_trends_own_error(policy: HILPolicy, tmp_path: Path) -> None:
+    """The reported per-primitive uncertainty is the spread of predictive samples: wider than the
+    plain samples' (what the same policy reports once its models lose the trend posterior), while the
+    rolled-out path is the same."""
+    policy.save(tmp_path / "pol")
+    pred, plain = HILPolicy.load(tmp_path / "pol"), HILPolicy.load(tmp_path / "pol")
+    for p in (pred, plain):
+        p.config["samples"] = 200  # enough samples that the spreads are not noise
+    for model in plain.primitives.values():
+        model.post = None
+    task = Task(NEW, "2x2")
+    a, b = pred.rollout(task, stand_pose(), seed=3), plain.rollout(task, stand_pose(), seed=3)
+    np.testing.assert_array_equal(a.pose_world, b.pose_world)
+    assert all(a.uncertainty[n] >= 0.95 * b.uncertainty[n] for n in a.uncertainty)
+    total = {k: np.sqrt(sum(v**2 for v in r.uncertainty.values())) for k, r in (("pred", a), ("plain", b))}
+    assert total["pred"] > 1.1 * total["plain"], total
+
+
 def test_multi_cell_rollout_does_every_cell(multi_policy: HILPolicy) -> None:
     task = Task((3.1, 1.4, 2.0), "2x2", n_cells=2)
     r = multi_policy.rollout(task, stand_pose())

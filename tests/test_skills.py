@@ -149,6 +149,57 @@ def test_vae_samples_vary_as_their_own_group_of_demos_does(tmp_path: Path) -> No
     np.testing.assert_array_equal(again.sample(ctx[:3], n=4, seed=1), m.sample(ctx[:3], n=4, seed=1))
 
 
+def linear_context_demos(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """3-D paths ``(n, N_STEPS, 3)`` whose shape follows a 3-column context linearly, plus a smooth
+    per-demo wobble of about 3 cm RMS (what no context explains)."""
+    t = np.linspace(0, 1, N_STEPS)
+    c = rng.uniform(-1, 1, (n, 3))
+    base = np.stack([t, t**2, np.sin(np.pi * t)], axis=-1)
+    trend = 0.1 * np.stack(
+        [np.outer(c[:, 0], t), np.outer(c[:, 1], t * (1 - t)), np.outer(0.5 * c[:, 2], t)], -1
+    )
+    wobble = 0.02 * (
+        rng.standard_normal((n, 1, 3)) * np.sin(np.pi * t)[None, :, None]
+        + rng.standard_normal((n, 1, 3)) * t[None, :, None]
+    )
+    return base + trend + wobble, c
+
+
+def test_vae_predictive_samples_cover_where_new_demos_land(tmp_path: Path) -> None:
+    """From 6 demos the trend itself is uncertain: new demonstrations land farther from the prior mean
+    than the training demos vary about it. Predictive samples (the trend's own error too: what the
+    rollout's uncertainty is the spread of) vary about as much as the new demos are off; plain samples
+    much less. Over three draws of the demos, 300 new contexts each."""
+    err, plain, pred = [], [], []
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        x, c = linear_context_demos(6, rng)
+        new_x, new_c = linear_context_demos(300, rng)
+        m = ReactiveSkill.fit(x, c, epochs=200, seed=0, hidden=32)
+        mean = m.generate(new_c)
+        err.append(position_rmse(mean, new_x) ** 2)
+        for out, predictive in ((plain, False), (pred, True)):
+            smp = m.sample(new_c, n=8, seed=1, predictive=predictive)
+            out.append(position_rmse(smp, np.broadcast_to(mean[:, None], smp.shape)) ** 2)
+    err_m, plain_m, pred_m = (float(np.sqrt(np.mean(v))) for v in (err, plain, pred))
+    assert 0.75 * err_m < pred_m < 1.25 * err_m, (pred_m, err_m)
+    assert plain_m < 0.65 * err_m, (plain_m, err_m)
+    # Stored with the model; a model saved without the trend's posterior samples plainly.
+    m.save(tmp_path / "vae")
+    again = ReactiveSkill.load(tmp_path / "vae")
+    assert again.predictive
+    np.testing.assert_array_equal(
+        again.sample(new_c[:3], n=4, seed=2, predictive=True),
+        m.sample(new_c[:3], n=4, seed=2, predictive=True),
+    )
+    tensors, config = m.state()
+    old = ReactiveSkill.from_state({k: v for k, v in tensors.items() if not k.startswith("post.")}, config)
+    assert not old.predictive
+    np.testing.assert_array_equal(
+        old.sample(new_c[:3], n=4, seed=2, predictive=True), m.sample(new_c[:3], n=4, seed=2)
+    )
+
+
 def test_vae_fits_and_generalises_to_new_starts() -> None:
     rng = np.random.default_rng(1)
     x, c = pose_demos(14, rng)

@@ -127,7 +127,8 @@ class Rollout:
 
     ``t (n,)`` s; ``pose_world (n, 7)`` tile pose in the world; ``pose_cell (n, 7)`` the same in the
     frame of the cell being worked on; ``primitive (n,)`` names; ``cell (n,)`` ints;
-    ``uncertainty``: per primitive, metres (RMS position spread of K samples about their mean).
+    ``uncertainty``: per primitive, metres (RMS position spread of K samples about their mean;
+    predictive samples where the model has them: ``ReactiveSkill.sample(predictive=True)``).
     """
 
     t: Array
@@ -227,7 +228,10 @@ class HILPolicy:
                 else model.generate(ctx)
             )
             traj = _join(traj, pose)
-            spread = model.sample(ctx, n=int(self.config["samples"]), seed=int(rng.integers(2**31 - 1)))
+            # Predictive where the model has it: a new demonstration here could vary as much (the
+            # demos' spread and the trend's own error), not only as the training demos did.
+            kw = {"predictive": True} if getattr(model, "predictive", False) else {}
+            spread = model.sample(ctx, n=int(self.config["samples"]), seed=int(rng.integers(2**31 - 1)), **kw)
             u = float(
                 np.sqrt(np.mean(np.sum((spread[..., :3] - spread[..., :3].mean(axis=0)) ** 2, axis=-1)))
             )

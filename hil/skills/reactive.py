@@ -469,6 +469,21 @@ def check_context(context: ArrayLike | None, n: int, n_ctx: int | None = None) -
 RIDGE_GRID = tuple(10.0**k for k in range(-5, 7))
 
 
+def ridge_system(c: Array, lam: float, free: Sequence[int] = ()) -> tuple[Array, Array]:
+    """The design ``X = [c, 1] (n, n_ctx + 1)`` and normal matrix ``A = X^T X + penalty`` of the ridge
+    trend of :func:`ridge_fit` for ``lambda = lam``: ``lam * n`` on the slopes, none on the
+    intercept, a fixed ``1e-6 * n`` on the ``free`` columns."""
+    n = c.shape[0]
+    X = np.concatenate([c, np.ones((n, 1))], axis=1)
+    pen = np.eye(X.shape[1])
+    pen[-1, -1] = 0.0
+    fixed = np.zeros(X.shape[1])  # the free columns' own small penalty, whatever lambda
+    for j in free:
+        pen[int(j), int(j)] = 0.0
+        fixed[int(j)] = 1e-6
+    return X, X.T @ X + float(lam) * n * pen + n * np.diag(fixed) + 1e-12 * np.eye(X.shape[1])
+
+
 def ridge_fit(
     c: Array, y: Array, ridge: float | str, weights: Array | None = None, free: Sequence[int] = ()
 ) -> tuple[Array, float]:
@@ -485,17 +500,11 @@ def ridge_fit(
     collinearity with the intercept).
     """
     n = c.shape[0]
-    X = np.concatenate([c, np.ones((n, 1))], axis=1)
-    pen = np.eye(X.shape[1])
-    pen[-1, -1] = 0.0
-    fixed = np.zeros(X.shape[1])  # the free columns' own small penalty, whatever lambda
-    for j in free:
-        pen[int(j), int(j)] = 0.0
-        fixed[int(j)] = 1e-6
+    X = ridge_system(c, 0.0, free)[0]
 
     def solve(lam: float) -> tuple[Array, Array]:
         """Slopes+intercept ``(n_ctx + 1, k)`` and the hat-matrix factor for lambda."""
-        A = X.T @ X + lam * n * pen + n * np.diag(fixed) + 1e-12 * np.eye(X.shape[1])
+        A = ridge_system(c, lam, free)[1]
         return np.linalg.solve(A, X.T @ y), np.linalg.solve(A, X.T)
 
     if ridge != "auto":
@@ -578,6 +587,68 @@ def pool_groups(
     return out, factors
 
 
+def trend_posterior(
+    c: Array, y: Array, B: Array, lam: float, free: Sequence[int] = (), factors: Sequence[float] = ()
+) -> dict[str, Array]:
+    """What :func:`trend_draws` needs to draw the error of the trend ``B`` fitted on standardised
+    contexts ``c (n, n_ctx)`` and targets ``y (n, k)`` (:func:`ridge_fit`, then :func:`pool_groups`
+    with its per-group ``factors``): the posterior's inverse normal matrix ``Ainv`` and the demos'
+    residuals ``resid (n, k)`` scaled by ``1 / sqrt(max(n - df, 1))`` (``df``: the trace of the hat
+    matrix), so that ``resid^T resid`` estimates the demos' covariance about the true trend.
+
+    The posterior is the ridge's, with the partial pooling read as what it is, a random effect per
+    group: a pooling factor ``f = n_g tau2 / (n_g tau2 + s2)`` is a prior of precision
+    ``n_g (1 - f) / f`` (in units of the noise) on that group's offset. So a group of few demos, or a
+    strategy no training demo took, is as uncertain as the groups differ, not without bound.
+
+    Why: with a handful of demos the trend itself is uncertain, the more so the further a context is
+    from the demonstrated ones. The latent samples carry only the demos' spread about the trend; a
+    new demonstration lands farther than that (the held-out error). Arrays: ``Ainv``, ``resid``,
+    ``h_bar`` (the mean training leverage ``df / n``, see :func:`trend_draws`).
+    """
+    n = c.shape[0]
+    X, A = ridge_system(c, lam, free)
+    free = [int(j) for j in free]
+    if free and len(factors) == len(free):
+        lo, hi = c[:, free].min(axis=0), c[:, free].max(axis=0)
+        counts = (c[:, free] > lo + 1e-9 * np.maximum(hi - lo, 1.0)).sum(axis=0)
+        for j, col in enumerate(free):
+            f = float(factors[j])
+            if counts[j] > 0 and hi[j] > lo[j] and f < 1.0:
+                kappa = counts[j] * (1.0 - f) / max(f, 1e-6)
+                A[col, col] += kappa * (hi[j] - lo[j]) ** 2
+    Ainv = np.linalg.inv(A)
+    df = float(np.einsum("ij,jk,ik->", X, Ainv, X))
+    return {
+        "Ainv": Ainv,
+        "resid": (y - X @ B) / np.sqrt(max(n - df, 1.0)),
+        "h_bar": np.array([min(df / max(n, 1), 1.0)]),
+    }
+
+
+def trend_draws(
+    c: Array, post: dict[str, Array], rng: np.random.Generator, gate: dict[str, Array] | None
+) -> Array:
+    """One draw per row of ``c (m, n_ctx)`` of the trend's error at that context, ``(m, k)``:
+    ``sqrt(h(c)) e^T resid`` with ``h(c) = [c, 1]^T Ainv [c, 1]`` and
+    ``e ~ N(0, I)`` over the training demos (see :func:`trend_posterior`): the matrix-normal
+    posterior of the trend, its output covariance spanned by the demos' residuals (correlated along
+    the trajectory as the demos' own deviations are). Beyond the ``gate`` a context is taken back to
+    it, as the trend is (:func:`gated_trend`).
+
+    Plus the share of the demos' spread the latent samples lack: they vary as the demos' in-sample
+    residuals, whose covariance is ``1 - h_i`` of the demos' own (``h_bar = df / n`` on average), so
+    the draws' variance is ``(h(c) + h_bar)`` times it and a sample's, latent and trend together,
+    ``(1 + h(c))``: that of a new demonstration about the trend's estimate."""
+    X = np.concatenate([gated_context(c, gate), np.ones((c.shape[0], 1))], axis=1)
+    h = np.maximum(np.einsum("ij,jk,ik->i", X, post["Ainv"], X), 0.0) + float(post["h_bar"][0])
+    e = rng.standard_normal((c.shape[0], post["resid"].shape[0]))
+    return np.sqrt(h)[:, None] * (e @ post["resid"])
+
+
+POST_KEYS = ("Ainv", "resid", "h_bar")
+
+
 def trend_gate(c: Array, lam: float, free: Sequence[int] = ()) -> dict[str, Array]:
     """Where a ridge trend fitted on standardised contexts ``c (n, n_ctx)`` is trusted: the training
     contexts' leverage envelope (for :func:`gated_trend`).
@@ -612,17 +683,21 @@ def gated_trend(c: Array, B: Array, gate: dict[str, Array] | None) -> Array:
     reach, in the metric it was fitted in. Group indicators (free columns) and the intercept are
     kept. ``gate=None`` (models saved without one): the plain trend.
     """
-    out = np.concatenate([c, np.ones((c.shape[0], 1))], axis=1) @ B
+    return np.concatenate([gated_context(c, gate), np.ones((c.shape[0], 1))], axis=1) @ B
+
+
+def gated_context(c: Array, gate: dict[str, Array] | None) -> Array:
+    """``c (m, n_ctx)`` with each row whose leverage ``h`` exceeds the gate's (:func:`gated_trend`)
+    taken back towards the training mean by ``sqrt(h_max / h)`` in the non-free columns."""
     if gate is None or gate["cols"].size == 0:
-        return out
+        return c
     cols = gate["cols"].astype(int)
     d = c[:, cols] - gate["mean"]
     h = np.einsum("ij,jk,ik->i", d, gate["G"], d)
-    h_max = float(gate["h_max"][0])
-    scale = np.ones(len(h))
-    far = h > h_max
-    scale[far] = np.sqrt(h_max / h[far])
-    return out - (1.0 - scale)[:, None] * (d @ B[cols])
+    far = np.flatnonzero(h > float(gate["h_max"][0]))
+    out = np.array(c, dtype=float)
+    out[np.ix_(far, cols)] = gate["mean"] + np.sqrt(float(gate["h_max"][0]) / h[far])[:, None] * d[far]
+    return out
 
 
 GATE_KEYS = ("cols", "mean", "G", "h_max")
@@ -771,6 +846,7 @@ class ReactiveSkill:
         gate: dict[str, Array] | None = None,
         z_scale: Array | None = None,
         z_groups: tuple[Array, Array] | None = None,
+        post: dict[str, Array] | None = None,
     ) -> None:
         self.codec = codec
         self.net = net
@@ -781,6 +857,8 @@ class ReactiveSkill:
         self.z_scale = None if z_scale is None else np.array(z_scale, dtype=float)
         # ... or, for a context whose group columns equal keys[g], z = scales[g] @ eps (group_scales).
         self.z_groups = None if z_groups is None else tuple(np.array(a, dtype=float) for a in z_groups)
+        # The trend's posterior (trend_posterior) for predictive samples; None: models saved without it.
+        self.post = None if post is None else {k: np.array(v, dtype=float) for k, v in post.items()}
         self.history: dict[str, list[float]] = {}
 
     def _trend(self, c_std: Array) -> Array:
@@ -857,7 +935,7 @@ class ReactiveSkill:
             x, context, start_cols, quat_slice, context_stats, mirror_dims=mirror_dims
         )
         pos_dims = pos_dims if pos_dims is not None else (3 if quat_slice is not None else d)
-        trend, gate, group_factors = None, None, []
+        trend, gate, post, group_factors = None, None, None, []
         if ridge is not None:
             # Leave-one-out choice made on the position error in metres (std undoes the scaling).
             w = np.zeros((s, d))
@@ -873,6 +951,7 @@ class ReactiveSkill:
                     sets.append(wq.reshape(-1))
                 trend, group_factors = pool_groups(c_std, y_std, trend, free_cols, sets)
             gate = trend_gate(c_std, float(ridge), free_cols)
+            post = trend_posterior(c_std, y_std, trend, float(ridge), free_cols, group_factors)
         config = {
             "kind": cls.kind,
             "n_steps": s,
@@ -898,7 +977,7 @@ class ReactiveSkill:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             net = _build_net(s * d, codec.n_ctx, latent_dim, hidden, ctx_in_mlp, trend is not None)
-        skill = cls(codec, net, config, trend, gate)
+        skill = cls(codec, net, config, trend, gate, post=post)
         y, c = skill._targets(x, context)
         gen = torch.Generator().manual_seed(seed + 1)
         val_t = skill._targets(check_trajs(val[0], s, d), val[1]) if val is not None else None
@@ -979,7 +1058,9 @@ class ReactiveSkill:
         self.history = hist
 
     # -- inference --------------------------------------------------------------------------
-    def _decode(self, z: Array, context: Array | None) -> Array:
+    def _decode(self, z: Array, context: Array | None, rng: np.random.Generator | None = None) -> Array:
+        """Decode latents ``z (m, latent)``; with ``rng``, each row's trend is one draw of the trend's
+        posterior (:func:`trend_draws`), not its estimate."""
         import torch
 
         m = z.shape[0]
@@ -988,6 +1069,8 @@ class ReactiveSkill:
         with torch.no_grad():
             y = self.net.decode(torch.as_tensor(z, dtype=torch.float32), c).double().numpy()
         y = y + self._trend(c_std)
+        if rng is not None and self.post is not None:
+            y = y + trend_draws(c_std, self.post, rng, self.gate)
         return self.codec.decode(y.reshape(m, self.codec.n_steps, self.codec.dim), context)
 
     def generate(self, context: ArrayLike | None = None) -> Array:
@@ -997,16 +1080,27 @@ class ReactiveSkill:
         out = self._decode(np.zeros((m, self.config["latent_dim"])), rows)
         return out if batched else out[0]
 
-    def sample(self, context: ArrayLike | None = None, n: int = 16, seed: int | None = 0) -> Array:
+    @property
+    def predictive(self) -> bool:
+        """Whether :meth:`sample` can draw the trend's own error too (``predictive=True``)."""
+        return self.post is not None
+
+    def sample(
+        self, context: ArrayLike | None = None, n: int = 16, seed: int | None = 0, predictive: bool = False
+    ) -> Array:
         """``n`` draws of ``z`` (see ``sample_prior`` in :meth:`fit`) decoded: ``(n, n_steps, dim)``;
-        ``(m, n, n_steps, dim)`` for context ``(m, n_ctx)``."""
+        ``(m, n, n_steps, dim)`` for context ``(m, n_ctx)``. They vary about the trend as the demos
+        did. ``predictive``: each on a draw of the trend's own error too (:func:`trend_posterior`),
+        so they vary as a new demonstration at that context may (more, away from the demonstrated
+        contexts); the same ``z`` as without. A model without a trend posterior ignores it."""
         rng = np.random.default_rng(seed)
         rows, batched = context_batch(context)
         m = 1 if rows is None else rows.shape[0]
         z = rng.standard_normal((m * n, self.config["latent_dim"]))
         z = np.einsum("mij,mnj->mni", self._z_scales(rows, m), z.reshape(m, n, -1)).reshape(m * n, -1)
         ctx = None if rows is None else np.repeat(rows, n, axis=0)
-        out = self._decode(z, ctx).reshape(m, n, self.codec.n_steps, self.codec.dim)
+        out = self._decode(z, ctx, rng if predictive else None)
+        out = out.reshape(m, n, self.codec.n_steps, self.codec.dim)
         return out if batched else out[0]
 
     def _z_scales(self, rows: Array | None, m: int) -> Array:
@@ -1049,6 +1143,8 @@ class ReactiveSkill:
             out["z_scale"] = self.z_scale
         if self.z_groups is not None:
             out["z_group_keys"], out["z_group_scales"] = self.z_groups
+        if self.post is not None:
+            out.update(prefixed(self.post, "post"))
         return out, {**self.config, "codec": codec_cfg}
 
     @classmethod
@@ -1074,7 +1170,10 @@ class ReactiveSkill:
         net.eval()
         cfg = {k: v for k, v in config.items() if k != "codec"}
         groups = (tensors["z_group_keys"], tensors["z_group_scales"]) if "z_group_scales" in tensors else None
-        return cls(codec, net, cfg, trend, gate, tensors.get("z_scale"), groups)
+        post = unprefixed(tensors, "post") or None
+        if post is not None and set(post) != set(POST_KEYS):
+            raise ValueError(f"model trend posterior arrays {sorted(post)} != {sorted(POST_KEYS)}")
+        return cls(codec, net, cfg, trend, gate, tensors.get("z_scale"), groups, post)
 
     def save(self, directory: str | Path) -> None:
         """Write ``model.safetensors`` + ``model.json`` to ``directory``."""
