@@ -177,6 +177,14 @@ def task_flow(
         trials=trials,
         out=str(root / "eval" / name / "task"),
     )
+    # What the model is unsure of at this task along the strategy executed, per primitive (RMS
+    # spread of predictive samples, m): where a new demonstration here could go.
+    from hil.evaluate import rollout_task, task_rollout
+
+    shown = rollout_task(root / "eval", name, {"task": result["execute"]})
+    if shown is not None:
+        ro = task_rollout(model_dir, shown[0], shown[1])
+        result["uncertainty_m"] = {k: round(float(v), 6) for k, v in ro.uncertainty.items()}
     metrics_dir = root / "metrics"
     metrics_dir.mkdir(parents=True, exist_ok=True)
     ex = result["execute"]

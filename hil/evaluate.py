@@ -275,23 +275,43 @@ def plot_demos_vs_learned(dataset_dir: Path, model_dir: Path, out_png: Path) -> 
     return True
 
 
-def plot_rollout_timeline(
-    model_dir: Path, location: tuple[float, float, float], out_png: Path, strategy: int = 0
-) -> dict[str, float] | None:
-    """A rollout of the saved policy at ``location`` along demonstrated ``strategy``: height and tilt
-    over time, primitive bands and per-primitive uncertainty (mm, spread of K samples). Returns the
-    uncertainties, or None."""
-    if not (model_dir / "policy.json").is_file():
-        return None
-    from hil.capture.demonstrator import STAND_POSITION
-    from hil.geometry import tilt_angle
-    from hil.skills.policy import HILPolicy
+def rollout_task(evals: Path, name: str, by_location: dict[str, Any]) -> tuple[Any, int, str] | None:
+    """The task to show ``name``'s rollout at: its ``original`` location's evaluation if it has one,
+    else its first; from that evaluation's ``execution.json`` (the task executed and the strategy
+    chosen for it). Returns ``(task, strategy, location key)``, or None without an evaluation."""
     from hil.task import Task
 
+    for where in sorted(by_location, key=lambda k: (k != "original", k)):
+        doc = _read_json(evals / name / where / "execution.json")
+        if not isinstance(doc, dict) or not isinstance(doc.get("task"), dict):
+            continue
+        chosen = (doc.get("source") or {}).get("strategy")
+        way = chosen.get("strategy") if isinstance(chosen, dict) else by_location[where].get("strategy")
+        return Task.from_dict(doc["task"]), int(way or 0), where
+    return None
+
+
+def task_rollout(model_dir: Path, task: Any, strategy: int = 0) -> Any:
+    """The saved policy's mean rollout (seed 0) on ``task`` along demonstrated ``strategy``, from the
+    pick-up stand the skills were demonstrated at (as the execute stage starts)."""
+    from hil.capture.demonstrator import STAND_POSITION
+    from hil.skills.policy import HILPolicy
+
     policy = HILPolicy.load(model_dir)
-    task = Task(location=location, tile="2x2")
-    # Roll out from the stand the skills were demonstrated at (as the execute stage does).
-    ro = policy.rollout(task, np.array([*STAND_POSITION, 0.0, 0.0, 0.0, 1.0]), seed=0, strategy=strategy)
+    return policy.rollout(task, np.array([*STAND_POSITION, 0.0, 0.0, 0.0, 1.0]), seed=0, strategy=strategy)
+
+
+def plot_rollout_timeline(
+    model_dir: Path, task: Any, out_png: Path, strategy: int = 0
+) -> dict[str, float] | None:
+    """A rollout of the saved policy on ``task`` (a :class:`hil.task.Task`) along demonstrated
+    ``strategy``: height and tilt over time, primitive bands and per-primitive uncertainty (mm, spread
+    of K predictive samples). Returns the uncertainties, or None without a policy."""
+    if not (model_dir / "policy.json").is_file():
+        return None
+    from hil.geometry import tilt_angle
+
+    ro = task_rollout(model_dir, task, strategy)
     plt = _plt()
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(8, 4.4), sharex=True)
     ax.plot(ro.t, ro.pose_world[:, 2], color="k", lw=1.2)
@@ -512,18 +532,21 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
             )
         )
         for name in sorted(execution):
-            if "original" in execution[name]:
-                from hil.config import ExecuteParams
-
-                loc = tuple(ExecuteParams().locations["original"])
-                way = int(execution[name]["original"].get("strategy") or 0)
-                unc = plot_rollout_timeline(inp.models / name, loc, img / f"rollout_{name}.png", way)  # type: ignore[arg-type]
-                if unc is not None:
-                    parts.append(
-                        f"<h3>Rollout of the {name} policy (demonstrated strategy {way}, the one executed): "
-                        "primitive timeline and uncertainty</h3>"
-                    )
-                    parts.append(f"<img src='img/rollout_{name}.png' alt='rollout timeline'>")
+            shown = rollout_task(inp.evals, name, execution[name])
+            if shown is None:
+                continue
+            task, way, where = shown
+            unc = plot_rollout_timeline(inp.models / name, task, img / f"rollout_{name}.png", way)
+            if unc is not None:
+                parts.append(
+                    f"<h3>Rollout of the {html.escape(name)} policy at {html.escape(where)} "
+                    f"(demonstrated strategy {way}, the one executed): primitive timeline and uncertainty</h3>"
+                )
+                parts.append(f"<img src='img/rollout_{name}.png' alt='rollout timeline'>")
+                parts.append(
+                    "<p class='note'>Uncertainty: RMS position spread of predictive samples per primitive, "
+                    "the demonstrators' variability and the learned trend's own error at this task.</p>"
+                )
         parts.append("<h3>Failed trials</h3>")
         parts += failed_trials_html(failed_trials(inp.evals), img)
     else:

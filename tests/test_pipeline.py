@@ -216,7 +216,11 @@ def test_task_workflow_requests_demos_then_reuses_the_lake(tmp_path: Path) -> No
     # Other training params: the same dataset's knowledge is not what they would learn.
     third = _last_json(run([*cmd, "--set", "train.epochs=11"], tmp_path, env).stdout)
     assert third["knowledge"]["reused"] is False
-    assert (tmp_path / "data" / "tasks" / "task-2x2-3500-1500-2000" / "report" / "index.html").is_file()
+    report = tmp_path / "data" / "tasks" / "task-2x2-3500-1500-2000" / "report" / "index.html"
+    # The task's report and summary say how unsure the policy is at this task, per primitive.
+    unc = third["uncertainty_m"]
+    assert {"transport", "insert", "lower"} <= set(unc) and all(v >= 0 for v in unc.values())
+    assert "Rollout of the task-2x2-3500-1500-2000 policy at task" in report.read_text()
 
 
 def _last_json(stdout: str) -> dict:
