@@ -200,6 +200,27 @@ def test_vae_predictive_samples_cover_where_new_demos_land(tmp_path: Path) -> No
     )
 
 
+def test_vae_predictive_spread_of_a_strategy_is_bounded_by_how_strategies_differ() -> None:
+    """Strategy offsets are random effects: a demonstrated strategy is about as certain as its demos
+    say; one no demo took (strategy 2 of 3) is as uncertain as the strategies differ (14 cm here),
+    not without bound as a free offset would be, nor as certain as the others."""
+    t = np.linspace(0, 1, N_STEPS)
+    rng = np.random.default_rng(0)
+    group = np.repeat([0, 1], 4)
+    x = np.stack([t, t**2, np.sin(np.pi * t)], -1)[None].repeat(8, 0)
+    x[:, :, 0] += 0.2 * group[:, None] * np.sin(np.pi * t)  # strategy 1 swings 20 cm out along x
+    x += 0.01 * rng.standard_normal((8, 1, 3)) * np.sin(np.pi * t)[None, :, None]
+    m = ReactiveSkill.fit(x, np.eye(3)[group], epochs=100, seed=0, hidden=32, free_cols=(0, 1, 2))
+    spread = {}
+    for g in range(3):
+        ctx = np.eye(3)[g]
+        smp = m.sample(ctx, n=400, seed=1, predictive=True)
+        spread[g] = position_rmse(smp, np.broadcast_to(m.generate(ctx), smp.shape))
+    offset_rms = 0.2 * np.sqrt(np.mean(np.sin(np.pi * t) ** 2))
+    assert spread[0] < 0.03 and spread[1] < 0.03, spread
+    assert 0.2 * offset_rms < spread[2] < 1.5 * offset_rms, spread
+
+
 def test_vae_fits_and_generalises_to_new_starts() -> None:
     rng = np.random.default_rng(1)
     x, c = pose_demos(14, rng)

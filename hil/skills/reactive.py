@@ -588,40 +588,55 @@ def pool_groups(
 
 
 def trend_posterior(
-    c: Array, y: Array, B: Array, lam: float, free: Sequence[int] = (), factors: Sequence[float] = ()
+    c: Array, y: Array, B: Array, lam: float, free: Sequence[int] = (), weights: Array | None = None
 ) -> dict[str, Array]:
     """What :func:`trend_draws` needs to draw the error of the trend ``B`` fitted on standardised
-    contexts ``c (n, n_ctx)`` and targets ``y (n, k)`` (:func:`ridge_fit`, then :func:`pool_groups`
-    with its per-group ``factors``): the posterior's inverse normal matrix ``Ainv`` and the demos'
-    residuals ``resid (n, k)`` scaled by ``1 / sqrt(max(n - df, 1))`` (``df``: the trace of the hat
-    matrix), so that ``resid^T resid`` estimates the demos' covariance about the true trend.
+    contexts ``c (n, n_ctx)`` and targets ``y (n, k)`` (:func:`ridge_fit`, then :func:`pool_groups`):
+    the posterior's inverse normal matrix ``Ainv``, and ``resid`` whose ``resid^T resid`` estimates
+    the demos' covariance about the true trend.
 
-    The posterior is the ridge's, with the partial pooling read as what it is, a random effect per
-    group: a pooling factor ``f = n_g tau2 / (n_g tau2 + s2)`` is a prior of precision
-    ``n_g (1 - f) / f`` (in units of the noise) on that group's offset. So a group of few demos, or a
-    strategy no training demo took, is as uncertain as the groups differ, not without bound.
+    - The posterior is the ridge's (a Gaussian prior of precision ``lambda * n`` on the slopes, in
+      units of the noise), with each group offset (``free`` columns) a random effect: a prior of
+      precision ``s2 / tau2``, ``tau2`` the spread of the groups' (pooled) offsets, both taken over
+      the columns weighted by ``weights (k,)`` (e.g. the per-step std of the positions: in metres,
+      so columns where the groups do not differ do not dilute it). So a group of few demos, or a
+      strategy no training demo took, is as uncertain as the groups differ, not without bound;
+      groups the pooling merged are not uncertain apart.
+    - The noise as the conjugate (normal-inverse-gamma) ridge estimates it: the residuals and the
+      penalised coefficients over ``n - 1``. With few demos a trend may fit them all exactly,
+      leaving no residual to tell the noise; then its slopes say how far it had to bend to do so.
+    - ``h_bar``: the mean training leverage ``df / n`` (see :func:`trend_draws`).
 
     Why: with a handful of demos the trend itself is uncertain, the more so the further a context is
     from the demonstrated ones. The latent samples carry only the demos' spread about the trend; a
-    new demonstration lands farther than that (the held-out error). Arrays: ``Ainv``, ``resid``,
-    ``h_bar`` (the mean training leverage ``df / n``, see :func:`trend_draws`).
+    new demonstration lands farther than that (the held-out error).
     """
-    n = c.shape[0]
+    n, k = y.shape
     X, A = ridge_system(c, lam, free)
+    dof = max(n - 1, 1)
+    rows = [y - X @ B, np.sqrt(np.maximum(np.diag(A - X.T @ X), 0.0))[:, None] * B]
     free = [int(j) for j in free]
-    if free and len(factors) == len(free):
+    if free:
+        rows[1][free] = 0.0  # the group offsets' own penalty follows
         lo, hi = c[:, free].min(axis=0), c[:, free].max(axis=0)
         counts = (c[:, free] > lo + 1e-9 * np.maximum(hi - lo, 1.0)).sum(axis=0)
-        for j, col in enumerate(free):
-            f = float(factors[j])
-            if counts[j] > 0 and hi[j] > lo[j] and f < 1.0:
-                kappa = counts[j] * (1.0 - f) / max(f, 1e-6)
-                A[col, col] += kappa * (hi[j] - lo[j]) ** 2
+        seen = np.flatnonzero((counts > 0) & (hi > lo))
+        if seen.size >= 2:
+            cols = [free[j] for j in seen]
+            eff = (hi - lo)[seen, None] * B[cols]  # each group's offset (indicator lo -> hi)
+            dev = eff - (counts[seen, None] * eff).sum(axis=0) / counts[seen].sum()
+            w2 = np.ones(k) if weights is None else np.asarray(weights, dtype=float) ** 2
+            tau2 = float((counts[seen, None] * dev**2 * w2).sum()) / float(counts[seen].sum())
+            s2 = float(sum((r**2 * w2).sum() for r in rows)) / dof
+            kappa = s2 / tau2 if tau2 > 0 else 1e6 * n
+            for i, col in enumerate(cols):
+                A[col, col] += kappa * (hi[seen[i]] - lo[seen[i]]) ** 2
+            rows.append(np.sqrt(kappa) * dev)
     Ainv = np.linalg.inv(A)
     df = float(np.einsum("ij,jk,ik->", X, Ainv, X))
     return {
         "Ainv": Ainv,
-        "resid": (y - X @ B) / np.sqrt(max(n - df, 1.0)),
+        "resid": np.concatenate(rows) / np.sqrt(dof),
         "h_bar": np.array([min(df / max(n, 1), 1.0)]),
     }
 
@@ -951,7 +966,7 @@ class ReactiveSkill:
                     sets.append(wq.reshape(-1))
                 trend, group_factors = pool_groups(c_std, y_std, trend, free_cols, sets)
             gate = trend_gate(c_std, float(ridge), free_cols)
-            post = trend_posterior(c_std, y_std, trend, float(ridge), free_cols, group_factors)
+            post = trend_posterior(c_std, y_std, trend, float(ridge), free_cols, w.reshape(-1))
         config = {
             "kind": cls.kind,
             "n_steps": s,
