@@ -646,9 +646,9 @@ def trend_draws(
 ) -> Array:
     """One draw per row of ``c (m, n_ctx)`` of the trend's error at that context, ``(m, k)``:
     ``sqrt(h(c)) e^T resid`` with ``h(c) = [c, 1]^T Ainv [c, 1]`` and
-    ``e ~ N(0, I)`` over the training demos (see :func:`trend_posterior`): the matrix-normal
-    posterior of the trend, its output covariance spanned by the demos' residuals (correlated along
-    the trajectory as the demos' own deviations are). Beyond the ``gate`` a context is taken back to
+    ``e ~ N(0, I)`` over the rows of ``resid`` (see :func:`trend_posterior`): the matrix-normal
+    posterior of the trend, its output covariance spanned by the demos' residuals and the penalised
+    coefficients (correlated along the trajectory as the demos' own deviations are). Beyond the ``gate`` a context is taken back to
     it, as the trend is (:func:`gated_trend`).
 
     Plus the share of the demos' spread the latent samples lack: they vary as the demos' in-sample
