@@ -527,6 +527,16 @@ def ridge_fit(
     return solve(RIDGE_GRID[best])[0], RIDGE_GRID[best]
 
 
+def group_members(c: Array, free: Sequence[int]) -> tuple[Array, Array, Array, Array]:
+    """For the group indicator columns ``free`` of standardised contexts ``c (n, n_ctx)``: each
+    column's low and high value (indicator off / on), its member count (rows on), and whether the
+    group is seen (has members and the column varies)."""
+    x = c[:, list(free)]
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    counts = (x > lo + 1e-9 * np.maximum(hi - lo, 1.0)).sum(axis=0)
+    return lo, hi, counts, (counts > 0) & (hi > lo)
+
+
 def pool_groups(
     c: Array, y: Array, B: Array, free: Sequence[int], weights: Sequence[Array] | None = None
 ) -> tuple[Array, list[float]]:
@@ -551,10 +561,7 @@ def pool_groups(
     factors = [1.0] * len(free)
     if not free or n < 3:
         return B, factors
-    lo, hi = c[:, free].min(axis=0), c[:, free].max(axis=0)
-    member = c[:, free] > lo + 1e-9 * np.maximum(hi - lo, 1.0)
-    counts = member.sum(axis=0)
-    seen = (counts > 0) & (hi > lo)
+    lo, hi, counts, seen = group_members(c, free)
     if seen.sum() < 2:
         return B, factors
     X = np.concatenate([c, np.ones((n, 1))], axis=1)
@@ -618,9 +625,8 @@ def trend_posterior(
     free = [int(j) for j in free]
     if free:
         rows[1][free] = 0.0  # the group offsets' own penalty follows
-        lo, hi = c[:, free].min(axis=0), c[:, free].max(axis=0)
-        counts = (c[:, free] > lo + 1e-9 * np.maximum(hi - lo, 1.0)).sum(axis=0)
-        seen = np.flatnonzero((counts > 0) & (hi > lo))
+        lo, hi, counts, is_seen = group_members(c, free)
+        seen = np.flatnonzero(is_seen)
         if seen.size >= 2:
             cols = [free[j] for j in seen]
             eff = (hi - lo)[seen, None] * B[cols]  # each group's offset (indicator lo -> hi)
@@ -648,8 +654,8 @@ def trend_draws(
     ``sqrt(h(c)) e^T resid`` with ``h(c) = [c, 1]^T Ainv [c, 1]`` and
     ``e ~ N(0, I)`` over the rows of ``resid`` (see :func:`trend_posterior`): the matrix-normal
     posterior of the trend, its output covariance spanned by the demos' residuals and the penalised
-    coefficients (correlated along the trajectory as the demos' own deviations are). Beyond the ``gate`` a context is taken back to
-    it, as the trend is (:func:`gated_trend`).
+    coefficients (correlated along the trajectory as the demos' own deviations are). Beyond the
+    ``gate`` a context is taken back to it, as the trend is (:func:`gated_trend`).
 
     Plus the share of the demos' spread the latent samples lack: they vary as the demos' in-sample
     residuals, whose covariance is ``1 - h_i`` of the demos' own (``h_bar = df / n`` on average), so
@@ -718,15 +724,23 @@ def gated_context(c: Array, gate: dict[str, Array] | None) -> Array:
 GATE_KEYS = ("cols", "mean", "G", "h_max")
 
 
+def stored_set(
+    arrays: dict[str, Array], prefix: str, keys: Sequence[str], what: str
+) -> dict[str, Array] | None:
+    """The arrays stored under ``prefix.`` in a model's ``arrays``, or ``None`` for a model saved
+    before they existed; a clear error naming ``what`` if the set is incomplete."""
+    got = unprefixed(arrays, prefix)
+    if not got:
+        return None
+    if set(got) != set(keys):
+        raise ValueError(f"model {what} arrays {sorted(got)} != {sorted(keys)}")
+    return got
+
+
 def stored_gate(arrays: dict[str, Array]) -> dict[str, Array] | None:
     """The gate stored under ``gate.`` in a model's ``arrays`` (:func:`trend_gate`), or ``None`` for a
     model saved before the gate (its trend is then followed as is); a clear error if incomplete."""
-    gate = unprefixed(arrays, "gate")
-    if not gate:
-        return None
-    if set(gate) != set(GATE_KEYS):
-        raise ValueError(f"model gate arrays {sorted(gate)} != {sorted(GATE_KEYS)}")
-    return gate
+    return stored_set(arrays, "gate", GATE_KEYS, "gate")
 
 
 def context_batch(context: ArrayLike | None) -> tuple[Array | None, bool]:
@@ -1185,9 +1199,7 @@ class ReactiveSkill:
         net.eval()
         cfg = {k: v for k, v in config.items() if k != "codec"}
         groups = (tensors["z_group_keys"], tensors["z_group_scales"]) if "z_group_scales" in tensors else None
-        post = unprefixed(tensors, "post") or None
-        if post is not None and set(post) != set(POST_KEYS):
-            raise ValueError(f"model trend posterior arrays {sorted(post)} != {sorted(POST_KEYS)}")
+        post = stored_set(tensors, "post", POST_KEYS, "trend posterior")
         return cls(codec, net, cfg, trend, gate, tensors.get("z_scale"), groups, post)
 
     def save(self, directory: str | Path) -> None:
