@@ -136,6 +136,7 @@ stages:
       - train.seed
       - train.gru_hidden
       - train.gru_epochs
+      - train.gru_class_weight
       - train.samples
       - train.sample_prior
       - train.gmr_components

@@ -152,7 +152,7 @@ def sequencer_experiment(tp: Any, n_per: int = 8) -> dict[str, Any]:
     lower: the observed offset decides) and after ``release`` (next tile or end: the same observation,
     only the history tells them apart)."""
     from hil.skills.sequential import HMMSequencer, SequentialSkill
-    from hil.train import demo_folds
+    from hil.train import demo_folds, gru_kwargs
 
     seqs, feats, cells = multitile_sequences(n_per, seed=11)
     ids = [str(i) for i in range(len(seqs))]
@@ -164,9 +164,7 @@ def sequencer_experiment(tp: Any, n_per: int = 8) -> dict[str, Any]:
         gru = SequentialSkill.fit(
             [seqs[i] for i in tr],
             [feats[i] for i in tr],
-            epochs=tp.gru_epochs,
-            seed=tp.seed,
-            hidden=tp.gru_hidden,
+            **gru_kwargs(tp),
         )
         hmm = HMMSequencer.fit([seqs[i] for i in tr], seed=tp.seed)
         n = sum(len(seqs[i]) + 1 for i in te)

@@ -197,6 +197,9 @@ class TrainParams(_Section):
     seed: int = 0
     gru_hidden: int = Field(32, ge=1)
     gru_epochs: int = Field(1000, ge=1)
+    # Sequencer loss per next-token class: "balanced" weighs each by its inverse frequency (a rare
+    # optional step such as `adjust` is decided by its observation, not outvoted by how seldom it is).
+    gru_class_weight: Literal["balanced", "none"] = "balanced"
     samples: int = Field(16, ge=1)
     sample_prior: Literal["aggregate", "standard"] = "aggregate"  # what VAE samples draw z from
     gmr_components: int = Field(6, ge=1)

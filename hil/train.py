@@ -212,6 +212,16 @@ def model_kwargs(kind: str, tp: TrainParams) -> dict[str, Any]:
     return common
 
 
+def gru_kwargs(tp: TrainParams) -> dict[str, Any]:
+    """Keyword arguments for ``SequentialSkill.fit`` from the ``train`` params section."""
+    return {
+        "epochs": tp.gru_epochs,
+        "seed": tp.seed,
+        "hidden": tp.gru_hidden,
+        "class_weight": None if tp.gru_class_weight == "none" else tp.gru_class_weight,
+    }
+
+
 def fit_model(kind: str, data: PrimitiveData, idx: Array, tp: TrainParams, **extra: Any) -> Any:
     """Fit ``MODELS[kind]`` on the segments ``idx`` of ``data``."""
     from hil.skills.baselines import model_class
@@ -398,9 +408,7 @@ def heldout_sequential(ds: Dataset, tp: TrainParams) -> dict[str, float]:
         seq_tr = [ds.sequences[i] for i in tr]
         seq_te = [ds.sequences[i] for i in te]
         n_pos = sum(len(s) + 1 for s in seq_te)
-        gru = SequentialSkill.fit(
-            seq_tr, [ds.features[i] for i in tr], epochs=tp.gru_epochs, seed=tp.seed, hidden=tp.gru_hidden
-        )
+        gru = SequentialSkill.fit(seq_tr, [ds.features[i] for i in tr], **gru_kwargs(tp))
         hmm = HMMSequencer.fit(seq_tr, seed=tp.seed)
         hits["hmm"] += hmm.accuracy(seq_te) * n_pos
         total += n_pos
@@ -468,9 +476,7 @@ def train_policy(
             "loss": model.history["loss"],
         }
     train_time = time.perf_counter() - t0
-    gru = SequentialSkill.fit(
-        ds.sequences, ds.features, epochs=tp.gru_epochs, seed=tp.seed, hidden=tp.gru_hidden
-    )
+    gru = SequentialSkill.fit(ds.sequences, ds.features, **gru_kwargs(tp))
     durations = {n: float(np.mean(d.durations)) for n, d in ds.primitives.items()}
     # The mean trajectories (trajectories.csv) are those of the most demonstrated strategy (0).
     main = [i for i, k in ds.strategies.items() if k == 0]

@@ -304,6 +304,48 @@ def test_gru_multitile_perfect_and_beats_hmm(tmp_path: Path) -> None:
     assert g2.accuracy(te_s, te_f) == acc
 
 
+# The observed log10 offset (m) of the tile from its cell centre at the end of each primitive, as a
+# demonstration's: far during the carry, near once inserted, a few millimetres once lowered.
+OFFSET_AFTER = {
+    "approach": 0.2,
+    "grasp": 0.2,
+    "lift": 0.2,
+    "transport": -1.0,
+    "tilt": -1.0,
+    "insert": -1.2,
+    "adjust": -3.0,
+    "lower": -3.3,
+    "release": -3.8,
+}
+
+
+def adjust_task(offset: float) -> tuple[list[str], np.ndarray]:
+    """One tile; the observed log10 offset at the end of ``level`` is ``offset``, and an ``adjust``
+    follows when it is above -2.3 (5 mm off the cell centre)."""
+    seq = [*BASE]
+    if offset > -2.3:
+        seq.insert(seq.index("level") + 1, "adjust")
+    seq.append("release")
+    feats = [[1.0, 0.1]] + [[1.0, offset if p == "level" else OFFSET_AFTER[p]] for p in seq]
+    return seq, np.array(feats)
+
+
+def test_gru_decides_a_rare_adjust_by_its_observation() -> None:
+    # Two adjusts among a dozen demos, as in a dataset of few recordings: a tile off by 9 mm (log10
+    # -2.03) lies between the offsets that were adjusted (23-31 mm) and those lowered (<= 2.6 mm),
+    # nearer the former; the balanced loss adjusts it instead of letting the rarity decide.
+    offsets = [-1.51, -1.63, -2.59, -2.64, -2.66, -2.70, -2.76, -2.85, -2.92, -3.05, -3.2, -3.49]
+    tasks = [adjust_task(o) for o in offsets]
+    gru = SequentialSkill.fit([s for s, _ in tasks], [f for _, f in tasks], epochs=1000, seed=0, hidden=32)
+    assert gru.config["class_weight"] == "balanced"
+    for offset, want in ((-2.03, "adjust"), (-1.7, "adjust"), (-3.0, "lower"), (-2.75, "lower")):
+        seq, f = adjust_task(offset)
+        at = seq.index("level") + 1
+        assert gru.predict_next(seq[:at], f[: at + 1]) == want, offset
+    with pytest.raises(ValueError, match="class_weight"):
+        SequentialSkill.fit([s for s, _ in tasks], epochs=1, class_weight="inverse")
+
+
 def test_gru_is_seeded_and_checks_features() -> None:
     rng = np.random.default_rng(2)
     s, f = sequence_set(rng, 6, (1, 2))

@@ -481,3 +481,14 @@ def test_model_code_hash_follows_the_model_sources(tmp_path: Path, monkeypatch: 
     monkeypatch.setattr(train, "MODEL_SOURCES", ("hil_no_such_model_module",))
     with pytest.raises(RuntimeError, match="hil_no_such_model_module"):
         train.model_code_hash()
+
+
+def test_gru_class_weight_param_reaches_the_sequencer() -> None:
+    from hil.config import TrainParams
+    from hil.skills.sequential import SequentialSkill
+    from hil.train import gru_kwargs
+
+    seqs = [["approach", "lower"], ["approach", "adjust", "lower"], ["approach", "lower"]]
+    for value, want in (("balanced", "balanced"), ("none", None)):
+        kw = gru_kwargs(TrainParams(gru_class_weight=value, gru_epochs=2))
+        assert SequentialSkill.fit(seqs, **kw).config["class_weight"] == want

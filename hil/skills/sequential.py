@@ -159,6 +159,7 @@ class SequentialSkill:
         lr: float = 1e-2,
         feature_noise: float = 0.2,
         members: int = 3,
+        class_weight: str | None = "balanced",
     ) -> SequentialSkill:
         """Train by teacher forcing (cross-entropy over every next-token position incl. END).
 
@@ -169,8 +170,16 @@ class SequentialSkill:
         sub-millimetre offset, instead of counting tiles in its history; small enough, about a quarter
         of a decade of the log10 offset, that a tile off by a few millimetres and one off by a
         centimetre stay apart). ``members``: GRUs in the ensemble; member ``m`` is built and noised
-        from ``seed + 7919 m`` (member 0 from ``seed``).
+        from ``seed + 7919 m`` (member 0 from ``seed``). ``class_weight``: ``"balanced"`` (default)
+        weighs each next-token class by its inverse frequency over the training positions, ``None``
+        not at all. Why: an optional step is rare (two ``adjust`` among a dozen ``lower`` after
+        ``level``); unweighted, its boundary in the observed offset sits next to the few offsets
+        that called for it (a held-out tile 9 mm off, less than any training adjust's 23-31 mm and
+        more than any lowered tile's 2.6 mm, was lowered unadjusted); balanced, it lies about
+        midway between the two groups (``tests/test_skills.py``).
         """
+        if class_weight not in ("balanced", None):
+            raise ValueError(f"class_weight must be 'balanced' or None, got {class_weight!r}")
         import torch
 
         if not sequences:
@@ -191,6 +200,7 @@ class SequentialSkill:
             "n_feat": int(allf.shape[1]),
             "feature_noise": float(feature_noise),
             "members": int(members),
+            "class_weight": class_weight,
         }
         nets = []
         for m in range(members):
@@ -199,6 +209,11 @@ class SequentialSkill:
                 nets.append(_build_gru(len(vocab) + allf.shape[1], hidden, len(vocab)))
         model = cls(nets, vocab, mean, std, config)
         x, y, mask = model._batch(sequences, feats)
+        weight = None
+        if class_weight == "balanced":  # n / (classes seen * count) per class seen, as scikit-learn's
+            counts = torch.bincount(y[mask], minlength=len(vocab)).double()
+            seen = counts > 0
+            weight = torch.where(seen, counts.sum() / seen.sum() / counts.clamp(min=1), 0.0).float()
         n_tok = model.n_in_tokens
         losses = np.zeros(epochs)
         for m, net in enumerate(nets):
@@ -211,7 +226,7 @@ class SequentialSkill:
                     noise[..., n_tok:] = feature_noise * torch.randn(x[..., n_tok:].shape, generator=gen)
                     xi = x + noise * mask[..., None]
                 logits = net(xi)
-                loss = torch.nn.functional.cross_entropy(logits[mask], y[mask])
+                loss = torch.nn.functional.cross_entropy(logits[mask], y[mask], weight=weight)
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
