@@ -137,6 +137,7 @@ stages:
       - train.gru_hidden
       - train.gru_epochs
       - train.gru_class_weight
+      - train.sequencer_pool
       - train.samples
       - train.sample_prior
       - train.gmr_components

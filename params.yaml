@@ -78,6 +78,7 @@ train:
   seed: 0
   gru_hidden: 32
   gru_epochs: 1000         # full-batch Adam steps of the sequencer (counting tiles in a 3-cell task needs ~1000)
+  sequencer_pool: [D1, D2, D3]  # the sequencer also learns from these datasets' primitive sequences (held-out demos excluded everywhere); [] = own demos only
   gru_class_weight: balanced  # sequencer loss per next primitive: balanced (inverse frequency: a rare adjust is decided by its observation) | none
   samples: 16             # K samples per primitive for the rollout's uncertainty
   sample_prior: aggregate  # VAE samples: z about the prior mean with the demos' posterior spread | standard = N(0, I)

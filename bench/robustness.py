@@ -68,14 +68,15 @@ def datasets_of(root: Path, k: int) -> Path:
 def evaluate(ddir: Path, tp: Any) -> dict[str, Any]:
     """Held-out reactive and sequential figures of D1-D3 in ``ddir``."""
     from hil.skills.baselines import MODELS
-    from hil.train import heldout_reactive, heldout_sequential, load_dataset, train_policy
+    from hil.train import heldout_reactive, heldout_sequential, load_dataset, load_sequence_pool, train_policy
 
     out = {}
     for name in DATASETS:
         ds = load_dataset(ddir / name, name)
         rea = heldout_reactive(ds, tp, list(MODELS))
-        seq = heldout_sequential(ds, tp)
-        _, fit = train_policy(ds, tp)
+        pool = load_sequence_pool(ds, ddir, tp.sequencer_pool)
+        seq = heldout_sequential(ds, tp, pool)
+        _, fit = train_policy(ds, tp, pool=pool)
         out[name] = {
             "n_demos": len(ds.demo_ids),
             "train_rmse_m": fit["train_rmse_m"],
@@ -201,7 +202,7 @@ def main() -> None:
             f"  {name}: GRU mean {s['gru_accuracy_mean']:.3f} (100 % in {s['gru_perfect']}/{len(builds)} builds, "
             f"100 % up to an unseen step in {s['gru_perfect_seen']}/{len(builds)}), HMM mean "
             f"{s['hmm_accuracy_mean']:.3f}; builds with a single `adjust` demo (unseen by the fold that holds "
-            f"it out): {s['builds_with_lone_adjust']}"
+            f"it out, unless train.sequencer_pool holds another): {s['builds_with_lone_adjust']}"
         )
     print(
         "\nTraining (reconstruction) RMSE after train.epochs, mean over builds: "

@@ -211,7 +211,7 @@ def main() -> None:
     torch.set_num_threads(1)
     from hil.config import load_params
     from hil.parallel import single_threaded
-    from hil.train import load_dataset, train_dataset
+    from hil.train import heldout_sequential, load_dataset, load_sequence_pool, train_dataset
 
     params = load_params(HERE.parent / "params.yaml", [f"train.folds={args.folds}"] if args.folds else None)
     tp = params.train
@@ -222,8 +222,11 @@ def main() -> None:
         per: dict[str, Any] = {}
         for name in ("D1", "D2", "D3"):
             ds = load_dataset(ddir / name, name)
+            pool = load_sequence_pool(ds, ddir, tp.sequencer_pool)
             t = time.perf_counter()
-            _, res = train_dataset(ds, tp, progress=lambda m: print(m, file=sys.stderr, flush=True))
+            _, res = train_dataset(
+                ds, tp, progress=lambda m: print(m, file=sys.stderr, flush=True), pool=pool
+            )
             m = res["metrics"]
             fit = res["details"]["fit"]
             per[name] = {
@@ -242,6 +245,7 @@ def main() -> None:
                 "vae_minus_m": paired(res["details"]["heldout"]["per_demo_m"]),
                 "gru_accuracy": m["sequential"]["accuracy"],
                 "hmm_accuracy": m["sequential"]["hmm_accuracy"],
+                "sequencer_pool_demos": m["sequential"]["pool_demos"],
                 "gru_accuracy_seen": m["sequential"]["accuracy_seen"],
                 "unseen_positions": m["sequential"]["unseen_positions"],
                 "folds": m["folds"],
@@ -252,6 +256,12 @@ def main() -> None:
             }
             with single_threaded():
                 oos = heldout_spread(ds, tp)
+                # The GRU from the dataset's own training demos alone, beside the pooled one.
+                per[name]["gru_accuracy_own"] = (
+                    heldout_sequential(ds, tp)["accuracy"]
+                    if m["sequential"]["pool_demos"]
+                    else m["sequential"]["accuracy"]
+                )
             per[name]["heldout_sample_spread_m"] = oos["sample_spread_m"]
             per[name]["heldout_predictive_spread_m"] = oos["predictive_spread_m"]
             per[name]["heldout_spread_per_primitive"] = oos["per_primitive"]
@@ -284,7 +294,15 @@ def main() -> None:
             + f"{r['nearest_demo_rmse_m'] * mm:>9.1f}{r['gru_accuracy']:>9.3f}{r['hmm_accuracy']:>9.3f}"
         )
     print(
-        "\nGRU on held-out positions up to the first step no training demo of that fold took "
+        f"\nSequencers learn from the dataset's training demos and those of train.sequencer_pool={tp.sequencer_pool} "
+        "(the fold's held-out demos left out everywhere). GRU from the dataset's own training demos alone: "
+        + ", ".join(
+            f"{n} {r['gru_accuracy_own']:.3f} (pool adds {r['sequencer_pool_demos']:.0f} demos)"
+            for n, r in per.items()
+        )
+    )
+    print(
+        "GRU on held-out positions up to the first step no training demo of that fold took "
         "(from there on no sequencer can know): "
         + ", ".join(
             f"{n} {r['gru_accuracy_seen']:.3f} ({r['unseen_positions']:.0f} positions after such a step)"

@@ -132,7 +132,13 @@ def task_flow(
             created,
         )
         result["request"] = {k: req[k] for k in ("request_id", "count", "answered_by")}
-    ov = [*(overrides or []), dataset_override(name, loc, tile, params.lake.near_radius_m)]
+    # The task's dataset gathers every demo of the lake near the task, of any tile: its sequencer
+    # learns from those (train.sequencer_pool names the project's declared datasets, not assembled here).
+    ov = [
+        *(overrides or []),
+        dataset_override(name, loc, tile, params.lake.near_radius_m),
+        "train.sequencer_pool=[]",
+    ]
     common = {"params_path": params_path, "overrides": ov, "lake_url": lake_url}
     ingested = str(root / "ingested")
     ingest_flow(**common, datasets=[name], out=ingested)
@@ -150,7 +156,7 @@ def task_flow(
     )
     content_hash = assembled[name]["content_hash"]
     model_dir = root / "models" / name
-    model_id = reuse(params, content_hash, str(model_dir), lake_url)
+    model_id = reuse(params_for(params_path, ov), content_hash, str(model_dir), lake_url)
     if model_id is not None:
         log.info("reusing knowledge %s from the lake (same dataset %s)", model_id, content_hash[:12])
         result["knowledge"] = {"model_id": model_id, "reused": True}

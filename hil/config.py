@@ -200,6 +200,11 @@ class TrainParams(_Section):
     # Sequencer loss per next-token class: "balanced" weighs each by its inverse frequency (a rare
     # optional step such as `adjust` is decided by its observation, not outvoted by how seldom it is).
     gru_class_weight: Literal["balanced", "none"] = "balanced"
+    # The sequencer of every trained dataset learns from its own demos' primitive sequences and those
+    # of these datasets (deduplicated by demo id): which primitive comes next does not depend on the
+    # tile or the location, so a task with few demos learns e.g. an `adjust` another site's worker
+    # needed. [] = each dataset's own demos only.
+    sequencer_pool: list[str] = ["D1", "D2", "D3"]
     samples: int = Field(16, ge=1)
     sample_prior: Literal["aggregate", "standard"] = "aggregate"  # what VAE samples draw z from
     gmr_components: int = Field(6, ge=1)
@@ -290,11 +295,15 @@ class Params(_Section):
                 raise ValueError(
                     f"assemble.datasets.{name}.sets names unknown demo sets {missing}; known: {sorted(known)}"
                 )
-        for section in ("train", "execute"):
-            unknown = [d for d in getattr(self, section).datasets if d not in self.assemble.datasets]
+        for key, names in (
+            ("train.datasets", self.train.datasets),
+            ("train.sequencer_pool", self.train.sequencer_pool),
+            ("execute.datasets", self.execute.datasets),
+        ):
+            unknown = [d for d in names if d not in self.assemble.datasets]
             if unknown:
                 raise ValueError(
-                    f"{section}.datasets names undeclared datasets {unknown}; declared: {sorted(self.assemble.datasets)}"
+                    f"{key} names undeclared datasets {unknown}; declared: {sorted(self.assemble.datasets)}"
                 )
         return self
 

@@ -125,6 +125,10 @@ def comparison_rows(train: dict[str, Any]) -> list[list[Any]]:
         row.append(
             "-" if unseen is None else f"{_pct(s.get('accuracy_seen'))} ({unseen:.0f} positions after)"
         )
+        # Demos of the train.sequencer_pool datasets the sequencers learned from besides their own.
+        extra = s.get("pool_demos")
+        others = sorted(set(s.get("pool", {})) - {name})
+        row.append("-" if not extra else f"+{extra:.0f} demos ({', '.join(others)})")
         rows.append(row)
     return rows
 
@@ -475,6 +479,7 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
                     "GRU next-primitive",
                     "HMM next-primitive",
                     "GRU before an unseen step",
+                    "sequencer pool",
                 ],
                 comparison_rows(train),
             )

@@ -8,7 +8,8 @@ Per dataset (``data/datasets/<name>/``, docs/contracts.md) and per primitive:
   every baseline in :data:`hil.skills.MODELS`, beside the nearest-demonstration reference (each
   held-out segment against the closest training segment of the same primitive, both already in the
   target cell frame, i.e. after the task transform);
-- the GRU sequencer's next-primitive accuracy on held-out demos, beside the HMM's.
+- the GRU sequencer's next-primitive accuracy on held-out demos, beside the HMM's; both learn from
+  the dataset's demos and those of the ``train.sequencer_pool`` datasets (:class:`SequencePool`).
 
 Outputs: the policy under ``<out>/<name>/`` (:class:`hil.skills.HILPolicy` files), pushed to the
 lake under ``knowledge/<model_id>/``; ``data/metrics/train.json``; ``data/plots/train_error_vs_epochs.csv``;
@@ -173,6 +174,63 @@ def load_dataset(
     return Dataset(
         name or d.name, d, prims, demo_ids, sequences, features, manifest, stats, strategies, n_strategies
     )
+
+
+@dataclass
+class SequencePool:
+    """Primitive sequences the sequencer learns from: a dataset's own demos first, then those of
+    the ``train.sequencer_pool`` datasets not already in it (by demo id). ``sources`` maps each
+    dataset drawn on to its content hash."""
+
+    demo_ids: list[str]
+    sequences: list[list[str]]
+    features: list[Array]
+    sources: dict[str, str] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, ds: Dataset, others: Sequence[Dataset] = ()) -> SequencePool:
+        """``ds``'s demos, then every demo of ``others`` whose id is new."""
+        ids, seqs, feats = (
+            list(ds.demo_ids),
+            list(ds.sequences),
+            [np.ascontiguousarray(f) for f in ds.features],
+        )
+        seen = set(ids)
+        for o in others:
+            for i, s, f in zip(o.demo_ids, o.sequences, o.features, strict=True):
+                if i not in seen:
+                    seen.add(i)
+                    ids.append(i)
+                    seqs.append(s)
+                    feats.append(np.ascontiguousarray(f))
+        sources = {ds.name: ds.content_hash} | {o.name: o.content_hash for o in others}
+        return cls(ids, seqs, feats, sources)
+
+    def without(self, held: Sequence[str]) -> tuple[list[list[str]], list[Array]]:
+        """Sequences and features of every demo not in ``held``."""
+        out = set(held)
+        keep = [k for k, i in enumerate(self.demo_ids) if i not in out]
+        return [self.sequences[k] for k in keep], [self.features[k] for k in keep]
+
+
+def load_sequence_pool(ds: Dataset, datasets_dir: str | Path, names: Sequence[str]) -> SequencePool:
+    """:class:`SequencePool` of ``ds`` and the datasets ``names`` under ``datasets_dir/<name>/``
+    (``ds`` itself is not read again). A pool dataset that is missing fails, naming its path."""
+    others = [
+        load_dataset(_pool_dataset_dir(datasets_dir, n), n) for n in dict.fromkeys(names) if n != ds.name
+    ]
+    return SequencePool.of(ds, others)
+
+
+def _pool_dataset_dir(datasets_dir: str | Path, name: str) -> Path:
+    """``datasets_dir/<name>``, or a FileNotFoundError saying the pool names a dataset not assembled."""
+    d = Path(datasets_dir) / name
+    if not (d / "manifest.json").is_file():
+        raise FileNotFoundError(
+            f"{d}: train.sequencer_pool names dataset {name!r}, which is not assembled here "
+            "(run `hil assemble`, or leave it out of train.sequencer_pool)"
+        )
+    return d
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -394,29 +452,42 @@ def heldout_reactive(
         return _collect_heldout(jobs, _submit_heldout(jobs, ds, tp, kinds, folds), ds, kinds, folds, progress)
 
 
-def heldout_sequential(ds: Dataset, tp: TrainParams) -> dict[str, float]:
-    """k-fold (over demos) next-primitive accuracy (incl. end-of-task) of the GRU and the HMM."""
+def heldout_sequential(
+    ds: Dataset, tp: TrainParams, pool: SequencePool | None = None, own: bool = False
+) -> dict[str, float]:
+    """k-fold (over ``ds``'s demos) next-primitive accuracy (incl. end-of-task) of the GRU and the HMM.
+
+    Both learn from ``pool`` (default: ``ds``'s own demos) without the fold's held-out demos, which
+    are left out wherever the pool holds them. With ``own``, also ``accuracy_own``: the GRU's from the
+    dataset's own training demos alone (a second GRU per fold when the pool adds demos)."""
     from hil.skills.sequential import HMMSequencer, SequentialSkill
 
+    mine = SequencePool.of(ds)
+    pool = pool or mine
+    pooled = len(pool.demo_ids) > len(mine.demo_ids)
     folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
     idx = {d: i for i, d in enumerate(ds.demo_ids)}
-    hits = {"gru": 0.0, "hmm": 0.0}
+    hits = {"gru": 0.0, "hmm": 0.0, "own": 0.0}
     total = seen_hits = unseen = 0
     for held in folds:
         te = [idx[d] for d in held]
-        tr = [i for i in range(len(ds.demo_ids)) if i not in set(te)]
-        seq_tr = [ds.sequences[i] for i in tr]
+        seq_tr, feat_tr = pool.without(held)
         seq_te = [ds.sequences[i] for i in te]
+        feat_te = [ds.features[i] for i in te]
         n_pos = sum(len(s) + 1 for s in seq_te)
-        gru = SequentialSkill.fit(seq_tr, [ds.features[i] for i in tr], **gru_kwargs(tp))
+        gru = SequentialSkill.fit(seq_tr, feat_tr, **gru_kwargs(tp))
         hmm = HMMSequencer.fit(seq_tr, seed=tp.seed)
         hits["hmm"] += hmm.accuracy(seq_te) * n_pos
+        if own and pooled:
+            hits["own"] += (
+                SequentialSkill.fit(*mine.without(held), **gru_kwargs(tp)).accuracy(seq_te, feat_te) * n_pos
+            )
         total += n_pos
         # A step no training demo took (e.g. the only `adjust` of a dataset is held out) cannot be
         # predicted by any sequencer, nor can what follows it (a history never seen): those
         # positions are counted apart, beside the accuracy over the others.
         known = {pair for s in seq_tr for pair in _transitions(s)}
-        for s, pred in zip(seq_te, gru.predictions(seq_te, [ds.features[i] for i in te]), strict=True):
+        for s, pred in zip(seq_te, gru.predictions(seq_te, feat_te), strict=True):
             off = False
             for pair, p in zip(_transitions(s), pred, strict=True):
                 hits["gru"] += p == pair[1]
@@ -425,13 +496,17 @@ def heldout_sequential(ds: Dataset, tp: TrainParams) -> dict[str, float]:
                     unseen += 1
                 else:
                     seen_hits += p == pair[1]
-    return {
+    out = {
         "accuracy": hits["gru"] / total,
         "hmm_accuracy": hits["hmm"] / total,
         "accuracy_seen": seen_hits / max(total - unseen, 1),
         "unseen_positions": float(unseen),
+        "pool_demos": float(len(pool.demo_ids) - len(mine.demo_ids)),
         "folds": float(len(folds)),
     }
+    if own:
+        out["accuracy_own"] = (hits["own"] if pooled else hits["gru"]) / total
+    return out
 
 
 def _transitions(seq: Sequence[str]) -> list[tuple[str, str]]:
@@ -442,10 +517,14 @@ def _transitions(seq: Sequence[str]) -> list[tuple[str, str]]:
 
 
 def train_policy(
-    ds: Dataset, tp: TrainParams, eval_epochs: Sequence[int] = EPOCH_GRID
+    ds: Dataset,
+    tp: TrainParams,
+    eval_epochs: Sequence[int] = EPOCH_GRID,
+    pool: SequencePool | None = None,
 ) -> tuple[HILPolicy, dict[str, Any]]:
-    """Fit the final VAE per primitive and the GRU on all demos; returns the policy and a report
-    (train RMSE per primitive and overall, RMSE against epochs, train time, per-epoch losses)."""
+    """Fit the final VAE per primitive on all demos and the GRU on ``pool`` (default: the demos of
+    ``ds``); returns the policy and a report (train RMSE per primitive and overall, RMSE against
+    epochs, train time, per-epoch losses)."""
     from hil.skills.sequential import SequentialSkill
 
     grid = sorted({e for e in eval_epochs if e <= tp.epochs} | {tp.epochs})
@@ -476,7 +555,8 @@ def train_policy(
             "loss": model.history["loss"],
         }
     train_time = time.perf_counter() - t0
-    gru = SequentialSkill.fit(ds.sequences, ds.features, **gru_kwargs(tp))
+    pool = pool or SequencePool.of(ds)
+    gru = SequentialSkill.fit(pool.sequences, pool.features, **gru_kwargs(tp))
     durations = {n: float(np.mean(d.durations)) for n, d in ds.primitives.items()}
     # The mean trajectories (trajectories.csv) are those of the most demonstrated strategy (0).
     main = [i for i, k in ds.strategies.items() if k == 0]
@@ -485,7 +565,7 @@ def train_policy(
         of_main = np.isin(d.demo_ids, main)
         mean_ctx[n] = d.context[of_main if of_main.any() else slice(None)].mean(axis=0).tolist()
     counts = [sum(k == s for k in ds.strategies.values()) for s in range(ds.n_strategies)]
-    max_len = 2 * max(len(s) for s in ds.sequences) + 2
+    max_len = 2 * max(len(s) for s in pool.sequences) + 2
     policy = HILPolicy(
         gru,
         models,
@@ -496,6 +576,7 @@ def train_policy(
             "mean_context": mean_ctx,
             "dataset": ds.name,
             "strategies": counts,
+            "sequencer_pool": pool.sources,
         },
     )
     report = {
@@ -548,9 +629,14 @@ def model_code_hash() -> str:
 
 
 def train_dataset(
-    ds: Dataset, tp: TrainParams, kinds: Sequence[str] | None = None, progress: Progress | None = None
+    ds: Dataset,
+    tp: TrainParams,
+    kinds: Sequence[str] | None = None,
+    progress: Progress | None = None,
+    pool: SequencePool | None = None,
 ) -> tuple[HILPolicy, dict[str, Any]]:
-    """Everything for one dataset: final policy + held-out comparison; returns (policy, metrics)."""
+    """Everything for one dataset: final policy + held-out comparison; returns (policy, metrics).
+    The sequencer learns from ``pool`` (:func:`load_sequence_pool`; default: ``ds``'s own demos)."""
     from hil.skills.baselines import MODELS
 
     kinds = list(kinds or MODELS)
@@ -560,9 +646,9 @@ def train_dataset(
     jobs = Jobs(tp.workers)
     try:
         with single_threaded():
-            seq_job = jobs.submit(heldout_sequential, _c_order(ds), tp)
+            seq_job = jobs.submit(heldout_sequential, _c_order(ds), tp, pool)
             submitted = _submit_heldout(jobs, ds, tp, kinds, folds)
-            policy, fit = train_policy(ds, tp)
+            policy, fit = train_policy(ds, tp, pool=pool)
             if progress:
                 progress(f"{ds.name}: trained {len(ds.primitives)} primitives in {fit['train_time_s']:.1f} s")
             ho = _collect_heldout(jobs, submitted, ds, kinds, folds, progress)
@@ -601,6 +687,8 @@ def train_dataset(
             "hmm_accuracy": seq["hmm_accuracy"],
             "accuracy_seen": seq["accuracy_seen"],
             "unseen_positions": seq["unseen_positions"],
+            "pool_demos": seq["pool_demos"],
+            "pool": policy.config["sequencer_pool"],
             "train_accuracy": fit["gru_train_accuracy"],
         },
         "baselines": {k: {"heldout_rmse_m": ho["rmse_m"][k]} for k in kinds if k != "vae"},
@@ -635,7 +723,8 @@ def train_one(
     ddir = Path(datasets_dir) if datasets_dir is not None else paths.datasets_dir()
     tp = params.train
     ds = load_dataset(ddir / name, name, tp.strategy_primitives, tp.strategy_threshold_m)
-    policy, res = train_dataset(ds, params.train, progress=progress)
+    pool = load_sequence_pool(ds, ddir, tp.sequencer_pool)
+    policy, res = train_dataset(ds, params.train, progress=progress, pool=pool)
     pdir = (Path(out) if out is not None else paths.models_dir()) / name
     policy.save(pdir)
     model_id = policy_model_id(name, pdir)
@@ -742,6 +831,9 @@ def run_train(
                 f"train: dataset {n!r} is not declared in assemble.datasets {sorted(params.assemble.datasets)}"
             )
         load_dataset(ddir / n, n)  # fail before any training if one is bad
+    for n in params.train.sequencer_pool:
+        if n not in names:
+            load_dataset(_pool_dataset_dir(ddir, n), n)
     results = []
     summary: dict[str, Any] = {}
     try:

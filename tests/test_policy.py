@@ -70,6 +70,22 @@ def test_rollout_on_a_new_cell_ends_at_its_target(policy: HILPolicy) -> None:
     assert r.t[first[2] - 1] - r.t[first[1] - 1] == pytest.approx(policy.durations["grasp"])
 
 
+def test_rollout_takes_only_primitives_the_policy_has_a_model_for(policy: HILPolicy) -> None:
+    """A sequencer that learned from other datasets' sequences (train.sequencer_pool) may know a step
+    this policy has no model for: the rollout takes its most likely next step among those it can do."""
+    task = Task(NEW, "2x2")
+    assert "lift" in policy.rollout(task, stand_pose()).sequence
+    without = HILPolicy(
+        policy.sequencer,
+        {k: v for k, v in policy.primitives.items() if k != "lift"},
+        policy.durations,
+        policy.config,
+    )
+    r = without.rollout(task, stand_pose())
+    assert r.sequence and "lift" not in r.sequence
+    assert set(r.sequence) <= set(without.primitives)
+
+
 def test_sampled_rollouts_are_seeded(policy: HILPolicy) -> None:
     task = Task(NEW, "2x2")
     a = policy.rollout(task, stand_pose(), seed=4, sample=True)

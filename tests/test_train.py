@@ -172,7 +172,15 @@ torch.set_num_threads(1)
 
 ORIGINAL = (2.95, 1.5, 2.0)
 NEW = (3.5, 1.5, 2.0)
-FAST_TRAIN = {"epochs": 50, "hidden": 16, "folds": 2, "gru_epochs": 60, "samples": 4, "gmr_components": 2}
+FAST_TRAIN = {
+    "epochs": 50,
+    "hidden": 16,
+    "folds": 2,
+    "gru_epochs": 60,
+    "samples": 4,
+    "gmr_components": 2,
+    "sequencer_pool": [],
+}
 
 
 def fast_params(**train: object):
@@ -308,6 +316,75 @@ def test_a_held_out_step_no_training_demo_took_is_counted_apart(tmp_path: Path) 
     assert out["unseen_positions"] == 4  # level->adjust and the 3 positions after it
     assert out["accuracy_seen"] == 1.0
     assert (51 - 4) / 51 <= out["accuracy"] <= 50 / 51  # the adjust itself is always missed
+
+
+def _sequence_dataset(name: str, ids: list[str], offsets_after_level: list[float | None]) -> object:
+    """An in-memory dataset of sequences only: demo ``k`` adjusts (its tile visibly off after
+    `level`, log10 offset ``offsets_after_level[k]``) unless that is None."""
+    from hil.train import Dataset
+
+    plain = ["approach", "grasp", "lift", "transport", "tilt", "insert", "level", "lower", "release"]
+    rng = np.random.default_rng(len(ids))
+    seqs, feats = [], []
+    for off in offsets_after_level:
+        s = plain if off is None else [*plain[:7], "adjust", *plain[7:]]
+        f = np.c_[np.ones(len(s) + 1), -3.0 + 0.2 * rng.standard_normal(len(s) + 1)]
+        if off is not None:
+            f[7, 1] = off
+        seqs.append(s)
+        feats.append(f)
+    return Dataset(name, Path(name), {}, ids, seqs, feats, {"content_hash": f"hash-{name}"}, {})
+
+
+def test_the_sequencer_pool_teaches_a_step_the_dataset_never_held_out(tmp_path: Path) -> None:
+    """D1's only `adjust` is held out in one fold: from D1's other demos no sequencer can predict it;
+    from the pool (another dataset's demos, whose workers adjusted twice) the GRU does, and the
+    held-out demo is left out of the pool too, even where the other dataset holds a copy of it."""
+    from hil.train import SequencePool, heldout_sequential
+
+    ids = [f"d{i}" for i in range(5)]
+    d1 = _sequence_dataset("D1", ids, [None, None, None, None, -1.5])
+    d2 = _sequence_dataset("D2", [*ids, "e0", "e1", "e2"], [None, None, None, None, -1.5, -1.4, -1.7, None])
+    tp = fast_params(folds=5, gru_epochs=150).train
+    pooled = heldout_sequential(d1, tp, SequencePool.of(d1, [d2]), own=True)
+    assert pooled["pool_demos"] == 3 and pooled["unseen_positions"] == 0
+    assert pooled["accuracy"] == 1.0  # the adjust, decided by the offset seen after `level`
+    assert pooled["accuracy_own"] <= 50 / 51  # D1's own demos alone miss it
+    # The same demos under another dataset's name teach nothing: the held-out demo stays held out.
+    copy = _sequence_dataset("D1copy", ids, [None, None, None, None, -1.5])
+    leaky = heldout_sequential(d1, tp, SequencePool.of(d1, [copy]))
+    assert leaky["pool_demos"] == 0 and leaky["unseen_positions"] == 4
+    assert leaky["accuracy"] <= 50 / 51
+    assert SequencePool.of(d1, [d2]).sources == {"D1": "hash-D1", "D2": "hash-D2"}
+
+
+def test_train_one_learns_the_sequencer_from_the_pool(datasets_dir: Path, tmp_path: Path) -> None:
+    """``train.sequencer_pool`` reaches the policy: its sequencer saw the other dataset's demos, and
+    the metrics and policy config say which datasets (by content hash) it learned from."""
+    import shutil
+
+    from hil.train import load_dataset, train_one
+
+    ddir = tmp_path / "datasets"
+    shutil.copytree(datasets_dir / "D1", ddir / "D1")
+    write_dataset(ddir / "D2", [Task(NEW, "2x2")] * 3, seed=5, n_steps=12)
+    d2 = load_dataset(ddir / "D2")
+    params = fast_params(epochs=10, gru_epochs=10, sequencer_pool=["D1", "D2"])
+    r = train_one(params, "D1", ddir, tmp_path / "models")
+    seq = r["metrics"]["sequential"]
+    assert seq["pool_demos"] == 3 and seq["pool"]["D2"] == d2.content_hash
+    policy_doc = json.loads((tmp_path / "models" / "D1" / "policy.json").read_text())
+    assert policy_doc["config"]["sequencer_pool"]["D2"] == d2.content_hash
+    # A pool dataset that is not assembled fails before anything is trained, naming it.
+    from hil.config import ConfigError, params_from_dict
+    from hil.train import run_train
+
+    shutil.rmtree(ddir / "D2")
+    with pytest.raises(FileNotFoundError, match=r"D2.*train\.sequencer_pool"):
+        run_train(params, ["D1"], ddir, tmp_path / "again", push=False, track=False)
+    assert not (tmp_path / "again").exists()
+    with pytest.raises(ConfigError, match=r"train\.sequencer_pool names undeclared datasets \['D9'\]"):
+        params_from_dict({"train": {"sequencer_pool": ["D9"]}})
 
 
 def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_path: Path) -> None:

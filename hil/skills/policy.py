@@ -208,7 +208,7 @@ class HILPolicy:
         t0 = 0.0
         for _ in range(int(self.config["max_len"])):
             feats.append(observation(task.n_cells, pose))
-            nxt = self.sequencer.predict_next(history, np.array(feats))
+            nxt = self._next(history, np.array(feats))
             if nxt == END:
                 break
             if nxt == "approach" and history and history[-1] == "release":
@@ -216,11 +216,7 @@ class HILPolicy:
                 if cell >= task.n_cells:
                     break  # the sequencer asks for more tiles than the task has cells
                 pose = transform_poses(task.T_cell_world(cell), start[None])[0]
-            model = self.primitives.get(nxt)
-            if model is None:
-                raise ValueError(
-                    f"the sequencer chose {nxt!r} but the policy has no model for it; have {sorted(self.primitives)}"
-                )
+            model = self.primitives[nxt]
             ctx = primitive_context(side, pose, way)
             traj = (
                 model.sample(ctx, n=1, seed=int(rng.integers(2**31 - 1)))[0]
@@ -260,6 +256,14 @@ class HILPolicy:
             uncertainty=uncertainty,
             segments=segments,
         )
+
+    def _next(self, history: list[str], feats: Array) -> str:
+        """The sequencer's most likely next token among those the policy can do: :data:`END` or a
+        primitive it has a model for (a sequencer that learned from other datasets' sequences, see
+        ``train.sequencer_pool``, may know a step none of this dataset's demos took)."""
+        p = self.sequencer.predict_proba(history, feats)
+        doable = [k for k in p if k == END or k in self.primitives]
+        return max(doable, key=lambda k: p[k])
 
     def mean_trajectories(self) -> dict[str, Array]:
         """Each primitive's mean trajectory ``(n_steps, 7)`` at its mean training context (cell frame)."""
