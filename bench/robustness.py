@@ -18,7 +18,8 @@ builds the VAE is below each reference, the VAE's paired gap to each (mean over 
 standard error), and in how many builds the training error falls from D1 to D2 to D3.
 
 Run: ``.venv/bin/python bench/robustness.py [--builds 7] [--keep DIR] [--set train.KEY=VALUE ...]``
-(``--keep`` keeps the builds under ``DIR`` and reuses those already there; ``--set`` tries a change
+(``--keep`` keeps the builds under ``DIR`` and reuses those already there; ``--only K`` evaluates
+only build ``K``, into ``robustness-buildK.json``; ``--set`` tries a change
 of the ``train`` section over the same builds before it goes into ``params.yaml``); prints a table
 and writes ``bench/results/robustness.json`` (with ``--set``: ``robustness-<key>-<value>....json``,
 so the figures of ``params.yaml`` are not overwritten).
@@ -127,6 +128,14 @@ def main() -> None:
     ap.add_argument("--builds", type=int, default=7, help="dataset builds (build 0 = params.yaml)")
     ap.add_argument("--keep", type=Path, default=None, help="keep (and reuse) the builds under this dir")
     ap.add_argument(
+        "--only",
+        type=int,
+        action="append",
+        default=[],
+        metavar="K",
+        help="evaluate only build K of the --builds (repeatable; a re-check of particular builds)",
+    )
+    ap.add_argument(
         "--set",
         dest="overrides",
         action="append",
@@ -137,6 +146,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.builds < 2:
         raise SystemExit("--builds must be at least 2 (a spread over one build is not defined)")
+    bad = [k for k in args.only if not 0 <= k < args.builds]
+    if bad:
+        raise SystemExit(f"--only {bad}: builds are 0..{args.builds - 1}")
     for o in args.overrides:
         # Builds are reused by --keep whatever made them, so only the evaluation may change here.
         if not o.startswith("train.") or "=" not in o:
@@ -152,7 +164,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="hil-bench-robustness-") as tmp:
         root = args.keep or Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
-        for k in range(args.builds):
+        for k in args.only or range(args.builds):
             t0 = time.perf_counter()
             ddir = datasets_of(root, k)
             t1 = time.perf_counter()
@@ -217,7 +229,8 @@ def main() -> None:
         "builds": builds,
         "summary": summ,
     }
-    write_results("-".join(["robustness", *(re.sub(r"[^\w.]+", "-", o[6:]) for o in args.overrides)]), out)
+    name = ["robustness", *(re.sub(r"[^\w.]+", "-", o[6:]) for o in args.overrides)]
+    write_results("-".join(name + [f"build{k}" for k in args.only]), out)
 
 
 if __name__ == "__main__":
