@@ -336,7 +336,7 @@ def _sequence_dataset(name: str, ids: list[str], offsets_after_level: list[float
     return Dataset(name, Path(name), {}, ids, seqs, feats, {"content_hash": f"hash-{name}"}, {})
 
 
-def test_the_sequencer_pool_teaches_a_step_the_dataset_never_held_out(tmp_path: Path) -> None:
+def test_the_sequencer_pool_teaches_a_held_out_step_without_leaking_the_held_out_demo() -> None:
     """D1's only `adjust` is held out in one fold: from D1's other demos no sequencer can predict it;
     from the pool (another dataset's demos, whose workers adjusted twice) the GRU does, and the
     held-out demo is left out of the pool too, even where the other dataset holds a copy of it."""
