@@ -297,34 +297,15 @@ def test_metrics_do_not_depend_on_the_worker_count(datasets_dir: Path) -> None:
     assert all(len(v) == 30 for v in ho["val_loss"].values())  # one validation curve per primitive
 
 
-def test_a_held_out_step_no_training_demo_took_is_counted_apart(tmp_path: Path) -> None:
-    """With the only `adjust` of a dataset held out, nothing can predict it, nor be sure of what
-    follows it: from there on positions count as unseen; the GRU is right on every other one."""
-    from hil.train import Dataset, heldout_sequential
-
-    plain = ["approach", "grasp", "lift", "transport", "tilt", "insert", "level", "lower", "release"]
-    odd = [*plain[:7], "adjust", *plain[7:]]
-    seqs = [plain] * 4 + [odd]
-    # Per position: (n_cells, log10 of the tile's offset from its cell); the odd demo's tile is
-    # visibly off after `level` (where the worker adjusted).
-    rng = np.random.default_rng(0)
-    feats = [np.c_[np.ones(len(s) + 1), -3.0 + 0.2 * rng.standard_normal(len(s) + 1)] for s in seqs]
-    feats[4][7, 1] = -1.5
-    ds = Dataset("D", tmp_path, {}, [f"d{i}" for i in range(5)], seqs, feats, {}, {})
-    tp = fast_params(folds=5, gru_epochs=150).train
-    out = heldout_sequential(ds, tp)
-    assert out["unseen_positions"] == 4  # level->adjust and the 3 positions after it
-    assert out["accuracy_seen"] == 1.0
-    assert (51 - 4) / 51 <= out["accuracy"] <= 50 / 51  # the adjust itself is always missed
-
-
 def _sequence_dataset(name: str, ids: list[str], offsets_after_level: list[float | None]) -> object:
     """An in-memory dataset of sequences only: demo ``k`` adjusts (its tile visibly off after
-    `level`, log10 offset ``offsets_after_level[k]``) unless that is None."""
+    `level`, log10 offset ``offsets_after_level[k]``) unless that is None. Per position the
+    observation is (n_cells, log10 of the tile's offset from its cell), the same noise for the
+    same demo position in every dataset (a demo shared by two datasets is the same recording)."""
     from hil.train import Dataset
 
     plain = ["approach", "grasp", "lift", "transport", "tilt", "insert", "level", "lower", "release"]
-    rng = np.random.default_rng(len(ids))
+    rng = np.random.default_rng(0)
     seqs, feats = [], []
     for off in offsets_after_level:
         s = plain if off is None else [*plain[:7], "adjust", *plain[7:]]
@@ -334,6 +315,19 @@ def _sequence_dataset(name: str, ids: list[str], offsets_after_level: list[float
         seqs.append(s)
         feats.append(f)
     return Dataset(name, Path(name), {}, ids, seqs, feats, {"content_hash": f"hash-{name}"}, {})
+
+
+def test_a_held_out_step_no_training_demo_took_is_counted_apart() -> None:
+    """With the only `adjust` of a dataset held out, nothing can predict it, nor be sure of what
+    follows it: from there on positions count as unseen; the GRU is right on every other one."""
+    from hil.train import heldout_sequential
+
+    ds = _sequence_dataset("D", [f"d{i}" for i in range(5)], [None, None, None, None, -1.5])
+    tp = fast_params(folds=5, gru_epochs=150).train
+    out = heldout_sequential(ds, tp)
+    assert out["unseen_positions"] == 4  # level->adjust and the 3 positions after it
+    assert out["accuracy_seen"] == 1.0
+    assert (51 - 4) / 51 <= out["accuracy"] <= 50 / 51  # the adjust itself is always missed
 
 
 def test_the_sequencer_pool_teaches_a_held_out_step_without_leaking_the_held_out_demo() -> None:
