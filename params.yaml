@@ -31,7 +31,8 @@ lake:
   endpoint_url: null       # AWS_ENDPOINT_URL overrides
   min_demos: 5
   near_radius_m: 0.8
-  retries: 3
+  retries: 3              # per S3 request after the first attempt (botocore standard mode)
+  timeout_s: 20.0          # S3 connect and read timeout per attempt
   workers: 8              # threads reading demos/*.json when listing
   cache_dir: .cache/lake  # local copies of S3 metadata, keyed by ETag (null = off)
 

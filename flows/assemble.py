@@ -13,7 +13,7 @@ from hil import paths
 from hil.config import Params
 
 
-@task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
+@task(cache_policy=NONE)  # lake I/O: each request is retried by the store (lake.retries), not the task
 def list_records(params: Params, lake_url: str | None) -> list[Any]:
     """Every demo record in the lake (I/O: retried)."""
     from hil.lake import all_demos, store_from_params

@@ -36,7 +36,7 @@ def fit(
     return run_calibrate(params, [Path(b) for b in bags], loc, Path(out), tile=tile, site=site)
 
 
-@task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
+@task(cache_policy=NONE)  # lake I/O: each request is retried by the store (lake.retries), not the task
 def publish(params: Params, out: str, lake_url: str | None) -> dict[str, Any]:
     """Copy the artifact to the lake as ``calibrations/<id>.json`` (I/O: retried)."""
     from hil.calibration import publish_calibration

@@ -29,7 +29,7 @@ def record_calibration(params: Params, site: str, incoming: str) -> str:
     return str(rec(params, Path(incoming) / "calibration", site))
 
 
-@task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
+@task(cache_policy=NONE)  # lake I/O: each request is retried by the store (lake.retries), not the task
 def push(params: Params, bags: list[str], site: str, demonstrator: str, lake_url: str | None) -> int:
     from hil.lake import push_bag, store_from_params
 

@@ -13,7 +13,7 @@ from hil import paths
 from hil.config import Params
 
 
-@task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
+@task(cache_policy=NONE)  # lake I/O: each request is retried by the store (lake.retries), not the task
 def pull_needed(params: Params, datasets: list[str] | None, bag_dir: str, lake_url: str | None) -> list[str]:
     """Download (verified by sha256) every demo that one of ``datasets`` may use."""
     from hil.federated import select_demos

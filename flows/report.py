@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from prefect import flow, get_run_logger
 
-from hil.cli._common import setup_environment
+from hil.env import setup_environment
 
 
 @flow(name="report")

@@ -19,7 +19,7 @@ from hil import paths
 from hil.config import Params
 
 
-@task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
+@task(cache_policy=NONE)  # lake I/O: each request is retried by the store (lake.retries), not the task
 def lookup(
     params: Params, location: list[float], tile: str, min_demos: int, lake_url: str | None
 ) -> dict[str, Any]:
@@ -40,7 +40,7 @@ def request_demos(
     return record_request(params, tuple(location), tile, count, have, Path(out)).to_json()  # type: ignore[arg-type]
 
 
-@task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
+@task(cache_policy=NONE)  # lake I/O: each request is retried by the store (lake.retries), not the task
 def push_request(params: Params, request: dict[str, Any], lake_url: str | None) -> int:
     from hil.lake import push_bag, put_json, store_from_params
 
@@ -50,7 +50,7 @@ def push_request(params: Params, request: dict[str, Any], lake_url: str | None) 
     return created
 
 
-@task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
+@task(cache_policy=NONE)  # lake I/O: each request is retried by the store (lake.retries), not the task
 def dataset_sites(params: Params, name: str, lake_url: str | None) -> list[str]:
     """The sites of the lake's demonstrations in dataset ``name`` (each needs its own calibration)."""
     from hil.federated import select_demos
@@ -81,7 +81,7 @@ def calibrate_missing_sites(
     return done
 
 
-@task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
+@task(cache_policy=NONE)  # lake I/O: each request is retried by the store (lake.retries), not the task
 def reuse(params: Params, content_hash: str, model_dir: str, lake_url: str | None) -> str | None:
     from hil.lake import store_from_params
     from hil.train import model_code_hash, train_params_hash

@@ -22,7 +22,7 @@ def train_dataset_task(
     return train_one(params, name, datasets_dir, out)
 
 
-@task(retries=3, retry_delay_seconds=1, cache_policy=NONE)
+@task(cache_policy=NONE)  # lake I/O: each request is retried by the store (lake.retries), not the task
 def push_task(params: Params, policy_dir: str, model_id: str, lake_url: str | None) -> int:
     """Upload the policy to ``knowledge/<model_id>/`` (lake I/O: retried); returns the key count."""
     from hil.train import push_policy

@@ -163,15 +163,16 @@ def recorded_site(paths: Sequence[Path]) -> str | None:
 
     Bags of different sites cannot make one calibration: :class:`CalibrationError` naming them.
     """
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+    from contextlib import closing
+
+    from hil.ingest import open_reader
 
     sites: dict[str, str] = {}
     for path in paths:
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such calibration bag")
-        with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        with closing(open_reader(path)) as reader:  # an unreadable bag: IngestError naming it
             conns = [c for c in reader.connections if c.topic == TASK_TOPIC]
             for conn, _, raw in reader.messages(connections=conns):
                 try:
@@ -194,8 +195,9 @@ def read_calibration_bags(paths: Sequence[Path], task: Task) -> CalibrationReadi
     message's ``world`` must agree with ``task``'s reference point within 1 mm, else the given
     location is wrong and we say so.
     """
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+    from contextlib import closing
+
+    from hil.ingest import open_reader
 
     ref = calibration_points(task)
     site = recorded_site(paths)
@@ -209,7 +211,7 @@ def read_calibration_bags(paths: Sequence[Path], task: Task) -> CalibrationReadi
         point_n: list[str] = []
         pose_t: list[int] = []
         pose_v: list[list[float]] = []
-        with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        with closing(open_reader(path)) as reader:  # an unreadable bag: IngestError naming it
             conns = [c for c in reader.connections if c.topic in (POSE_TOPIC, POINT_TOPIC)]
             if not any(c.topic == POINT_TOPIC for c in conns):
                 raise CalibrationError(f"{path}: no {POINT_TOPIC} messages; not a calibration recording")

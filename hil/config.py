@@ -123,7 +123,8 @@ class LakeParams(_Section):
     endpoint_url: str | None = None
     min_demos: int = Field(5, ge=1)
     near_radius_m: float = Field(0.8, gt=0)
-    retries: int = Field(3, ge=0)
+    retries: int = Field(3, ge=0)  # per S3 request, after the first attempt (botocore standard mode)
+    timeout_s: float = Field(20.0, gt=0)  # S3 connect and read timeout per attempt
     workers: int = Field(8, ge=1)  # threads reading demo metadata when listing the lake
     cache_dir: str | None = ".cache/lake"  # local copies of S3 demo metadata (keyed by ETag); null = off
 
@@ -334,10 +335,26 @@ def parse_overrides(overrides: list[str] | None) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for item in overrides or []:
         if "=" not in item:
-            raise ConfigError(f"override must look like section.key=value, got {item!r}")
+            raise ConfigError(f"--set {item!r}: must look like section.key=value")
         key, raw = item.split("=", 1)
-        _set_dotted(out, key.strip(), yaml.safe_load(raw))
+        key = key.strip()
+        if not key or any(not k for k in key.split(".")):
+            raise ConfigError(f"--set {item!r}: the key before '=' must be a dotted name like train.epochs")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML ({_yaml_problem(e)})") from None
+        _set_dotted(out, key, value)
     return out
+
+
+def _yaml_problem(e: yaml.YAMLError) -> str:
+    """One line for a YAML error: its problem and position (PyYAML's message spans several lines)."""
+    problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+    mark = getattr(e, "problem_mark", None)
+    return (
+        f"{problem} at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else str(problem)
+    )
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -357,20 +374,43 @@ def params_from_dict(raw: dict[str, Any], source: str = "params") -> Params:
         raise ConfigError(f"{source}: {_format_error(e)}") from None
 
 
+def read_params_file(path: Path) -> dict[str, Any]:
+    """The raw mapping in a params file; :class:`ConfigError` naming the file and the reason when it
+    is missing, not a file, not UTF-8, not YAML or not a mapping of sections."""
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such params file") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a params file") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {e.start} is {e.object[e.start]:#04x})") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read the params file ({e.strerror or e})") from None
+    try:
+        loaded = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {_yaml_problem(e)}") from None
+    if loaded is not None and not isinstance(loaded, dict):
+        raise ConfigError(f"{path}: top level must be a mapping of sections, got {type(loaded).__name__}")
+    return loaded or {}
+
+
 def load_params(path: str | Path | None = None, overrides: list[str] | None = None) -> Params:
-    """Read and validate ``params.yaml`` (default: the project's), applying ``key=value`` overrides."""
+    """Read and validate params, applying ``key=value`` overrides.
+
+    ``path`` names a params file, which must exist. Without it the project's ``params.yaml`` is read
+    when there is one, else the built-in defaults apply (:func:`default_params_missing` tells).
+    """
     p = Path(path) if path is not None else paths.params_file()
-    raw: dict[str, Any] = {}
-    if p.exists():
-        try:
-            loaded = yaml.safe_load(p.read_text())
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{p}: not valid YAML: {e}") from None
-        if loaded is not None and not isinstance(loaded, dict):
-            raise ConfigError(f"{p}: top level must be a mapping of sections")
-        raw = loaded or {}
+    raw = read_params_file(p) if path is not None or p.exists() else {}
     raw = _merge(raw, parse_overrides(overrides))
     return params_from_dict(raw, source=str(p))
+
+
+def default_params_missing(path: str | Path | None) -> bool:
+    """Whether ``load_params(path)`` uses the built-in defaults: no file named, and no params.yaml."""
+    return path is None and not paths.params_file().exists()
 
 
 def flatten(params: BaseModel | dict[str, Any], prefix: str = "") -> dict[str, Any]:

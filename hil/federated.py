@@ -743,30 +743,15 @@ def _demo_rows(
 
 
 def write_dataset(files: dict[str, bytes], manifest: dict[str, Any], out: Path) -> None:
-    """Write a dataset directory atomically: all files into a temp sibling, then swap it in.
+    """Write a dataset directory atomically: all files into a temp sibling, then swap it in
+    (:func:`hil.io.staged_dir`). A failed or interrupted assembly never leaves a half-written
+    dataset, and the previous one survives until the new one is complete."""
+    from hil.io import staged_dir
 
-    A failed assembly never leaves a half-written dataset, and the previous one survives until the
-    new one is complete.
-    """
-    import shutil
-
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    for k, v in files.items():
-        (tmp / k).write_bytes(v)
-    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
-    old = out.with_name(f".{out.name}.old")
-    if old.exists():
-        shutil.rmtree(old)
-    if out.exists():
-        out.rename(old)
-    tmp.rename(out)
-    if old.exists():
-        shutil.rmtree(old)
+    with staged_dir(Path(out)) as tmp:
+        for k, v in files.items():
+            (tmp / k).write_bytes(v)
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
 
 
 def run_assemble(

@@ -132,7 +132,7 @@ def _feed(h: Any, path: Path) -> None:
             h.update(chunk)
 
 
-def _open_reader(path: Path) -> Any:
+def open_reader(path: Path) -> Any:
     """An opened ``rosbags`` ``AnyReader`` for ``path``; every failure becomes an ``IngestError``."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
@@ -171,7 +171,7 @@ def read_bag_task(path: Path) -> dict[str, Any] | None:
     Raises ``IngestError`` naming the file when the bag is unreadable or the task is not a JSON object.
     """
     path = Path(path)
-    reader = _open_reader(path)
+    reader = open_reader(path)
     try:
         conns = [c for c in reader.connections if c.topic == TASK_TOPIC]
         if not conns:
@@ -789,7 +789,7 @@ def ingest_bag(
     path = Path(path)
     storage = storage_of(path)
     demo_id = sha256_of_bag(path)
-    reader = _open_reader(path)
+    reader = open_reader(path)
     try:
         stream, others = choose_stream(reader, path, topic, field)
         raw = _read(reader, path, stream, child_frame)
@@ -896,14 +896,23 @@ _DEMO_DTYPES: dict[str, Any] = {
 }
 
 
-def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through a temporary sibling and rename, so a failure never leaves a half file behind."""
-    tmp = path.with_name(f".{path.name}.tmp")
+def _write_tables(files: dict[Path, Callable[[Path], None]]) -> None:
+    """Write every file to a temporary sibling first, then rename them into place one after the
+    other: a failure while writing leaves every previous file as it was."""
+    from hil.io import remove_stale_temporaries
+
+    tmps: dict[Path, Path] = {}
     try:
-        write(tmp)
-        os.replace(tmp, path)
+        for path, write in files.items():
+            remove_stale_temporaries(path)
+            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+            tmps[path] = tmp
+            write(tmp)
+        for path, tmp in tmps.items():
+            os.replace(tmp, path)
     finally:
-        tmp.unlink(missing_ok=True)
+        for tmp in tmps.values():
+            tmp.unlink(missing_ok=True)
 
 
 def ingest_many(
@@ -951,10 +960,14 @@ def ingest_many(
             "demos": out_dir / "demos.parquet",
             "quality": out_dir / "quality.json",
         }
-        _write_atomic(outputs["trajectories"], lambda f: traj.to_parquet(f, index=False))
-        _write_atomic(outputs["demos"], lambda f: demos.to_parquet(f, index=False))
-        _write_atomic(
-            outputs["quality"], lambda f: f.write_text(json.dumps(quality, indent=2, default=_json_default))
+        _write_tables(
+            {
+                outputs["trajectories"]: lambda f: traj.to_parquet(f, index=False),
+                outputs["demos"]: lambda f: demos.to_parquet(f, index=False),
+                outputs["quality"]: lambda f: f.write_text(
+                    json.dumps(quality, indent=2, default=_json_default)
+                ),
+            }
         )
     return IngestSummary(results, errors, reports, outputs)
 

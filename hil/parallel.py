@@ -22,11 +22,15 @@ from contextlib import contextmanager
 from typing import Any
 
 _THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-_POOL: tuple[int, ProcessPoolExecutor] | None = None
+_POOL: tuple[int, ProcessPoolExecutor, Callable[[], None]] | None = None
 
 
 def _init_worker() -> None:
-    """Worker start-up: one thread for every math library, loaded now so the limit applies."""
+    """Worker start-up: Ctrl-C is the parent's to handle (it stops the workers), and one thread for
+    every math library, loaded now so the limit applies."""
+    from hil.interrupt import worker_init
+
+    worker_init()
     for k in _THREAD_ENV:
         os.environ[k] = "1"
     import scipy.linalg  # noqa: F401  (loads scipy's BLAS before the limit below)
@@ -43,15 +47,27 @@ def _pool(processes: int) -> ProcessPoolExecutor:
     if _POOL is not None and _POOL[0] != processes:
         shutdown()
     if _POOL is None:
+        from hil.interrupt import on_interrupt
+
         ex = ProcessPoolExecutor(processes, mp_context=mp.get_context("spawn"), initializer=_init_worker)
-        _POOL = (processes, ex)
+        _POOL = (processes, ex, on_interrupt(lambda: terminate(ex)))
     return _POOL[1]
+
+
+def terminate(ex: ProcessPoolExecutor) -> None:
+    """Stop a pool now: queued calls dropped, running workers terminated (on Ctrl-C / SIGTERM)."""
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
 
 
 def shutdown() -> None:
     """Stop the worker processes (they are kept between datasets of one stage run)."""
     global _POOL
     if _POOL is not None:
+        _POOL[2]()  # no longer an interruption's to stop
         _POOL[1].shutdown(wait=True, cancel_futures=True)
         _POOL = None
 

@@ -551,7 +551,7 @@ def train_policy(
             "sample_spread_m": spread.rmse(name),
             "demo_spread_m": demo_spread.rmse(name),
             "n_segments": len(data.trajs),
-            "train_time_s": model.config["train_time_s"],
+            "train_time_s": model.train_time_s,
             "loss": model.history["loss"],
         }
     train_time = time.perf_counter() - t0
@@ -694,9 +694,23 @@ def train_dataset(
         "baselines": {k: {"heldout_rmse_m": ho["rmse_m"][k]} for k in kinds if k != "vae"},
         "folds": ho["folds"],
     }
-    policy.metrics = metrics
+    # The policy's own copy (its metrics.json, part of the knowledge's content) holds what was
+    # learned and measured, not how long it took: the same data and params give the same bytes.
+    policy.metrics = without_run_facts(metrics)
     details = {"fit": fit, "heldout": ho}
     return policy, {"metrics": metrics, "details": details}
+
+
+RUN_FACTS = frozenset({"train_time_s"})  # metrics that describe the run, not the model
+
+
+def without_run_facts(doc: Any) -> Any:
+    """``doc`` (nested dicts/lists) without the :data:`RUN_FACTS` keys, at any depth."""
+    if isinstance(doc, dict):
+        return {k: without_run_facts(v) for k, v in doc.items() if k not in RUN_FACTS}
+    if isinstance(doc, list):
+        return [without_run_facts(v) for v in doc]
+    return doc
 
 
 # ----------------------------------------------------------------------------------------------
@@ -740,10 +754,11 @@ def train_one(
 def push_policy(
     params: Params, policy_dir: str | Path, model_id: str, lake_url: str | None = None
 ) -> list[str]:
-    """Upload a saved policy to the lake's ``knowledge/<model_id>/`` (write-once); returns the keys."""
+    """Upload a saved policy to the lake's ``knowledge/<model_id>/`` (manifest last, repairing
+    damaged copies; :meth:`HILPolicy.push`); returns the keys."""
     from hil.lake.store import store_from_params
 
-    return HILPolicy.push(Path(policy_dir), store_from_params(params.lake, lake_url), model_id)
+    return HILPolicy.push(Path(policy_dir), store_from_params(params.lake, lake_url), model_id).keys
 
 
 def track_training(params: Params, result: dict[str, Any]) -> int | None:

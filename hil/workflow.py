@@ -110,27 +110,30 @@ def find_knowledge(store: Any, content_hash: str, params_hash: str, code_hash: s
     """The lake's ``knowledge/<model_id>`` learned from a dataset with ``content_hash`` with the same
     ``train`` params (``hil.train.train_params_hash``) by the same model code
     (``hil.train.model_code_hash``), if any: after a change of the training params (``--set
-    train.epochs=...``) or of the model code a task is trained again, not served the old knowledge."""
+    train.epochs=...``) or of the model code a task is trained again, not served the old knowledge.
+    Only complete knowledge counts (its manifest written, :func:`hil.skills.policy.stored_models`)."""
     from hil.lake import get_json
+    from hil.lake.store import ObjectNotFound
+    from hil.skills.policy import stored_models
 
-    for key in store.list("knowledge/"):
-        if key.endswith("/metrics.json"):
-            metrics = get_json(store, key)
-            if (
-                isinstance(metrics, dict)
-                and metrics.get("content_hash") == content_hash
-                and metrics.get("train_params_hash") == params_hash
-                and metrics.get("model_code_hash") == code_hash
-            ):
-                return key[len("knowledge/") : -len("/metrics.json")]
+    for model_id in stored_models(store):
+        try:
+            metrics = get_json(store, f"knowledge/{model_id}/metrics.json")
+        except (ObjectNotFound, ValueError):
+            continue  # damaged knowledge is found by `hil lake check --deep`, never reused
+        if (
+            isinstance(metrics, dict)
+            and metrics.get("content_hash") == content_hash
+            and metrics.get("train_params_hash") == params_hash
+            and metrics.get("model_code_hash") == code_hash
+        ):
+            return model_id
     return None
 
 
 def reuse_knowledge(store: Any, model_id: str, out_dir: Path) -> Path:
     """Download ``knowledge/<model_id>/`` into ``out_dir`` and verify it loads (manifest checked)."""
-    from hil.lake import get_tree
     from hil.skills.policy import HILPolicy
 
-    get_tree(store, f"knowledge/{model_id}", out_dir)
-    HILPolicy.load(out_dir)
+    HILPolicy.pull(store, model_id, out_dir)
     return out_dir

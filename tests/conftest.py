@@ -98,6 +98,14 @@ def real_bags(shared_dir: Path) -> Path:
     return d
 
 
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    """Print the fault corpus's tally (tests/faults) when it ran."""
+    corpus = sys.modules.get("tests.faults.test_corpus")
+    line = corpus.tally_line() if corpus is not None else None
+    if line:
+        terminalreporter.write_line(line)
+
+
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     # Prefect's temporary API server logs its shutdown at interpreter exit, after pytest has closed
     # the captured streams; without this, logging prints a "Logging error" traceback for it.

@@ -187,7 +187,7 @@ def test_cli_simulate_and_calibration(tmp_path: Path) -> None:
     out = tmp_path / "bags"
     args = ["demo", "simulate", "--location", "2.95", "1.5", "2.0", "--tile", "1x1", "--count", "1",
             "--seed", "5", "--format", "ros2", "--out", str(out), "--poor-share", "1.0",
-            "--params", str(tmp_path / "none.yaml"), "--set", "demos.noise.rate_hz=30"]  # fmt: skip
+            "--params", str(_empty_params(tmp_path)), "--set", "demos.noise.rate_hz=30"]  # fmt: skip
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     lines = res.output.strip().splitlines()
@@ -202,10 +202,17 @@ def test_cli_simulate_and_calibration(tmp_path: Path) -> None:
     assert changed.exit_code == 1 and "different bag already exists" in changed.output
     assert "--overwrite" in changed.output
     res = runner.invoke(app, ["demo", "calibration", "--out", str(out), "--readings", "25", "--format", "mcap",
-                              "--params", str(tmp_path / "none.yaml")])  # fmt: skip
+                              "--params", str(_empty_params(tmp_path))])  # fmt: skip
     assert res.exit_code == 0, res.output
     (cal,) = [p for p in out.iterdir() if p.name.startswith("calibration_")]
     assert len(_read(cal)[TOPIC_POSE]) == 25
     bad = runner.invoke(app, ["demo", "simulate", "--location", "2.95", "1.5", "2.0", "--out", str(out),
-                              "--format", "hdf5", "--params", str(tmp_path / "none.yaml")])  # fmt: skip
+                              "--format", "hdf5", "--params", str(_empty_params(tmp_path))])  # fmt: skip
     assert bad.exit_code == 1 and "--format must be one of" in bad.output
+
+
+def _empty_params(tmp_path: Path) -> Path:
+    """An empty params file: every section takes its defaults (a named file must exist)."""
+    p = tmp_path / "defaults.yaml"
+    p.write_text("")
+    return p

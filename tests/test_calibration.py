@@ -369,8 +369,8 @@ def test_calibrate_stage_writes_one_artifact_per_site(
     monkeypatch.setenv("PREFECT_API_URL", "")
     monkeypatch.setenv("HIL_ROOT", str(tmp_path))
     # The default sets: d1, d2 at site-a (2.95, 1.5, 2.0), d3 at site-b (3.5, 1.5, 2.0).
-    small = ["--set", "demos.calibration.readings=60", "--params", str(tmp_path / "none.yaml")]
-    params = load_params(tmp_path / "none.yaml", ["demos.calibration.readings=60"])
+    small = ["--set", "demos.calibration.readings=60", "--params", str(_empty_params(tmp_path))]
+    params = load_params(_empty_params(tmp_path), ["demos.calibration.readings=60"])
     bags = record_calibrations(params, tmp_path / "incoming")
     assert sorted(p.name for p in bags.values()) == ["site-a.bag", "site-b.bag"]
     metrics = tmp_path / "metrics.json"
@@ -416,3 +416,10 @@ def test_calibrate_stage_writes_one_artifact_per_site(
         ],
     )
     assert bad.exit_code == 1 and "site-b.bag" in bad.output and "'site-b'" in bad.output
+
+
+def _empty_params(tmp_path: Path) -> Path:
+    """An empty params file: every section takes its defaults (a named file must exist)."""
+    p = tmp_path / "defaults.yaml"
+    p.write_text("")
+    return p

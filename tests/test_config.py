@@ -14,6 +14,7 @@ PROJECT = Path(__file__).resolve().parents[1]
 # Keys that change how a stage runs, not what it produces (so no stage needs to re-run for them).
 NOT_OUTPUT_AFFECTING = {
     "lake.retries",
+    "lake.timeout_s",
     "lake.workers",
     "lake.cache_dir",
     "execute.workers",

@@ -9,6 +9,8 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing as mp
+import os
+import shutil
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -617,7 +619,7 @@ def test_cli_push_ls_check_pull(
         app, ["lake", "ls", "--lake", lake.url, "--json", "--tile", "2x2", "--near", "3.5", "1.5", "2"]
     )
     assert r.exit_code == 0, r.output
-    assert [d["source"] for d in json.loads(r.output)] == ["c.bag", "a.bag"]
+    assert [d["source"] for d in json.loads(r.stdout)] == ["c.bag", "a.bag"]
     r = runner.invoke(
         app, ["lake", "check", "--lake", lake.url, "--location", "3.5", "1.5", "2", "--tile", "2x2"]
     )
@@ -636,7 +638,7 @@ def test_cli_push_ls_check_pull(
         "--json",
     ]
     r = runner.invoke(app, [*check_json, "--set", "lake.min_demos=2"])
-    assert r.exit_code == 0 and json.loads(r.output)["enough"] is True
+    assert r.exit_code == 0 and json.loads(r.stdout)["enough"] is True
     r = runner.invoke(
         app, ["lake", "check", "--lake", lake.url, "--location", "0", "0", "0", "--tile", "3x3"]
     )
@@ -679,3 +681,125 @@ def test_real_bags_roundtrip(real_bags: Path, tmp_path: Path) -> None:
     ]:
         with AnyReader([p]) as r:
             assert _bag_start_ns(p, kind) == r.start_time, p
+
+
+# ------------------------------------------------------------------------------------ integrity
+
+
+@pytest.mark.parametrize(
+    ("url", "why"),
+    [
+        ("s3//lake/hil", "misspelt scheme"),
+        ("S3://lake/hil", "lower case"),
+        ("s3:lake", "misspelt scheme"),
+        ("https://minio.example:9000/lake", "AWS_ENDPOINT_URL"),
+        ("gs://bucket/x", "unsupported scheme 'gs'"),
+        ("s3://", "needs a bucket"),
+        ("s3://UPPER/x", "not an S3 bucket name"),
+        ("", "empty"),
+    ],
+)
+def test_a_lake_url_that_looks_misspelt_is_a_config_error_never_a_directory(
+    url: str, why: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from hil.config import ConfigError
+
+    monkeypatch.setenv("HIL_ROOT", str(tmp_path))
+    monkeypatch.delenv("HIL_LAKE_URL", raising=False)
+    with pytest.raises(ConfigError, match=why):
+        open_store(url or " ")
+    assert list(tmp_path.iterdir()) == []
+    assert isinstance(open_store("s3-archive/lake"), LocalStore)  # a directory that starts with s3 is fine
+
+
+def test_verify_tells_sound_damaged_and_missing_objects_apart(store: ObjectStore, tmp_path: Path) -> None:
+    import hashlib
+
+    src = tmp_path / "obj.bin"
+    src.write_bytes(os.urandom(5000))
+    sha = hashlib.sha256(src.read_bytes()).hexdigest()
+    assert store.verify("demos/x.bin", src, sha) == "missing"
+    store.put_file("demos/x.bin", src)
+    assert store.verify("demos/x.bin", src, sha) == "ok"
+    store.replace_bytes("demos/x.bin", b"other bytes, same key")
+    assert store.verify("demos/x.bin", src, sha) == "damaged"
+    same_size = bytes(b ^ 1 for b in src.read_bytes()[:10]) + src.read_bytes()[10:]
+    store.replace_bytes("demos/x.bin", same_size)
+    assert store.verify("demos/x.bin", src, sha) == "damaged"  # the size alone does not pass
+    store.replace_file("demos/x.bin", src)
+    assert store.verify("demos/x.bin", src, sha) == "ok"
+    assert store.head("demos/x.bin").size == 5000  # type: ignore[union-attr]
+    assert store.list_info("demos/")["demos/x.bin"].size == 5000
+
+
+@pytest.mark.s3
+def test_the_multipart_etag_of_a_local_file_matches_the_servers(
+    s3_endpoint: str, s3_bucket: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A large bag is verified by its multipart ETag without downloading it (same part size)."""
+    import hashlib
+
+    from hil.lake import store as store_mod
+
+    monkeypatch.setattr(store_mod, "MULTIPART_THRESHOLD", 6 * 1024 * 1024)
+    monkeypatch.setattr(store_mod, "MULTIPART_CHUNK", 5 * 1024 * 1024)  # S3's smallest part
+    s3 = open_store(f"s3://{s3_bucket}/lake", endpoint_url=s3_endpoint)
+    big = tmp_path / "big.bag"
+    big.write_bytes(os.urandom(12 * 1024 * 1024))
+    assert s3.put_file("demos/big.bag", big)
+    info = s3.head("demos/big.bag")
+    assert info is not None and info.etag.endswith("-3")  # three parts
+    assert store_mod.local_etag(big, info.etag) == info.etag
+    got = []
+    monkeypatch.setattr(s3, "get_bytes", lambda key: got.append(key) or b"")
+    assert s3.verify("demos/big.bag", big, hashlib.sha256(big.read_bytes()).hexdigest()) == "ok"
+    assert got == []  # decided by the ETag, nothing downloaded
+
+
+def test_a_repush_repairs_a_damaged_bag_and_rewrites_broken_metadata(
+    lake: LakeSpec, store: ObjectStore, bags: dict[str, Path]
+) -> None:
+    first = push_bag(store, bags["a"])
+    assert first.created and first.repaired == ()
+    again = push_bag(store, bags["a"])
+    assert not again.created and again.repaired == ()  # sound: nothing rewritten
+    lake.tamper(f"demos/{first.demo_id}.bag", b"garbage")
+    fixed = push_bag(store, bags["a"])
+    assert fixed.repaired == (f"demos/{first.demo_id}.bag",) and not fixed.created
+    lake.tamper(f"demos/{first.demo_id}.json", b"{broken")
+    assert list_demos(store) == []  # hidden while broken
+    fixed = push_bag(store, bags["a"])
+    assert f"demos/{first.demo_id}.json" in fixed.repaired
+    assert [r.demo_id for r in list_demos(store)] == [first.demo_id]
+    from hil.lake.integrity import deep_check
+
+    assert deep_check(store).ok
+
+
+def test_deep_check_and_repair_report_what_they_found_and_fixed(
+    lake: LakeSpec, store: ObjectStore, bags: dict[str, Path], tmp_path: Path
+) -> None:
+    from hil.lake.integrity import deep_check, repair
+
+    ids = [push_bag(store, bags[k]).demo_id for k in ("a", "b", "c")]
+    assert deep_check(store).ok and deep_check(store).demos == 3
+    lake.tamper(f"demos/{ids[0]}.bag", b"garbage")
+    lake.tamper(f"demos/{ids[1]}.json", b"[]")
+    store.delete(f"demos/{ids[2]}.bag")
+    found = deep_check(store)
+    assert sorted((f.problem, f.key) for f in found.findings) == sorted(
+        [
+            ("damaged", f"demos/{ids[0]}.bag"),
+            ("invalid-metadata", f"demos/{ids[1]}.json"),
+            ("orphan", f"demos/{ids[1]}.bag"),  # its metadata is broken: not visible
+            ("missing", f"demos/{ids[2]}.bag"),
+        ]
+    )
+    only_a = tmp_path / "copies"
+    only_a.mkdir()
+    shutil.copy(bags["a"], only_a / "renamed.bag")  # found by content, not by name
+    partial = repair(store, [only_a])
+    assert set(partial.repaired) == {f"demos/{ids[0]}.bag"} and not partial.ok
+    assert {f.owner for f in partial.unrepaired} == {f"demo:{ids[1]}", f"demo:{ids[2]}"}
+    full = repair(store, [bags["a"].parent])
+    assert full.ok and deep_check(store).ok

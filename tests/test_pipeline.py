@@ -149,6 +149,11 @@ def test_dvc_repro_then_nothing_to_do_then_an_experiment(
     assert "Running stage" not in again.stdout, again.stdout
     status = run([str(BIN / "dvc"), "status"], tmp_path, env)
     assert "up to date" in status.stdout.lower(), status.stdout
+    # Every stage re-run with the same inputs writes the same bytes (timings live in the metrics
+    # files and MLflow; the report shows them, so it differs).
+    outs = _lock_outs(tmp_path)
+    run([str(BIN / "dvc"), "repro", "--force"], tmp_path, env)
+    assert _lock_outs(tmp_path) == outs
 
     # The lake snapshot goes to an S3 remote and comes back, byte for byte.
     dvc = str(BIN / "dvc")
@@ -221,6 +226,17 @@ def test_task_workflow_requests_demos_then_reuses_the_lake(tmp_path: Path) -> No
     unc = third["uncertainty_m"]
     assert {"transport", "insert", "lower"} <= set(unc) and all(v >= 0 for v in unc.values())
     assert "Rollout of the task-2x2-3500-1500-2000 policy at task" in report.read_text()
+
+
+def _lock_outs(root: Path) -> dict[str, str]:
+    """``{out path: md5}`` of every stage output in dvc.lock but the metrics files and the report."""
+    lock = yaml.safe_load((root / "dvc.lock").read_text())["stages"]
+    return {
+        o["path"]: o["md5"]
+        for stage in lock.values()
+        for o in stage.get("outs", [])
+        if not o["path"].startswith(("data/metrics/", "reports"))
+    }
 
 
 def _last_json(stdout: str) -> dict:

@@ -175,12 +175,13 @@ def test_push_pull_through_s3(policy: HILPolicy, tmp_path: Path, s3_endpoint: st
     d = tmp_path / "pol"
     policy.save(d)
     store = open_store(f"s3://{s3_bucket}/lake", endpoint_url=s3_endpoint)
-    keys = HILPolicy.push(d, store, "d1-test")
+    keys = HILPolicy.push(d, store, "d1-test").keys
     assert keys == [
         f"knowledge/d1-test/{n}"
         for n in ("policy.safetensors", "policy.json", "trajectories.csv", "metrics.json", "MANIFEST.sha256")
     ]
-    assert HILPolicy.push(d, store, "d1-test") == keys  # identical bytes: a no-op
+    again = HILPolicy.push(d, store, "d1-test")  # identical bytes: a no-op
+    assert again.keys == keys and again.created == [] and again.repaired == []
     pulled = HILPolicy.pull(store, "d1-test", tmp_path / "pulled")
     task = Task(ORIGINAL, "1x1")
     np.testing.assert_array_equal(

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from hil.cli._common import ParamsOpt, SetOpt, get_params, require_declared, user_errors
+from hil.cli._common import ParamsOpt, SetOpt, command, get_params, require_declared, user_errors
 
 
 def assemble(
@@ -50,4 +50,4 @@ def assemble(
 
 
 def register(app: typer.Typer) -> None:
-    app.command("assemble")(assemble)
+    command(app, "assemble")(assemble)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import typer
 
-from hil.cli._common import ParamsOpt, SetOpt, get_params, user_errors
+from hil.cli._common import ParamsOpt, SetOpt, command, get_params, user_errors
 
 
 def calibrate(
@@ -76,4 +76,4 @@ def calibrate(
 
 
 def register(app: typer.Typer) -> None:
-    app.command("calibrate")(calibrate)
+    command(app, "calibrate")(calibrate)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from hil.cli._common import ParamsOpt, SetOpt, fail, get_params, user_errors
+from hil.cli._common import ParamsOpt, SetOpt, command, fail, get_params, user_errors
 
 demo_app = typer.Typer(
     help="Simulated digital training environment: demonstrations and calibrations as bags."
@@ -39,7 +39,7 @@ def _state(existed: bool, overwrite: bool) -> str:
     return "  (replaced)" if overwrite else "  (unchanged: identical bag already there)"
 
 
-@demo_app.command("simulate")
+@command(demo_app, "simulate")
 def simulate(
     location: tuple[float, float, float] = typer.Option(
         ..., "--location", help="upper-left corner X Y Z of the first cell, world frame (m)"
@@ -96,7 +96,7 @@ def simulate(
         )
 
 
-@demo_app.command("calibration")
+@command(demo_app, "calibration")
 def calibration(
     location: tuple[float, float, float] | None = typer.Option(
         None,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from hil.cli._common import ParamsOpt, SetOpt, fail, get_params, user_errors
+from hil.cli._common import ParamsOpt, SetOpt, command, fail, get_params, user_errors
 
 
 def execute(
@@ -68,4 +68,4 @@ def execute(
 
 
 def register(app: typer.Typer) -> None:
-    app.command("execute")(execute)
+    command(app, "execute")(execute)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from hil.cli._common import ParamsOpt, SetOpt, echo_err, get_params, user_errors
+from hil.cli._common import ParamsOpt, SetOpt, command, echo_err, get_params, user_errors
 
 
 def ingest(
@@ -51,7 +51,7 @@ def ingest(
             field=field if field is not None else params.field,
             child_frame=child_frame if child_frame is not None else params.child_frame,
         )
-    # With --json stdout carries only the JSON document; the per-file lines go to stderr.
+    # Results go to stdout (with --json: only the JSON document), errors always to stderr.
     say = echo_err if as_json else typer.echo
     for rep in summary.reports:
         if rep["ok"]:
@@ -60,18 +60,33 @@ def ingest(
             extra += ", position only" if rep["position_only"] else ""
             say(
                 f"ok: {rep['source']}: {rep['n_samples']} samples from {rep['topic']} at {rate} "
-                f"({rep['time_source']} time{extra})"
+                f"({rep['time_source']} time{extra}){_dropped(rep)}"
             )
         else:
-            say(f"error: {rep['error']}")
+            echo_err(f"error: {rep['error']}")
     if summary.outputs:
         say(f"wrote {', '.join(str(p) for p in summary.outputs.values())}")
     else:
-        say(f"nothing written to {out_dir}: no file ingested")
+        echo_err(f"error: nothing written to {out_dir}: no file ingested")
     if as_json:
         typer.echo(json.dumps(quality_dict(summary), indent=2))
     if not summary.ok:
         raise typer.Exit(1)
+
+
+def _dropped(rep: dict[str, object]) -> str:
+    """``"; dropped 3 (2 NaN/inf, 1 duplicated stamps)"`` for a report that dropped samples, else ``""``."""
+    kinds = {
+        "nan_rows": "NaN/inf",
+        "zero_poses": "all-zero",
+        "zero_quaternions": "zero quaternion",
+        "duplicated": "duplicated stamp",
+    }
+    parts = [f"{int(rep[k])} {name}" for k, name in kinds.items() if int(rep.get(k) or 0)]  # type: ignore[call-overload]
+    if not parts:
+        return ""
+    total = sum(int(rep.get(k) or 0) for k in kinds)  # type: ignore[call-overload]
+    return f"; dropped {total} ({', '.join(parts)})"
 
 
 def _ingest_from_lake(
@@ -97,4 +112,4 @@ def _ingest_from_lake(
 
 def register(app: typer.Typer) -> None:
     """Add the ``ingest`` command to the ``hil`` app."""
-    app.command("ingest")(ingest)
+    command(app, "ingest")(ingest)

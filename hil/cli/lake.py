@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from hil.cli._common import ParamsOpt, SetOpt, echo_err, get_params, user_errors
+from hil.cli._common import ParamsOpt, SetOpt, command, echo_err, fail, get_params, user_errors
 
 if TYPE_CHECKING:
     from hil.config import LakeParams
@@ -79,7 +79,7 @@ def _print_table(records: list[DemoRecord]) -> None:
         )
 
 
-@lake_app.command("push")
+@command(lake_app, "push")
 def push(
     bags: list[Path] = typer.Argument(..., help="ROS1 .bag files, ROS2 bag directories, .db3 or .mcap files"),
     site: str | None = typer.Option(None, "--site", help="site name (default: from the bag's /dtec/task)"),
@@ -99,17 +99,19 @@ def push(
     for path, res in done:
         state = "pushed" if res.created else "already in lake"
         typer.echo(f"{state}: {path} -> {res.demo_id[:12]}")
+        for key in res.repaired:
+            typer.echo(f"repaired: {key} (was damaged or missing; uploaded again from {path})")
     for path, msg in errors:
         echo_err(f"error: {path}: {msg}" if str(path) not in msg else f"error: {msg}")
     typer.echo(
         f"{sum(r.created for _, r in done)} pushed, {sum(not r.created for _, r in done)} already in lake, "
-        f"{len(errors)} failed -> {store.url}"
+        f"{sum(bool(r.repaired) for _, r in done)} repaired, {len(errors)} failed -> {store.url}"
     )
     if errors:
         raise typer.Exit(1)
 
 
-@lake_app.command("ls")
+@command(lake_app, "ls")
 def ls(
     tile: str | None = TileOpt,
     near: tuple[float, float, float] | None = NearOpt,
@@ -142,7 +144,7 @@ def ls(
     typer.echo(f"{len(recs)} demos in {store.url}")
 
 
-@lake_app.command("pull")
+@command(lake_app, "pull")
 def pull_cmd(
     out: Path = typer.Option(
         ..., "--out", help="directory to write <demo_id>.bag | <demo_id>/ and <demo_id>.json"
@@ -184,24 +186,36 @@ def pull_cmd(
     typer.echo(f"{len(got)} demos pulled from {store.url} -> {out}")
 
 
-@lake_app.command("check")
+@command(lake_app, "check")
 def check(
-    location: tuple[float, float, float] = typer.Option(
-        ..., "--location", help="task cell location X Y Z (world, m)"
+    location: tuple[float, float, float] | None = typer.Option(
+        None, "--location", help="task cell location X Y Z (world, m): is there enough data for it?"
     ),
-    tile: str = typer.Option(..., "--tile", help="tile size of the task (1x1, 2x2)"),
+    tile: str | None = typer.Option(None, "--tile", help="tile size of the task (1x1, 2x2)"),
     min_demos: int | None = typer.Option(None, "--min-demos", help="demos needed (default: lake.min_demos)"),
     radius: float | None = RadiusOpt,
+    deep: bool = typer.Option(
+        False, "--deep", help="read and verify every object of the lake instead (exit 1 if anything is wrong)"
+    ),
     as_json: bool = typer.Option(False, "--json", help="print the answer as JSON"),
     lake: str | None = LakeOpt,
     params_path: Path | None = ParamsOpt,
     overrides: list[str] | None = SetOpt,
 ) -> None:
-    """Is there enough related data in the lake for this task? If not, how many more demos are needed (exit 0)."""
+    """Is there enough related data for a task (--location, --tile; exit 0 either way)? With --deep:
+    is every object of the lake sound (metadata, bags and their sha256, knowledge, calibrations)?"""
     from hil.lake.catalog import check_sufficiency
     from hil.task import tile_spec
 
     params, store = _open(params_path, overrides, lake)
+    if deep:
+        if location is not None or tile is not None:
+            fail("--deep checks the whole lake; it takes no --location or --tile", code=2)
+        _deep(store, params.workers, as_json)
+        return
+    if location is None or tile is None:
+        fail("give --location X Y Z and --tile (a task to check data for), or --deep", code=2)
+        return
     with _errors():
         tile_spec(tile)
         need = min_demos if min_demos is not None else params.min_demos
@@ -220,6 +234,67 @@ def check(
             f"NOT ENOUGH: {s.have} related demos ({tile} within {r} m of {where}), {need} needed: "
             f"record {s.need_more} more"
         )
+
+
+def _deep(store: ObjectStore, workers: int, as_json: bool) -> None:
+    from hil.lake.integrity import deep_check
+
+    report = deep_check(store, workers)
+    summary = (
+        f"{report.checked} objects verified ({report.demos} demos, {report.models} models, "
+        f"{report.calibrations} calibrations), {len(report.findings)} problems in {store.url}"
+    )
+    if as_json:
+        typer.echo(json.dumps(report.to_json(), indent=1))
+    else:
+        for f in report.findings:
+            echo_err(f.line())
+        if report.ok:
+            typer.echo(f"OK: {summary}")
+    if not report.ok:
+        fail(f"lake damaged: {summary} (`hil lake repair` fixes what local copies can)")
+
+
+@command(lake_app, "repair")
+def repair_cmd(
+    sources: list[Path] | None = typer.Argument(
+        None,
+        help="local copies to repair from: bags, policy directories, or directories holding them "
+        "(default: data/incoming, data/ingested/bags, data/models)",
+    ),
+    as_json: bool = typer.Option(False, "--json", help="print the report as JSON"),
+    lake: str | None = LakeOpt,
+    params_path: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """Verify every object (as check --deep) and re-upload what local copies can fix: damaged or
+    missing bags, unreadable metadata, damaged knowledge; exit 1 if anything is left unrepaired."""
+    from hil import paths
+    from hil.lake.integrity import repair
+
+    params, store = _open(params_path, overrides, lake)
+    given = list(sources or [paths.incoming_dir(), paths.ingested_dir() / "bags", paths.models_dir()])
+    missing = [str(p) for p in sources or [] if not p.exists()]
+    if missing:
+        fail(f"no such local copies {missing}", code=2)
+    with _errors():
+        report = repair(store, given, params.workers)
+    if as_json:
+        typer.echo(json.dumps(report.to_json(), indent=1))
+    else:
+        for key, src in report.repaired.items():
+            typer.echo(f"repaired: {key} from {src}")
+        for f in report.unrepaired:
+            echo_err(f"not repaired (no local copy): {f.line()}")
+    summary = (
+        f"{len(report.before.findings)} problems found, {len(report.repaired)} repaired, "
+        f"{len(report.unrepaired)} left in {store.url}"
+    )
+    if report.ok:
+        if not as_json:
+            typer.echo(summary)
+        return
+    fail(f"lake not fully repaired: {summary}")
 
 
 def register(app: typer.Typer) -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from hil.cli._common import ParamsOpt, SetOpt, get_params, user_errors
+from hil.cli._common import ParamsOpt, SetOpt, command, get_params, user_errors
 
 
 def demos(
@@ -133,9 +133,9 @@ def compare(
 
 def register(app: typer.Typer) -> None:
     """Add the pipeline-level commands to the ``hil`` app."""
-    app.command("demos")(demos)
-    app.command("run")(run)
-    app.command("serve")(serve)
-    app.command("report")(report)
-    app.command("task")(task)
-    app.command("compare")(compare)
+    command(app, "demos")(demos)
+    command(app, "run")(run)
+    command(app, "serve")(serve)
+    command(app, "report")(report)
+    command(app, "task")(task)
+    command(app, "compare")(compare)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from hil.cli._common import ParamsOpt, SetOpt, get_params, require_declared, user_errors
+from hil.cli._common import ParamsOpt, SetOpt, command, get_params, require_declared, user_errors
 
 
 def train(
@@ -55,4 +55,4 @@ def train(
 
 def register(app: typer.Typer) -> None:
     """Add ``hil train`` to the app."""
-    app.command("train")(train)
+    command(app, "train")(train)

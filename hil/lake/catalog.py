@@ -29,7 +29,6 @@ have the same tile and a location within ``radius`` metres (Euclidean, world fra
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import logging
 import math
@@ -45,6 +44,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 import hil
+from hil.io import sha256_file
 from hil.lake.store import TMP_PREFIX, LakeError, LakeIntegrityError, ObjectStore, validate_key
 
 log = logging.getLogger(__name__)
@@ -223,19 +223,13 @@ class DemoQuery:
 
 @dataclass(frozen=True)
 class PushResult:
-    """Outcome of :func:`push_bag`: ``created`` is False when the demo was already in the lake."""
+    """Outcome of :func:`push_bag`: ``created`` is False when the demo was already in the lake;
+    ``repaired`` names the objects it found damaged (or missing) and uploaded again."""
 
     demo_id: str
     created: bool
     keys: tuple[str, ...] = field(default_factory=tuple)
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
+    repaired: tuple[str, ...] = field(default_factory=tuple)  # keys re-uploaded because damaged or missing
 
 
 def _bag_objects(bag: Path, kind: str, demo_id: str) -> tuple[str, list[tuple[str, str, Path]]]:
@@ -364,32 +358,35 @@ def _now() -> str:
 def push_bag(
     store: ObjectStore, bag_path: str | Path, site: str | None = None, demonstrator: str | None = None
 ) -> PushResult:
-    """Upload one bag (ROS1 file, ROS2 directory or bare .mcap/.db3) and its metadata; idempotent.
+    """Upload one bag (ROS1 file, ROS2 directory or bare .mcap/.db3) and its metadata; idempotent,
+    and repairing.
 
-    The demo id is the bag's content hash; if ``demos/<id>.json`` already exists nothing is written and
-    ``created`` is False. Bag objects go first, the metadata JSON last; on failure the objects this
-    call created are deleted, so nothing becomes visible. ``site`` / ``demonstrator`` override what the
-    bag's ``/dtec/task`` says. Raises ``ValueError`` (``hil.ingest.IngestError``) naming the bag if it is
-    not a readable bag, :class:`LakeError` if the store fails.
+    The demo id is the bag's content hash. Bag objects go first, the metadata JSON last; on failure
+    the objects this call created are deleted, so nothing becomes visible. If the demo is already in
+    the lake (valid ``demos/<id>.json``), nothing new is written (``created`` False) but every stored
+    object is verified against the local bag and a damaged or missing one is uploaded again; a
+    metadata object that does not parse (or describes another demo) is rewritten from the bag. What
+    was fixed is in ``repaired``. ``site`` / ``demonstrator`` override what the bag's ``/dtec/task``
+    says (for a new demo: stored metadata is write-once). Raises ``ValueError``
+    (``hil.ingest.IngestError``) naming the bag if it is not a readable bag, :class:`LakeError` if the
+    store fails.
     """
     from hil.ingest import bag_kind, read_bag_task, sha256_of_bag
+    from hil.lake.integrity import ensure_object
 
     bag = Path(bag_path)
     kind = bag_kind(bag)
     demo_id = sha256_of_bag(bag)
     mkey = meta_key(demo_id)
-    if store.exists(mkey):
-        return PushResult(demo_id, created=False)
     # Read the task before writing anything: an unreadable bag never reaches the lake.
     task = read_bag_task(bag)
     layout, objs = _bag_objects(bag, kind, demo_id)
     # A single-file bag's demo id already is the sha256 of its bytes (hil.ingest.sha256_of_bag).
-    files = [
-        DemoFile(
-            key=k, path=rel, size=p.stat().st_size, sha256=demo_id if layout == "file" else _sha256_file(p)
-        )
-        for k, rel, p in objs
-    ]
+    sha = {k: demo_id if layout == "file" else sha256_file(p) for k, _rel, p in objs}
+    stored = _stored_record(store, mkey, demo_id)
+    if isinstance(stored, DemoRecord):
+        return _verify_stored(store, stored, bag, objs)
+    files = [DemoFile(key=k, path=rel, size=p.stat().st_size, sha256=sha[k]) for k, rel, p in objs]
     fields = _task_fields(task)
     rec = DemoRecord(
         demo_id=demo_id,
@@ -410,17 +407,21 @@ def push_bag(
         purpose=fields.get("purpose"),
     )
     created: list[str] = []
+    repaired: list[str] = []
     try:
         for key, _rel, path in objs:
-            if store.put_file(key, path):
-                created.append(key)
-        # A concurrent failed push of the same bag may have removed objects we found present.
-        missing = [k for k, _r, _p in objs if k not in created and not store.exists(k)]
-        for key, _rel, path in objs:
-            if key in missing and store.put_file(key, path):
-                created.append(key)
+            outcome = ensure_object(store, key, path, sha[key])
+            (created if outcome == "created" else repaired if outcome == "repaired" else []).append(key)
         body = json.dumps(rec.to_json(), indent=1, sort_keys=True).encode()
-        wrote_meta = store.put_bytes(mkey, body)
+        if stored is _INVALID:
+            log.warning("lake %s: %s does not parse; rewriting it from %s", store.url, mkey, bag)
+            store.replace_bytes(mkey, body)
+            repaired.append(mkey)
+            wrote_meta = False
+        else:
+            # A lost answer to our own write (a connection cut after the server stored it) makes the
+            # retried conditional write find the key taken: it is ours if it holds our bytes.
+            wrote_meta = store.put_bytes(mkey, body) or store.get_bytes(mkey) == body
     except BaseException as e:
         _cleanup(store, created, mkey)
         if isinstance(e, Exception) and not isinstance(e, LakeError):
@@ -428,7 +429,47 @@ def push_bag(
                 f"{bag}: push to {store.url} failed, nothing published ({type(e).__name__}: {e})"
             ) from e
         raise
-    return PushResult(demo_id, created=wrote_meta, keys=(*(k for k, _r, _p in objs), mkey))
+    return PushResult(
+        demo_id, created=wrote_meta, keys=(*(k for k, _r, _p in objs), mkey), repaired=tuple(repaired)
+    )
+
+
+_INVALID = object()  # a metadata object that exists but does not parse
+
+
+def _stored_record(store: ObjectStore, mkey: str, demo_id: str) -> DemoRecord | object | None:
+    """The demo's stored record; ``None`` if there is none, ``_INVALID`` if it is unreadable."""
+    from hil.lake.store import ObjectNotFound
+
+    try:
+        raw = store.get_bytes(mkey)
+    except ObjectNotFound:
+        return None
+    try:
+        rec = DemoRecord.from_json(json.loads(raw), mkey)
+    except ValueError:
+        return _INVALID
+    return rec if rec.demo_id == demo_id else _INVALID
+
+
+def _verify_stored(
+    store: ObjectStore, rec: DemoRecord, bag: Path, objs: Sequence[tuple[str, str, Path]]
+) -> PushResult:
+    """A re-push of a demo already in the lake: verify each object its metadata lists against the
+    local bag and upload again what is damaged or missing."""
+    from hil.lake.integrity import ensure_object
+
+    local = {rel: p for _k, rel, p in objs}
+    repaired = []
+    for f in rec.files:
+        src = local.get(f.path) if rec.layout == "dir" else bag
+        if src is None:
+            raise LakeError(f"{bag}: the lake's {rec.meta_key} lists {f.path!r}, which this bag lacks")
+        if ensure_object(store, f.key, src, f.sha256) != "present":
+            repaired.append(f.key)
+    return PushResult(
+        rec.demo_id, created=False, keys=(*(f.key for f in rec.files), rec.meta_key), repaired=tuple(repaired)
+    )
 
 
 def _cleanup(store: ObjectStore, created: list[str], mkey: str) -> None:
@@ -489,15 +530,14 @@ def all_demos(store: ObjectStore, workers: int = 8) -> list[DemoRecord]:
     one, see :class:`hil.lake.store.S3Store`); an unreadable metadata object is skipped with a
     warning naming its key, so one bad record does not hide the rest.
     """
-    list_etags = getattr(store, "list_etags", None)
     get_cached = getattr(store, "get_cached", None)
-    if callable(list_etags) and callable(get_cached):
+    if callable(get_cached):
         # S3: the listing carries ETags, so unchanged metadata comes from the local cache, not a GET.
-        etags: dict[str, str] = list_etags(DEMO_PREFIX)
-        keys = [k for k in sorted(etags) if _META_KEY.match(k)]
+        infos = store.list_info(DEMO_PREFIX)
+        keys = [k for k in sorted(infos) if _META_KEY.match(k)]
 
         def read(k: str) -> DemoRecord | None:
-            return _read_record(store, k, lambda: get_cached(k, etags[k]))
+            return _read_record(store, k, lambda: get_cached(k, infos[k].etag))
     else:
         keys = [k for k in store.list(DEMO_PREFIX) if _META_KEY.match(k)]
 
@@ -610,7 +650,7 @@ def _pull_file(store: ObjectStore, f: DemoFile, dest: Path, tmp: Path) -> None:
     """Download ``f`` to ``tmp``, verify size + sha256, then move it to ``dest``; never leaves bad bytes."""
     try:
         store.get_file(f.key, tmp)
-        got = _sha256_file(tmp)
+        got = sha256_file(tmp)
         if got != f.sha256:
             raise LakeIntegrityError(
                 f"{store.url}: object {f.key!r} is corrupt: sha256 {got[:16]}... != {f.sha256[:16]}... "
@@ -625,9 +665,9 @@ def _pull_file(store: ObjectStore, f: DemoFile, dest: Path, tmp: Path) -> None:
 
 def _already_good(dest: Path, files: Sequence[DemoFile], layout: str) -> bool:
     if layout == "file":
-        return dest.is_file() and _sha256_file(dest) == files[0].sha256
+        return dest.is_file() and sha256_file(dest) == files[0].sha256
     return dest.is_dir() and all(
-        (dest / f.path).is_file() and _sha256_file(dest / f.path) == f.sha256 for f in files
+        (dest / f.path).is_file() and sha256_file(dest / f.path) == f.sha256 for f in files
     )
 
 

@@ -13,7 +13,17 @@ safe without a lock or a shared index: the first writer wins, later writers lear
   place, which is atomic and fails if the key exists (``os.replace`` would silently overwrite).
   No retries: a local error is not transient.
 - :class:`S3Store`: ``s3://bucket/prefix`` through boto3 (AWS, MinIO or moto). Write-once is a
-  conditional ``PutObject`` (``If-None-Match: *``); retries are botocore's own standard mode.
+  conditional ``PutObject`` (``If-None-Match: *``); retries are botocore's own standard mode, per
+  request (``lake.retries``), with connect and read timeouts (``lake.timeout_s``).
+
+Write-once keys hold content-addressed bytes, so a store can tell a damaged object from a sound one:
+:meth:`ObjectStore.verify` compares a stored object with the local file it must equal (size, then
+the S3 ETag or the bytes), and :meth:`ObjectStore.replace_file` puts the right bytes back (the one
+write that may overwrite; only :mod:`hil.lake.integrity` uses it).
+
+A lake URL is a directory path, ``file:///abs/dir`` or ``s3://bucket/prefix``; anything else that
+looks like a URL or a misspelt scheme (``s3//bucket``, ``S3://``, ``s3:bucket``, ``https://...``) is a
+:class:`hil.config.ConfigError` naming it, never a local directory of that name.
 """
 
 from __future__ import annotations
@@ -25,18 +35,24 @@ import re
 import shutil
 import uuid
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Literal, Protocol, runtime_checkable
 from urllib.parse import unquote, urlparse
 
 from hil import paths
+from hil.config import ConfigError
+from hil.io import sha256_file
 
 if TYPE_CHECKING:
     from hil.config import LakeParams
 
 TMP_PREFIX = ".hil-tmp-"
-# Objects above this size go through boto3's managed (multipart, parallel) transfer.
+# Objects above this size go through boto3's managed (multipart, parallel) transfer, in parts of
+# MULTIPART_CHUNK bytes (so the multipart ETag of a local file can be computed to verify it).
 MULTIPART_THRESHOLD = 64 * 1024 * 1024
+MULTIPART_CHUNK = 16 * 1024 * 1024
+Verdict = Literal["ok", "missing", "damaged"]
 _SEGMENT = re.compile(r"^[A-Za-z0-9._+=@,-]+$")
 
 
@@ -50,6 +66,14 @@ class ObjectNotFound(LakeError, FileNotFoundError):
 
 class LakeIntegrityError(LakeError, ValueError):
     """An object's bytes do not match the sha256 recorded in its metadata."""
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    """What a listing or a HEAD says of an object: its size and, for S3, its ETag (quotes stripped)."""
+
+    size: int
+    etag: str = ""
 
 
 def validate_key(key: str) -> str:
@@ -97,6 +121,29 @@ class ObjectStore(Protocol):
 
     def delete(self, key: str) -> None:
         """Remove ``key`` if present (used to clean up a failed push, and by tests)."""
+        ...
+
+    def head(self, key: str) -> ObjectInfo | None:
+        """Size (and ETag) of ``key``; ``None`` if it does not exist."""
+        ...
+
+    def list_info(self, prefix: str = "") -> dict[str, ObjectInfo]:
+        """``{key: ObjectInfo}`` for every key starting with ``prefix`` (one listing, no reads)."""
+        ...
+
+    def verify(self, key: str, local: Path, sha256: str) -> Verdict:
+        """Whether ``key`` holds exactly the bytes of the local file ``local`` (whose sha256 is
+        ``sha256``): ``ok``, ``missing`` or ``damaged``. Never a false ``damaged``: where a cheap
+        check cannot tell, the stored bytes are read and hashed."""
+        ...
+
+    def replace_file(self, key: str, path: Path) -> None:
+        """Overwrite ``key`` with the file at ``path``: only to repair a damaged content-addressed
+        object with its right bytes (:mod:`hil.lake.integrity`)."""
+        ...
+
+    def replace_bytes(self, key: str, data: bytes) -> None:
+        """Overwrite ``key`` with ``data`` (repair only, as :meth:`replace_file`)."""
         ...
 
 
@@ -217,6 +264,61 @@ class LocalStore:
                 break
             parent = parent.parent
 
+    def head(self, key: str) -> ObjectInfo | None:
+        p = self._path(key)
+        try:
+            st = p.stat()
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+        return ObjectInfo(st.st_size) if p.is_file() else None
+
+    def list_info(self, prefix: str = "") -> dict[str, ObjectInfo]:
+        out = {}
+        for key in self.list(prefix):
+            info = self.head(key)
+            if info is not None:
+                out[key] = info
+        return out
+
+    def verify(self, key: str, local: Path, sha256: str) -> Verdict:
+        p = self._path(key)
+        if not p.is_file():
+            return "missing"
+        if p.stat().st_size != Path(local).stat().st_size:
+            return "damaged"
+        return "ok" if sha256_file(p) == sha256 else "damaged"
+
+    def _replace(self, key: str, fill: Callable[[Path], None]) -> None:
+        target = self._path(key)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.parent / f"{TMP_PREFIX}{uuid.uuid4().hex}"
+        try:
+            fill(tmp)
+            os.replace(tmp, target)
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+
+    def replace_file(self, key: str, path: Path) -> None:
+        src = Path(path)
+
+        def fill(tmp: Path) -> None:
+            with open(src, "rb") as fin, open(tmp, "wb") as fout:
+                shutil.copyfileobj(fin, fout, 1 << 20)
+                fout.flush()
+                os.fsync(fout.fileno())
+
+        self._replace(key, fill)
+
+    def replace_bytes(self, key: str, data: bytes) -> None:
+        def fill(tmp: Path) -> None:
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+
+        self._replace(key, fill)
+
 
 def _client_error_code(err: Exception) -> str:
     resp = getattr(err, "response", None) or {}
@@ -242,9 +344,10 @@ class S3Store:
         max_pool_connections: int = 16,
         client: Any | None = None,
         cache_dir: str | Path | None = None,
+        timeout_s: float = 20.0,
     ) -> None:
         if not bucket:
-            raise ValueError("S3 lake URL needs a bucket: s3://bucket[/prefix]")
+            raise ConfigError("S3 lake URL needs a bucket: s3://bucket[/prefix]")
         self.bucket = bucket
         self.prefix = prefix.strip("/")
         self.endpoint_url = endpoint_url
@@ -256,6 +359,8 @@ class S3Store:
             cfg = Config(
                 retries={"total_max_attempts": retries + 1, "mode": "standard"},
                 max_pool_connections=max_pool_connections,
+                connect_timeout=timeout_s,
+                read_timeout=timeout_s,
             )
             client = boto3.session.Session().client("s3", endpoint_url=endpoint_url, config=cfg)
         self.client = client
@@ -286,7 +391,9 @@ class S3Store:
                 f"{self.url}: no AWS credentials (set AWS_ACCESS_KEY_ID/AWS_SECRET_ACCESS_KEY or a profile)"
             ) from None
         except BotoCoreError as e:
-            raise LakeError(f"{self.url}: {what} {key!r} failed: {e}") from e
+            from hil.env import redact
+
+            raise LakeError(f"{self.url}: {what} {key!r} failed: {redact(str(e))}") from e
 
     def _call(self, what: str, key: str, fn: Any, **kw: Any) -> Any:
         """Run one boto3 call under :meth:`_translate`."""
@@ -327,9 +434,7 @@ class S3Store:
         # writer uploads the very same bytes and the check-then-upload race is harmless.
         if self.exists(key):
             return False
-        self._call(
-            "upload", key, self.client.upload_file, Filename=str(src), Bucket=self.bucket, Key=self._key(key)
-        )
+        self._upload(key, src)
         return True
 
     def get_bytes(self, key: str) -> bytes:
@@ -399,24 +504,79 @@ class S3Store:
             raise LakeError(f"{self.url}: list {prefix!r} failed: {e}") from e
         return sorted(out)
 
-    def list_etags(self, prefix: str = "") -> dict[str, str]:
-        """``{key: ETag}`` for all keys starting with ``prefix`` (one paginated listing, no GETs)."""
+    def list_info(self, prefix: str = "") -> dict[str, ObjectInfo]:
+        """``{key: ObjectInfo(size, ETag)}`` for all keys starting with ``prefix`` (one paginated
+        listing, no GETs)."""
         from botocore.exceptions import ClientError
 
         full = f"{self.prefix}/{prefix}" if self.prefix else prefix
         strip = len(self.prefix) + 1 if self.prefix else 0
-        out: dict[str, str] = {}
+        out: dict[str, ObjectInfo] = {}
         try:
             with self._translate("list", prefix):
                 pages = self.client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=full)
                 for page in pages:
                     out.update(
-                        (o["Key"][strip:], str(o.get("ETag", "")).strip('"'))
+                        (
+                            o["Key"][strip:],
+                            ObjectInfo(int(o.get("Size", 0)), str(o.get("ETag", "")).strip('"')),
+                        )
                         for o in page.get("Contents", [])
                     )
         except ClientError as e:
             raise LakeError(f"{self.url}: list {prefix!r} failed: {e}") from e
         return out
+
+    def head(self, key: str) -> ObjectInfo | None:
+        from botocore.exceptions import ClientError
+
+        try:
+            r = self._call("head", key, self.client.head_object, Bucket=self.bucket, Key=self._key(key))
+        except ClientError as e:
+            if _client_error_code(e) in ("NoSuchKey", "404", "NotFound"):
+                return None
+            raise LakeError(f"{self.url}: head {key!r} failed: {e}") from e
+        return ObjectInfo(int(r.get("ContentLength", 0)), str(r.get("ETag", "")).strip('"'))
+
+    def verify(self, key: str, local: Path, sha256: str) -> Verdict:
+        info = self.head(key)
+        if info is None:
+            return "missing"
+        if info.size != Path(local).stat().st_size:
+            return "damaged"
+        if info.etag and local_etag(Path(local), info.etag) == info.etag:
+            return "ok"
+        # The ETag cannot tell (another part size, server-side encryption): compare the bytes.
+        try:
+            data = self.get_bytes(key)
+        except ObjectNotFound:
+            return "missing"
+        return "ok" if hashlib.sha256(data).hexdigest() == sha256 else "damaged"
+
+    def replace_file(self, key: str, path: Path) -> None:
+        src = Path(path)
+        if src.stat().st_size > MULTIPART_THRESHOLD:
+            self._upload(key, src)
+            return
+        with open(src, "rb") as f:
+            self._call("put", key, self.client.put_object, Bucket=self.bucket, Key=self._key(key), Body=f)
+
+    def replace_bytes(self, key: str, data: bytes) -> None:
+        self._call("put", key, self.client.put_object, Bucket=self.bucket, Key=self._key(key), Body=data)
+
+    def _upload(self, key: str, src: Path) -> None:
+        from boto3.s3.transfer import TransferConfig
+
+        cfg = TransferConfig(multipart_threshold=MULTIPART_THRESHOLD, multipart_chunksize=MULTIPART_CHUNK)
+        self._call(
+            "upload",
+            key,
+            self.client.upload_file,
+            Filename=str(src),
+            Bucket=self.bucket,
+            Key=self._key(key),
+            Config=cfg,
+        )
 
     def _cache_path(self, key: str, etag: str) -> Path | None:
         if self.cache_dir is None or not re.fullmatch(r"[0-9A-Za-z-]+", etag):
@@ -444,6 +604,67 @@ class S3Store:
         self._call("delete", key, self.client.delete_object, Bucket=self.bucket, Key=self._key(key))
 
 
+def local_etag(path: Path, like: str) -> str | None:
+    """The S3 ETag an upload of ``path`` would get, in the form of ``like``: the MD5 for a single
+    PUT, or the MD5 of the parts' MD5s plus ``-<parts>`` for a multipart upload in parts of
+    :data:`MULTIPART_CHUNK`. ``None`` when ``like`` has a part count this chunking cannot give."""
+    if "-" not in like:
+        h = hashlib.md5(usedforsecurity=False)
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
+        return h.hexdigest()
+    parts = like.rsplit("-", 1)[1]
+    digests = []
+    with open(path, "rb") as f:
+        while chunk := f.read(MULTIPART_CHUNK):
+            digests.append(hashlib.md5(chunk, usedforsecurity=False).digest())
+    if not parts.isdigit() or int(parts) != len(digests):
+        return None
+    return f"{hashlib.md5(b''.join(digests), usedforsecurity=False).hexdigest()}-{len(digests)}"
+
+
+_SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):")
+_SCHEME_TYPO = re.compile(
+    r"^(s3|s3a|s3n|file|https?|gs|gcs|az|abfss?|wasbs?|minio|ftp)(:|/|$)", re.IGNORECASE
+)
+_BUCKET = re.compile(r"^[a-z0-9][a-z0-9.-]{1,61}[a-z0-9]$")
+
+
+def check_lake_url(url: str) -> str:
+    """Return ``url`` if it is a directory path, ``file:///abs/dir`` or ``s3://bucket[/prefix]``;
+    else :class:`hil.config.ConfigError` saying what is wrong (misspelt schemes are never taken for
+    directory names)."""
+    hint = "a lake is a directory path or s3://bucket/prefix"
+    if not url or not url.strip():
+        raise ConfigError(f"lake URL is empty; {hint}")
+    if "://" in url:
+        scheme, _, rest = url.partition("://")
+        if scheme == "s3":
+            bucket = rest.split("/", 1)[0]
+            if not bucket:
+                raise ConfigError(f"lake URL {url!r}: an S3 lake URL needs a bucket: s3://bucket[/prefix]")
+            if not _BUCKET.match(bucket):
+                raise ConfigError(f"lake URL {url!r}: {bucket!r} is not an S3 bucket name; {hint}")
+            return url
+        if scheme == "file":
+            return url
+        if scheme.lower() in ("s3", "file"):
+            raise ConfigError(f"lake URL {url!r}: the scheme is written {scheme.lower()}://, in lower case")
+        if scheme.lower() in ("http", "https"):
+            raise ConfigError(
+                f"lake URL {url!r}: an S3-compatible server is given by AWS_ENDPOINT_URL or lake.endpoint_url, "
+                f"the lake by s3://bucket/prefix"
+            )
+        raise ConfigError(f"lake URL {url!r}: unsupported scheme {scheme!r}; {hint}")
+    m = _SCHEME.match(url)
+    if (m and len(m.group(1)) > 1) or _SCHEME_TYPO.match(url):
+        raise ConfigError(
+            f"lake URL {url!r} looks like a URL with a misspelt scheme; {hint} (e.g. s3://bucket/hil)"
+        )
+    return url
+
+
 def default_lake_url(configured: str | None = None) -> str:
     """``$HIL_LAKE_URL`` if set, else ``configured`` (params ``lake.url``), else ``data/lake``."""
     return os.environ.get("HIL_LAKE_URL") or configured or str(paths.lake_dir())
@@ -454,6 +675,7 @@ def open_store(
     endpoint_url: str | None = None,
     retries: int = 3,
     cache_dir: str | Path | None = None,
+    timeout_s: float = 20.0,
 ) -> ObjectStore:
     """Open the lake at ``url``: ``s3://bucket/prefix``, ``file:///dir`` or a plain directory path.
 
@@ -461,7 +683,7 @@ def open_store(
     against the project root (:func:`hil.paths.root`). ``endpoint_url``, ``retries`` and
     ``cache_dir`` (local metadata cache; one subdirectory per lake URL) only matter for S3.
     """
-    url = url or default_lake_url()
+    url = check_lake_url(url or default_lake_url())
     parsed = urlparse(url)
     if parsed.scheme == "s3":
         cache = None
@@ -469,18 +691,23 @@ def open_store(
             tag = hashlib.sha256(f"{endpoint_url or ''} {url.rstrip('/')}".encode()).hexdigest()[:16]
             cache = Path(cache_dir) / tag
         return S3Store(
-            parsed.netloc, parsed.path, endpoint_url=endpoint_url, retries=retries, cache_dir=cache
+            parsed.netloc,
+            parsed.path,
+            endpoint_url=endpoint_url,
+            retries=retries,
+            cache_dir=cache,
+            timeout_s=timeout_s,
         )
     if parsed.scheme == "file":
         if parsed.netloc not in ("", "localhost"):
-            raise ValueError(f"lake URL {url!r}: file:// URLs must be local (file:///abs/path)")
-        return LocalStore(unquote(parsed.path))
-    if parsed.scheme and len(parsed.scheme) > 1:  # one letter = a Windows drive, i.e. a path
-        raise ValueError(
-            f"lake URL {url!r}: unsupported scheme {parsed.scheme!r} (use s3://, file:// or a path)"
-        )
-    p = Path(url).expanduser()
-    return LocalStore(p if p.is_absolute() else paths.root() / p)
+            raise ConfigError(f"lake URL {url!r}: file:// URLs must be local (file:///abs/path)")
+        root = Path(unquote(parsed.path))
+    else:
+        p = Path(url).expanduser()
+        root = p if p.is_absolute() else paths.root() / p
+    if root.exists() and not root.is_dir():
+        raise ConfigError(f"lake URL {url!r}: {root} is a file, not a directory")
+    return LocalStore(root)
 
 
 def store_from_params(lake: LakeParams, url: str | None = None) -> ObjectStore:
@@ -494,5 +721,9 @@ def store_from_params(lake: LakeParams, url: str | None = None) -> ObjectStore:
         cache = Path(lake.cache_dir).expanduser()
         cache = cache if cache.is_absolute() else paths.root() / cache
     return open_store(
-        url or default_lake_url(lake.url), endpoint_url=endpoint, retries=lake.retries, cache_dir=cache
+        url or default_lake_url(lake.url),
+        endpoint_url=endpoint,
+        retries=lake.retries,
+        cache_dir=cache,
+        timeout_s=lake.timeout_s,
     )

@@ -1091,16 +1091,21 @@ def execute_run(
     if not render:  # (with render every trial has its frames already)
         key_frames(specs, records, out / "frames", ep.key_frames)
     summary = summarize(records)
-    summary["wall_s"] = time.perf_counter() - t0
+    # The file holds what happened, not how long it took: the same inputs give the same bytes.
+    # Wall times are run facts, returned here for the metrics file and MLflow.
     doc = {
-        **summary,
+        **{k: v for k, v in summary.items() if k not in RUN_FACTS},
         "task": task.as_dict(),
         "seed": s,
         "source": source or {},
-        "records": [asdict(r) for r in records],
+        "records": [{k: v for k, v in asdict(r).items() if k not in RUN_FACTS} for r in records],
     }
     _write_json(out / EXECUTION_FILE, doc)
+    summary["wall_s"] = time.perf_counter() - t0
     return summary
+
+
+RUN_FACTS = frozenset({"wall_s", "wall_s_per_trial"})  # timings: in the metrics file, not execution.json
 
 
 def _write_json(path: Path, doc: dict[str, Any]) -> None:
@@ -1159,6 +1164,7 @@ def run_execute(
                 "failures": summary["failures"],
                 "placement_error_m": summary["placement_error_m"],
                 "redrawn": summary["redrawn"],
+                "wall_s_per_trial": summary["wall_s_per_trial"],
                 "source": source["kind"],
                 "strategy": (source.get("strategy") or {}).get("strategy"),
                 "strategies": (source.get("strategy") or {}).get("strategies"),

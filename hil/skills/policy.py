@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hil.geometry import normalize_quat, transform_poses
+from hil.io import sha256_file
 from hil.skills.reactive import prefixed, unprefixed
 from hil.skills.sequential import END, SEQUENCERS
 from hil.skills.strategies import one_hot
@@ -67,24 +68,20 @@ def observation(n_cells: int, pose_cell: ArrayLike) -> Array:
     return np.array([float(n_cells), np.log10(np.hypot(p[0], p[1]) + OFFSET_FLOOR_M)])
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def model_id(name: str, policy_dir: str | Path) -> str:
-    """The lake / registry id of a saved policy: ``<name>-<sha256 of its weights, 16 hex>``."""
-    return f"{name.lower()}-{_sha256(Path(policy_dir) / 'policy.safetensors')[:16]}"
+    """The lake / registry id of a saved policy: ``<name>-<sha256 of its MANIFEST.sha256, 16 hex>``.
+
+    The manifest lists the sha256 of every policy file, so the id names these exact bytes: the same
+    policy saved again gets the same id, and any other content (weights, config or metrics) another.
+    """
+    return f"{name.lower()}-{sha256_file(Path(policy_dir) / MANIFEST)[:16]}"
 
 
 def write_manifest(directory: Path, files: tuple[str, ...] = POLICY_FILES) -> str:
     """Write ``MANIFEST.sha256`` over ``files``; returns the manifest's own sha256."""
-    lines = [f"{_sha256(directory / f)}  {f}\n" for f in files]
+    lines = [f"{sha256_file(directory / f)}  {f}\n" for f in files]
     (directory / MANIFEST).write_text("".join(lines))
-    return _sha256(directory / MANIFEST)
+    return sha256_file(directory / MANIFEST)
 
 
 def verify_manifest(directory: Path) -> dict[str, str]:
@@ -113,7 +110,7 @@ def verify_manifest(directory: Path) -> dict[str, str]:
         p = d / name
         if not p.is_file():
             raise ManifestError(f"{p}: listed in the manifest but missing")
-        got = _sha256(p)
+        got = sha256_file(p)
         if got != digest:
             raise ManifestError(
                 f"{p}: sha256 {got[:12]}... does not match the manifest ({digest[:12]}...): tampered or corrupt"
@@ -277,19 +274,17 @@ class HILPolicy:
     def save(self, directory: str | Path) -> dict[str, str]:
         """Write the five policy files into ``directory``; returns ``{file: sha256}``.
 
-        Files are written to a sibling temp directory and moved into place only when complete, so a
-        failed save never leaves a half-written policy over a good one.
+        Files are written to a sibling temp directory and swapped into place only when complete
+        (:func:`hil.io.staged_dir`), so a failed or interrupted save never leaves a half-written
+        policy over a good one. The bytes depend only on the policy: no time or host is recorded,
+        so saving the same policy twice gives the same files (and the same :func:`model_id`).
         """
-        import os
-        import shutil
-        import tempfile
-
         from safetensors.numpy import save_file
 
+        from hil.io import staged_dir
+
         d = Path(directory)
-        d.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{d.name}-", dir=d.parent))
-        try:
+        with staged_dir(d) as tmp:
             tensors, seq_cfg = self.sequencer.state()
             arrays = prefixed(tensors, "seq")
             prim_cfg = {}
@@ -311,15 +306,6 @@ class HILPolicy:
             self._write_csv(tmp / "trajectories.csv")
             (tmp / "metrics.json").write_text(json.dumps(self.metrics, indent=1, sort_keys=True))
             write_manifest(tmp)
-            if d.exists():
-                old = d.with_name(f".{d.name}-old-{os.getpid()}")
-                os.replace(d, old)
-                os.replace(tmp, d)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, d)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
         return verify_manifest(d)
 
     def _write_csv(self, path: Path) -> None:
@@ -372,30 +358,103 @@ class HILPolicy:
 
     # -- the lake ---------------------------------------------------------------------------
     @staticmethod
-    def push(directory: str | Path, store: Any, model_id: str) -> list[str]:
-        """Upload a saved policy to ``knowledge/<model_id>/`` (write-once; re-pushing identical bytes
-        is a no-op, different bytes under the same id are an error). Returns the keys."""
+    def push(directory: str | Path, store: Any, model_id: str) -> KnowledgePush:
+        """Upload a saved policy to ``knowledge/<model_id>/``, its manifest last: the knowledge is
+        visible (:func:`stored_models`) only once complete. Idempotent and repairing: files already
+        stored are verified and uploaded again when damaged or missing, a damaged manifest is
+        rewritten. Different, complete knowledge already under ``model_id`` is a ``ValueError``."""
+        from hil.lake.integrity import ensure_object
+
         d = Path(directory)
         verify_manifest(d)
-        keys = []
-        for name in (*POLICY_FILES, MANIFEST):
-            key = f"knowledge/{model_id}/{name}"
-            # Check first as well: not every S3-compatible server honours conditional (write-once) puts.
-            if (store.exists(key) or not store.put_file(key, d / name)) and store.get_bytes(key) != (
-                d / name
-            ).read_bytes():
-                raise ValueError(f"{store.url}: {key} already holds different bytes; pick a new model id")
-            keys.append(key)
-        return keys
+        prefix = f"knowledge/{model_id}"
+        mkey = f"{prefix}/{MANIFEST}"
+        ours = (d / MANIFEST).read_bytes()
+        stored = _get_or_none(store, mkey)
+        if stored is not None and stored != ours and _sound(store, prefix, stored):
+            raise ValueError(f"{store.url}: {mkey} already holds different bytes; pick a new model id")
+        out = KnowledgePush(model_id, [f"{prefix}/{n}" for n in (*POLICY_FILES, MANIFEST)])
+        for name in POLICY_FILES:
+            outcome = ensure_object(store, f"{prefix}/{name}", d / name)
+            if outcome != "present":
+                (out.created if outcome == "created" else out.repaired).append(f"{prefix}/{name}")
+        if stored is None:
+            if store.put_bytes(mkey, ours):
+                out.created.append(mkey)
+            elif store.get_bytes(mkey) != ours:  # a concurrent push of other knowledge won the key
+                raise ValueError(f"{store.url}: {mkey} already holds different bytes; pick a new model id")
+        elif stored != ours:
+            store.replace_bytes(mkey, ours)
+            out.repaired.append(mkey)
+        return out
 
     @classmethod
     def pull(cls, store: Any, model_id: str, dest: str | Path) -> HILPolicy:
-        """Download ``knowledge/<model_id>/`` to ``dest`` and load it (manifest verified)."""
-        d = Path(dest)
-        d.mkdir(parents=True, exist_ok=True)
-        for name in (*POLICY_FILES, MANIFEST):
-            store.get_file(f"knowledge/{model_id}/{name}", d / name)
-        return cls.load(d)
+        """Download ``knowledge/<model_id>/`` to ``dest`` and load it: only the files its manifest
+        lists, each verified; ``dest`` is replaced only by a complete, verified copy."""
+        from hil.io import staged_dir
+        from hil.lake.integrity import parse_manifest
+
+        prefix = f"knowledge/{model_id}"
+        raw = _get_or_none(store, f"{prefix}/{MANIFEST}")
+        if raw is None:
+            raise ManifestError(
+                f"{store.url}: {prefix}/ has no {MANIFEST} (no such model, or an unfinished push)"
+            )
+        listed = parse_manifest(raw.decode("utf-8", "replace"), f"{store.url}/{prefix}/{MANIFEST}")
+        with staged_dir(Path(dest)) as tmp:
+            for name in listed:
+                store.get_file(f"{prefix}/{name}", tmp / name)
+            (tmp / MANIFEST).write_bytes(raw)
+            verify_manifest(tmp)
+        return cls.load(dest)
+
+
+@dataclass
+class KnowledgePush:
+    """What :meth:`HILPolicy.push` did: every key of the knowledge, and which it wrote or repaired."""
+
+    model_id: str
+    keys: list[str]
+    created: list[str] = field(default_factory=list)
+    repaired: list[str] = field(default_factory=list)
+
+
+def stored_models(store: Any) -> list[str]:
+    """Model ids of the lake's complete knowledge: ``knowledge/<id>/`` holding a manifest."""
+    suffix = f"/{MANIFEST}"
+    return sorted(
+        k[len("knowledge/") : -len(suffix)]
+        for k in store.list("knowledge/")
+        if k.endswith(suffix) and k.count("/") == 2
+    )
+
+
+def _get_or_none(store: Any, key: str) -> bytes | None:
+    from hil.lake.store import ObjectNotFound
+
+    try:
+        return bytes(store.get_bytes(key))
+    except ObjectNotFound:
+        return None
+
+
+def _sound(store: Any, prefix: str, manifest: bytes) -> bool:
+    """Whether stored knowledge is complete and intact: its manifest parses, lists every policy
+    file, and every file it lists holds the bytes it says."""
+    from hil.lake.integrity import parse_manifest
+
+    try:
+        listed = parse_manifest(manifest.decode("utf-8"), prefix)
+    except (ValueError, UnicodeDecodeError):
+        return False
+    if any(n not in listed for n in POLICY_FILES):
+        return False
+    for name, digest in listed.items():
+        data = _get_or_none(store, f"{prefix}/{name}")
+        if data is None or hashlib.sha256(data).hexdigest() != digest:
+            return False
+    return True
 
 
 def _join(traj: Array, start: Array) -> Array:

@@ -889,6 +889,7 @@ class ReactiveSkill:
         # The trend's posterior (trend_posterior) for predictive samples; None: models saved without it.
         self.post = None if post is None else {k: np.array(v, dtype=float) for k, v in post.items()}
         self.history: dict[str, list[float]] = {}
+        self.train_time_s = 0.0  # wall time of the last fit (s); not saved
 
     def _trend(self, c_std: Array) -> Array:
         """Linear context trend ``(m, n_steps * dim)`` in standardised space (0 without one), gated
@@ -1083,7 +1084,9 @@ class ReactiveSkill:
             if on_epoch is not None:
                 on_epoch(epoch, logs)
         self.net.eval()
-        self.config["train_time_s"] = time.perf_counter() - t0
+        # A run fact, not part of the model: kept off the config, which is saved (policy bytes must
+        # not depend on how fast the machine was).
+        self.train_time_s = time.perf_counter() - t0
         self.history = hist
 
     # -- inference --------------------------------------------------------------------------
