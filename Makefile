@@ -9,7 +9,7 @@ export MLFLOW_DISABLE_TELEMETRY := true
 export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export AWS_EC2_METADATA_DISABLED := true
 
-.PHONY: setup run test lint bench
+.PHONY: setup run test lint docs bench
 
 setup: $(VENV)/.installed
 
@@ -31,6 +31,11 @@ test: setup
 lint: setup
 	$(BIN)/ruff check hil flows tests bench
 	$(BIN)/ruff format --check hil flows tests bench
+	$(BIN)/mypy
+
+# docs/cli.md is generated from the CLI (tests/test_docs.py checks it is current).
+docs: setup
+	$(BIN)/typer hil.cli utils docs --name hil --title "hil: the command-line reference" --output docs/cli.md
 
 bench: setup
 	for b in bench/*.py; do $(BIN)/python $$b || exit 1; done

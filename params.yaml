@@ -85,7 +85,6 @@ train:
   sample_prior: aggregate  # VAE samples: z about the prior mean with the demos' posterior spread | standard = N(0, I)
   gmr_components: 6        # Gaussians of the GMR baseline
   ridge: auto              # ridge on the linear context trend (VAE prior mean, PPCA latent): auto = leave-one-out
-  workers: 2               # processes for the held-out k-fold fits, incl. this one (results do not depend on it)
   strategy_primitives: [tilt, insert]  # demos grouped by how they pass the grid (hil/skills/strategies.py)
   strategy_threshold_m: 0.15           # RMS distance within one demonstrated strategy (0 = one for all)
 
@@ -93,7 +92,6 @@ execute:
   datasets: [D1, D3]
   trials: 50
   seed: 0
-  workers: 2
   key_frames: 3            # failed trials per task rendered (pybullet) at the moment of failure, for the report
   locations:
     original: [2.95, 1.5, 2.0]
@@ -124,3 +122,8 @@ execute:
     ik_tolerance_m: 1.0e-5
     velocity_scale: 0.9    # share of the URDF joint velocity limits used by the time parameterisation
     joint_force_nm: 20000.0
+
+runtime:                   # where the independent work of the stages runs (results do not depend on it)
+  task_runner: local       # local: `workers` processes here | dask: a Dask cluster (runtime.dask_address)
+  workers: 2
+  dask_address: null       # tcp://host:8786 of an existing scheduler ($HIL_DASK_ADDRESS overrides); null = a local Dask cluster

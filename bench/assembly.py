@@ -33,7 +33,8 @@ def base_demos() -> tuple[list[Any], list[dict[str, Any]]]:
     """Simulated demos (as ingested tables) and their lake records, 6 per demo set."""
     import pandas as pd
 
-    from hil.capture.demonstrator import room_seed_for, simulate_demo
+    from hil.capture.demonstrator import simulate_demo
+    from hil.capture.tracker import room_seed_for
     from hil.config import Params
     from hil.task import Task
 
@@ -110,7 +111,7 @@ def build_lake(root: Path, n: int, tables: list[Any], records: list[dict[str, An
 def calibration(root: Path) -> Path:
     """One calibration per site of the default sets, in that site's room: ``root/calibration/<site>.json``."""
     from hil.calibration import artifact_path, calibrate, readings_from_recording, write_artifact
-    from hil.capture.demonstrator import simulate_calibration
+    from hil.capture.calibration_sim import simulate_calibration
     from hil.capture.record import calibration_seed
     from hil.config import Params
     from hil.task import Task

@@ -1,7 +1,7 @@
 """Calibration accuracy: the paper's Table 1 method vs ours (the shipped default), same readings.
 
 For tracker jitter 0.2 / 0.5 / 1.0 mm, with the default room distortion (params ``demos.noise``) and
-without, the simulated calibration recording (``hil.capture.demonstrator.simulate_calibration``:
+without, the simulated calibration recording (``hil.capture.calibration_sim.simulate_calibration``:
 728 readings, 5 locations, 1 % occlusion glitches, ``demos.calibration.hold_rotation_deg`` jig
 orientation error per hold, jitter ``jitter_rad`` on orientation) is fitted by the paper's method,
 by ours as shipped (``params.yaml`` ``calibrate``: the robust rigid fit plus the GP correction,
@@ -55,7 +55,9 @@ def _demo_errors(art: dict[str, Any], demos: list[tuple[Any, Any, np.ndarray]]) 
 
 def run(seeds: int) -> dict[str, Any]:
     from hil.calibration import calibrate, method_name, readings_from_recording
-    from hil.capture.demonstrator import room_seed_for, simulate_calibration, simulate_demo, track
+    from hil.capture.calibration_sim import simulate_calibration
+    from hil.capture.demonstrator import simulate_demo
+    from hil.capture.tracker import room_seed_for, track
     from hil.config import load_params
     from hil.task import Task
 

@@ -16,12 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from hil.capture.bags import write_demo_bag
-from hil.capture.demonstrator import (
-    T_world_dtec,
-    passing_tilt_range,
-    simulate_calibration,
-    simulate_demo,
-)
+from hil.capture.calibration_sim import simulate_calibration
+from hil.capture.demonstrator import simulate_demo
+from hil.capture.motion import passing_tilt_range
+from hil.capture.tracker import T_world_dtec
 from hil.config import DtecFrame, TrackerNoise
 from hil.geometry import quat_angle, se3_inv, tilt_angle, transform_poses
 from hil.task import Task

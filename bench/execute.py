@@ -9,6 +9,7 @@ Usage: .venv/bin/python bench/execute.py [TRIALS]
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -18,21 +19,29 @@ sys.path.insert(0, str(ROOT))
 
 from hil import paths  # noqa: E402
 from hil.config import load_params  # noqa: E402
-from hil.robot.execute import run_execute  # noqa: E402
 
 
 def main() -> None:
     trials = int(sys.argv[1]) if len(sys.argv) > 1 else 50
     params = load_params(ROOT / "params.yaml", [f"execute.trials={trials}"])
     runs = ROOT / "bench" / "results" / "execute_runs"
+    # The stage itself (the execute flow, its trials on the local task runner); its MLflow record
+    # goes to a scratch store, not the project's.
+    import tempfile
+
+    os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{tempfile.mkdtemp()}/bench-mlflow.db"
+    from flows.execute import execute_flow
+
     t0 = time.perf_counter()
-    res = run_execute(params, paths.models_dir(), runs, metrics=runs / "table3.json")
+    res = execute_flow(
+        params=params, models=str(paths.models_dir()), out=str(runs), metrics=str(runs / "table3.json")
+    )
     wall = time.perf_counter() - t0
     table = res["table3"]
     n_cells = sum(len(v) for v in table.values())
     per_trial = wall / max(1, trials * n_cells)
     print(
-        f"Table 3 equivalent: {trials} trials per cell, {params.execute.workers} workers, {wall:.1f} s total"
+        f"Table 3 equivalent: {trials} trials per cell, {params.runtime.workers} workers, {wall:.1f} s total"
     )
     print(
         f"{'dataset':<8}{'location':<10}{'source':<8}{'success':>9}{'ci95':>16}{'paper':>8}  failures (non-zero)  median err mm  redrawn"
@@ -48,7 +57,7 @@ def main() -> None:
                 f"{'-' if med is None else f'{1000 * med:.2f}':>13}  {r.get('redrawn', '-')}"
             )
     print(
-        f"wall time per trial (incl. process start-up, {params.execute.workers} workers): {per_trial:.2f} s"
+        f"wall time per trial (incl. process start-up, {params.runtime.workers} workers): {per_trial:.2f} s"
     )
     out = ROOT / "bench" / "results" / "execute.json"
     out.write_text(

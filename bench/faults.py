@@ -34,7 +34,8 @@ from bench._common import local_s3_environment, start_moto, write_bag  # noqa: E
 local_s3_environment()
 from hil.lake import push_bag  # noqa: E402
 from hil.lake.integrity import deep_check  # noqa: E402
-from hil.lake.store import LakeError, S3Store  # noqa: E402
+from hil.lake.s3 import S3Store  # noqa: E402
+from hil.lake.store import LakeError  # noqa: E402
 from tests.faults.proxy import FaultProxy  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "faults.json"

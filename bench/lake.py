@@ -37,7 +37,7 @@ from bench._common import local_s3_environment, start_moto, write_bag  # noqa: E
 
 local_s3_environment()
 from hil.lake import DemoQuery, S3Store, list_demos, pull, push_bag  # noqa: E402
-from hil.lake.catalog import DemoFile, DemoRecord  # noqa: E402
+from hil.lake.records import DemoFile, DemoRecord  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "lake.json"
 

@@ -72,9 +72,9 @@ def subset(ds: Any, keep: set[str]) -> dict[str, Any]:
 
 def heldout(prims: dict[str, Any], test: list[str], tp: Any, kinds: tuple[str, ...]) -> dict[str, float]:
     """Position RMSE (m) on the ``test`` demos, pooled over primitives, per model and nearest demo."""
-    from hil.train import _heldout_fit, _SqErr
+    from hil.train.fits import SqErr, _heldout_fit
 
-    err = {k: _SqErr() for k in [*kinds, "nearest_demo"]}
+    err = {k: SqErr() for k in [*kinds, "nearest_demo"]}
     names = []
     for name, data in prims.items():
         te = np.isin(data.demo_ids, test)
@@ -89,9 +89,9 @@ def heldout(prims: dict[str, Any], test: list[str], tp: Any, kinds: tuple[str, .
 
 def train_rmse(prims: dict[str, Any], tp: Any) -> tuple[float, float]:
     """The VAE's reconstruction RMSE (m) over all primitives after ``tp.epochs`` and the time (s)."""
-    from hil.train import _SqErr, fit_model
+    from hil.train import SqErr, fit_model
 
-    err, names, t0 = _SqErr(), [], time.perf_counter()
+    err, names, t0 = SqErr(), [], time.perf_counter()
     for name, data in prims.items():
         if len(data.trajs) < 2:
             continue

@@ -68,20 +68,20 @@ def datasets_of(root: Path, k: int) -> Path:
 
 def evaluate(ddir: Path, tp: Any) -> dict[str, Any]:
     """Held-out reactive and sequential figures of D1-D3 in ``ddir``."""
-    from hil.skills.baselines import MODELS
-    from hil.train import heldout_reactive, heldout_sequential, load_dataset, load_sequence_pool, train_policy
+    from hil.skills.base import MODELS
+    from hil.train import load_dataset, load_sequence_pool, train_dataset
 
     out = {}
     for name in DATASETS:
         ds = load_dataset(ddir / name, name)
-        rea = heldout_reactive(ds, tp, list(MODELS))
         pool = load_sequence_pool(ds, ddir, tp.sequencer_pool)
-        seq = heldout_sequential(ds, tp, pool)
-        _, fit = train_policy(ds, tp, pool=pool)
+        _, metrics, curves = train_dataset(ds, tp, list(MODELS), pool=pool)
+        rea = curves["heldout"].rmse_m
+        seq = metrics.sequential.__dict__
         out[name] = {
             "n_demos": len(ds.demo_ids),
-            "train_rmse_m": fit["train_rmse_m"],
-            "heldout_rmse_m": rea["rmse_m"],
+            "train_rmse_m": metrics.reactive.train_rmse_m,
+            "heldout_rmse_m": rea,
             "adjusts": sum("adjust" in s for s in ds.sequences),
             **{k: seq[k] for k in ("accuracy", "hmm_accuracy", "accuracy_seen", "unseen_positions")},
         }
@@ -222,7 +222,7 @@ def main() -> None:
         + f"; falls D1 > D2 > D3 in {summ['train_rmse_falls_d1_d2_d3']}/{len(builds)} builds"
     )
     out = {
-        "machine": {"python": platform.python_version(), "cpus_used": tp.workers, "torch_threads": 1},
+        "machine": {"python": platform.python_version(), "cpus_used": 1, "torch_threads": 1},
         "params": tp.model_dump(mode="json"),
         "overrides": args.overrides,
         "seed_step": SEED_STEP,

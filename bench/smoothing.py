@@ -37,7 +37,8 @@ def _hf(x: np.ndarray, dt: float) -> np.ndarray:
 
 
 def smoothing_rows(n_demos: int) -> list[dict[str, Any]]:
-    from hil.capture.demonstrator import T_world_dtec, room_seed_for, simulate_demo, track
+    from hil.capture.demonstrator import simulate_demo
+    from hil.capture.tracker import T_world_dtec, room_seed_for, track
     from hil.config import Params
     from hil.geometry import quat_angle, transform_poses
     from hil.task import Task
@@ -86,7 +87,8 @@ def smoothing_rows(n_demos: int) -> list[dict[str, Any]]:
 
 
 def segmentation_row(n_train: int, n_test: int) -> dict[str, Any]:
-    from hil.capture.demonstrator import T_world_dtec, room_seed_for, simulate_demo
+    from hil.capture.demonstrator import simulate_demo
+    from hil.capture.tracker import T_world_dtec, room_seed_for
     from hil.config import Params
     from hil.geometry import transform_poses
     from hil.task import Task

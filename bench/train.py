@@ -57,9 +57,9 @@ def heldout_spread(ds: Any, tp: Any) -> dict[str, float]:
     the prior mean, beside that prior mean's held-out error (m), overall and per primitive. Samples
     whose spread matches the held-out error cover where a new demonstration goes; the in-sample
     figures (``sample_spread_m`` vs ``demo_spread_m``) only say they vary as the training demos do."""
-    from hil.train import _SqErr, demo_folds, fit_model, fold_mask
+    from hil.train import SqErr, demo_folds, fit_model, fold_mask
 
-    spread, pred, err = _SqErr(), _SqErr(), _SqErr()
+    spread, pred, err = SqErr(), SqErr(), SqErr()
     for held in demo_folds(ds.demo_ids, tp.folds, tp.seed):
         for name, data in ds.primitives.items():
             test = fold_mask(data, held)
@@ -85,6 +85,18 @@ def heldout_spread(ds: Any, tp: Any) -> dict[str, float]:
             for n in names
         },
     }
+
+
+def in_workers(jobs: list[Any]) -> list[Any]:
+    """The fits on two spawned worker processes, as the train flow's local task runner runs them
+    (the outputs do not depend on it; the wall time does)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from hil.train import run_job
+
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        return list(pool.map(run_job, jobs))
 
 
 def build_datasets(root: Path, params: dict[str, Any] | None = None) -> Path:
@@ -151,8 +163,7 @@ def sequencer_experiment(tp: Any, n_per: int = 8) -> dict[str, Any]:
     """k-fold GRU vs HMM on multi-tile sequences; also the choice points: after ``level`` (adjust or
     lower: the observed offset decides) and after ``release`` (next tile or end: the same observation,
     only the history tells them apart)."""
-    from hil.skills.sequential import HMMSequencer, SequentialSkill
-    from hil.train import demo_folds, gru_kwargs
+    from hil.train import demo_folds, fit_sequencer
 
     seqs, feats, cells = multitile_sequences(n_per, seed=11)
     ids = [str(i) for i in range(len(seqs))]
@@ -161,12 +172,8 @@ def sequencer_experiment(tp: Any, n_per: int = 8) -> dict[str, Any]:
     for held in demo_folds(ids, tp.folds, tp.seed):
         te = [int(i) for i in held]
         tr = [i for i in range(len(seqs)) if i not in set(te)]
-        gru = SequentialSkill.fit(
-            [seqs[i] for i in tr],
-            [feats[i] for i in tr],
-            **gru_kwargs(tp),
-        )
-        hmm = HMMSequencer.fit([seqs[i] for i in tr], seed=tp.seed)
+        gru = fit_sequencer("gru", [seqs[i] for i in tr], [feats[i] for i in tr], tp)
+        hmm = fit_sequencer("hmm", [seqs[i] for i in tr], None, tp)
         n = sum(len(seqs[i]) + 1 for i in te)
         hits["gru"] += gru.accuracy([seqs[i] for i in te], [feats[i] for i in te]) * n
         hits["hmm"] += hmm.accuracy([seqs[i] for i in te]) * n
@@ -224,11 +231,9 @@ def main() -> None:
             ds = load_dataset(ddir / name, name)
             pool = load_sequence_pool(ds, ddir, tp.sequencer_pool)
             t = time.perf_counter()
-            _, res = train_dataset(
-                ds, tp, progress=lambda m: print(m, file=sys.stderr, flush=True), pool=pool
-            )
-            m = res["metrics"]
-            fit = res["details"]["fit"]
+            _, metrics, curves = train_dataset(ds, tp, pool=pool, run=in_workers)
+            print(f"{name}: trained in {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
+            m = metrics.to_json()
             per[name] = {
                 "n_demos": m["n_demos"],
                 "train_rmse_m": m["reactive"]["train_rmse_m"],
@@ -242,15 +247,15 @@ def main() -> None:
                     **{k: v["heldout_rmse_m"] for k, v in m["baselines"].items()},
                 },
                 "nearest_demo_rmse_m": m["reactive"]["nearest_demo_rmse_m"],
-                "vae_minus_m": paired(res["details"]["heldout"]["per_demo_m"]),
+                "vae_minus_m": paired(curves["heldout"].per_demo_m),
                 "gru_accuracy": m["sequential"]["accuracy"],
                 "hmm_accuracy": m["sequential"]["hmm_accuracy"],
                 "sequencer_pool_demos": m["sequential"]["pool_demos"],
                 "gru_accuracy_seen": m["sequential"]["accuracy_seen"],
                 "unseen_positions": m["sequential"]["unseen_positions"],
                 "folds": m["folds"],
-                "epochs": fit["epochs"],
-                "train_rmse_vs_epoch_m": fit["train_rmse_vs_epoch_m"],
+                "epochs": curves["epochs"],
+                "train_rmse_vs_epoch_m": curves["train_rmse_vs_epoch_m"],
                 "per_primitive": m["reactive"]["per_primitive"],
                 "wall_s": time.perf_counter() - t,
             }

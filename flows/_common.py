@@ -13,25 +13,26 @@ Importing :mod:`flows` (any flow module) sets up, once per process:
   terminal (SIGINT to the whole process group) reaches this process only: the runs are reported as
   crashed to a server that is still up, then the server is stopped (within a second, see
   :func:`stop_temporary_server`), instead of every state report waiting on a server that died first.
+- **SIGTERM during a flow run counts as an interruption.** While a flow runs, Prefect swaps in its
+  own SIGTERM handler, which raises its ``TerminationSignal``; that exception can reach the command
+  wrapped in another one (a serialization error, when the signal lands inside pydantic). Prefect's
+  handler is wrapped so that :mod:`hil.interrupt` records the signal first and starts its deadline:
+  the command then ends with 143 and the interruption line, never with an ``error:`` line.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import subprocess
 import sys
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from hil import interrupt
-from hil.config import Params, load_params
+from hil.config import Params, RuntimeParams, load_params
 from hil.env import debug, redact, setup_environment
-
-
-def params_for(params_path: str | None, overrides: list[str] | None) -> Params:
-    """Validated params for a flow run (a flow takes primitive parameters only, so the UI can set them)."""
-    setup_environment()
-    return load_params(params_path, overrides)
 
 
 class OneLineFailures(logging.Filter):
@@ -75,6 +76,7 @@ def _detach_temporary_server() -> None:
     Prefect 3.9's own, plus ``start_new_session``, run under :mod:`hil.childguard` so that a server
     whose parent was killed outright stops by itself.
     """
+    import prefect
     from prefect.server.api import server as prefect_server
     from prefect.settings import get_current_settings
 
@@ -89,7 +91,7 @@ def _detach_temporary_server() -> None:
                     "hil.childguard",  # ends the server if this process is killed (SIGKILL)
                     "uvicorn",
                     "--app-dir",
-                    str(prefect_server.prefect.__module_path__.parent),
+                    str(prefect.__module_path__.parent),
                     "--factory",
                     "prefect.server.api.server:create_app",
                     "--host",
@@ -136,12 +138,135 @@ def stop_temporary_server(wait_s: float = 1.0) -> None:
     server.running = False
 
 
+def _note_prefect_sigterm() -> None:
+    """Wrap Prefect's flow-run SIGTERM handler so that :mod:`hil.interrupt` sees the signal (module
+    docstring). Prefect installs the handler it finds under this module attribute at each flow run
+    and compares against the same attribute, so the wrapper is used consistently."""
+    from prefect.utilities import engine
+
+    original = getattr(engine, "_prefect_sigterm_handler", None)
+    if original is None or getattr(original, "__hil_noted__", False):
+        return
+
+    def handler(signum: int, *args: object) -> Any:
+        interrupt.note(signum)
+        return original(signum, *args)
+
+    handler.__hil_noted__ = True  # type: ignore[attr-defined]
+    engine._prefect_sigterm_handler = handler  # type: ignore[assignment]
+
+
 def prepare_process() -> None:
     """What importing :mod:`flows` sets up (module docstring); safe to call more than once."""
     setup_environment()
+    _note_prefect_sigterm()
     from prefect.logging.configuration import ensure_logging_setup
 
     ensure_logging_setup()  # Prefect configures its console handler lazily; the filter goes on it
     install_console_filter()
     if not os.environ.get("PREFECT_API_URL"):
         _detach_temporary_server()
+
+
+# ------------------------------------------------------------------------------------ typed params
+
+
+def resolve_params(
+    params: Params | None, overrides: list[str] | None = None, params_path: str | None = None
+) -> Params:
+    """The run's params, parsed once: ``params`` as given (flows composing flows pass typed
+    params), else ``params_path`` (default ``./params.yaml``) with ``overrides`` (the CLI and the
+    Prefect UI)."""
+    setup_environment()
+    if params is not None:
+        if overrides:
+            raise ValueError("give typed params or override strings, not both")
+        return params
+    return load_params(params_path, overrides)
+
+
+def mlflow_params(params: Params) -> dict[str, Any]:
+    """The whole config, flattened, for a run record: it describes the run and changes no output
+    (tests/test_dvc_deps.py does not count it as a stage reading every section)."""
+    from hil.config import flatten
+
+    return flatten(params)
+
+
+# ------------------------------------------------------------------------------------ task runners
+
+
+def _init_worker() -> None:
+    """A worker process of the local task runner: Ctrl-C is the parent's to handle, and one thread
+    per math library (the matrices are small; workers run side by side)."""
+    from hil.parallel import _init_worker as single_threaded_worker
+
+    single_threaded_worker()
+
+
+def _share_temporary_server() -> None:
+    """Point worker processes at this process's temporary Prefect server (else each would start
+    its own): they inherit ``PREFECT_API_URL`` from the environment when they are spawned."""
+    from prefect.server.api.server import SubprocessASGIServer
+
+    server = SubprocessASGIServer._instances.get(None)
+    if server is not None and server.running and not os.environ.get("PREFECT_API_URL"):
+        os.environ["PREFECT_API_URL"] = server.api_url
+
+
+@contextlib.contextmanager
+def task_runner(runtime: RuntimeParams) -> Iterator[Any]:
+    """The task runner ``runtime`` asks for, entered: ``None`` for one local worker (tasks run in
+    this process), Prefect's process pool for several, a Dask cluster for ``dask``. Its workers are
+    stopped at once on Ctrl-C / SIGTERM (:mod:`hil.interrupt`)."""
+    if runtime.task_runner == "dask":
+        from flows._dask import dask_task_runner
+
+        with dask_task_runner(runtime) as runner:
+            yield runner
+        return
+    if runtime.workers <= 1:
+        yield None
+        return
+    from prefect.task_runners import ProcessPoolTaskRunner
+
+    _share_temporary_server()
+    runner = ProcessPoolTaskRunner(max_workers=runtime.workers, initializer=_init_worker)
+    with runner, interrupt.stopping(lambda: _terminate_pool(runner)):
+        yield runner
+
+
+def _terminate_pool(runner: Any) -> None:
+    from hil.parallel import terminate
+
+    executor = getattr(runner, "_executor", None)
+    if executor is not None:
+        terminate(executor)
+
+
+def run_tasks(runner: Any, task: Any, items: Sequence[Any], names: Sequence[str] | None = None) -> list[Any]:
+    """Run ``task(item)`` for every item on ``runner`` (``None``: here, one after the other) and
+    return the results in the items' order; the first failure cancels what has not started and is
+    raised."""
+    if runner is None:
+        return [
+            task.with_options(task_run_name=n)(item) if n else task(item) for item, n in _named(items, names)
+        ]
+    with interrupt.deferred():  # workers spawned here must not see a Ctrl-C before they ignore it
+        futures = [
+            runner.submit(task.with_options(task_run_name=n) if n else task, {"job": item})
+            for item, n in _named(items, names)
+        ]
+    try:
+        return [f.result() for f in futures]
+    except BaseException:
+        for f in futures:
+            with contextlib.suppress(Exception):
+                f.cancel()
+        raise
+
+
+def _named(items: Sequence[Any], names: Sequence[str] | None) -> list[tuple[Any, str | None]]:
+    if names is None:
+        return list(zip(items, [None] * len(items), strict=True))
+    return list(zip(items, names, strict=True))

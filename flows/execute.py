@@ -1,85 +1,138 @@
-"""``execute`` flow: policies (or demo replays) -> KR120 joint motions -> simulated trials -> Table 3."""
+"""``execute`` flows: policies (or, when asked for, demo replays) -> KR120 joint motions -> simulated
+trials -> Table 3.
+
+- :func:`execute_flow`: the DVC stage, every dataset of ``execute.datasets`` at every location of
+  ``execute.locations``; a dataset without a trained, loadable model is an error naming its path.
+- :func:`execute_task_flow`: one task, from one policy or one demonstration replay.
+
+Trials run as Prefect tasks on the task runner ``runtime`` names, in chunks (a trial is a pure
+function of its spec, so the records do not depend on where they ran).
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
-from prefect import flow, task
+from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NONE
 
-from flows._common import params_for
-from hil.config import Params
+from flows._common import resolve_params, run_tasks, task_runner
+from hil.config import ExecuteParams, Params, RuntimeParams, TrajectoryParams
 
 
 @task(cache_policy=NONE)
-def table_task(params: Params, models: str | None, out: str | None, metrics: str | None) -> dict[str, Any]:
-    """The DVC stage: every dataset x location (compute: no retries, no cache)."""
-    from pathlib import Path
+def trials_task(job: list[Any]) -> list[Any]:
+    """A chunk of trials (compute: no retries, no cache)."""
+    from hil.robot.trials import run_trials
 
-    from hil import paths
-    from hil.robot.execute import run_execute
+    return run_trials(job)
+
+
+def _runner(runner: Any, runtime: RuntimeParams) -> Any:
+    """Run trial specs as chunked tasks on ``runner``; returns the records in spec order."""
+    from hil.robot.trials import trial_chunks
+
+    def run(specs: Any) -> list[Any]:
+        chunks = trial_chunks(specs, runtime.workers)
+        names = [f"trials-{c[0].trial}-{c[-1].trial}" for c in chunks]
+        return [rec for part in run_tasks(runner, trials_task, chunks, names) for rec in part]
+
+    return run
+
+
+def model_source(model_dir: Path, ep: ExecuteParams, tp: TrajectoryParams) -> Any:
+    """``make_for(task)`` of the saved policy in ``model_dir``; a missing or unloadable model is an
+    error naming the path (never a silent replay)."""
+    from hil.robot.sources import policy_source
+
+    if not (Path(model_dir) / "policy.json").is_file():
+        raise FileNotFoundError(f"{model_dir}: no trained model here (policy.json missing; run `hil train`)")
+    return policy_source(Path(model_dir), ep, tp)
+
+
+@task(cache_policy=NONE)
+def log_task(table: dict[str, Any], ep: ExecuteParams, models: str) -> list[str]:
     from hil.tracking import log_execution
 
-    models_dir = Path(models) if models else paths.models_dir()
-    result = run_execute(
-        params,
-        models_dir,
-        Path(out) if out else paths.eval_dir(),
-        metrics=Path(metrics) if metrics else None,
-        replay_fallback=False,
-    )
-    log_execution(result["table3"], params, models_dir)
-    return result
-
-
-@task(cache_policy=NONE)
-def single_task(
-    params: Params,
-    model: str | None,
-    demo: str | None,
-    location: list[float],
-    tile: str,
-    trials: int | None,
-    seed: int | None,
-    out: str,
-    render: bool,
-) -> dict[str, Any]:
-    """One task's trials from one policy or one demonstration replay."""
-    from pathlib import Path
-
-    from hil.robot.execute import execute_run, policy_source, replay_source
-    from hil.task import Task
-
-    t = Task(location=(float(location[0]), float(location[1]), float(location[2])), tile=tile)
-    if model:
-        make = policy_source(Path(model), params)(t)
-        source = {"kind": "policy", "model": model, "strategy": make.strategy}
-    else:
-        make, source = replay_source(params, t, demo or "sim"), {"kind": "replay", "demo": demo or "sim"}
-    return execute_run(params, t, make, Path(out), trials=trials, seed=seed, render=render, source=source)
+    return log_execution(table, ep, Path(models))
 
 
 @flow(name="execute")
 def execute_flow(
-    params_path: str | None = None,
+    params: Params | None = None,
     overrides: list[str] | None = None,
     models: str | None = None,
     out: str | None = None,
     metrics: str | None = None,
-    model: str | None = None,
-    demo: str | None = None,
-    location: list[float] | None = None,
+) -> dict[str, Any]:
+    """The Table-3 stage: every dataset x location; writes ``<out>/<dataset>/<location>/`` and the
+    metrics file (default ``data/metrics/execution.json``); returns ``{"table3", "metrics"}``."""
+    from hil import paths
+    from hil.robot.execute import execute_run, table3_cell, write_rollout, write_table3
+    from hil.task import Task
+
+    log = get_run_logger()
+    params = resolve_params(params, overrides)
+    ep, tp = params.execute, params.trajectory
+    models_dir = Path(models) if models else paths.models_dir()
+    out_dir = Path(out) if out else paths.eval_dir()
+    sources = {name: model_source(models_dir / name, ep, tp) for name in ep.datasets}
+    table: dict[str, Any] = {}
+    with task_runner(params.runtime) as runner:
+        run = _runner(runner, params.runtime)
+        for name, make_for in sources.items():
+            table[name] = {}
+            for where, loc in ep.locations.items():
+                t = Task(location=tuple(loc), tile=ep.tile)  # type: ignore[arg-type]
+                make = make_for(t)
+                source = {"kind": "policy", "model": str(models_dir / name), "strategy": make.strategy}
+                cell_dir = out_dir / name / where
+                summary = execute_run(ep, tp, t, make, cell_dir, source=source, run=run)
+                write_rollout(make.policy, t, int(make.strategy["strategy"]), cell_dir)
+                table[name][where] = table3_cell(name, where, summary, source)
+                log.info(
+                    "%s at %s: %d of %d trials succeeded", name, where, summary.successes, summary.trials
+                )
+    target = write_table3(table, Path(metrics) if metrics else paths.metrics_dir() / "execution.json")
+    log_task(table, ep, str(models_dir))
+    return {"table3": table, "metrics": str(target)}
+
+
+@flow(name="execute-task")
+def execute_task_flow(
+    location: list[float],
+    out: str,
     tile: str | None = None,
+    model: str | None = None,
+    replay: str | None = None,
     trials: int | None = None,
     seed: int | None = None,
     render: bool = False,
+    params: Params | None = None,
+    overrides: list[str] | None = None,
 ) -> dict[str, Any]:
-    """Without ``location``: the Table-3 stage (``run_execute``). With it: one task, one source."""
-    params = params_for(params_path, overrides)
-    if location is None:
-        return table_task(params, models, out, metrics)
-    if out is None:
-        raise ValueError("execute: --out is required with --location")
-    return single_task(
-        params, model, demo, list(location), tile or params.execute.tile, trials, seed, out, render
-    )
+    """One task's trials from the policy in ``model``, or from a demonstration replay when ``replay``
+    (a bag, ``sim`` or ``sim:SEED``) is given instead; writes ``<out>/execution.json``."""
+    from hil.robot.execute import execute_run, write_rollout
+    from hil.robot.sources import replay_source
+    from hil.task import Task
+
+    params = resolve_params(params, overrides)
+    ep, tp = params.execute, params.trajectory
+    if (model is None) == (replay is None):
+        raise ValueError("execute: give a model or a replay, not both and not neither")
+    t = Task(location=(float(location[0]), float(location[1]), float(location[2])), tile=tile or ep.tile)
+    with task_runner(params.runtime) as runner:
+        run = _runner(runner, params.runtime)
+        if model is not None:
+            make = model_source(Path(model), ep, tp)(t)
+            source = {"kind": "policy", "model": model, "strategy": make.strategy}
+        else:
+            make, source = replay_source(ep, t, replay), {"kind": "replay", "demo": replay}  # type: ignore[arg-type]
+        summary = execute_run(
+            ep, tp, t, make, Path(out), trials=trials, seed=seed, render=render, source=source, run=run
+        )
+    if model is not None:
+        write_rollout(make.policy, t, int(make.strategy["strategy"]), Path(out))
+    return summary.to_json()

@@ -1,62 +1,98 @@
-"""``ingest`` flow: pull the demonstrations the declared datasets need from the lake and ingest them."""
+"""``ingest`` flows: bags -> the canonical trajectory table, demo metadata and quality report.
+
+- :func:`ingest_flow`: the DVC stage, pulling (verified) every demonstration the declared datasets
+  may use from the lake, then ingesting them.
+- :func:`ingest_bags_flow`: given bags.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NONE
 
-from flows._common import params_for
-from hil import paths
-from hil.config import Params
+from flows._common import resolve_params
+from hil.config import AssembleConfig, AssembleParams, DemoSets, IngestParams, LakeParams, Params
+
+if TYPE_CHECKING:
+    from hil.ingest import IngestSummary
 
 
 @task(cache_policy=NONE)  # lake I/O: each request is retried by the store (lake.retries), not the task
-def pull_needed(params: Params, datasets: list[str] | None, bag_dir: str, lake_url: str | None) -> list[str]:
+def pull_needed(
+    selection: AssembleConfig, lake: LakeParams, datasets: list[str], bag_dir: str, lake_url: str | None
+) -> list[str]:
     """Download (verified by sha256) every demo that one of ``datasets`` may use."""
     from hil.federated import select_demos
     from hil.lake import store_from_params
-    from hil.lake.catalog import all_demos, pull_demo
+    from hil.lake.catalog import all_demos
+    from hil.lake.pull import pull_demo
 
-    store = store_from_params(params.lake, lake_url)
+    store = store_from_params(lake, lake_url)
     everything = all_demos(store)
-    needed = {
-        r.demo_id: r
-        for name in datasets or list(params.assemble.datasets)
-        for r in select_demos(params, name, everything)
-    }
+    needed = {r.demo_id: r for name in datasets for r in select_demos(selection, name, everything)}
     return [str(pull_demo(store, rec, Path(bag_dir))) for rec in needed.values()]
 
 
 @task(cache_policy=NONE)
-def ingest(bags: list[str], out: str, params: Params) -> dict[str, Any]:
+def ingest(bags: list[str], out: str, cfg: IngestParams) -> IngestSummary:
+    """Ingest the bags into ``out`` (an error names every bad file; the good ones are still written)."""
     from hil.ingest import ingest_many
 
-    p = params.ingest
-    summary = ingest_many(
-        [Path(b) for b in bags], Path(out), topic=p.topic, field=p.field, child_frame=p.child_frame
+    return ingest_many(
+        [Path(b) for b in bags], Path(out), topic=cfg.topic, field=cfg.field, child_frame=cfg.child_frame
     )
-    if not summary.ok:
-        raise RuntimeError("ingest failed for: " + "; ".join(summary.errors.values()))
-    return {"ingested": len(summary.results), "outputs": {k: str(v) for k, v in summary.outputs.items()}}
 
 
 @flow(name="ingest")
 def ingest_flow(
-    params_path: str | None = None,
+    params: Params | None = None,
     overrides: list[str] | None = None,
     datasets: list[str] | None = None,
     out: str | None = None,
     lake_url: str | None = None,
 ) -> dict[str, Any]:
     """Pull the demos of ``datasets`` (default: every declared one) from the lake and ingest them to ``out``."""
+    from hil import paths
+
     log = get_run_logger()
-    params = params_for(params_path, overrides)
+    params = resolve_params(params, overrides)
     out_dir = out or str(paths.ingested_dir())
-    bags = pull_needed(params, datasets, str(Path(out_dir) / "bags"), lake_url)
+    # Only what names a dataset's demos: its queries and named sets.
+    selection = AssembleConfig(
+        assemble=AssembleParams(datasets=params.assemble.datasets, set_radius_m=params.assemble.set_radius_m),
+        demos=DemoSets(sets=params.demos.sets),
+    )
+    names = list(datasets or params.assemble.datasets)
+    bags = pull_needed(selection, params.lake, names, str(Path(out_dir) / "bags"), lake_url)
     log.info("pulled %d demonstrations from the lake", len(bags))
-    summary = ingest(bags, out_dir, params)
-    log.info("ingested %d demonstrations into %s", summary["ingested"], out_dir)
-    return summary
+    summary = ingest(bags, out_dir, params.ingest)
+    if not summary.ok:
+        raise ValueError("ingest failed for: " + "; ".join(summary.errors.values()))
+    log.info("ingested %d demonstrations into %s", len(summary.results), out_dir)
+    return {"ingested": len(summary.results), "outputs": {k: str(v) for k, v in summary.outputs.items()}}
+
+
+@flow(name="ingest-bags")
+def ingest_bags_flow(
+    bags: list[str],
+    out: str,
+    topic: str | None = None,
+    field: str | None = None,
+    child_frame: str | None = None,
+    params: Params | None = None,
+    overrides: list[str] | None = None,
+) -> Any:
+    """Ingest the given bags into ``out`` (options override ``ingest``); returns the summary, bad
+    files included (the good ones are written)."""
+    params = resolve_params(params, overrides)
+    cfg = params.ingest.model_copy(
+        update={
+            k: v
+            for k, v in {"topic": topic, "field": field, "child_frame": child_frame}.items()
+            if v is not None
+        }
+    )
+    return ingest(bags, out, cfg)

@@ -1,4 +1,4 @@
-"""``report`` flow: render ``reports/index.html`` from the stage outputs."""
+"""``report`` flow: render ``reports/index.html`` from the stage outputs (files only: it runs no model)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ def report_flow(out: str | None = None) -> str:
     """Write the HTML report (tables beside the paper's numbers, plots, failed trials)."""
     from pathlib import Path
 
-    from hil.evaluate import write_report
+    from hil.report import write_report
 
     setup_environment()
     page = write_report(Path(out) if out else None)

@@ -1,56 +1,86 @@
-"""``train`` flow: federated datasets -> hierarchical policies, lake knowledge, metrics, MLflow runs."""
+"""``train`` flow: federated datasets -> hierarchical policies, lake knowledge, metrics, MLflow runs.
+
+Per dataset the flow plans every fit (:func:`hil.train.plan_jobs`: the sequencers, the final model of
+each primitive, each (fold, primitive) held-out fit) and runs them as Prefect tasks on the task runner
+``runtime`` names (worker processes here, or a Dask cluster); the library combines their outputs in a
+fixed order, so the policy and every metric are the same wherever they ran. Then it saves the policy,
+pushes it to the lake and records the run in MLflow.
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NONE
 
-from flows._common import params_for
-from hil.config import Params
-from hil.parallel import shutdown as shutdown_workers
+from flows._common import mlflow_params, resolve_params, run_tasks, task_runner
+from hil.config import LakeParams, Params, TrainParams
+from hil.train.results import TrainResult
 
 
 @task(cache_policy=NONE)
-def train_dataset_task(
-    params: Params, name: str, datasets_dir: str | None, out: str | None
-) -> dict[str, Any]:
-    """Train one dataset and save its policy (compute: no retries, no cache)."""
-    from hil.train import train_one
+def fit_task(job: Any) -> Any:
+    """One fit of training (compute: no retries, no cache)."""
+    from hil.train import run_job
 
-    return train_one(params, name, datasets_dir, out)
+    return run_job(job)
+
+
+@task(cache_policy=NONE)
+def check_task(tp: TrainParams, names: list[str], declared: list[str], datasets_dir: str) -> None:
+    """Every dataset to train and of the sequencer pool loads, before any training starts."""
+    from hil.train.data import load_dataset, pool_dataset_dir
+
+    unknown = [n for n in names if n not in declared]
+    if unknown:
+        raise ValueError(
+            f"train: datasets {unknown} are not declared in assemble.datasets {sorted(declared)}"
+        )
+    for n in names:
+        load_dataset(Path(datasets_dir) / n, n)
+    for n in tp.sequencer_pool:
+        if n not in names:
+            load_dataset(pool_dataset_dir(datasets_dir, n), n)
 
 
 @task(cache_policy=NONE)  # lake I/O: each request is retried by the store (lake.retries), not the task
-def push_task(params: Params, policy_dir: str, model_id: str, lake_url: str | None) -> int:
-    """Upload the policy to ``knowledge/<model_id>/`` (lake I/O: retried); returns the key count."""
+def push_task(lake: LakeParams, policy_dir: str, model_id: str, lake_url: str | None) -> int:
+    """Upload the policy to ``knowledge/<model_id>/``, manifest last; returns the key count."""
     from hil.train import push_policy
 
-    return len(push_policy(params, policy_dir, model_id, lake_url))
+    return len(push_policy(lake, policy_dir, model_id, lake_url))
 
 
 @task(cache_policy=NONE)
-def track_task(params: Params, result: dict[str, Any]) -> int | None:
+def track_task(result: TrainResult, run_params: dict[str, Any]) -> int | None:
     """One MLflow run (nested per primitive) and a registry version for the policy."""
-    from hil.train import track_training
+    from hil.tracking import Tracker
 
-    return track_training(params, result)
+    return Tracker().log_training(result, run_params)
 
 
-@task(cache_policy=NONE)
-def write_outputs_task(
-    results: list[dict[str, Any]], metrics_path: str | None, plots_path: str | None
-) -> dict[str, str]:
-    """Write the DVC metrics JSON and the epochs plot CSV."""
-    from hil.train import write_train_outputs
+def train_datasets(
+    tp: TrainParams, names: list[str], datasets_dir: str, out: str | None, runtime: Any
+) -> list[TrainResult]:
+    """Train each dataset, its fits on the task runner ``runtime`` names."""
+    from hil.train import train_one
 
-    return write_train_outputs(results, metrics_path, plots_path)
+    results = []
+    with task_runner(runtime) as runner:
+
+        def run(jobs: Any) -> list[Any]:
+            return run_tasks(runner, fit_task, jobs, [j.name for j in jobs])
+
+        for name in names:
+            results.append(train_one(tp, name, datasets_dir, out, run=run))
+    return results
 
 
 @flow(name="train")
 def train_flow(
-    params_path: str | None = None,
+    params: Params | None = None,
     overrides: list[str] | None = None,
     datasets: list[str] | None = None,
     datasets_dir: str | None = None,
@@ -63,45 +93,30 @@ def train_flow(
 ) -> dict[str, Any]:
     """Train ``datasets`` (default ``train.datasets``) from ``<datasets_dir>/<name>/`` into
     ``<out>/<name>/``; returns ``{name: summary}``."""
+    from hil import paths
+    from hil.train import write_train_outputs
+
     log = get_run_logger()
-    params = params_for(params_path, overrides)
+    params = resolve_params(params, overrides)
     names = list(datasets or params.train.datasets)
-    try:
-        summary, results = _train_all(params, names, datasets_dir, out, lake_url, push, track, log)
-    finally:
-        shutdown_workers()  # the held-out workers are kept from one dataset to the next, not longer
-    write_outputs_task(results, metrics_path, plots_path)
-    return summary
-
-
-def _train_all(
-    params: Params,
-    names: list[str],
-    datasets_dir: str | None,
-    out: str | None,
-    lake_url: str | None,
-    push: bool,
-    track: bool,
-    log: Any,
-) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    from hil.train import summarize
-
-    results, summary = [], {}
-    for name in names:
-        r = train_dataset_task(params, name, datasets_dir, out)
-        keys = push_task(params, r["policy_dir"], r["model_id"], lake_url) if push else 0
-        version = track_task(params, r) if track else None
-        summary[name] = {**summarize(r), "lake_keys": keys, "registry_version": version}
-        results.append(r)
-        s = summary[name]
+    ddir = datasets_dir or str(paths.datasets_dir())
+    check_task(params.train, names, list(params.assemble.datasets), ddir)
+    results = train_datasets(params.train, names, ddir, out, params.runtime)
+    summary: dict[str, Any] = {}
+    for r in results:
+        keys = push_task(params.lake, r.policy_dir, r.model_id, lake_url) if push else 0
+        version = track_task(r, mlflow_params(params)) if track else None
+        summary[r.dataset] = {**r.summary(), "lake_keys": keys, "registry_version": version}
+        m = r.metrics
         log.info(
             "%s: train %.2f mm, held-out %.2f mm (nearest demo %.2f mm), GRU %.3f vs HMM %.3f, %s",
-            name,
-            1e3 * s["train_rmse_m"],
-            1e3 * s["heldout_rmse_m"],
-            1e3 * s["nearest_demo_rmse_m"],
-            s["gru_accuracy"],
-            s["hmm_accuracy"],
-            s["model_id"],
+            r.dataset,
+            1e3 * m.reactive.train_rmse_m,
+            1e3 * m.reactive.heldout_rmse_m,
+            1e3 * m.reactive.nearest_demo_rmse_m,
+            m.sequential.accuracy,
+            m.sequential.hmm_accuracy,
+            r.model_id,
         )
-    return summary, results
+    write_train_outputs(results, metrics_path, plots_path)
+    return summary

@@ -7,13 +7,17 @@ section or key takes the default below, so ``params.yaml`` only needs what diffe
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from hil import paths
+
+if TYPE_CHECKING:
+    from hil import components as cc
 
 Vec3 = tuple[float, float, float]
 TileName = Literal["1x1", "2x2"]
@@ -32,7 +36,7 @@ class TrackerNoise(_Section):
     """Simulated VIVE-style tracker: jitter, smooth distortion over the room, dropouts, glitches.
 
     ``jitter_m`` / ``distortion_m`` are per-axis standard deviations (m); ``distortion_length_m`` the
-    field's length scale; rates are per sample. Used by ``hil.capture.demonstrator.track``.
+    field's length scale; rates are per sample. Used by ``hil.capture.tracker.track``.
     """
 
     rate_hz: float = Field(90.0, gt=0)
@@ -102,18 +106,29 @@ class DemosParams(_Section):
         return list(dict.fromkeys(s.site for s in self.sets))
 
     def calibration_location(self, site: str, default: Vec3 | None = None) -> Vec3:
-        """Where ``site``'s calibration is recorded: ``calibration.locations[site]``, else the site's
-        first set location, else ``default``; a site with none of these is a :class:`ValueError`."""
-        if site in self.calibration.locations:
-            return self.calibration.locations[site]
-        first = next((s.location for s in self.sets if s.site == site), None)
-        if first is not None:
-            return first
-        if default is not None:
-            return default
-        raise ValueError(
-            f"site {site!r} has no demo set and no demos.calibration.locations entry; sites: {self.sites()}"
-        )
+        """Where ``site``'s calibration is recorded (:func:`calibration_location`)."""
+        return calibration_location(self.calibration, self.sets, site, default)
+
+
+def calibration_location(
+    recording: CalibrationRecording,
+    sets: Sequence[DemoSet],
+    site: str,
+    default: Sequence[float] | None = None,
+) -> Vec3:
+    """Where ``site``'s calibration is recorded: ``recording.locations[site]``, else the site's first
+    set location, else ``default``; a site with none of these is a :class:`ValueError`."""
+    if site in recording.locations:
+        return recording.locations[site]
+    first = next((s.location for s in sets if s.site == site), None)
+    if first is not None:
+        return first
+    if default is not None:
+        return (float(default[0]), float(default[1]), float(default[2]))
+    sites = list(dict.fromkeys(s.site for s in sets))
+    raise ValueError(
+        f"site {site!r} has no demo set and no demos.calibration.locations entry; sites: {sites}"
+    )
 
 
 class LakeParams(_Section):
@@ -130,7 +145,7 @@ class LakeParams(_Section):
 
 
 class IngestParams(_Section):
-    """``ingest`` stage: which pose stream to read (None = found automatically; see hil/ingest.py)."""
+    """``ingest`` stage: which pose stream to read (None = found automatically; see hil/ingest/)."""
 
     topic: str | None = None
     field: str | None = None
@@ -187,6 +202,10 @@ class AssembleParams(_Section):
 
 
 class TrainParams(_Section):
+    """``train`` stage: flat, as users set it (``dvc exp run -S train.epochs=50``). The component
+    configs (:mod:`hil.components`, which own the components' defaults and ranges) are built from
+    these fields in one place, the methods below (:meth:`vae`, :meth:`ppca`, :meth:`gru`, ...)."""
+
     datasets: list[str] = ["D1", "D2", "D3"]
     epochs: int = Field(500, ge=1)
     latent_dim: int = Field(8, ge=1)
@@ -209,12 +228,72 @@ class TrainParams(_Section):
     samples: int = Field(16, ge=1)
     sample_prior: Literal["aggregate", "standard"] = "aggregate"  # what VAE samples draw z from
     gmr_components: int = Field(6, ge=1)
-    ridge: float | Literal["auto"] = "auto"
-    workers: int = Field(2, ge=1)  # cores for the held-out fits (the results do not depend on it)
+    ridge: Annotated[float, Field(ge=0)] | Literal["auto"] = "auto"
     # Demonstrated strategies (hil.skills.strategies): demos whose tilt/insert paths lie within this RMS
     # distance of each other are one way of doing the task; 0 = one strategy for all.
     strategy_primitives: list[str] = ["tilt", "insert"]
     strategy_threshold_m: float = Field(0.15, ge=0)
+
+    # The component configs (hil.components imported lazily: reading params imports no skills).
+    def vae(self) -> cc.VAEConfig:
+        """The reactive VAE's config (every primitive's model in the policy)."""
+        from hil.components import VAEConfig
+
+        return VAEConfig(
+            epochs=self.epochs,
+            latent_dim=self.latent_dim,
+            hidden=self.hidden,
+            lr=self.lr,
+            beta=self.beta,
+            batch_size=self.batch_size,
+            ridge=self.ridge,
+            sample_prior=self.sample_prior,
+        )
+
+    def ppca(self) -> cc.PPCAConfig:
+        """The PPCA baseline's config (the VAE's latent size and ridge)."""
+        from hil.components import PPCAConfig
+
+        return PPCAConfig(latent_dim=self.latent_dim, ridge=self.ridge)
+
+    def gmr(self) -> cc.GMRConfig:
+        """The GMR baseline's config."""
+        from hil.components import GMRConfig
+
+        return GMRConfig(n_components=self.gmr_components)
+
+    def mean(self) -> cc.MeanConfig:
+        """The mean-trajectory baseline's config (its defaults: no params of its own)."""
+        from hil.components import MeanConfig
+
+        return MeanConfig()
+
+    def gru(self) -> cc.GRUConfig:
+        """The GRU sequencer's config."""
+        from hil.components import GRUConfig
+
+        weight = None if self.gru_class_weight == "none" else self.gru_class_weight
+        return GRUConfig(epochs=self.gru_epochs, hidden=self.gru_hidden, class_weight=weight)
+
+    def hmm(self) -> cc.HMMConfig:
+        """The HMM sequencer baseline's config (its defaults: no params of its own)."""
+        from hil.components import HMMConfig
+
+        return HMMConfig()
+
+    def reactive(self, kind: str) -> cc.ComponentConfig:
+        """The config of the reactive model ``kind`` (``vae``, ``ppca``, ``gmr``, ``mean``)."""
+        return _component(kind, {"vae": self.vae, "ppca": self.ppca, "gmr": self.gmr, "mean": self.mean})
+
+    def sequencer(self, kind: str) -> cc.ComponentConfig:
+        """The config of the sequencer ``kind`` (``gru``, ``hmm``)."""
+        return _component(kind, {"gru": self.gru, "hmm": self.hmm})
+
+
+def _component(kind: str, builders: Mapping[str, Callable[[], cc.ComponentConfig]]) -> cc.ComponentConfig:
+    if kind not in builders:
+        raise ValueError(f"train params configure no component {kind!r}; known: {sorted(builders)}")
+    return builders[kind]()
 
 
 class RobotParams(_Section):
@@ -240,7 +319,6 @@ class ExecuteParams(_Section):
     datasets: list[str] = ["D1", "D3"]
     trials: int = Field(50, ge=1)
     seed: int = 0
-    workers: int = Field(2, ge=1)
     key_frames: int = Field(3, ge=0)  # failed trials per task with a rendered key frame (report)
     locations: dict[str, Vec3] = {"original": (2.95, 1.5, 2.0), "new": (3.5, 1.5, 2.0)}
     tile: TileName = "2x2"
@@ -258,15 +336,44 @@ class ExecuteParams(_Section):
     approach_m: float = Field(0.12, gt=0)  # the tool comes up to the tile (and retracts) this far, along z
     approach_s: float = Field(1.0, gt=0)
     # Tile-to-grid clearance the path is pushed out to during tilt/insert/level (0 = off; see
-    # hil.robot.execute.clear_grid): a learned path is millimetres off the demonstrations.
+    # hil.robot.clearance.clear_grid): a learned path is millimetres off the demonstrations.
     clearance_m: float = Field(0.003, ge=0)
     # The last this far (m) of the tile's descent onto the flanges is vertical, at the path's own final
-    # pose (hil.robot.execute.final_approach): above the 38 mm T-bar webs, with margin. 0 = off.
+    # pose (hil.robot.object_path.final_approach): above the 38 mm T-bar webs, with margin. 0 = off.
     final_approach_m: float = Field(0.05, ge=0)
     # Latent samples a policy trial may draw: a sample the arm cannot plan (IK) or whose tile path still
     # touches the grid after clear_grid is replaced by the next, before anything moves (1 = never).
     draws: int = Field(8, ge=1)
     robot: RobotParams = RobotParams()
+
+
+class RuntimeParams(_Section):
+    """Where the stages' independent work runs: the fits of training, the execution trials, the
+    ingest of each bag (Prefect tasks on a task runner). Results do not depend on it.
+
+    ``local``: ``workers`` processes on this machine. ``dask``: a Dask cluster, the scheduler at
+    ``dask_address`` (``$HIL_DASK_ADDRESS`` overrides it), or a local Dask cluster of ``workers``
+    processes when there is none.
+    """
+
+    task_runner: Literal["local", "dask"] = "local"
+    workers: int = Field(2, ge=1)
+    dask_address: str | None = None
+
+
+class DemoSets(_Section):
+    """The declared demo sets alone (``demos.sets``), for stages that resolve set names."""
+
+    sets: list[DemoSet] = []
+
+
+class AssembleConfig(_Section):
+    """What assembly reads: the ``assemble`` and ``trajectory`` sections and the declared demo sets
+    (``demos.sets``, for datasets that name sets). Nothing else of the params reaches it."""
+
+    assemble: AssembleParams = AssembleParams()
+    trajectory: TrajectoryParams = TrajectoryParams()
+    demos: DemoSets = DemoSets()
 
 
 class Params(_Section):
@@ -280,6 +387,7 @@ class Params(_Section):
     assemble: AssembleParams = AssembleParams()
     train: TrainParams = TrainParams()
     execute: ExecuteParams = ExecuteParams()
+    runtime: RuntimeParams = RuntimeParams()
 
     @model_validator(mode="after")
     def _names_resolve(self) -> Params:

@@ -14,6 +14,8 @@ Every function is vectorised over leading dimensions.
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -26,7 +28,7 @@ UNITY_TO_ROS: Array = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.
 def normalize_quat(q: ArrayLike) -> Array:
     """Unit quaternion(s) ``(..., 4)`` with ``w >= 0`` (one canonical sign)."""
     q = np.asarray(q, dtype=float)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    n: Array = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(n == 0):
         raise ValueError("zero-norm quaternion")
     q = q / n
@@ -108,7 +110,7 @@ def axis_angle_to_quat(axis: ArrayLike, angle: ArrayLike) -> Array:
 
 def quat_angle(a: ArrayLike, b: ArrayLike) -> Array:
     """Rotation angle (rad, in [0, pi]) between orientations ``a`` and ``b`` ``(..., 4)``."""
-    d = np.abs(np.sum(normalize_quat(a) * normalize_quat(b), axis=-1))
+    d: Array = np.abs(np.sum(normalize_quat(a) * normalize_quat(b), axis=-1))
     return 2.0 * np.arccos(np.clip(d, -1.0, 1.0))
 
 
@@ -129,7 +131,7 @@ def slerp(a: ArrayLike, b: ArrayLike, s: ArrayLike) -> Array:
     if dot > 0.9995:
         return normalize_quat(a + s * (b - a))
     theta = np.arccos(dot)
-    return (np.sin((1 - s) * theta) * a + np.sin(s * theta) * b) / np.sin(theta)
+    return cast(Array, (np.sin((1 - s) * theta) * a + np.sin(s * theta) * b) / np.sin(theta))
 
 
 def pose_to_matrix(pose: ArrayLike) -> Array:
@@ -181,7 +183,7 @@ def transform_points(T_a_b: ArrayLike, p_b: ArrayLike) -> Array:
     """Points ``(..., 3)`` from frame b to frame a."""
     T = np.asarray(T_a_b, dtype=float)
     p = np.asarray(p_b, dtype=float)
-    return p @ T[:3, :3].T + T[:3, 3]
+    return cast(Array, p @ T[:3, :3].T + T[:3, 3])
 
 
 def transform_poses(T_a_b: ArrayLike, poses_b: ArrayLike) -> Array:

@@ -27,12 +27,13 @@ from contextlib import contextmanager
 
 GRACE_S = 4.0  # the watchdog ends the process this long after the first signal (the target is 5 s)
 
-_NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
+_NAMES: dict[int, str] = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
 _lock = threading.RLock()  # re-entrant: the signal handler may run while the main thread holds it
 _cleanups: dict[int, tuple[Callable[[], None], bool]] = {}  # id -> (cleanup, final)
 _next_id = 0
 _received: int | None = None
 _reported = False
+_installed = False
 
 
 class Interrupted(BaseException):
@@ -122,19 +123,45 @@ def _watchdog(signum: int, grace_s: float) -> None:
     os._exit(128 + signum)
 
 
-def _handler(signum: int, frame: object) -> None:
+def note(signum: int) -> None:
+    """Record that the process was interrupted by ``signum`` and start the deadline, for a handler
+    that is not ours (a library's own SIGTERM handler, installed while it runs, that raises its own
+    exception). A second signal while stopping ends the process at once. Only in a process that
+    called :func:`install` (the ``hil`` command): elsewhere the library's own handling stands."""
     global _received
-    if _received is not None:  # a second signal while stopping: stop now
+    if not _installed:
+        return
+    if _received is not None:
         run_cleanups()
         report(_received)
         os._exit(128 + _received)
     _received = signum
     threading.Thread(target=_watchdog, args=(signum, GRACE_S), name="hil-interrupt", daemon=True).start()
+
+
+def _handler(signum: int, frame: object) -> None:
+    note(signum)
     raise Interrupted(signum)
+
+
+@contextmanager
+def deferred() -> Iterator[None]:
+    """Hold SIGINT back while the block runs (it is delivered right after it).
+
+    Worker processes started inside the block inherit the blocked mask, so a Ctrl-C that reaches
+    the whole process group while a worker is still importing cannot print a traceback from it;
+    :func:`worker_init` ignores SIGINT and then unblocks."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def install() -> None:
     """Handle SIGINT and SIGTERM in this (main) thread as described in the module docstring."""
+    global _installed
+    _installed = True
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _handler)
 
@@ -143,3 +170,4 @@ def worker_init() -> None:
     """In a worker process: ignore SIGINT (the parent stops its workers); keep SIGTERM's default."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # see deferred()

@@ -51,7 +51,7 @@ def _pid_alive(pid: int) -> bool:
 def remove_stale_temporaries(path: str | Path) -> list[Path]:
     """Remove ``.<name>.tmp-<pid>-*`` siblings of ``path`` whose process is gone; returns them."""
     path = Path(path)
-    removed = []
+    removed: list[Path] = []
     if not path.parent.is_dir():
         return removed
     prefix = f".{path.name}{_TMP_TAG}"

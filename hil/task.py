@@ -19,6 +19,7 @@ to pass up through the grid. Between webs there is ``pitch - web_thickness - sid
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
@@ -196,7 +197,7 @@ def tile_corners(pose: Array, spec: TileSpec, inflate: float = 0.0) -> Array:
     h = np.array([spec.side / 2 + inflate, spec.side / 2 + inflate, spec.thickness / 2 + inflate])
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
     R = quat_to_matrix(pose[3:7])
-    return (signs * h) @ R.T + pose[:3]
+    return cast(Array, (signs * h) @ R.T + pose[:3])
 
 
 def box_box_overlap(

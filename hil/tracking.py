@@ -9,11 +9,15 @@ as plain files (safetensors + JSON), never through ``mlflow.pytorch`` (which pic
 from __future__ import annotations
 
 import subprocess
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hil import paths
-from hil.config import Params, flatten
+from hil.config import ExecuteParams, flatten
+
+if TYPE_CHECKING:
+    from hil.train.results import TrainResult
 
 REGISTERED_MODEL = "hil-ceiling"
 EXPERIMENT = "hil-train"
@@ -96,7 +100,7 @@ class Tracker:
         for i in range(0, len(items), 100):
             self._setup().log_batch(run_id, params=items[i : i + 100])
 
-    def log_metrics(self, run_id: str | None, metrics: dict[str, float], step: int = 0) -> None:
+    def log_metrics(self, run_id: str | None, metrics: Mapping[str, float | None], step: int = 0) -> None:
         """Log scalar metrics at ``step`` (``None`` values skipped)."""
         if run_id is None:
             return
@@ -146,54 +150,46 @@ class Tracker:
         mv = client.create_model_version(name, source, run_id=run_id)
         return int(mv.version)
 
-    def log_training(
-        self, dataset: str, params: Params, result: dict[str, Any], policy_dir: Path, tags: dict[str, str]
-    ) -> int | None:
+    def log_training(self, result: TrainResult, run_params: dict[str, Any]) -> int | None:
         """The ``train`` stage's MLflow record for one dataset; returns the registry version.
 
-        One run per dataset (flattened params, tags incl. git commit, overall metrics, the policy
-        directory and params.yaml as artifacts, the registry version) with a nested run per primitive
-        (per-epoch train loss, fold-0 per-epoch validation loss, train/held-out RMSE, train time).
+        One run per dataset (``run_params``: the flattened config; tags incl. git commit; overall
+        metrics; the policy directory and params.yaml as artifacts; the registry version) with a
+        nested run per primitive (per-epoch train loss, the first fold's per-epoch validation loss,
+        train/held-out RMSE, train time).
         """
         if not self.enabled:
             return None
-        metrics, details = result["metrics"], result["details"]
-        run = self.start(f"train-{dataset}", {**tags, "git_commit": git_commit(), "stage": "train"})
+        m = result.metrics
+        tags = result.tags
+        run = self.start(f"train-{result.dataset}", {**tags, "git_commit": git_commit(), "stage": "train"})
         try:
-            self.log_params(run, flatten(params))
+            self.log_params(run, run_params)
+            doc = m.to_json()
             flat = {
                 k: v
-                for k, v in flatten(
-                    {
-                        "reactive": metrics["reactive"],
-                        "sequential": metrics["sequential"],
-                        "baselines": metrics["baselines"],
-                    }
-                ).items()
+                for k, v in flatten({k: doc[k] for k in ("reactive", "sequential", "baselines")}).items()
                 if isinstance(v, (int, float))
             }
             self.log_metrics(run, flat)
-            self.log_series(run, {"train_rmse_m_vs_epoch": details["fit"]["train_rmse_vs_epoch_m"]})
-            for name, rep in details["fit"]["primitives"].items():
-                child = self.start(f"{dataset}-{name}", {**tags, "primitive": name}, parent=run)
-                self.log_series(
-                    child,
-                    {"train_loss": rep["loss"], "val_loss": details["heldout"]["val_loss"].get(name, [])},
-                )
-                per = metrics["reactive"]["per_primitive"][name]
+            self.log_series(run, {"train_rmse_m_vs_epoch": result.train_rmse_vs_epoch_m})
+            for name, curves in result.primitives.items():
+                child = self.start(f"{result.dataset}-{name}", {**tags, "primitive": name}, parent=run)
+                self.log_series(child, {"train_loss": curves.loss, "val_loss": curves.val_loss})
+                per = m.reactive.per_primitive[name]
                 self.log_metrics(
                     child,
                     {
-                        "train_rmse_m": per["train_rmse_m"],
-                        "heldout_rmse_m": per["heldout_rmse_m"],
-                        "nearest_demo_rmse_m": per["nearest_demo_rmse_m"],
-                        "sample_spread_m": per["sample_spread_m"],
-                        "demo_spread_m": per["demo_spread_m"],
-                        "train_time_s": rep["train_time_s"],
+                        "train_rmse_m": per.train_rmse_m,
+                        "heldout_rmse_m": per.heldout_rmse_m,
+                        "nearest_demo_rmse_m": per.nearest_demo_rmse_m,
+                        "sample_spread_m": per.sample_spread_m,
+                        "demo_spread_m": per.demo_spread_m,
+                        "train_time_s": curves.train_time_s,
                     },
                 )
                 self.end(child)
-            self.log_artifacts(run, policy_dir, "policy")
+            self.log_artifacts(run, Path(result.policy_dir), "policy")
             for pfile in (paths.params_file(), paths.root() / "dvc.lock"):
                 if pfile.is_file():
                     self.log_artifact(run, pfile)
@@ -216,7 +212,9 @@ def model_id_of(dataset: str, model_dir: Path) -> str | None:
     return model_id(dataset, model_dir) if (Path(model_dir) / "policy.safetensors").is_file() else None
 
 
-def log_execution(table3: dict[str, Any], params: Params, models: Path, uri: str | None = None) -> list[str]:
+def log_execution(
+    table3: dict[str, Any], ep: ExecuteParams, models: Path, uri: str | None = None
+) -> list[str]:
     """The ``execute`` stage's MLflow record: one run per dataset (experiment ``hil-execute``) with
     ``execute.<location>.success_rate`` etc.; the same metrics are added to the training run of the
     executed policy (tag ``model_id``), so one row of the UI / ``hil compare`` holds both."""
@@ -236,7 +234,7 @@ def log_execution(table3: dict[str, Any], params: Params, models: Path, uri: str
             f"execute-{dataset}",
             {"dataset": dataset, "model_id": mid, "stage": "execute", "git_commit": git_commit()},
         )
-        tracker.log_params(run, flatten(params.execute, "execute."))
+        tracker.log_params(run, flatten(ep, "execute."))
         tracker.log_metrics(run, metrics)
         tracker.end(run)
         runs.append(str(run))

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from hil import __version__, paths
-from hil.config import DemoSet, Params
+from hil.config import DemoSet, DemosParams, Params
 
 REQUEST_SITE = "dtec-sim"
 REQUEST_DEMONSTRATOR = "sim-worker"
@@ -40,10 +40,17 @@ def task_dir(name: str) -> Path:
     return paths.data_dir() / "tasks" / name
 
 
-def dataset_override(name: str, location: tuple[float, float, float], tile: str, radius: float) -> str:
-    """A ``--set`` override declaring the task's dataset: every demo within ``radius`` m, any tile."""
-    loc = ", ".join(f"{v:.6g}" for v in location)
-    return f"assemble.datasets.{name}={{near: [{loc}], radius_m: {radius}, target: [{loc}], target_tile: {tile}}}"
+def task_params(params: Params, name: str, location: tuple[float, float, float], tile: str) -> Params:
+    """``params`` for one task's run: its dataset ``name`` declared (every demo of the lake within
+    ``lake.near_radius_m`` of the task, any tile, moved to the task's cell) and trained alone, its
+    sequencer learning from that dataset's own demos (the project's datasets are not assembled in
+    the task's directory)."""
+    from hil.config import DatasetSpec
+
+    spec = DatasetSpec(near=location, radius_m=params.lake.near_radius_m, target=location, target_tile=tile)
+    assemble = params.assemble.model_copy(update={"datasets": {**params.assemble.datasets, name: spec}})
+    train = params.train.model_copy(update={"sequencer_pool": [], "datasets": [name]})
+    return params.model_copy(update={"assemble": assemble, "train": train})
 
 
 @dataclass(frozen=True)
@@ -70,7 +77,7 @@ class Request:
 
 
 def record_request(
-    params: Params, location: tuple[float, float, float], tile: str, count: int, have: int, out_dir: Path
+    demos: DemosParams, location: tuple[float, float, float], tile: str, count: int, have: int, out_dir: Path
 ) -> Request:
     """Record ``count`` new demonstrations of the task with the simulated training environment.
 
@@ -85,13 +92,13 @@ def record_request(
     s = DemoSet(
         name=f"request-{digest[:10]}",
         location=location,
-        tile=tile,  # type: ignore[arg-type]
+        tile=tile,
         count=count,
         seed=seed,
         site=REQUEST_SITE,
         demonstrator=REQUEST_DEMONSTRATOR,
     )
-    bags = record_set(params, s, out_dir / s.name)
+    bags = record_set(demos, s, out_dir / s.name)
     return Request(
         request_id=digest[:16],
         task={"location": list(location), "tile": tile},
@@ -111,10 +118,10 @@ def find_knowledge(store: Any, content_hash: str, params_hash: str, code_hash: s
     ``train`` params (``hil.train.train_params_hash``) by the same model code
     (``hil.train.model_code_hash``), if any: after a change of the training params (``--set
     train.epochs=...``) or of the model code a task is trained again, not served the old knowledge.
-    Only complete knowledge counts (its manifest written, :func:`hil.skills.policy.stored_models`)."""
+    Only complete knowledge counts (its manifest written, :func:`hil.lake.knowledge.stored_models`)."""
     from hil.lake import get_json
+    from hil.lake.knowledge import stored_models
     from hil.lake.store import ObjectNotFound
-    from hil.skills.policy import stored_models
 
     for model_id in stored_models(store):
         try:

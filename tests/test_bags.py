@@ -24,7 +24,8 @@ from hil.capture.bags import (
     write_calibration_bag,
     write_demo_bag,
 )
-from hil.capture.demonstrator import Demonstration, simulate_calibration, simulate_demo
+from hil.capture.calibration_sim import simulate_calibration
+from hil.capture.demonstrator import Demonstration, simulate_demo
 from hil.config import TrackerNoise
 from hil.task import Task
 

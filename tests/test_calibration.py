@@ -25,7 +25,9 @@ from hil.calibration import (
     run_calibrate,
     write_artifact,
 )
-from hil.capture.demonstrator import T_world_dtec, room_seed_for, simulate_calibration, simulate_demo
+from hil.capture.calibration_sim import simulate_calibration
+from hil.capture.demonstrator import simulate_demo
+from hil.capture.tracker import T_world_dtec, room_seed_for
 from hil.config import CalibrateParams, DtecFrame, Params, TrackerNoise
 from hil.geometry import (
     axis_angle_to_quat,
@@ -266,7 +268,8 @@ def test_bag_round_trip_and_lake_copy(tmp_path: Path) -> None:
 
     store = LocalStore(tmp_path / "lake")
     out = tmp_path / "calibration" / "calibration.json"
-    summary = run_calibrate(Params(), [bag], ORIGINAL_LOCATION, out, store=store)
+    cfg = Params().calibrate
+    summary = run_calibrate(cfg, [bag], Task(ORIGINAL_LOCATION), out, store=store)
     art = load_calibration(out)
     assert summary["id"] == art["id"] and summary["lake"]["written"]
     assert get_json(store, f"calibrations/{art['id']}.json") == json.loads(out.read_text())
@@ -275,10 +278,15 @@ def test_bag_round_trip_and_lake_copy(tmp_path: Path) -> None:
     relabelled = readings_from_recording(rec, TASK)
     assert calibrate(relabelled, Params().calibrate, site="site-q")["id"] != art["id"]
     with pytest.raises(CalibrationError, match="recorded at site 'site-a', not 'site-b'"):
-        run_calibrate(Params(), [bag], ORIGINAL_LOCATION, tmp_path / "b.json", site="site-b")
+        run_calibrate(cfg, [bag], Task(ORIGINAL_LOCATION), tmp_path / "b.json", site="site-b")
     assert not (tmp_path / "b.json").exists()
     # Without --location the site's calibration location is used (site-a: its first set, d1's cell).
-    again = run_calibrate(Params(), [bag], None, tmp_path / "a.json")
+    from hil.calibration import bags_site, calibration_task
+
+    demos = Params().demos
+    cell = calibration_task(demos.calibration, demos.sets, bags_site([bag], None))
+    assert cell.location == ORIGINAL_LOCATION
+    again = run_calibrate(cfg, [bag], cell, tmp_path / "a.json")
     assert again["id"] == art["id"]
 
 
@@ -320,7 +328,7 @@ def test_wrong_location_is_named_and_leaves_the_old_artifact(tmp_path: Path) -> 
     out = tmp_path / "calibration.json"
     out.write_text('{"keep": "me"}')
     with pytest.raises(CalibrationError, match="wrong --location"):
-        run_calibrate(Params(), [bag], (3.5, 1.5, 2.0), out)
+        run_calibrate(Params().calibrate, [bag], Task((3.5, 1.5, 2.0)), out)
     assert out.read_text() == '{"keep": "me"}'
 
 
@@ -371,7 +379,7 @@ def test_calibrate_stage_writes_one_artifact_per_site(
     # The default sets: d1, d2 at site-a (2.95, 1.5, 2.0), d3 at site-b (3.5, 1.5, 2.0).
     small = ["--set", "demos.calibration.readings=60", "--params", str(_empty_params(tmp_path))]
     params = load_params(_empty_params(tmp_path), ["demos.calibration.readings=60"])
-    bags = record_calibrations(params, tmp_path / "incoming")
+    bags = record_calibrations(params.demos, tmp_path / "incoming")
     assert sorted(p.name for p in bags.values()) == ["site-a.bag", "site-b.bag"]
     metrics = tmp_path / "metrics.json"
     res = CliRunner().invoke(

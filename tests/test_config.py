@@ -17,8 +17,9 @@ NOT_OUTPUT_AFFECTING = {
     "lake.timeout_s",
     "lake.workers",
     "lake.cache_dir",
-    "execute.workers",
-    "train.workers",
+    "runtime.task_runner",
+    "runtime.workers",
+    "runtime.dask_address",
     "lake.min_demos",
     "lake.near_radius_m",
 }

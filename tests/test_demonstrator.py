@@ -7,22 +7,14 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from hil.capture import collision, motion, tracker
 from hil.capture import demonstrator as dm
-from hil.capture.demonstrator import (
-    ALL_PRIMITIVES,
-    PRIMITIVES,
-    Demonstration,
-    RoomDistortion,
-    T_world_dtec,
-    insert_margin,
-    passing_tilt_range,
-    plan_insert,
-    simulate_calibration,
-    simulate_demo,
-    simulate_set,
-)
+from hil.capture.calibration_sim import simulate_calibration
+from hil.capture.demonstrator import ALL_PRIMITIVES, PRIMITIVES, Demonstration, simulate_demo, simulate_set
+from hil.capture.motion import insert_margin, passing_tilt_range, plan_insert
+from hil.capture.tracker import RoomDistortion, T_world_dtec
 from hil.config import DtecFrame, TrackerNoise
-from hil.geometry import quat_angle, se3_inv, tilt_angle, transform_poses
+from hil.geometry import matrix_to_quat, quat_angle, se3_inv, tilt_angle, transform_poses
 from hil.task import FLANGE_THICKNESS, TILES, WEB_HEIGHT, Task, tile_corners, tile_hits_grid
 
 LOC = (2.95, 1.5, 2.0)
@@ -34,10 +26,10 @@ def _demo(tile: str = "2x2", seed: int = 0, **kw: object) -> Demonstration:
     return simulate_demo(Task(LOC, tile, n_cells=int(kw.pop("n_cells", 1))), seed, time_scale=FAST, **kw)  # type: ignore[arg-type]
 
 
-def _slide(plan: dm.InsertPlan, T_world_cell: np.ndarray, n: int) -> np.ndarray:
+def _slide(plan: motion.InsertPlan, T_world_cell: np.ndarray, n: int) -> np.ndarray:
     """World poses ``(n, 7)`` along the plan's in-plane insert."""
     c = plan.c_start + np.linspace(0, 1, n)[:, None] * (plan.c_end - plan.c_start)
-    q = np.broadcast_to(dm.matrix_to_quat(plan.R_tilt), (n, 4))
+    q = np.broadcast_to(matrix_to_quat(plan.R_tilt), (n, 4))
     return transform_poses(T_world_cell, np.hstack([c, q]))
 
 
@@ -121,7 +113,7 @@ def test_collision_signal_matches_the_grid_checker() -> None:
     d = _demo("2x2", 5, poor=True)
     labels = d.primitive_labels()
     for k in np.flatnonzero(labels == "insert"):
-        assert d.collision[k] == tile_hits_grid(d.pose_world[k], d.task, inflate=dm.COLLIDER_INFLATE_M)
+        assert d.collision[k] == tile_hits_grid(d.pose_world[k], d.task, inflate=collision.COLLIDER_INFLATE_M)
 
 
 def test_seeded_determinism() -> None:
@@ -161,13 +153,13 @@ def test_multi_cell_task_repeats_the_sequence_per_cell() -> None:
 
 def test_recorded_pose_is_the_ros_mapped_dtec_frame(monkeypatch: pytest.MonkeyPatch) -> None:
     calls: list[int] = []
-    real: Callable[..., np.ndarray] = dm.unity_to_ros_pose
+    real: Callable[..., np.ndarray] = tracker.unity_to_ros_pose
 
     def spy(pose: np.ndarray) -> np.ndarray:
         calls.append(len(pose))
         return real(pose)
 
-    monkeypatch.setattr(dm, "unity_to_ros_pose", spy)
+    monkeypatch.setattr(tracker, "unity_to_ros_pose", spy)
     dtec = DtecFrame(origin=(1.2, -0.4, 0.1), yaw_deg=30.0)
     quiet = _demo("2x2", 2, noise=QUIET, dtec=dtec)
     assert calls == [len(quiet.t)]  # every sample went through ROS#'s Unity->ROS mapping
@@ -229,13 +221,13 @@ def test_site_selects_the_room_by_default() -> None:
     noise = TrackerNoise(jitter_m=0.0, jitter_rad=0.0, glitch_rate=0.0, dropout_rate=0.0)
     a = simulate_calibration(task, readings=10, seed=1, noise=noise, outlier_rate=0.0, site="site-q")
     b = simulate_calibration(
-        task, readings=10, seed=1, noise=noise, outlier_rate=0.0, room_seed=dm.room_seed_for("site-q")
+        task, readings=10, seed=1, noise=noise, outlier_rate=0.0, room_seed=tracker.room_seed_for("site-q")
     )
     c = simulate_calibration(task, readings=10, seed=1, noise=noise, outlier_rate=0.0, site="site-r")
     np.testing.assert_array_equal(a.pose_dtec, b.pose_dtec)
     assert np.max(np.abs(a.pose_dtec[:, :3] - c.pose_dtec[:, :3])) > 1e-4
     d = _demo("2x2", 0, site="site-q")
-    assert d.meta["room_seed"] == a.meta["room_seed"] == dm.room_seed_for("site-q")
+    assert d.meta["room_seed"] == a.meta["room_seed"] == tracker.room_seed_for("site-q")
 
 
 def test_calibration_recording_layout() -> None:
@@ -264,15 +256,15 @@ def test_insert_geometry_margin_agrees_with_the_collision_checker() -> None:
         lo, hi = passing_tilt_range(spec)
         assert insert_margin(spec, lo) > 0.01 and insert_margin(spec, np.deg2rad(10)) < 0
         # Either side of the analytic boundary (+-4 mm of margin) the exact SAT checker agrees.
-        edge_ok, edge_bad = dm._solve_tilt(spec, 0.004), dm._solve_tilt(spec, -0.004)
+        edge_ok, edge_bad = motion._solve_tilt(spec, 0.004), motion._solve_tilt(spec, -0.004)
         for tilt, should_hit in ((lo, False), (hi, False), (edge_ok, False), (edge_bad, True)):
             plan = plan_insert(spec, tilt, np.pi / 4)
-            hits = dm.collision_signal(_slide(plan, T, 60), np.full(60, "insert"), task)
+            hits = collision.collision_signal(_slide(plan, T, 60), np.full(60, "insert"), task)
             assert hits.any() == should_hit, (name, np.rad2deg(tilt))
         # The slide starts below the flanges and ends with the lowest edge >= 2 cm over the web tops.
         plan = plan_insert(spec, lo, -np.pi / 4, lead=-1)
-        zs = tile_corners(np.r_[plan.c_start, dm.matrix_to_quat(plan.R_tilt)], spec)[:, 2]
-        ze = tile_corners(np.r_[plan.c_end, dm.matrix_to_quat(plan.R_tilt)], spec)[:, 2]
+        zs = tile_corners(np.r_[plan.c_start, matrix_to_quat(plan.R_tilt)], spec)[:, 2]
+        ze = tile_corners(np.r_[plan.c_end, matrix_to_quat(plan.R_tilt)], spec)[:, 2]
         assert zs.max() < -FLANGE_THICKNESS and ze.min() > WEB_HEIGHT + 0.02
 
 
@@ -284,7 +276,7 @@ def test_grid_aligned_tilt_cannot_pass_a_2x2_tile() -> None:
         plan = plan_insert(spec, tilt, 0.0)  # yaw 0: the edge axis is along the grid
         poses = _slide(plan, task.T_world_cell(0), 80)
         # Un-inflated tile ("lower" uses no inflation): even the bare tile cannot pass.
-        assert dm.collision_signal(poses, np.full(80, "lower"), task).any()
+        assert collision.collision_signal(poses, np.full(80, "lower"), task).any()
 
 
 def test_simulate_set_counts_seeds_and_flags() -> None:

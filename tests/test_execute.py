@@ -12,12 +12,17 @@ import pytest
 
 from hil.config import Params, load_params
 from hil.geometry import quat_to_matrix
-from hil.robot import execute as ex
+from hil.robot.clearance import clear_grid, transit_clearance
+from hil.robot.execute import EXECUTION_FILE, execute_run, replay_admissible
+from hil.robot.object_path import ObjectPath, final_approach, offset_after_pickup, retarget_start
+from hil.robot.planning import _turned_starts, cached_kinematics, plan_path
 from hil.robot.sim import FAILURE_REASONS
+from hil.robot.sources import replay_source
+from hil.robot.trials import TrialRecord, summarize, trial_specs, wilson_interval
 from hil.task import ORIGINAL_LOCATION, Task
 
 
-def _path(n: int = 50) -> ex.ObjectPath:
+def _path(n: int = 50) -> ObjectPath:
     t = np.linspace(0, 5, n)
     pose = np.zeros((n, 7))
     pose[:, 0] = np.linspace(2.6, 3.25, n)
@@ -25,13 +30,13 @@ def _path(n: int = 50) -> ex.ObjectPath:
     pose[:, 2] = np.linspace(1.9, 2.1, n)
     pose[:, 6] = 1.0
     prim = np.array(["lift"] * 10 + ["transport"] * 15 + ["tilt"] * 10 + ["insert"] * 10 + ["lower"] * 5)
-    return ex.ObjectPath(t, pose, prim)
+    return ObjectPath(t, pose, prim)
 
 
 def test_wilson_interval_known_values() -> None:
-    lo, hi = ex.wilson_interval(4, 5)
+    lo, hi = wilson_interval(4, 5)
     assert lo == pytest.approx(0.3755, abs=1e-3) and hi == pytest.approx(0.9638, abs=1e-3)
-    assert ex.wilson_interval(0, 5)[0] == 0.0 and ex.wilson_interval(5, 5)[1] == 1.0
+    assert wilson_interval(0, 5)[0] == 0.0 and wilson_interval(5, 5)[1] == 1.0
 
 
 def test_retarget_start_moves_pickup_and_keeps_the_grid_part() -> None:
@@ -40,7 +45,7 @@ def test_retarget_start_moves_pickup_and_keeps_the_grid_part() -> None:
     start[:2] += [0.01, -0.02]
     yaw = math.radians(2.0)
     start[3:7] = [0, 0, math.sin(yaw / 2), math.cos(yaw / 2)]
-    out = ex.retarget_start(path, start)
+    out = retarget_start(path, start)
     assert np.allclose(out.pose_world[0], start, atol=1e-12)
     i = path.first("tilt")
     assert i is not None
@@ -52,7 +57,7 @@ def test_retarget_start_moves_pickup_and_keeps_the_grid_part() -> None:
 def test_calibration_offset_fades_in_after_pickup() -> None:
     path = _path()
     d = np.array([0.0005, -0.0003, 0.0002])
-    out = ex.offset_after_pickup(path, d)
+    out = offset_after_pickup(path, d)
     assert np.allclose(out.pose_world[0, :3], path.pose_world[0, :3])
     assert np.allclose(out.pose_world[-1, :3] - path.pose_world[-1, :3], d)
 
@@ -67,8 +72,8 @@ def test_final_approach_makes_the_last_of_the_descent_vertical_at_the_end_pose()
     pose[40:, 2] = 2.008
     yaw = np.radians(np.linspace(0.3, 0.0, n))  # and turning 0.3 deg
     pose[:, 5], pose[:, 6] = np.sin(yaw / 2), np.cos(yaw / 2)
-    path = ex.ObjectPath(t, pose, np.array(["level"] * 10 + ["lower"] * 30 + ["release"] * 20))
-    out = ex.final_approach(path, 0.05)
+    path = ObjectPath(t, pose, np.array(["level"] * 10 + ["lower"] * 30 + ["release"] * 20))
+    out = final_approach(path, 0.05)
     low = np.flatnonzero(out.pose_world[:, 2] - out.pose_world[-1, 2] <= 0.05)
     assert np.allclose(out.pose_world[low, :2], pose[-1, :2], atol=1e-12)  # vertical ...
     assert np.allclose(out.pose_world[low, 3:7], pose[-1, 3:7], atol=1e-9)  # ... at the end pose
@@ -77,43 +82,46 @@ def test_final_approach_makes_the_last_of_the_descent_vertical_at_the_end_pose()
     high = np.flatnonzero(out.pose_world[:, 2] - out.pose_world[-1, 2] >= 0.1)
     assert np.array_equal(out.pose_world[high], pose[high])  # 2 h above the end: untouched
     assert np.all(np.abs(np.diff(out.pose_world[:, 0])) <= 0.006 / 4)  # the alignment is gradual
-    assert ex.final_approach(path, 0.0) is path
+    assert final_approach(path, 0.0) is path
 
 
 def test_object_path_validates_shapes() -> None:
     with pytest.raises(ValueError, match="do not agree"):
-        ex.ObjectPath(np.arange(3.0), np.zeros((4, 7)), np.array(["a"] * 3))
+        ObjectPath(np.arange(3.0), np.zeros((4, 7)), np.array(["a"] * 3))
     with pytest.raises(ValueError, match="strictly increasing"):
-        ex.ObjectPath(np.zeros(3), np.zeros((3, 7)), np.array(["a"] * 3))
+        ObjectPath(np.zeros(3), np.zeros((3, 7)), np.array(["a"] * 3))
 
 
 def test_summarize_counts_reasons() -> None:
     recs = [
-        ex.TrialRecord(trial=0, seed=1, success=True, reason=None, placement_error_m=0.001),
-        ex.TrialRecord(trial=1, seed=2, success=False, reason="misplaced", placement_error_m=0.008),
-        ex.TrialRecord(trial=2, seed=3, success=False, reason="unreachable"),
+        TrialRecord(trial=0, seed=1, success=True, reason=None, placement_error_m=0.001),
+        TrialRecord(trial=1, seed=2, success=False, reason="misplaced", placement_error_m=0.008),
+        TrialRecord(trial=2, seed=3, success=False, reason="unreachable"),
     ]
-    s = ex.summarize(recs)
-    assert s["success_rate"] == pytest.approx(1 / 3)
-    assert s["failures"]["misplaced"] == 1 and s["failures"]["unreachable"] == 1
-    assert s["placement_error_m"] == {"median": pytest.approx(0.0045), "max": pytest.approx(0.008)}
-    assert set(s["failures"]) == set(FAILURE_REASONS)
+    s = summarize(recs)
+    assert s.success_rate == pytest.approx(1 / 3)
+    assert s.failures["misplaced"] == 1 and s.failures["unreachable"] == 1
+    assert s.placement_error_m == {"median": pytest.approx(0.0045), "max": pytest.approx(0.008)}
+    assert set(s.failures) == set(FAILURE_REASONS)
+    assert "wall_s" not in s.to_json(run_facts=False) and "wall_s_per_trial" in s.to_json()
 
 
 def test_execute_run_writes_execution_json(tmp_path: Path) -> None:
-    params = load_params(None, ["execute.workers=1"])
+    params = load_params(None, ["runtime.workers=1"])
     task = Task(location=ORIGINAL_LOCATION)
-    make = ex.replay_source(params, task, "sim:1")
-    summary = ex.execute_run(params, task, make, tmp_path, trials=2, seed=5, source={"kind": "replay"})
-    doc = json.loads((tmp_path / ex.EXECUTION_FILE).read_text())
+    make = replay_source(params.execute, task, "sim:1")
+    summary = execute_run(
+        params.execute, params.trajectory, task, make, tmp_path, trials=2, seed=5, source={"kind": "replay"}
+    )
+    doc = json.loads((tmp_path / EXECUTION_FILE).read_text())
     assert doc["trials"] == 2 and len(doc["records"]) == 2
-    assert summary["success_rate"] == doc["success_rate"]
+    assert summary.success_rate == doc["success_rate"]
     assert sum(doc["failures"].values()) + doc["successes"] == 2
     for r in doc["records"]:
         assert r["success"] == (r["reason"] is None)
         assert r["reason"] is None or r["reason"] in FAILURE_REASONS
     # Different trials draw different pick-up poses.
-    specs = ex.trial_specs(params, task, make, 2, 5)
+    specs = trial_specs(params.execute, params.trajectory, task, make, 2, 5)
     assert not np.allclose(specs[0].pickup_pose, specs[1].pickup_pose)
 
 
@@ -122,31 +130,31 @@ def test_replay_admissible_accepts_a_reachable_lowering(tmp_path: Path) -> None:
     target = task.target_pose(0)
     poses = np.repeat(target[None], 10, axis=0)
     poses[:, 2] += np.linspace(0.06, 0.0, 10)
-    assert ex.replay_admissible(poses, task, Params()) is True
+    assert replay_admissible(poses, task, Params().execute) is True
     with pytest.raises(ValueError, match=r"\(n >= 2, 7\)"):
-        ex.replay_admissible(np.zeros((3, 6)), task)
+        replay_admissible(np.zeros((3, 6)), task)
 
 
-def _swing_path(kin: object, q_a: np.ndarray, dq: np.ndarray, n: int = 3) -> ex.ObjectPath:
+def _swing_path(kin: object, q_a: np.ndarray, dq: np.ndarray, n: int = 3) -> ObjectPath:
     """TCP poses along a joint-space motion from ``q_a`` by ``dq``, sampled at only ``n`` waypoints."""
     from hil.geometry import matrix_to_quat
 
     qs = np.linspace(q_a, q_a + dq, n)
     T = [kin.fk(q) for q in qs]  # type: ignore[attr-defined]
     poses = np.array([[*t[:3, 3], *matrix_to_quat(t[:3, :3])] for t in T])
-    return ex.ObjectPath(np.arange(n) * 0.05, poses, np.array(["level"] * n))
+    return ObjectPath(np.arange(n) * 0.05, poses, np.array(["level"] * n))
 
 
 def test_a_fast_wrist_swing_near_the_singularity_is_planned_not_called_a_branch_jump() -> None:
     """Near A5 = 0, A4 and A6 turn 50 deg against each other while the tool moves 2 cm: sampled
     coarsely that is a 25 deg step per waypoint (more than max_jump_deg) but a continuous motion."""
     params = Params()
-    kin = ex._kinematics(params)
+    kin = cached_kinematics(params.execute.robot)
     q_a = np.radians([-95.0, -10.0, -90.0, -60.0, -3.0, 20.0])
     path = _swing_path(kin, q_a, np.radians([0, 0, 0, 50.0, 0, -50.0]))
     raw = kin.ik_path(path.pose_world, q_a, max_jump_rad=math.radians(params.execute.robot.max_jump_deg))
     assert raw.jumps, "the coarse path should step further than max_jump_deg"
-    plan = ex.plan_path(kin, path, params.execute, np.random.default_rng(0))
+    plan = plan_path(kin, path, params.execute, np.random.default_rng(0))
     assert plan.reason is None, plan.detail
     assert plan.jumps == 0
     steps = np.abs(np.diff(plan.q, axis=0)).max(axis=1)
@@ -159,9 +167,9 @@ def test_a_fast_wrist_swing_near_the_singularity_is_planned_not_called_a_branch_
 
 def test_flipped_wrist_and_turned_starts_reach_the_same_pose() -> None:
     params = Params()
-    kin = ex._kinematics(params)
+    kin = cached_kinematics(params.execute.robot)
     q0 = np.radians([-95.0, -10.0, -90.0, 100.0, -30.0, 20.0])
-    alts = ex._turned_starts(kin, q0, params.execute.robot.wrist_joint)
+    alts = _turned_starts(kin, q0, params.execute.robot.wrist_joint)
     assert alts, "a KR120 start has other joint solutions of the same pose"
     flipped = [q for q in alts if np.sign(q[4]) != np.sign(q0[4])]
     assert flipped
@@ -179,42 +187,48 @@ def test_clear_grid_pushes_a_touching_path_clear_and_leaves_the_rest() -> None:
     pose[:, :3] = [c[0] + 0.25, c[1], c[2] - 0.04]  # under a T-bar, level
     pose[:, 6] = 1.0
     prim = np.array(["transport"] * 5 + ["insert"] * 30 + ["lower"] * 20)
-    far = ex.ObjectPath(np.arange(n) * 0.05, pose, prim)
-    gap = ex.transit_clearance(far, task, params, every=1)
+    far = ObjectPath(np.arange(n) * 0.05, pose, prim)
+    gap = transit_clearance(far, task, params.execute.robot, every=1)
     assert 0.01 < gap < 0.05
     pose_touch = pose.copy()
     pose_touch[5:35, 2] += gap + 0.001  # the insert part goes 1 mm into the flange
-    path = ex.ObjectPath(far.t, pose_touch, prim)
-    assert ex.transit_clearance(path, task, params, every=1) == pytest.approx(-0.001, abs=2e-4)
-    out, info = ex.clear_grid(path, task, params, margin_m=0.003)
+    path = ObjectPath(far.t, pose_touch, prim)
+    assert transit_clearance(path, task, params.execute.robot, every=1) == pytest.approx(-0.001, abs=2e-4)
+    out, info = clear_grid(path, task, params.execute.robot, margin_m=0.003)
     assert info["before_m"] == pytest.approx(-0.001, abs=2e-4)
     assert info["after_m"] >= 0.003 - 2e-4
-    assert ex.transit_clearance(out, task, params, every=1) >= 0.003 - 2e-4
+    assert transit_clearance(out, task, params.execute.robot, every=1) >= 0.003 - 2e-4
     assert 0.003 < info["max_shift_m"] < 0.01
     # The push fades out within 3 sigma (0.45 s) into lower: its end, the placement, is untouched.
     assert np.array_equal(out.pose_world[45:], path.pose_world[45:])
     assert np.array_equal(out.pose_world[:, 3:], path.pose_world[:, 3:])  # translation only
     # Far from the grid nothing moves; margin 0 turns it off.
-    same, info = ex.clear_grid(far, task, params, margin_m=0.003)
+    same, info = clear_grid(far, task, params.execute.robot, margin_m=0.003)
     assert np.array_equal(same.pose_world, far.pose_world) and info["max_shift_m"] == 0.0
-    off, _ = ex.clear_grid(path, task, params, margin_m=0.0)
+    off, _ = clear_grid(path, task, params.execute.robot, margin_m=0.0)
     assert np.array_equal(off.pose_world, path.pose_world)
 
 
 @pytest.mark.flow
-def test_execute_flow_single_task(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_execute_task_flow_replays_only_when_asked(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
     monkeypatch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    from flows.execute import execute_flow
+    from flows.execute import execute_flow, execute_task_flow
 
     out = tmp_path / "run"
-    summary = execute_flow(
-        overrides=["execute.workers=1"],
-        demo="sim:2",
+    summary = execute_task_flow(
         location=list(ORIGINAL_LOCATION),
-        trials=1,
         out=str(out),
+        replay="sim:2",
+        trials=1,
+        overrides=["runtime.workers=1"],
     )
+    # The Table-3 stage never falls back to a replay: a dataset without a model is an error naming it.
+    with pytest.raises(FileNotFoundError, match=r"nowhere/D1: no trained model"):
+        execute_flow(
+            models=str(tmp_path / "nowhere"), out=str(tmp_path / "eval"), overrides=["runtime.workers=1"]
+        )
+    assert not (tmp_path / "eval").exists()
     assert summary["trials"] == 1
-    assert (out / ex.EXECUTION_FILE).exists()
-    assert os.path.getsize(out / ex.EXECUTION_FILE) > 100
+    assert (out / EXECUTION_FILE).exists()
+    assert os.path.getsize(out / EXECUTION_FILE) > 100

@@ -18,7 +18,8 @@ from hil.calibration import (
     readings_from_recording,
     write_artifact,
 )
-from hil.capture.demonstrator import Demonstration, simulate_calibration, simulate_demo
+from hil.capture.calibration_sim import simulate_calibration
+from hil.capture.demonstrator import Demonstration, simulate_demo
 from hil.capture.record import calibration_seed
 from hil.config import Params, params_from_dict
 from hil.federated import (

@@ -1,4 +1,4 @@
-"""Ingest: bag -> canonical trajectory table + quality report (hil/ingest.py, hil/cli/ingest.py).
+"""Ingest: bag -> canonical trajectory table + quality report (hil/ingest/, hil/cli/ingest.py).
 
 Synthetic bags are written here directly with the rosbags writers, so every expectation (values,
 labels, counts) is known exactly; the shared real bags check conformance with bags we did not write.

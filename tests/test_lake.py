@@ -395,7 +395,8 @@ def test_s3_metadata_cache_is_keyed_by_etag(
 def test_simulated_demo_and_calibration_bags(store: ObjectStore, tmp_path: Path) -> None:
     """Bags from the project's own writer (hil.capture.bags) carry provenance the catalog picks up."""
     from hil.capture.bags import write_calibration_bag, write_demo_bag
-    from hil.capture.demonstrator import simulate_calibration, simulate_demo
+    from hil.capture.calibration_sim import simulate_calibration
+    from hil.capture.demonstrator import simulate_demo
     from hil.task import Task
 
     task = Task(location=(3.5, 1.5, 2.0), tile="2x2")
@@ -672,7 +673,7 @@ def test_real_bags_roundtrip(real_bags: Path, tmp_path: Path) -> None:
     # The cheap start-time readers agree with rosbags' full reader (multi-chunk ROS1 and ROS2 dir).
     from rosbags.highlevel import AnyReader
 
-    from hil.lake.catalog import _bag_start_ns
+    from hil.lake.push import _bag_start_ns
 
     for p, kind in [
         (real_bags / "evo_pose_bags" / "ROS_example.bag", "ros1"),

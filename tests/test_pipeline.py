@@ -53,7 +53,8 @@ TINY = {
         "calibration": {"readings": 200},
     },
     "train": {"epochs": 30, "gru_epochs": 30, "folds": 2, "datasets": ["D1", "D3"]},
-    "execute": {"trials": 2, "workers": 1, "datasets": ["D3"]},
+    "execute": {"trials": 2, "datasets": ["D3"]},
+    "runtime": {"workers": 1},
 }
 
 
@@ -154,6 +155,24 @@ def test_dvc_repro_then_nothing_to_do_then_an_experiment(
     outs = _lock_outs(tmp_path)
     run([str(BIN / "dvc"), "repro", "--force"], tmp_path, env)
     assert _lock_outs(tmp_path) == outs
+    # A change names exactly the stages that must re-run: the model code reruns train and execute,
+    # a robot param execute alone (the project copy's code is ours to edit).
+    for edit, expected in (
+        (("hil/skills/strategies.py", "\n# a one-line change\n"), {"train", "execute"}),
+        (("hil/skills/baselines.py", "\n# a one-line change\n"), {"train", "execute"}),
+        (("params.yaml", None), {"execute"}),
+    ):
+        target = tmp_path / edit[0]
+        before = target.read_text()
+        if edit[1] is None:
+            doc = yaml.safe_load(before)
+            doc["execute"]["robot"]["max_jump_deg"] = 14.0
+            target.write_text(yaml.safe_dump(doc, sort_keys=False))
+        else:
+            target.write_text(before + edit[1])
+        assert _stale_stages(tmp_path, env) == expected, edit
+        target.write_text(before)
+    assert _stale_stages(tmp_path, env) == set()
 
     # The lake snapshot goes to an S3 remote and comes back, byte for byte.
     dvc = str(BIN / "dvc")
@@ -226,6 +245,12 @@ def test_task_workflow_requests_demos_then_reuses_the_lake(tmp_path: Path) -> No
     unc = third["uncertainty_m"]
     assert {"transport", "insert", "lower"} <= set(unc) and all(v >= 0 for v in unc.values())
     assert "Rollout of the task-2x2-3500-1500-2000 policy at task" in report.read_text()
+
+
+def _stale_stages(root: Path, env: dict[str, str]) -> set[str]:
+    """The stages ``dvc status`` names (each listed as ``<stage>:`` at the start of a line)."""
+    out = run([str(BIN / "dvc"), "status"], root, env).stdout
+    return {ln[:-1] for ln in out.splitlines() if ln.endswith(":") and not ln.startswith((" ", "\t"))}
 
 
 def _lock_outs(root: Path) -> dict[str, str]:

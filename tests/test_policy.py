@@ -27,21 +27,21 @@ def stand_pose() -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def policy(tmp_path_factory: pytest.TempPathFactory) -> HILPolicy:
-    from hil.train import load_dataset, train_policy
+    from hil.train import fit_policy, load_dataset
 
     d = write_dataset(tmp_path_factory.mktemp("ds") / "D1", small_tasks(), seed=1, n_steps=12)
-    return train_policy(load_dataset(d), TP)[0]
+    return fit_policy(load_dataset(d), TP)
 
 
 @pytest.fixture(scope="module")
 def multi_policy(tmp_path_factory: pytest.TempPathFactory) -> HILPolicy:
-    from hil.train import load_dataset, train_policy
+    from hil.train import fit_policy, load_dataset
 
     tasks = [Task(ORIGINAL, "2x2", n_cells=n) for n in (1, 2, 3, 2, 1)] + [
         Task(NEW, "2x2", n_cells=n) for n in (2, 3, 1)
     ]
     d = write_dataset(tmp_path_factory.mktemp("ds") / "D1", tasks, seed=2, n_steps=12)
-    return train_policy(load_dataset(d), TP.model_copy(update={"gru_epochs": 300}))[0]
+    return fit_policy(load_dataset(d), TP.model_copy(update={"gru_epochs": 300}))
 
 
 def test_rollout_on_a_new_cell_ends_at_its_target(policy: HILPolicy) -> None:
@@ -201,24 +201,27 @@ def test_a_trials_further_draws_are_rolled_out_where_needed_and_as_up_front(
     """A policy trial carries only its first sample; draw k, rolled out by the worker when the ones
     before it are rejected, is the path drawing every sample up front gives."""
     from hil.config import load_params
-    from hil.robot import execute as ex
+    from hil.robot.object_path import ObjectPath
+    from hil.robot.sources import policy_source
+    from hil.robot.trials import trial_specs
 
     policy.save(tmp_path / "pol")
-    params = load_params(None, ["execute.draws=3", "execute.workers=1"])
+    params = load_params(None, ["execute.draws=3", "runtime.workers=1"])
+    ep, tp = params.execute, params.trajectory
     task = Task(ORIGINAL, "2x2")
-    lazy = ex.policy_source(tmp_path / "pol", params)(task)
+    lazy = policy_source(tmp_path / "pol", ep, tp)(task)
 
-    def eager(pickup: np.ndarray, seed: int) -> ex.ObjectPath:
+    def eager(pickup: np.ndarray, seed: int) -> ObjectPath:
         return lazy(pickup, seed)
 
     eager.samples = True  # type: ignore[attr-defined]
-    a, b = ex.trial_specs(params, task, lazy, 2, 4)[1], ex.trial_specs(params, task, eager, 2, 4)[1]
+    a, b = trial_specs(ep, tp, task, lazy, 2, 4)[1], trial_specs(ep, tp, task, eager, 2, 4)[1]
     assert a.redraws == [] and a.more_draws == 2 and a.redraw is not None
     assert b.more_draws == 0 and len(b.redraws) == 2
     np.testing.assert_array_equal(a.path_pose, b.path_pose)
     calib = np.asarray(a.calibration_offset)
     for k, (t, pose, prim) in enumerate(b.redraws, start=1):
-        path = a.redraw.path(task, a.pickup_pose, a.seed, k, calib, params)
+        path = a.redraw.path(task, a.pickup_pose, a.seed, k, calib, ep, tp)
         np.testing.assert_array_equal(path.pose_world, pose)
         np.testing.assert_array_equal(path.t, t)
         assert list(path.primitive) == prim

@@ -12,9 +12,11 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
+from hil.components import CodecConfig, VAEConfig  # noqa: E402
 from hil.skills import MODELS, ReactiveSkill, TrajectoryCodec, position_rmse  # noqa: E402
+from hil.skills.codec import SLOPE_MAX, mirror_signs  # noqa: E402
 from hil.skills.policy import MIRROR_DIMS, QUAT_SLICE, START_COLS, primitive_context  # noqa: E402
-from hil.skills.reactive import RIDGE_GRID, SLOPE_MAX, mirror_signs, ridge_fit  # noqa: E402
+from hil.skills.trend import RIDGE_GRID, ridge_fit  # noqa: E402
 
 N_STEPS = 16
 POSE = {"start_cols": START_COLS, "quat_slice": QUAT_SLICE}
@@ -62,10 +64,10 @@ def test_mirrored_corner_never_demonstrated_is_predicted() -> None:
     train = [(1, 1), (1, -1), (-1, 1)] * 3
     x, c = insert_demos(train, rng)
     xt, ct = insert_demos([(-1, -1), (-1, -1)], rng)
-    m = ReactiveSkill.fit(x, c, seed=0, mirror_dims=MIRROR_DIMS, **POSE, **FAST)
+    m = ReactiveSkill.fit(x, c, VAEConfig(**FAST), codec=CodecConfig(**POSE, mirror_dims=MIRROR_DIMS), seed=0)
     assert m.codec.mirror == [0, 1]
     err = position_rmse(m.generate(ct), xt)
-    plain = ReactiveSkill.fit(x, c, seed=0, **POSE, **FAST, ridge=1e6)
+    plain = ReactiveSkill.fit(x, c, VAEConfig(**FAST, ridge=1e6), codec=CodecConfig(**POSE), seed=0)
     plain.codec = TrajectoryCodec.fit(x, c, **POSE, anchor="start")
     plain_err = position_rmse(plain.codec.decode(np.zeros((2, N_STEPS, 7)), ct), xt)
     assert err < 0.01 < 0.1 < plain_err, (err, plain_err)
@@ -81,11 +83,13 @@ def test_start_on_a_side_no_demo_took_is_read_by_symmetry() -> None:
     rng = np.random.default_rng(5)
     x, c = insert_demos([(1, 1), (-1, 1)] * 3, rng)
     xt, ct = insert_demos([(1, -1), (-1, -1)], rng)
-    m = ReactiveSkill.fit(x, c, seed=0, mirror_dims=MIRROR_DIMS, **POSE, **FAST)
+    m = ReactiveSkill.fit(x, c, VAEConfig(**FAST), codec=CodecConfig(**POSE, mirror_dims=MIRROR_DIMS), seed=0)
     assert 1 in m.codec.mirror
     assert position_rmse(m.generate(ct), xt) < 0.01
     # The same when every demo starts at y < 0 and the new start is at y > 0.
-    m = ReactiveSkill.fit(xt, ct, seed=0, mirror_dims=MIRROR_DIMS, **POSE, **FAST)
+    m = ReactiveSkill.fit(
+        xt, ct, VAEConfig(**FAST), codec=CodecConfig(**POSE, mirror_dims=MIRROR_DIMS), seed=0
+    )
     assert 1 in m.codec.mirror
     assert position_rmse(m.generate(c), x) < 0.01
 
@@ -106,11 +110,11 @@ def test_trend_is_followed_only_as_far_as_the_training_contexts_reach(kind: str,
     x = ((c1 + c2) / 2 + 10.0 * (c2 - c1))[:, None, None] * ramp * np.ones((1, 1, 3))
     x = x + 0.01 * rng.standard_normal((n, s, 3))
     far = np.array([[1.0, 0.0], [0.0, 1.0]])
-    m = MODELS[kind].fit(x, c, seed=0, **(FAST if kind == "vae" else {}))
+    m = MODELS[kind].fit(x, c, MODELS[kind].config_class(**(FAST if kind == "vae" else {})), seed=0)
     gated = m.generate(far)
     assert np.abs(gated).max() <= np.abs(x).max()
     if kind == "vae":
-        plain = ReactiveSkill(m.codec, m.net, m.config, m.trend, gate=None)
+        plain = ReactiveSkill(m.codec, m.net, m.config, m.fitted, m.trend, gate=None)
         assert np.abs(plain.generate(far)).max() > 5 * np.abs(x).max()
         np.testing.assert_array_equal(plain.generate(c), m.generate(c))
     m.save(tmp_path / kind)
@@ -135,17 +139,24 @@ def test_groups_share_a_mean_unless_they_differ() -> None:
     far = np.array([[0.3, 0, 0], [-0.3, 0, 0], [0, 0.3, 0]])
     apart = demos(far[groups], n)
     for x, kept in ((same, False), (apart, True)):
-        m = ReactiveSkill.fit(x, onehot, seed=0, free_cols=(0, 1, 2), **FAST)
-        f = m.config["group_factors"]
+        m = ReactiveSkill.fit(x, onehot, VAEConfig(**FAST), seed=0, free_cols=(0, 1, 2))
+        f = m.fitted["group_factors"]
         assert (min(f) > 0.9) if kept else (max(f[1:]) < 0.5), f
     # The same positions, but the tile turns one way or the other by group: the groups differ.
     yaw = np.array([0.6, -0.6, 0.0])[groups][:, None] * ramp[..., 0] + 0.01 * rng.standard_normal((n, s))
     turning = np.concatenate([same, _yaw_quat(yaw)], axis=2)
-    m = ReactiveSkill.fit(turning, onehot, seed=0, free_cols=(0, 1, 2), quat_slice=QUAT_SLICE, **FAST)
-    assert min(m.config["group_factors"]) > 0.9, m.config["group_factors"]
+    m = ReactiveSkill.fit(
+        turning,
+        onehot,
+        VAEConfig(**FAST),
+        codec=CodecConfig(quat_slice=QUAT_SLICE),
+        seed=0,
+        free_cols=(0, 1, 2),
+    )
+    assert min(m.fitted["group_factors"]) > 0.9, m.fitted["group_factors"]
     truth = 0.3 * ramp[0] * np.ones((1, 3))  # the noise-free move of every group
-    m = ReactiveSkill.fit(same, onehot, seed=0, free_cols=(0, 1, 2), **FAST)
-    own = ReactiveSkill.fit(same, onehot, seed=0, free_cols=(0, 1, 2), pool=False, **FAST)
+    m = ReactiveSkill.fit(same, onehot, VAEConfig(**FAST), seed=0, free_cols=(0, 1, 2))
+    own = ReactiveSkill.fit(same, onehot, VAEConfig(**FAST, pool=False), seed=0, free_cols=(0, 1, 2))
     small = np.eye(3)[[1, 2]]
     assert position_rmse(m.generate(small), truth[None]) < position_rmse(own.generate(small), truth[None])
 
@@ -158,7 +169,9 @@ def test_far_context_gives_bounded_trajectory_ending_at_the_cell(kind: str) -> N
     rng = np.random.default_rng(0)
     x, c = lower_demos(10, rng)
     kw = {"epochs": 20, "n_components": 2} if kind == "gmr" else FAST if kind == "vae" else {}
-    m = MODELS[kind].fit(x, c, seed=0, mirror_dims=MIRROR_DIMS, **POSE, **kw)
+    m = MODELS[kind].fit(
+        x, c, MODELS[kind].config_class(**kw), codec=CodecConfig(**POSE, mirror_dims=MIRROR_DIMS), seed=0
+    )
     far = primitive_context(5.0, np.array([0.01, -0.01, 3.0, 0.0, 0.0, 0.0, 1.0]))
     g = m.generate(far)
     assert np.all(np.isfinite(g))

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from hil.config import load_params
-from hil.robot import execute as ex
+from hil.robot.execute import EXECUTION_FILE, execute_run
+from hil.robot.object_path import ObjectPath, offset_after_pickup
+from hil.robot.sources import replay_source
 from hil.task import ORIGINAL_LOCATION, Task
 
 pytest.importorskip("pybullet")
@@ -23,23 +25,25 @@ def _png_size(path: Path) -> tuple[int, int]:
 
 
 def test_a_failed_trial_is_in_the_report_with_its_reason_and_key_frame(tmp_path: Path) -> None:
-    from hil.evaluate import ReportInputs, failed_trials, write_report
+    from hil.report import ReportInputs, failed_trials, write_report
 
-    params = load_params(None, ["execute.workers=1", "execute.key_frames=1"])
+    params = load_params(None, ["runtime.workers=1", "execute.key_frames=1"])
     task = Task(location=ORIGINAL_LOCATION)
-    replay = ex.replay_source(params, task, "sim:1")
+    replay = replay_source(params.execute, task, "sim:1")
 
-    def too_low(pickup: np.ndarray, seed: int) -> ex.ObjectPath:
+    def too_low(pickup: np.ndarray, seed: int) -> ObjectPath:
         """The demonstrated path, but aimed 3 cm under the grid: the tile never seats."""
-        return ex.offset_after_pickup(replay(pickup, seed), np.array([0.0, 0.0, -0.03]))
+        return offset_after_pickup(replay(pickup, seed), np.array([0.0, 0.0, -0.03]))
 
     out = tmp_path / "eval" / "D1" / "original"
     stale = out / "frames" / "trial007_failure.png"
     stale.parent.mkdir(parents=True)
     stale.write_bytes(b"old")
-    summary = ex.execute_run(params, task, too_low, out, trials=2, seed=3, source={"kind": "replay"})
-    assert summary["successes"] == 0 and summary["failures"]["tile_jammed"] == 2
-    doc = json.loads((out / ex.EXECUTION_FILE).read_text())
+    summary = execute_run(
+        params.execute, params.trajectory, task, too_low, out, trials=2, seed=3, source={"kind": "replay"}
+    )
+    assert summary.successes == 0 and summary.failures["tile_jammed"] == 2
+    doc = json.loads((out / EXECUTION_FILE).read_text())
     assert [r["reason"] for r in doc["records"]] == ["tile_jammed", "tile_jammed"]
     # Only the first failed trial (key_frames=1) is rendered; frames of an earlier run are gone.
     frames = sorted(p.name for p in (out / "frames").iterdir())
@@ -47,7 +51,9 @@ def test_a_failed_trial_is_in_the_report_with_its_reason_and_key_frame(tmp_path:
     assert _png_size(out / "frames" / "trial000_failure.png") == (480, 360)
 
     metrics = tmp_path / "execution.json"
-    metrics.write_text(json.dumps({"table3": {"D1": {"original": {**summary, "source": "replay"}}}}))
+    metrics.write_text(
+        json.dumps({"table3": {"D1": {"original": {**summary.to_json(), "source": "replay"}}}})
+    )
     missing = tmp_path / "missing"
     inputs = ReportInputs(
         calibration=missing,

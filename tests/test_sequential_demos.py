@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from hil.capture.demonstrator import Demonstration, simulate_demo
+from hil.components import GRUConfig
 from hil.geometry import transform_poses
 from hil.skills.policy import observation
 from hil.skills.sequential import END, HMMSequencer, SequentialSkill
@@ -54,7 +55,7 @@ def test_gru_predicts_held_out_demonstrator_sequences_perfectly(
     assert {len({*s} & {"release"}) for s in te_s} == {1}
     assert {s.count("approach") for s in te_s} == {1, 2, 3}
     assert any(s.count("adjust") for s in seqs)
-    gru = SequentialSkill.fit(seqs, [f for _, f in train], epochs=1000, seed=0, hidden=32)
+    gru = SequentialSkill.fit(seqs, [f for _, f in train], GRUConfig(epochs=1000, hidden=32), seed=0)
     hmm = HMMSequencer.fit(seqs, seed=0)
     acc, hacc = gru.accuracy(te_s, te_f), hmm.accuracy(te_s)
     assert acc == 1.0

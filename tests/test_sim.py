@@ -9,8 +9,10 @@ import pytest
 
 from hil.config import Params
 from hil.geometry import make_transform, matrix_to_pose, pose_to_matrix
-from hil.robot import execute as ex
+from hil.robot.execute import replay_admissible
 from hil.robot.kinematics import Kinematics
+from hil.robot.object_path import ObjectPath
+from hil.robot.planning import plan_path
 from hil.robot.sim import (
     MISPLACED,
     ROBOT_COLLISION,
@@ -20,6 +22,8 @@ from hil.robot.sim import (
     failure_reason,
     score_placement,
 )
+from hil.robot.sources import replay_source
+from hil.robot.trials import run_trial, trial_specs
 from hil.task import NEW_LOCATION, ORIGINAL_LOCATION, Task
 
 pytestmark = pytest.mark.filterwarnings("ignore")
@@ -62,10 +66,10 @@ def test_clean_demonstration_replay_succeeds(params: Params, location: tuple[flo
     leaves the tile seated, level and within 5 mm.
     """
     task = Task(location=location)
-    make = ex.replay_source(params, task, "sim:0")
-    spec = ex.trial_specs(params, task, make, 1, 0)[0]
+    make = replay_source(params.execute, task, "sim:0")
+    spec = trial_specs(params.execute, params.trajectory, task, make, 1, 0)[0]
     assert spec.path_primitive[0] == "grasp" and spec.path_primitive[-1] in ("lower", "release")
-    rec = ex.run_trial(spec)
+    rec = run_trial(spec)
     assert rec.success, (rec.reason, rec.detail)
     assert rec.robot_grid_contacts == 0 and rec.robot_stand_contacts == 0
     assert rec.tile_grid_transit_contacts == 0
@@ -116,25 +120,27 @@ def test_out_of_reach_path_is_unreachable_not_a_crash(params: Params, kin: Kinem
     far = np.array([9.0, 9.0, 2.0, 0, 0, 0, 1])
     poses = np.repeat(far[None], 5, axis=0)
     poses[:, 0] += np.linspace(0, 0.1, 5)
-    path = ex.ObjectPath(np.linspace(0, 1, 5), poses, np.full(5, "transport"))
-    plan = ex.plan_path(kin, path, params.execute)
+    path = ObjectPath(np.linspace(0, 1, 5), poses, np.full(5, "transport"))
+    plan = plan_path(kin, path, params.execute)
     assert plan.reason == UNREACHABLE
     assert "without IK solution" in plan.detail
     task = Task(location=(8.7, 9.3, 2.0))
-    assert ex.replay_admissible(poses, task, params) is False
+    assert replay_admissible(poses, task, params.execute) is False
 
 
 def test_an_unplannable_sample_is_replaced_by_the_next_before_anything_moves(params: Params) -> None:
     """A trial whose first latent sample the arm cannot plan executes its next sample instead, and
     says so (draws, rejected); with no further sample the trial stays unreachable."""
     task = Task(location=ORIGINAL_LOCATION)
-    good = ex.trial_specs(params, task, ex.replay_source(params, task, "sim:0"), 1, 0)[0]
+    good = trial_specs(
+        params.execute, params.trajectory, task, replay_source(params.execute, task, "sim:0"), 1, 0
+    )[0]
     far = good.path_pose.copy()
     far[len(far) // 2 :, :2] += 5.0  # the second half of the path is 5 m out of reach
     bad = (good.path_t, far, good.path_primitive)
     spec = replace(good, path_pose=far, redraws=[(good.path_t, good.path_pose, good.path_primitive)])
-    rec = ex.run_trial(spec)
+    rec = run_trial(spec)
     assert rec.success, (rec.reason, rec.detail)
     assert rec.draws == 2 and len(rec.rejected) == 1 and rec.rejected[0].startswith(UNREACHABLE)
-    alone = ex.run_trial(replace(good, path_pose=bad[1]))
+    alone = run_trial(replace(good, path_pose=bad[1]))
     assert alone.reason == UNREACHABLE and alone.draws == 1 and alone.rejected == []

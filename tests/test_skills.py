@@ -10,6 +10,7 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)
 
+from hil.components import CodecConfig, GRUConfig, VAEConfig  # noqa: E402
 from hil.skills import END, MODELS, HMMSequencer, ReactiveSkill, SequentialSkill, position_rmse  # noqa: E402
 from hil.skills.policy import QUAT_SLICE, START_COLS, primitive_context  # noqa: E402
 
@@ -52,8 +53,12 @@ def data() -> dict[str, tuple[np.ndarray, np.ndarray | None, dict]]:
     }
 
 
-def _fit(kind: str, x: np.ndarray, c: np.ndarray | None, kw: dict, seed: int = 0):
-    return MODELS[kind].fit(x, c, seed=seed, **{**FAST.get(kind, {}), **kw})
+def _fit(kind: str, x: np.ndarray, c: np.ndarray | None, kw: dict, seed: int = 0, **config: object):
+    """``MODELS[kind]`` fitted with the representation ``kw`` (CodecConfig fields) and its config
+    class's FAST settings updated by ``config``."""
+    cls = MODELS[kind]
+    cfg = cls.config_class(**{**FAST.get(kind, {}), **config})
+    return cls.fit(x, c, cfg, codec=CodecConfig(**kw), seed=seed)
 
 
 @pytest.mark.parametrize("kind", sorted(MODELS))
@@ -106,7 +111,7 @@ def test_vae_prior_mean_does_not_depend_on_the_network(data: dict) -> None:
     samples and reconstructions do use the network."""
     x, c, kw = data["pose7d"]
     trained = _fit("vae", x, c, kw)
-    untrained = _fit("vae", x, c, {**kw, "epochs": 0})
+    untrained = _fit("vae", x, c, kw, epochs=0)
     np.testing.assert_array_equal(trained.generate(c), untrained.generate(c))
     assert not np.allclose(trained.reconstruct(x, c), untrained.reconstruct(x, c))
 
@@ -119,14 +124,14 @@ def test_vae_samples_vary_as_much_as_the_demos() -> None:
     x = handwriting(12, rng)
     spread = {}
     for prior in ("aggregate", "standard"):
-        m = ReactiveSkill.fit(x, None, epochs=200, seed=0, hidden=32, sample_prior=prior)
+        m = ReactiveSkill.fit(x, None, VAEConfig(epochs=200, hidden=32, sample_prior=prior), seed=0)
         g, smp = m.generate(), m.sample(n=400, seed=1)
         spread[prior] = position_rmse(smp, np.broadcast_to(g, smp.shape), dims=2)
     demos = position_rmse(x, np.broadcast_to(g, x.shape), dims=2)
     assert 0.75 * demos < spread["aggregate"] < 1.25 * demos
     assert spread["standard"] < 0.75 * spread["aggregate"]
     with pytest.raises(ValueError, match="sample_prior"):
-        ReactiveSkill.fit(x, None, epochs=1, sample_prior="wide")
+        ReactiveSkill.fit(x, None, VAEConfig(epochs=1, sample_prior="wide"))
 
 
 def test_vae_samples_vary_as_their_own_group_of_demos_does(tmp_path: Path) -> None:
@@ -140,7 +145,7 @@ def test_vae_samples_vary_as_their_own_group_of_demos_does(tmp_path: Path) -> No
     axis = np.where(group[:, None, None] == 0, [1.0, 0.0], [0.0, 1.0])
     x = np.stack([s, 0.5 * s], axis=-1)[..., 0] + amp * s[None] * axis
     ctx = group[:, None]
-    m = ReactiveSkill.fit(x, ctx, epochs=300, seed=0, hidden=32, free_cols=(0,))
+    m = ReactiveSkill.fit(x, ctx, VAEConfig(epochs=300, hidden=32), seed=0, free_cols=(0,))
     for g, along, across in ((0.0, 0, 1), (1.0, 1, 0)):
         d = m.sample(np.array([g]), n=400, seed=2) - m.generate(np.array([g]))
         assert np.sqrt(np.mean(d[..., across] ** 2)) < 0.3 * np.sqrt(np.mean(d[..., along] ** 2))
@@ -175,7 +180,7 @@ def test_vae_predictive_samples_cover_where_new_demos_land(tmp_path: Path) -> No
         rng = np.random.default_rng(seed)
         x, c = linear_context_demos(6, rng)
         new_x, new_c = linear_context_demos(300, rng)
-        m = ReactiveSkill.fit(x, c, epochs=200, seed=0, hidden=32)
+        m = ReactiveSkill.fit(x, c, VAEConfig(epochs=200, hidden=32), seed=0)
         mean = m.generate(new_c)
         err.append(position_rmse(mean, new_x) ** 2)
         for out, predictive in ((plain, False), (pred, True)):
@@ -210,7 +215,7 @@ def test_vae_predictive_spread_of_a_strategy_is_bounded_by_how_strategies_differ
     x = np.stack([t, t**2, np.sin(np.pi * t)], -1)[None].repeat(8, 0)
     x[:, :, 0] += 0.2 * group[:, None] * np.sin(np.pi * t)  # strategy 1 swings 20 cm out along x
     x += 0.01 * rng.standard_normal((8, 1, 3)) * np.sin(np.pi * t)[None, :, None]
-    m = ReactiveSkill.fit(x, np.eye(3)[group], epochs=100, seed=0, hidden=32, free_cols=(0, 1, 2))
+    m = ReactiveSkill.fit(x, np.eye(3)[group], VAEConfig(epochs=100, hidden=32), seed=0, free_cols=(0, 1, 2))
     spread = {}
     for g in range(3):
         ctx = np.eye(3)[g]
@@ -226,7 +231,11 @@ def test_vae_fits_and_generalises_to_new_starts() -> None:
     x, c = pose_demos(14, rng)
     train, test = slice(0, 10), slice(10, 14)
     m = ReactiveSkill.fit(
-        x[train], c[train], epochs=300, seed=0, start_cols=START_COLS, quat_slice=QUAT_SLICE, hidden=64
+        x[train],
+        c[train],
+        VAEConfig(epochs=300, hidden=64),
+        codec=CodecConfig(start_cols=START_COLS, quat_slice=QUAT_SLICE),
+        seed=0,
     )
     assert position_rmse(m.reconstruct(x[train], c[train]), x[train]) < 0.001  # sub-mm training error
     held = position_rmse(m.generate(c[test]), x[test])
@@ -238,7 +247,7 @@ def test_vae_fits_and_generalises_to_new_starts() -> None:
 def test_bad_inputs_name_the_problem(data: dict) -> None:
     x, c, kw = data["pose7d"]
     with pytest.raises(ValueError, match="n_demos, n_steps, dim"):
-        ReactiveSkill.fit(x[0], c, epochs=1)
+        ReactiveSkill.fit(x[0], c, VAEConfig(epochs=1))
     m = _fit("mean", x, c, kw)
     with pytest.raises(ValueError, match="needs a context"):
         m.generate(None)
@@ -286,7 +295,7 @@ def test_gru_multitile_perfect_and_beats_hmm(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     tr_s, tr_f = sequence_set(rng, 24, (1, 2, 3))
     te_s, te_f = sequence_set(rng, 12, (1, 2, 3))
-    gru = SequentialSkill.fit(tr_s, tr_f, epochs=1000, seed=0, hidden=32)
+    gru = SequentialSkill.fit(tr_s, tr_f, GRUConfig(epochs=1000, hidden=32), seed=0)
     hmm = HMMSequencer.fit(tr_s, seed=0)
     acc, hacc = gru.accuracy(te_s, te_f), hmm.accuracy(te_s)
     assert acc == 1.0
@@ -336,23 +345,25 @@ def test_gru_decides_a_rare_adjust_by_its_observation() -> None:
     # nearer the former; the balanced loss adjusts it instead of letting the rarity decide.
     offsets = [-1.51, -1.63, -2.59, -2.64, -2.66, -2.70, -2.76, -2.85, -2.92, -3.05, -3.2, -3.49]
     tasks = [adjust_task(o) for o in offsets]
-    gru = SequentialSkill.fit([s for s, _ in tasks], [f for _, f in tasks], epochs=1000, seed=0, hidden=32)
-    assert gru.config["class_weight"] == "balanced"
+    gru = SequentialSkill.fit(
+        [s for s, _ in tasks], [f for _, f in tasks], GRUConfig(epochs=1000, hidden=32), seed=0
+    )
+    assert gru.config.class_weight == "balanced"
     for offset, want in ((-2.03, "adjust"), (-1.7, "adjust"), (-3.0, "lower"), (-2.75, "lower")):
         seq, f = adjust_task(offset)
         at = seq.index("level") + 1
         assert gru.predict_next(seq[:at], f[: at + 1]) == want, offset
     with pytest.raises(ValueError, match="class_weight"):
-        SequentialSkill.fit([s for s, _ in tasks], epochs=1, class_weight="inverse")
+        SequentialSkill.fit([s for s, _ in tasks], None, GRUConfig(epochs=1, class_weight="inverse"))
 
 
 def test_gru_is_seeded_and_checks_features() -> None:
     rng = np.random.default_rng(2)
     s, f = sequence_set(rng, 6, (1, 2))
-    a = SequentialSkill.fit(s, f, epochs=20, seed=5)
-    b = SequentialSkill.fit(s, f, epochs=20, seed=5)
+    a = SequentialSkill.fit(s, f, GRUConfig(epochs=20), seed=5)
+    b = SequentialSkill.fit(s, f, GRUConfig(epochs=20), seed=5)
     assert a.predict_proba(s[0], f[0]) == b.predict_proba(s[0], f[0])
     with pytest.raises(ValueError, match="features"):
-        SequentialSkill.fit(s, [x[:-1] for x in f], epochs=1)
+        SequentialSkill.fit(s, [x[:-1] for x in f], GRUConfig(epochs=1))
     with pytest.raises(ValueError, match="reserved"):
-        SequentialSkill.fit([["approach", END]], epochs=1)
+        SequentialSkill.fit([["approach", END]], None, GRUConfig(epochs=1))

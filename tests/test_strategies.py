@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from hil.components import CodecConfig, VAEConfig
 from hil.skills import ReactiveSkill
 from hil.skills.strategies import find_strategies, one_hot, pairwise_rms
 
@@ -69,7 +70,12 @@ def test_skill_conditioned_on_the_strategy_generates_that_way_not_the_average() 
     # Also under the heaviest ridge on the other context columns: the one-hot is not shrunk with them.
     for ridge in ("auto", 1e6):
         skill = ReactiveSkill.fit(
-            trajs, ctx, epochs=150, seed=0, start_cols=(0, 1, 2), free_cols=(3, 4), ridge=ridge
+            trajs,
+            ctx,
+            VAEConfig(epochs=150, ridge=ridge),
+            codec=CodecConfig(start_cols=(0, 1, 2)),
+            seed=0,
+            free_cols=(3, 4),
         )
         for way in (0, 1):
             c = np.concatenate([np.zeros(3), one_hot(way, 2)])

@@ -277,24 +277,33 @@ def test_jobs_run_in_a_worker_and_the_caller_and_keep_their_order() -> None:
         shutdown()
 
 
-def test_metrics_do_not_depend_on_the_worker_count(datasets_dir: Path) -> None:
-    from hil.parallel import shutdown
+def _in_spawned_workers(jobs: list) -> list:
+    """A runner like a flow's: every job in one of two spawned worker processes, submitted last
+    first (results come back in job order, as a task runner's futures do)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from hil.train import run_job
+
+    with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        futures = {i: pool.submit(run_job, j) for i, j in reversed(list(enumerate(jobs)))}
+        return [futures[i].result() for i in range(len(jobs))]
+
+
+def test_metrics_do_not_depend_on_where_the_fits_run(datasets_dir: Path) -> None:
     from hil.train import load_dataset, train_dataset
 
     ds = load_dataset(datasets_dir / "D1")
+    tp = fast_params(epochs=30, gru_epochs=30).train
     runs = {}
-    try:
-        for workers in (1, 2):
-            policy, res = train_dataset(ds, fast_params(workers=workers, epochs=30, gru_epochs=30).train)
-            m = res["metrics"]
-            m["reactive"].pop("train_time_s")  # wall clock
-            runs[workers] = (m, res["details"]["heldout"], policy.metrics["reactive"]["heldout_rmse_m"])
-    finally:
-        shutdown()
-    assert runs[1] == runs[2]  # bit for bit: same fits, combined in the same order
-    ho = runs[2][1]
-    assert ho["folds"] == 2 and set(ho["val_loss"]) == set(ds.primitives)
-    assert all(len(v) == 30 for v in ho["val_loss"].values())  # one validation curve per primitive
+    for where, run in (("here", None), ("workers", _in_spawned_workers)):
+        policy, metrics, curves = train_dataset(ds, tp, **({"run": run} if run else {}))
+        doc = metrics.to_json(run_facts=False)  # wall clock aside
+        runs[where] = (doc, curves["heldout"], policy.mean_trajectories()["transport"].tobytes())
+    assert runs["here"] == runs["workers"]  # bit for bit: same fits, combined in the same order
+    ho = runs["workers"][1]
+    assert ho.folds == 2 and set(ho.val_loss) == set(ds.primitives)
+    assert all(len(v) == 30 for v in ho.val_loss.values())  # one validation curve per primitive
 
 
 def _sequence_dataset(name: str, ids: list[str], offsets_after_level: list[float | None]) -> object:
@@ -364,41 +373,33 @@ def test_train_one_learns_the_sequencer_from_the_pool(datasets_dir: Path, tmp_pa
     write_dataset(ddir / "D2", [Task(NEW, "2x2")] * 3, seed=5, n_steps=12)
     d2 = load_dataset(ddir / "D2")
     params = fast_params(epochs=10, gru_epochs=10, sequencer_pool=["D1", "D2"])
-    r = train_one(params, "D1", ddir, tmp_path / "models")
-    seq = r["metrics"]["sequential"]
-    assert seq["pool_demos"] == 3 and seq["pool"]["D2"] == d2.content_hash
+    r = train_one(params.train, "D1", ddir, tmp_path / "models")
+    seq = r.metrics.sequential
+    assert seq.pool_demos == 3 and seq.pool["D2"] == d2.content_hash
     policy_doc = json.loads((tmp_path / "models" / "D1" / "policy.json").read_text())
     assert policy_doc["config"]["sequencer_pool"]["D2"] == d2.content_hash
     # A pool dataset that is not assembled fails before anything is trained, naming it.
+    from flows.train import check_task
     from hil.config import ConfigError, params_from_dict
-    from hil.train import run_train
 
     shutil.rmtree(ddir / "D2")
     with pytest.raises(FileNotFoundError, match=r"D2.*train\.sequencer_pool"):
-        run_train(params, ["D1"], ddir, tmp_path / "again", push=False, track=False)
-    assert not (tmp_path / "again").exists()
+        check_task.fn(params.train, ["D1"], list(params.assemble.datasets), str(ddir))
     with pytest.raises(ConfigError, match=r"train\.sequencer_pool names undeclared datasets \['D9'\]"):
         params_from_dict({"train": {"sequencer_pool": ["D9"]}})
 
 
-def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_path: Path) -> None:
+def test_train_one_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_path: Path) -> None:
     from hil.lake.store import open_store
     from hil.skills import HILPolicy
-    from hil.train import run_train
+    from hil.train import push_policy, train_one, write_train_outputs
 
     params = fast_params()
     lake = tmp_path / "lake"
-    out = run_train(
-        params,
-        ["D1"],
-        datasets_dir,
-        tmp_path / "models",
-        tmp_path / "m.json",
-        tmp_path / "p.csv",
-        lake_url=str(lake),
-        track=False,
-    )
-    s = out["D1"]
+    result = train_one(params.train, "D1", datasets_dir, tmp_path / "models")
+    keys = push_policy(params.lake, result.policy_dir, result.model_id, str(lake))
+    write_train_outputs([result], tmp_path / "m.json", tmp_path / "p.csv")
+    s = {**result.summary(), "lake_keys": len(keys)}
     m = json.loads((tmp_path / "m.json").read_text())["D1"]
     r = m["reactive"]
     # Training error is the reconstruction error: well below the held-out error of the same model.
@@ -436,33 +437,28 @@ def test_run_train_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_p
     assert find_knowledge(store, same[0], same[1], "0" * 16) is None
     assert find_knowledge(store, same[0], "0" * 16, same[2]) is None
     # Re-writing keeps the other datasets' metrics and replaces this one's.
-    from hil.train import write_train_outputs
+    import dataclasses
 
+    from hil.train import TrainMetrics
+
+    assert TrainMetrics.from_json(m) == result.metrics  # the file reads back into the same record
     (tmp_path / "m.json").write_text(json.dumps({"D9": {"kept": 1}, "D1": {}}))
-    write_train_outputs(
-        [
-            {
-                "dataset": "D1",
-                "metrics": m,
-                "details": {"fit": {"epochs": [10], "train_rmse_vs_epoch_m": [0.1]}},
-            }
-        ],
-        tmp_path / "m.json",
-        tmp_path / "p.csv",
-    )
+    short = dataclasses.replace(result, epochs=[10], train_rmse_vs_epoch_m=[0.1])
+    write_train_outputs([short], tmp_path / "m.json", tmp_path / "p.csv")
     again = json.loads((tmp_path / "m.json").read_text())
     assert again == {"D9": {"kept": 1}, "D1": m}
     assert pd.read_csv(tmp_path / "p.csv")["epoch"].tolist() == [10]
 
 
-def test_run_train_rejects_bad_input_before_training(datasets_dir: Path, tmp_path: Path) -> None:
-    from hil.train import run_train
+def test_the_train_flow_checks_every_dataset_before_training(datasets_dir: Path, tmp_path: Path) -> None:
+    from flows.train import check_task
 
+    params = fast_params()
+    declared = list(params.assemble.datasets)
     with pytest.raises(ValueError, match="not declared"):
-        run_train(fast_params(), ["D7"], datasets_dir, tmp_path, push=False, track=False)
+        check_task.fn(params.train, ["D7"], declared, str(datasets_dir))
     with pytest.raises(FileNotFoundError, match="D2"):
-        run_train(fast_params(), ["D1", "D2"], datasets_dir, tmp_path / "models", push=False, track=False)
-    assert not (tmp_path / "models").exists()  # nothing trained or written
+        check_task.fn(params.train, ["D1", "D2"], declared, str(datasets_dir))
 
 
 def test_mlflow_run_nested_runs_and_registry(datasets_dir: Path, tmp_path: Path) -> None:
@@ -474,26 +470,26 @@ def test_mlflow_run_nested_runs_and_registry(datasets_dir: Path, tmp_path: Path)
 
     params = fast_params(epochs=10, folds=2, gru_epochs=10)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    r = train_one(params, "D1", datasets_dir, tmp_path / "models")
+    r = train_one(params.train, "D1", datasets_dir, tmp_path / "models")
     tracker = Tracker(uri=uri)
-    v1 = tracker.log_training("D1", params, r, Path(r["policy_dir"]), r["tags"])
-    v2 = tracker.log_training("D1", params, r, Path(r["policy_dir"]), r["tags"])
+    from hil.config import flatten
+
+    v1 = tracker.log_training(r, flatten(params))
+    v2 = tracker.log_training(r, flatten(params))
     assert (v1, v2) == (1, 2)
     client = MlflowClient(uri)
     runs = client.search_runs([client.get_experiment_by_name("hil-train").experiment_id])
     parents = [x for x in runs if "mlflow.parentRunId" not in x.data.tags]
     children = [x for x in runs if "mlflow.parentRunId" in x.data.tags]
-    assert len(parents) == 2 and len(children) == 2 * len(r["details"]["fit"]["primitives"])
+    assert len(parents) == 2 and len(children) == 2 * len(r.primitives)
     top = parents[0]
     assert (
-        top.data.tags["dataset_hash"] == r["tags"]["dataset_hash"]
+        top.data.tags["dataset_hash"] == r.tags["dataset_hash"]
         and top.data.tags["calibration_id"] == "cal-test"
     )
     assert top.data.tags["git_commit"]
     assert top.data.params["train.epochs"] == "10"
-    assert top.data.metrics["reactive.heldout_rmse_m"] == pytest.approx(
-        r["metrics"]["reactive"]["heldout_rmse_m"]
-    )
+    assert top.data.metrics["reactive.heldout_rmse_m"] == pytest.approx(r.metrics.reactive.heldout_rmse_m)
     loss = client.get_metric_history(children[0].info.run_id, "train_loss")
     assert len(loss) == 10
     arts = {a.path for a in client.list_artifacts(top.info.run_id, "policy")}
@@ -512,10 +508,10 @@ def test_train_flow_runs(datasets_dir: Path, tmp_path: Path, monkeypatch: pytest
         yaml.safe_dump({"train": {**FAST_TRAIN, "epochs": 20, "gru_epochs": 20, "folds": 2}})
     )
     from flows.train import train_flow
+    from hil.config import load_params
 
     out = train_flow(
-        params_path=str(params_file),
-        overrides=["train.seed=1"],
+        params=load_params(params_file, ["train.seed=1"]),
         datasets=["D1"],
         datasets_dir=str(datasets_dir),
         out=str(tmp_path / "models"),
@@ -533,33 +529,34 @@ def test_model_code_hash_follows_the_model_sources(tmp_path: Path, monkeypatch: 
     """Knowledge is keyed by the code that learned it: every module in the key is a dependency of
     the DVC train stage (so `dvc repro` retrains whenever reuse is refused), and editing one changes
     the key."""
+    import importlib.util
+
     import yaml
 
-    import hil.train as train
+    import hil.train.stage as stage
 
     repo = Path(__file__).resolve().parents[1]
-    stage = yaml.safe_load((repo / "dvc.yaml").read_text())["stages"]["train"]
-    files = {name.replace(".", "/") + ".py" for name in train.MODEL_SOURCES}
-    assert files <= set(stage["deps"]), sorted(files - set(stage["deps"]))
-    assert train.model_code_hash() == train.model_code_hash()
+    deps = set(yaml.safe_load((repo / "dvc.yaml").read_text())["stages"]["train"]["deps"])
+    files = {str(Path(importlib.util.find_spec(n).origin).relative_to(repo)) for n in stage.MODEL_SOURCES}  # type: ignore[arg-type, union-attr]
+    assert files <= deps, sorted(files - deps)
+    assert stage.model_code_hash() == stage.model_code_hash()
 
     (tmp_path / "hil_keyed_model.py").write_text("A = 1\n")
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setattr(train, "MODEL_SOURCES", ("hil_keyed_model",))
-    before = train.model_code_hash()
+    monkeypatch.setattr(stage, "MODEL_SOURCES", ("hil_keyed_model",))
+    before = stage.model_code_hash()
     (tmp_path / "hil_keyed_model.py").write_text("A = 2\n")
-    assert train.model_code_hash() != before
-    monkeypatch.setattr(train, "MODEL_SOURCES", ("hil_no_such_model_module",))
+    assert stage.model_code_hash() != before
+    monkeypatch.setattr(stage, "MODEL_SOURCES", ("hil_no_such_model_module",))
     with pytest.raises(RuntimeError, match="hil_no_such_model_module"):
-        train.model_code_hash()
+        stage.model_code_hash()
 
 
 def test_gru_class_weight_param_reaches_the_sequencer() -> None:
     from hil.config import TrainParams
-    from hil.skills.sequential import SequentialSkill
-    from hil.train import gru_kwargs
+    from hil.train import fit_sequencer
 
     seqs = [["approach", "lower"], ["approach", "adjust", "lower"], ["approach", "lower"]]
     for value, want in (("balanced", "balanced"), ("none", None)):
-        kw = gru_kwargs(TrainParams(gru_class_weight=value, gru_epochs=2))
-        assert SequentialSkill.fit(seqs, **kw).config["class_weight"] == want
+        tp = TrainParams(gru_class_weight=value, gru_epochs=2)
+        assert fit_sequencer("gru", seqs, None, tp).config.class_weight == want

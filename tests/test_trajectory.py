@@ -9,7 +9,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from hil.capture.demonstrator import T_world_dtec, room_seed_for, simulate_demo
+from hil.capture.demonstrator import simulate_demo
+from hil.capture.tracker import T_world_dtec, room_seed_for
 from hil.config import DtecFrame, TrajectoryParams
 from hil.geometry import axis_angle_to_quat, quat_angle, slerp, transform_poses
 from hil.task import ORIGINAL_LOCATION, Task

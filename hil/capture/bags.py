@@ -33,7 +33,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from hil.capture.demonstrator import CalibrationRecording, Demonstration
+from hil.capture.calibration_sim import CalibrationRecording
+from hil.capture.demonstrator import Demonstration
 
 BagFormat = Literal["ros1", "ros2", "mcap"]
 FORMATS: tuple[str, ...] = ("ros1", "ros2", "mcap")

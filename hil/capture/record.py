@@ -11,7 +11,7 @@ from __future__ import annotations
 import zlib
 from pathlib import Path
 
-from hil.config import DemoSet, Params
+from hil.config import DemoSet, DemosParams
 from hil.task import Task
 
 
@@ -19,12 +19,11 @@ def _set_task(s: DemoSet) -> Task:
     return Task(location=s.location, tile=s.tile, n_cells=s.n_cells)
 
 
-def record_set(params: Params, s: DemoSet, out_dir: Path, count: int | None = None) -> list[Path]:
+def record_set(d: DemosParams, s: DemoSet, out_dir: Path, count: int | None = None) -> list[Path]:
     """Simulate one demo set and write its bags to ``out_dir``; returns the bag paths, in order."""
     from hil.capture.bags import write_demo_bag
     from hil.capture.demonstrator import simulate_set
 
-    d = params.demos
     demos = simulate_set(
         _set_task(s),
         count=count if count is not None else s.count,
@@ -50,23 +49,22 @@ def calibration_seed(seed: int, site: str) -> int:
     return zlib.crc32(f"{seed}:{site}".encode())
 
 
-def calibration_bag_path(params: Params, out_dir: Path, site: str) -> Path:
-    """Where ``site``'s calibration recording is written under ``out_dir``: ``<site>.bag`` (ros1) or
-    the ``<site>`` directory (ros2, mcap)."""
-    return Path(out_dir) / (f"{site}.bag" if params.demos.format == "ros1" else site)
+def calibration_bag_path(fmt: str, out_dir: Path, site: str) -> Path:
+    """Where ``site``'s calibration recording in bag format ``fmt`` is written under ``out_dir``:
+    ``<site>.bag`` (ros1) or the ``<site>`` directory (ros2, mcap)."""
+    return Path(out_dir) / (f"{site}.bag" if fmt == "ros1" else site)
 
 
 def record_calibration(
-    params: Params, out_dir: Path, site: str, location: tuple[float, float, float] | None = None
+    d: DemosParams, out_dir: Path, site: str, location: tuple[float, float, float] | None = None
 ) -> Path:
     """Simulate ``site``'s calibration recording (4 corners + centre, in that site's room) as one bag.
 
     ``location`` (world, m) defaults to :meth:`hil.config.DemosParams.calibration_location`.
     """
     from hil.capture.bags import write_calibration_bag
-    from hil.capture.demonstrator import simulate_calibration
+    from hil.capture.calibration_sim import simulate_calibration
 
-    d = params.demos
     c = d.calibration
     loc = location if location is not None else d.calibration_location(site)
     rec = simulate_calibration(
@@ -80,9 +78,9 @@ def record_calibration(
         site=site,
     )
     out_dir.mkdir(parents=True, exist_ok=True)
-    return write_calibration_bag(rec, calibration_bag_path(params, out_dir, site), d.format, overwrite=True)
+    return write_calibration_bag(rec, calibration_bag_path(d.format, out_dir, site), d.format, overwrite=True)
 
 
-def record_calibrations(params: Params, out_dir: Path) -> dict[str, Path]:
+def record_calibrations(d: DemosParams, out_dir: Path) -> dict[str, Path]:
     """One calibration recording per site of ``demos.sets`` into ``out_dir``: ``{site: bag path}``."""
-    return {site: record_calibration(params, out_dir, site) for site in params.demos.sites()}
+    return {site: record_calibration(d, out_dir, site) for site in d.sites()}

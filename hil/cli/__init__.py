@@ -60,7 +60,8 @@ def main() -> None:
     try:
         code = app(standalone_mode=False)
     except typer.TyperException as e:  # a usage error: one line, like every other error
-        where = f" (see '{e.ctx.command_path} --help')" if getattr(e, "ctx", None) is not None else ""
+        ctx = getattr(e, "ctx", None)  # click's usage errors carry the command's context, others do not
+        where = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
         print(f"error: {one_line(e.format_message())}{where}", file=sys.stderr)
         sys.exit(e.exit_code)
     except typer.Abort:  # end of input at a prompt

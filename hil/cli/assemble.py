@@ -38,8 +38,7 @@ def assemble(
         from flows.assemble import assemble_flow
 
         summary = assemble_flow(
-            params_path=str(params_path) if params_path else None,
-            overrides=list(overrides or []),
+            params=params,
             datasets=list(dataset) if dataset else None,
             out=str(out) if out else None,
             ingested=str(ingested) if ingested else None,

@@ -50,28 +50,35 @@ def calibrate(
     overrides: list[str] | None = SetOpt,
 ) -> None:
     """Fit T_world_dtec (calibrate.method) and report both methods' errors; exit 1 on a bad fit."""
-    get_params(params_path, overrides)  # validate before the (slow) flow starts
+    params = get_params(params_path, overrides)  # validated once, before the (slow) flow starts
     with user_errors():
         for b in bags or []:
             if not b.exists():
                 raise FileNotFoundError(f"{b}: no such calibration bag")
         if not bags and (site is not None or location is not None):
             raise ValueError("--site / --location describe given calibration bags; none given")
-        from flows.calibrate import calibrate_flow
+        from flows.calibrate import calibrate_bags_flow, calibrate_flow
 
-        summary = calibrate_flow(
-            params_path=str(params_path) if params_path else None,
-            overrides=list(overrides or []),
-            bags=[str(b) for b in bags] if bags else None,
-            location=list(location) if location is not None else None,
-            tile=tile,
-            out=str(out) if out is not None else None,
-            lake_url=lake,
-            publish_to_lake=not no_lake,
-            site=site,
-            incoming=str(incoming) if incoming is not None else None,
-            metrics_path=str(metrics) if metrics is not None else None,
-        )
+        if bags:
+            summary = calibrate_bags_flow(
+                bags=[str(b) for b in bags],
+                site=site,
+                location=list(location) if location is not None else None,
+                tile=tile,
+                out=str(out) if out is not None else None,
+                lake_url=lake,
+                publish_to_lake=not no_lake,
+                params=params,
+            )
+        else:
+            summary = calibrate_flow(
+                params=params,
+                incoming=str(incoming) if incoming is not None else None,
+                out=str(out) if out is not None else None,
+                metrics_path=str(metrics) if metrics is not None else None,
+                lake_url=lake,
+                publish_to_lake=not no_lake,
+            )
     typer.echo(json.dumps(summary, indent=2))
 
 

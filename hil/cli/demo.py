@@ -4,10 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import typer
 
 from hil.cli._common import ParamsOpt, SetOpt, command, fail, get_params, user_errors
+
+if TYPE_CHECKING:
+    from hil.capture.bags import BagFormat
 
 demo_app = typer.Typer(
     help="Simulated digital training environment: demonstrations and calibrations as bags."
@@ -16,12 +20,12 @@ demo_app = typer.Typer(
 _FORMAT_HELP = "bag format: ros1 (.bag file), ros2 (sqlite3 directory) or mcap (directory)"
 
 
-def _check_format(fmt: str) -> str:
+def _check_format(fmt: str) -> BagFormat:
     from hil.capture.bags import FORMATS
 
     if fmt not in FORMATS:
         raise ValueError(f"--format must be one of {list(FORMATS)}, got {fmt!r}")
-    return fmt
+    return cast("BagFormat", fmt)  # FORMATS lists exactly the BagFormat values
 
 
 def _write(write: Callable[[], Path]) -> Path:
@@ -78,11 +82,10 @@ def simulate(
         )
         n_samples = 0
         for d in demos:
-            target = bag_path(
-                out / f"{site}_{demonstrator}_{tile}_s{seed}_{int(d.meta['index']):03d}", bag_fmt
-            )  # type: ignore[arg-type, call-overload]
+            index = cast(int, d.meta["index"])  # simulate_set numbers its demos (meta values are `object`)
+            target = bag_path(out / f"{site}_{demonstrator}_{tile}_s{seed}_{int(index):03d}", bag_fmt)
             existed = target.exists()
-            path = _write(lambda d=d, target=target: write_demo_bag(d, target, bag_fmt, overwrite=overwrite))  # type: ignore[misc, arg-type]
+            path = _write(lambda d=d, target=target: write_demo_bag(d, target, bag_fmt, overwrite=overwrite))  # type: ignore[misc]
             n_samples += int(d.recorded.sum())
             seq = " ".join(n for _, n in d.primitives)
             typer.echo(
@@ -126,7 +129,7 @@ def calibration(
     c = p.demos.calibration
     with user_errors():
         from hil.capture.bags import bag_path, write_calibration_bag
-        from hil.capture.demonstrator import simulate_calibration
+        from hil.capture.calibration_sim import simulate_calibration
         from hil.task import Task
 
         bag_fmt = _check_format(fmt or p.demos.format)
@@ -145,9 +148,9 @@ def calibration(
             hold_rotation_deg=c.hold_rotation_deg,
             site=where,
         )
-        target = bag_path(out / f"calibration_{where}_{task.tile}_s{s}", bag_fmt)  # type: ignore[arg-type]
+        target = bag_path(out / f"calibration_{where}_{task.tile}_s{s}", bag_fmt)
         existed = target.exists()
-        path = _write(lambda: write_calibration_bag(rec, target, bag_fmt, overwrite=overwrite))  # type: ignore[arg-type]
+        path = _write(lambda: write_calibration_bag(rec, target, bag_fmt, overwrite=overwrite))
         typer.echo(
             f"{path}  {len(rec.t)} readings over {len(rec.holds)} holds, {int(rec.outlier.sum())} outliers"
             f"{_state(existed, overwrite)}"

@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import typer
 
-from hil.cli._common import ParamsOpt, SetOpt, command, echo_err, get_params, user_errors
+from hil.cli._common import ParamsOpt, SetOpt, command, echo_err, fail, get_params, user_errors
+from hil.config import Params
+
+if TYPE_CHECKING:
+    from hil.ingest import IngestSummary
 
 
 def ingest(
@@ -33,23 +38,30 @@ def ingest(
 ) -> None:
     """Ingest pose bags; one line per file; exit 1 if any file failed (the good ones are still written)."""
     from hil import paths
-    from hil.ingest import ingest_many, quality_dict
+    from hil.ingest import quality_dict
 
-    params = get_params(params_path, overrides).ingest
+    params = get_params(params_path, overrides)
     out_dir = out if out is not None else paths.ingested_dir()
     if from_lake:
-        _ingest_from_lake(params_path, overrides, dataset, out_dir, lake)
+        _ingest_from_lake(params, dataset, out_dir, lake)
         return
     if not bags:
-        typer.echo("error: give BAG paths, or --from-lake", err=True)
-        raise typer.Exit(2)
+        fail("give BAG paths, or --from-lake", code=2)
     with user_errors():
-        summary = ingest_many(
-            list(bags),
-            out_dir,
-            topic=topic if topic is not None else params.topic,
-            field=field if field is not None else params.field,
-            child_frame=child_frame if child_frame is not None else params.child_frame,
+        from flows.ingest import ingest_bags_flow
+
+        # The flow returns ingest_many's summary; it is declared `-> Any` (a flow's return annotation
+        # must resolve at runtime, and hil.ingest is imported lazily), which Prefect's overloads type as None.
+        summary = cast(
+            "IngestSummary",
+            ingest_bags_flow(
+                bags=[str(b) for b in bags or []],
+                out=str(out_dir),
+                topic=topic,
+                field=field,
+                child_frame=child_frame,
+                params=params,
+            ),
         )
     # Results go to stdout (with --json: only the JSON document), errors always to stderr.
     say = echo_err if as_json else typer.echo
@@ -89,24 +101,12 @@ def _dropped(rep: dict[str, object]) -> str:
     return f"; dropped {total} ({', '.join(parts)})"
 
 
-def _ingest_from_lake(
-    params_path: Path | None,
-    overrides: list[str] | None,
-    datasets: list[str] | None,
-    out_dir: Path,
-    lake: str | None,
-) -> None:
+def _ingest_from_lake(params: Params, datasets: list[str] | None, out_dir: Path, lake: str | None) -> None:
     """The DVC/pipeline ``ingest`` stage: the Prefect flow pulls (verified) and ingests."""
     from flows.ingest import ingest_flow
 
     with user_errors():
-        summary = ingest_flow(
-            params_path=str(params_path) if params_path else None,
-            overrides=overrides,
-            datasets=datasets,
-            out=str(out_dir),
-            lake_url=lake,
-        )
+        summary = ingest_flow(params=params, datasets=datasets, out=str(out_dir), lake_url=lake)
     typer.echo(json.dumps(summary, indent=2))
 
 

@@ -18,7 +18,7 @@ from hil.cli._common import ParamsOpt, SetOpt, command, echo_err, fail, get_para
 
 if TYPE_CHECKING:
     from hil.config import LakeParams
-    from hil.lake.catalog import DemoRecord
+    from hil.lake.records import DemoRecord
     from hil.lake.store import ObjectStore
 
 lake_app = typer.Typer(
@@ -91,7 +91,7 @@ def push(
     overrides: list[str] | None = SetOpt,
 ) -> None:
     """Upload bags (write-once, by content hash); exit 1 if any bag failed (the others are still pushed)."""
-    from hil.lake.catalog import push_bags
+    from hil.lake.push import push_bags
 
     _, store = _open(params_path, overrides, lake)
     with _errors():
@@ -160,7 +160,8 @@ def pull_cmd(
     overrides: list[str] | None = SetOpt,
 ) -> None:
     """Download matching demos, verifying every file's sha256; exit 1 if any object was corrupt or missing."""
-    from hil.lake.catalog import DemoQuery, PullError, pull
+    from hil.lake.pull import PullError, pull
+    from hil.lake.records import DemoQuery
 
     params, store = _open(params_path, overrides, lake)
     with _errors():

@@ -19,13 +19,12 @@ def demos(
     overrides: list[str] | None = SetOpt,
 ) -> None:
     """Record the demonstration sets declared in params.yaml (demos.sets) and push them to the lake."""
-    get_params(params_path, overrides)
+    params = get_params(params_path, overrides)
     from flows.demos import demos_flow
 
     with user_errors():
         summary = demos_flow(
-            params_path=str(params_path) if params_path else None,
-            overrides=overrides,
+            params=params,
             incoming=str(incoming) if incoming else None,
             lake_url=lake,
         )
@@ -38,13 +37,11 @@ def run(
     overrides: list[str] | None = SetOpt,
 ) -> None:
     """Run the whole pipeline (demos -> ingest -> calibrate -> assemble -> train -> execute -> report)."""
-    get_params(params_path, overrides)
+    params = get_params(params_path, overrides)
     from flows.pipeline import pipeline_flow
 
     with user_errors():
-        result = pipeline_flow(
-            params_path=str(params_path) if params_path else None, overrides=overrides, lake_url=lake
-        )
+        result = pipeline_flow(params=params, lake_url=lake)
     for name, secs in result["timings_s"].items():
         typer.echo(f"{name:<10} {secs:7.1f} s")
     typer.echo(f"report: {result['report']}")
@@ -63,10 +60,10 @@ def report(
     out: Path | None = typer.Option(None, "--out", help="report directory (default reports/)"),
 ) -> None:
     """Write reports/index.html from the stage outputs (no server needed to read it)."""
-    from hil.evaluate import write_report
-
     with user_errors():
-        page = write_report(out)
+        from flows.report import report_flow
+
+        page = report_flow(out=str(out) if out else None)
     typer.echo(f"report: {page}")
 
 
@@ -89,7 +86,7 @@ def task(
     (or reuse the lake's knowledge) -> execute -> report -> knowledge back to the lake."""
     from hil.task import tile_spec
 
-    get_params(params_path, overrides)
+    params = get_params(params_path, overrides)
     with user_errors():
         tile_spec(tile)
         from flows.task import task_flow
@@ -99,8 +96,7 @@ def task(
             tile=tile,
             min_demos=min_demos,
             trials=trials,
-            params_path=str(params_path) if params_path else None,
-            overrides=overrides,
+            params=params,
             lake_url=lake,
         )
     typer.echo(json.dumps(result, indent=2, default=str))

@@ -39,8 +39,7 @@ def train(
         from flows.train import train_flow
 
         summary = train_flow(
-            params_path=str(params_path) if params_path else None,
-            overrides=list(overrides or []),
+            params=params,
             datasets=list(dataset) if dataset else None,
             datasets_dir=str(datasets_dir) if datasets_dir else None,
             out=str(out) if out else None,

@@ -1,17 +1,19 @@
 """The demonstration lake: write-once object storage (directory or S3) plus a catalog of demos.
 
-``store`` holds the storage backends (:func:`open_store`), ``catalog`` the demo metadata, push/pull
-and task queries. Importing this package loads neither boto3 nor rosbags; they are imported when used.
+- ``store``: the object-store protocol, keys, errors and lake URLs (:func:`open_store`).
+- ``local`` / ``s3``: the storage backends (:class:`LocalStore`, :class:`S3Store`).
+- ``records``: what the lake stores about a demo (:class:`DemoRecord`) and the filters over them.
+- ``push`` / ``pull``: bags in and out, verified and repaired.
+- ``catalog``: listing, task queries, sufficiency, JSON helpers.
+- ``knowledge``: a model's files under ``knowledge/<id>/``, manifest last.
+- ``integrity``: the deep check and repair.
+
+Importing this package loads neither boto3 nor rosbags; they are imported when used.
 """
 
 from __future__ import annotations
 
 from hil.lake.catalog import (
-    DemoFile,
-    DemoQuery,
-    DemoRecord,
-    PullError,
-    PushResult,
     Sufficiency,
     all_demos,
     calibration_key,
@@ -20,21 +22,20 @@ from hil.lake.catalog import (
     get_tree,
     knowledge_key,
     list_demos,
-    pull,
-    pull_demo,
-    push_bag,
-    push_bags,
     put_json,
     put_tree,
     query_demos,
 )
+from hil.lake.local import LocalStore
+from hil.lake.pull import PullError, pull, pull_demo
+from hil.lake.push import PushResult, push_bag, push_bags
+from hil.lake.records import DemoFile, DemoQuery, DemoRecord
+from hil.lake.s3 import S3Store
 from hil.lake.store import (
     LakeError,
     LakeIntegrityError,
-    LocalStore,
     ObjectNotFound,
     ObjectStore,
-    S3Store,
     default_lake_url,
     open_store,
     store_from_params,

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from hil.io import sha256_file
+from hil.lake.knowledge import MANIFEST, KnowledgeError, id_matches, parse_manifest, push_knowledge
 from hil.lake.store import ObjectInfo, ObjectNotFound, ObjectStore
 
 log = logging.getLogger(__name__)
@@ -41,8 +42,6 @@ log = logging.getLogger(__name__)
 Outcome = Literal["created", "present", "repaired"]
 _META = re.compile(r"^demos/([0-9a-f]{64})\.json$")
 _KNOWLEDGE = re.compile(r"^knowledge/([^/]+)/(.+)$")
-MANIFEST = "MANIFEST.sha256"
-_PLAIN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # a manifest names plain files of its directory
 
 
 def ensure_object(store: ObjectStore, key: str, local: Path, sha256: str | None = None) -> Outcome:
@@ -120,7 +119,7 @@ def _check_demos(
     store: ObjectStore, listing: dict[str, ObjectInfo], report: CheckReport, pool: ThreadPoolExecutor
 ) -> set[str]:
     """Verify every demo record and the files it lists; returns the keys the valid records own."""
-    from hil.lake.catalog import DemoRecord
+    from hil.lake.records import DemoRecord
 
     owned: set[str] = set()
     to_hash: list[tuple[str, str, str]] = []  # key, expected sha256, owner
@@ -164,20 +163,6 @@ def _check_demos(
     return owned
 
 
-def parse_manifest(text: str, where: str) -> dict[str, str]:
-    """``{file name: sha256}`` of a ``MANIFEST.sha256`` (``sha256sum`` format); ``ValueError`` naming
-    ``where`` and the line when malformed."""
-    out: dict[str, str] = {}
-    for i, line in enumerate(text.splitlines(), 1):
-        parts = line.split()
-        if len(parts) != 2 or not re.fullmatch(r"[0-9a-f]{64}", parts[0]) or not _PLAIN.match(parts[1]):
-            raise ValueError(f"{where}:{i}: malformed manifest line {line!r}")
-        out[parts[1]] = parts[0]
-    if not out:
-        raise ValueError(f"{where}: empty manifest")
-    return out
-
-
 def _check_knowledge(
     store: ObjectStore, listing: dict[str, ObjectInfo], report: CheckReport, pool: ThreadPoolExecutor
 ) -> set[str]:
@@ -203,7 +188,7 @@ def _check_knowledge(
         owned.update(f"knowledge/{mid}/{n}" for n in names)
         try:
             listed = parse_manifest(store.get_bytes(mkey).decode("utf-8", "replace"), mkey)
-        except (ValueError, ObjectNotFound) as e:
+        except (KnowledgeError, ObjectNotFound) as e:
             report.findings.append(Finding(mkey, "invalid", str(e), owner))
             continue
         report.models += 1
@@ -286,14 +271,13 @@ class RepairReport:
         }
 
 
-def local_copies(sources: Iterable[Path]) -> tuple[dict[str, Path], dict[str, Path]]:
-    """Local bags by demo id and policy directories by model id, found under ``sources`` (files or
-    directories, searched recursively). Files that are not bags are skipped."""
+def local_copies(sources: Iterable[Path]) -> tuple[dict[str, Path], list[Path]]:
+    """Local bags by demo id, and knowledge directories (any directory holding a ``MANIFEST.sha256``),
+    found under ``sources`` (files or directories, searched recursively). Other files are skipped."""
     from hil.ingest import IngestError, bag_kind, sha256_of_bag
-    from hil.skills.policy import model_id
 
     bags: dict[str, Path] = {}
-    models: dict[str, Path] = {}
+    knowledge: list[Path] = []
     seen: set[Path] = set()
 
     def visit(p: Path, depth: int) -> None:
@@ -301,61 +285,46 @@ def local_copies(sources: Iterable[Path]) -> tuple[dict[str, Path], dict[str, Pa
         if rp in seen or depth > 8:
             return
         seen.add(rp)
-        if p.is_dir() and (p / MANIFEST).is_file() and (p / "policy.json").is_file():
-            name = _policy_dataset(p)
-            if name is not None:
-                models[model_id(name, p)] = p
-            return
-        if p.is_dir() and (p / "metadata.yaml").is_file():
+        if p.is_dir() and (p / MANIFEST).is_file():
+            knowledge.append(p)
+        elif p.is_dir() and (p / "metadata.yaml").is_file():
             with contextlib.suppress(IngestError, OSError):
                 bags[sha256_of_bag(p)] = p
-            return
-        if p.is_dir():
+        elif p.is_dir():
             for child in sorted(p.iterdir()):
                 if not child.name.startswith("."):
                     visit(child, depth + 1)
-            return
-        if p.suffix.lower() in (".bag", ".mcap", ".db3"):
-            try:
+        elif p.suffix.lower() in (".bag", ".mcap", ".db3"):
+            with contextlib.suppress(IngestError, OSError):
                 bag_kind(p)
                 bags[sha256_of_bag(p)] = p
-            except (IngestError, OSError):
-                pass
 
     for s in sources:
         if Path(s).exists():
             visit(Path(s), 0)
-    return bags, models
-
-
-def _policy_dataset(policy_dir: Path) -> str | None:
-    try:
-        doc = json.loads((policy_dir / "policy.json").read_text())
-    except (OSError, ValueError):
-        return None
-    name = (doc.get("config") or {}).get("dataset") if isinstance(doc, dict) else None
-    return str(name) if name else None
+    return bags, knowledge
 
 
 def repair(store: ObjectStore, sources: Sequence[Path], workers: int = 8) -> RepairReport:
     """Check the lake deeply and re-push every damaged demo or model that a local copy under
     ``sources`` can fix (see the module docstring); returns what was repaired (by the check after the
     repair, not by what was attempted) and what still is not."""
-    from hil.lake.catalog import push_bag
-    from hil.skills.policy import HILPolicy
+    from hil.lake.push import push_bag
 
     before = deep_check(store, workers)
     out = RepairReport(store.url, before)
-    bags, models = local_copies(sources)
+    bags, knowledge = local_copies(sources)
     used: dict[str, str] = {}
     for owner in dict.fromkeys(f.owner for f in before.findings if f.owner):
         kind, _, ident = owner.partition(":")
         if kind == "demo" and ident in bags:
             push_bag(store, bags[ident])
             used[owner] = str(bags[ident])
-        elif kind == "model" and ident in models:
-            HILPolicy.push(models[ident], store, ident)
-            used[owner] = str(models[ident])
+        elif kind == "model":
+            local = next((d for d in knowledge if id_matches(ident, d)), None)
+            if local is not None:
+                push_knowledge(store, local, ident)
+                used[owner] = str(local)
     after = deep_check(store, workers)
     left = {f.key for f in after.findings}
     out.repaired = {f.key: used[f.owner] for f in before.findings if f.key not in left and f.owner in used}

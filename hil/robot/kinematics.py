@@ -22,9 +22,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
+from numpy.typing import NDArray
 
 from hil.geometry import Array, make_transform, pose_to_matrix, rot_z, se3_inv
 
@@ -63,7 +64,7 @@ class JointTrajectory:
     """
 
     q: Array
-    success: Array
+    success: NDArray[np.bool_]
     residual: Array
     jumps: list[int] = field(default_factory=list)
     limit_hits: list[int] = field(default_factory=list)
@@ -162,7 +163,7 @@ class Kinematics:
         fid = self.tcp_id if frame is None else self.model.getFrameId(frame)
         pin.forwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
         M = pin.updateFramePlacement(self.model, self.data, fid)
-        return self.T_world_base @ M.homogeneous
+        return cast(Array, self.T_world_base @ M.homogeneous)  # pinocchio is untyped
 
     def within_limits(self, q: Array, tol: float = 1e-9) -> bool:
         """Whether ``q (nq,)`` lies within the URDF position limits."""
@@ -359,23 +360,50 @@ class Kinematics:
                 q[i], residual[i] = prev, math.inf
                 continue
             else:
-                # Warm starts need no restarts; a restart from a random seed could switch branch.
-                if i == 0 and q_start is None and respect_limits:
-                    r = self.ik_global(T[i], tol=tol, rng=rng)
-                else:
-                    r = self.ik(
-                        T[i], prev, tol=tol, restarts=0 if i else 4, respect_limits=respect_limits, rng=rng
-                    )
-                if not r.success and i:
-                    r = self.ik(
-                        T[i], prev, tol=tol, max_iter=200, restarts=2, respect_limits=respect_limits, rng=rng
-                    )
+                r = self._solve_waypoint(
+                    T[i],
+                    prev,
+                    first=i == 0,
+                    seeded=q_start is not None,
+                    tol=tol,
+                    respect_limits=respect_limits,
+                    rng=rng,
+                )
                 q[i], success[i], residual[i] = r.q, r.success, r.residual
             n_failed += not success[i]
             if i and success[i] and float(np.max(np.abs(q[i] - prev))) > max_jump_rad:
                 jumps.append(i)
             if success[i]:
                 prev = q[i]
+        limit_hits, singular = self._path_flags(q)
+        return JointTrajectory(q, success, residual, jumps=jumps, limit_hits=limit_hits, singular=singular)
+
+    def _solve_waypoint(
+        self,
+        T: Array,
+        prev: Array,
+        *,
+        first: bool,
+        seeded: bool,
+        tol: float,
+        respect_limits: bool,
+        rng: np.random.Generator | None,
+    ) -> IKResult:
+        """IK of one waypoint ``T (4, 4)`` of :meth:`ik_path`, warm-started at ``prev (nq,)``. The
+        ``first`` waypoint, unless ``seeded`` (a given start), gets :meth:`ik_global`; a later one
+        that fails is retried with more iterations and a few restarts."""
+        # Warm starts need no restarts; a restart from a random seed could switch branch.
+        if first and not seeded and respect_limits:
+            r = self.ik_global(T, tol=tol, rng=rng)
+        else:
+            r = self.ik(T, prev, tol=tol, restarts=4 if first else 0, respect_limits=respect_limits, rng=rng)
+        if not r.success and not first:
+            r = self.ik(T, prev, tol=tol, max_iter=200, restarts=2, respect_limits=respect_limits, rng=rng)
+        return r
+
+    def _path_flags(self, q: Array) -> tuple[list[int], list[int]]:
+        """Waypoints of ``q (n, nq)`` with a joint within the limit margin, and those near the wrist
+        singularity (none without a ``wrist_joint``)."""
         m = self.limit_margin_rad
         near = np.any((q <= self.lower + m) | (q >= self.upper - m), axis=1)
         singular: list[int] = []
@@ -383,14 +411,7 @@ class Kinematics:
             singular = [
                 int(i) for i in np.flatnonzero(np.abs(q[:, self.wrist_joint]) < self.wrist_singular_rad)
             ]
-        return JointTrajectory(
-            q=q,
-            success=success,
-            residual=residual,
-            jumps=jumps,
-            limit_hits=[int(i) for i in np.flatnonzero(near)],
-            singular=singular,
-        )
+        return [int(i) for i in np.flatnonzero(near)], singular
 
     def time_parameterize(self, q: Array, t: Array, velocity_scale: float = 0.9) -> tuple[Array, int]:
         """Re-time ``q (n, nq)`` sampled at ``t (n,)`` s so no joint exceeds ``velocity_scale * vmax``.

@@ -149,6 +149,38 @@ def failure_reason(result: SimResult, placement: Placement) -> str | None:
     return None
 
 
+@dataclass
+class _Events:
+    """What :meth:`CeilingScene.execute` does on reaching waypoints: snapshots (``{index: png}``),
+    the grasp at ``grasp_index`` and, once grasped, the release at ``release_index``."""
+
+    grasp_index: int
+    release_index: int
+    pending: dict[int, Path]
+    grasped: bool = False
+    released: bool = False
+
+    def reach(self, scene: CeilingScene, k: int) -> None:
+        """Act on everything due at or before waypoint ``k`` that has not happened yet."""
+        for idx in [i for i in self.pending if i <= k]:
+            scene.render(self.pending.pop(idx))
+        if not self.grasped and k >= self.grasp_index:
+            scene.attach()
+            self.grasped = True
+        if self.grasped and not self.released and k >= self.release_index:
+            scene.release()
+            self.released = True
+
+
+def _setpoint(q: Array, qd: Array, t: Array, k: int, now: float) -> tuple[Array, Array]:
+    """Joint target and velocity ``(nq,)`` at time ``now`` s on ``q (n, nq)`` / ``qd (n, nq)`` at
+    ``t (n,)``: linear between waypoint ``k`` and the next, the last waypoint at rest after the end."""
+    if k + 1 < len(t):
+        a = (now - t[k]) / max(t[k + 1] - t[k], 1e-12)
+        return q[k] + a * (q[k + 1] - q[k]), qd[k] + a * (qd[k + 1] - qd[k])
+    return q[-1], np.zeros(q.shape[1])
+
+
 class CeilingScene:
     """A pybullet world with the arm at its base, the task's T-bar grid, a stand and a tile.
 
@@ -357,7 +389,7 @@ class CeilingScene:
         tile is released on reaching ``release_index`` (the rest of ``q`` is the retract). Robot-grid
         contacts count everywhere. After the last waypoint, physics runs ``settle_s`` more.
         """
-        p, c, cfg = self.p, self.client, self.cfg
+        cfg = self.cfg
         q = np.asarray(q, dtype=float)
         t = np.asarray(t, dtype=float) - float(t[0])
         wall0 = time.perf_counter()
@@ -367,54 +399,50 @@ class CeilingScene:
         dt = cfg.timestep
         n_steps = math.ceil(t[-1] / dt) + 1
         settle_steps = math.ceil(cfg.settle_s / dt)
-        forces = [cfg.joint_force_nm] * len(self.arm)
-        kp = [cfg.position_gain] * len(self.arm)
-        kd = [cfg.velocity_gain] * len(self.arm)
         k = 0  # index of the waypoint at or before the current time
-        pending = dict(snapshots or {})
-        grasped = released = False
+        events = _Events(grasp_index, release_index, dict(snapshots or {}))
         for step in range(n_steps + settle_steps):
             now = step * dt
             while k + 1 < len(t) and t[k + 1] <= now:
                 k += 1
-            for idx in [i for i in pending if i <= k]:
-                self.render(pending.pop(idx))
-            if not grasped and k >= grasp_index:
-                self.attach()
-                grasped = True
-            if grasped and not released and k >= release_index:
-                self.release()
-                released = True
-            if k + 1 < len(t):
-                a = (now - t[k]) / max(t[k + 1] - t[k], 1e-12)
-                target = q[k] + a * (q[k + 1] - q[k])
-                vel = qd[k] + a * (qd[k + 1] - qd[k])
-            else:
-                target, vel = q[-1], np.zeros(q.shape[1])
-            p.setJointMotorControlArray(
-                self.robot, self.arm, p.POSITION_CONTROL,
-                targetPositions=target.tolist(), targetVelocities=vel.tolist(),
-                forces=forces, positionGains=kp, velocityGains=kd, physicsClientId=c,
-            )  # fmt: skip
-            p.stepSimulation(physicsClientId=c)
+            events.reach(self, k)
+            target, vel = _setpoint(q, qd, t, k, now)
+            self._drive(target, vel)
+            self.p.stepSimulation(physicsClientId=self.client)
             if step % cfg.contact_every == 0:
-                if len(res.robot_grid_contacts) < max_contacts:
-                    res.robot_grid_contacts += self._contacts(self.robot, self.grid, now, self.link_name)
-                if self.stand >= 0 and len(res.robot_stand_contacts) < max_contacts:
-                    res.robot_stand_contacts += self._contacts(self.robot, self.stand, now, self.link_name)
-                if k < transit_end and len(res.tile_grid_transit_contacts) < max_contacts:
-                    res.tile_grid_transit_contacts += self._contacts(self.tile, self.grid, now, None)
+                self._record_contacts(res, now, k < transit_end, max_contacts)
                 if step < n_steps:
                     res.max_tracking_error_rad = max(
                         res.max_tracking_error_rad, float(np.max(np.abs(self.joints() - target)))
                     )
-        if not released:
+        if not events.released:
             self.release()
         res.final_tile_pose = self.tile_pose()
         res.sim_time_s = (n_steps + settle_steps) * dt
         res.steps = n_steps + settle_steps
         res.wall_s = time.perf_counter() - wall0
         return res
+
+    def _drive(self, target: Array, vel: Array) -> None:
+        """Command the arm to joints ``target (nq,)`` at velocities ``vel (nq,)``: position control
+        with the scene's motor force and gains (``SceneConfig``)."""
+        p, cfg, n = self.p, self.cfg, len(self.arm)
+        p.setJointMotorControlArray(
+            self.robot, self.arm, p.POSITION_CONTROL,
+            targetPositions=target.tolist(), targetVelocities=vel.tolist(),
+            forces=[cfg.joint_force_nm] * n, positionGains=[cfg.position_gain] * n,
+            velocityGains=[cfg.velocity_gain] * n, physicsClientId=self.client,
+        )  # fmt: skip
+
+    def _record_contacts(self, res: SimResult, now: float, in_transit: bool, max_contacts: int) -> None:
+        """Add this step's robot-grid, robot-stand and (``in_transit``) tile-grid contacts to ``res``,
+        up to ``max_contacts`` of each kind."""
+        if len(res.robot_grid_contacts) < max_contacts:
+            res.robot_grid_contacts += self._contacts(self.robot, self.grid, now, self.link_name)
+        if self.stand >= 0 and len(res.robot_stand_contacts) < max_contacts:
+            res.robot_stand_contacts += self._contacts(self.robot, self.stand, now, self.link_name)
+        if in_transit and len(res.tile_grid_transit_contacts) < max_contacts:
+            res.tile_grid_transit_contacts += self._contacts(self.tile, self.grid, now, None)
 
     def robot_grid_clearance(self, q: Array, probe_m: float = 0.1) -> tuple[float, int]:
         """Kinematic check of a joint path ``q (n, nq)``: smallest robot-grid distance (m) and where.

@@ -1,6 +1,6 @@
-"""Non-neural baselines on the reactive skill's interface (fit / generate / sample / reconstruct / save / load).
+"""Non-neural baselines on the reactive model contract (:class:`hil.skills.base.ReactiveModel`).
 
-All share :class:`hil.skills.reactive.TrajectoryCodec` (start-relative, per-step standardised
+All share :class:`hil.skills.codec.TrajectoryCodec` (start-relative, per-step standardised
 representation), so a comparison measures the model, not the preprocessing:
 
 - :class:`MeanTrajectory`: the mean trajectory; with context, the mean of the ``k`` nearest
@@ -11,67 +11,65 @@ representation), so a comparison measures the model, not the preprocessing:
 - :class:`GMRTrajectory`: Gaussian mixture regression (``gmr`` package) of the per-step state on
   ``(phase, context)``: the classic LfD model (Calinon's GMM/GMR).
 
-Arrays: ``trajs (n_demos, n_steps, dim)``, ``context (n_demos, n_ctx)`` or ``None``.
+Arrays: ``trajs (n_demos, n_steps, dim)``, ``context (n_demos, n_ctx)`` or ``None``. Each is
+configured by its own :mod:`hil.components` class and registered by kind (``mean``, ``ppca``,
+``gmr``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hil.skills.reactive import (
-    ReactiveSkill,
-    TrajectoryCodec,
-    check_context,
-    check_trajs,
-    context_batch,
-    gated_trend,
-    load_state,
-    prefixed,
-    ridge_fit,
-    save_state,
-    stored_gate,
-    trend_gate,
-    unprefixed,
-)
+from hil.components import CodecConfig, ComponentConfig, GMRConfig, MeanConfig, PPCAConfig
+from hil.skills.base import Stored, fit_config, register, stored_config
+from hil.skills.codec import TrajectoryCodec, check_context, check_trajs, context_batch
+from hil.skills.storage import prefixed, unprefixed
+from hil.skills.trend import gated_trend, ridge_fit, stored_gate, trend_gate
 
 Array = NDArray[np.float64]
 
 
-class _CodecModel:
-    """Common plumbing: a codec, a ``_predict(z_ctx)`` in standardised space, storage."""
+class _CodecModel(Stored):
+    """Common plumbing: a codec, ``_mean_y`` / ``_sample_y`` in standardised space, storage.
 
-    kind = ""
+    ``config``: the resolved component config (values the fit chose, as chosen); ``fitted``: what
+    the fit found (``n_train``, ...). Stored as ``{**config.model_dump(), **fitted, "codec": ...}``.
+    """
 
-    def __init__(self, codec: TrajectoryCodec, arrays: dict[str, Array], config: dict[str, Any]) -> None:
+    kind: ClassVar[str] = ""
+    config_class: ClassVar[type[ComponentConfig]]
+    fitted_keys: ClassVar[tuple[str, ...]] = ("n_train",)
+
+    def __init__(
+        self, codec: TrajectoryCodec, arrays: dict[str, Array], config: Any, fitted: dict[str, Any]
+    ) -> None:
         self.codec = codec
         # Own C-ordered copies: BLAS results depend on memory layout, and a loaded model must
         # reproduce the fitted one bit for bit.
-        self.arrays = {k: np.ascontiguousarray(v, dtype=float).copy() for k, v in arrays.items()}
+        self.arrays: dict[str, Array] = {
+            k: np.ascontiguousarray(v, dtype=float).copy() for k, v in arrays.items()
+        }
         self.config = config
+        self.fitted = fitted
         self.history: dict[str, list[float]] = {}
 
-    @classmethod
+    @staticmethod
     def _prepare(
-        cls,
         trajs: ArrayLike,
         context: ArrayLike | None,
-        start_cols: Sequence[int] | None,
-        quat_slice: tuple[int, int] | None,
+        codec: CodecConfig | None,
         context_stats: dict[str, ArrayLike] | None,
-        mirror_dims: Sequence[int] | None = None,
     ) -> tuple[TrajectoryCodec, Array, Array]:
+        """The fitted codec, standardised targets ``(n, n_steps * dim)`` and contexts ``(n, n_ctx)``."""
         x = check_trajs(trajs)
-        codec = TrajectoryCodec.fit(
-            x, context, start_cols, quat_slice, context_stats, mirror_dims=mirror_dims
-        )
-        y = codec.encode(x, context).reshape(x.shape[0], -1)
-        c = codec.encode_context(context, x.shape[0])
-        return codec, y, c
+        tc = TrajectoryCodec.fit_config(x, context, codec, context_stats)
+        y = tc.encode(x, context).reshape(x.shape[0], -1)
+        c = tc.encode_context(context, x.shape[0])
+        return tc, y, c
 
     def _mean_y(self, c: Array) -> Array:
         raise NotImplementedError
@@ -112,107 +110,91 @@ class _CodecModel:
         """Arrays and JSON config to store the model (no pickle)."""
         tensors, codec_cfg = self.codec.state()
         return {**prefixed(tensors, "codec"), **prefixed(self.arrays, "model")}, {
-            **self.config,
+            **self.config.model_dump(),
+            **self.fitted,
             "codec": codec_cfg,
         }
 
     @classmethod
     def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> Any:
-        """Rebuild from what :meth:`state` returned (inverse of it)."""
-        if config.get("kind") != cls.kind:
-            raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
+        """Rebuild from what :meth:`state` returned (inverse of it); the config part validated
+        through ``config_class`` (a :class:`ValueError` naming a bad field)."""
+        cfg, fitted = stored_config(cls, config, skip=("codec",), required=("codec",))
         codec = TrajectoryCodec.from_state(unprefixed(tensors, "codec"), config["codec"])
-        return cls(codec, unprefixed(tensors, "model"), {k: v for k, v in config.items() if k != "codec"})
-
-    def save(self, directory: str | Path) -> None:
-        """Write ``model.safetensors`` + ``model.json``."""
-        save_state(directory, *self.state())
-
-    @classmethod
-    def load(cls, directory: str | Path) -> Any:
-        """Inverse of :meth:`save` (no pickle involved)."""
-        return cls.from_state(*load_state(directory))
+        return cls(codec, unprefixed(tensors, "model"), cfg, fitted)
 
 
+@register
 class MeanTrajectory(_CodecModel):
     """Mean of the training trajectories (context-free), or of the ``k`` nearest by context."""
 
-    kind = "mean"
+    kind: ClassVar[str] = "mean"
+    config_class: ClassVar[type[MeanConfig]] = MeanConfig
 
     @classmethod
     def fit(
         cls,
         trajs: ArrayLike,
         context: ArrayLike | None = None,
-        epochs: int = 0,
-        seed: int = 0,
+        config: MeanConfig | None = None,
         *,
-        k: int = 3,
-        start_cols: Sequence[int] | None = None,
-        quat_slice: tuple[int, int] | None = None,
+        codec: CodecConfig | None = None,
+        seed: int = 0,
+        free_cols: Sequence[int] = (),
         context_stats: dict[str, ArrayLike] | None = None,
-        mirror_dims: Sequence[int] | None = None,
-        **_: Any,
     ) -> MeanTrajectory:
-        """No training: stores the standardised demos (``epochs``/``seed`` accepted for parity)."""
-        codec, y, c = cls._prepare(trajs, context, start_cols, quat_slice, context_stats, mirror_dims)
-        cfg = {"kind": cls.kind, "k": int(min(k, len(y))), "n_train": len(y)}
-        return cls(codec, {"y": y, "c": c, "spread": y.std(axis=0)}, cfg)
+        """No training: stores the standardised demos (``seed`` and ``free_cols`` accepted for parity);
+        ``k`` is clipped to the demos."""
+        cfg = fit_config(cls, config)
+        tc, y, c = cls._prepare(trajs, context, codec, context_stats)
+        resolved = cfg.model_copy(update={"k": int(min(cfg.k, len(y)))})
+        return cls(tc, {"y": y, "c": c, "spread": y.std(axis=0)}, resolved, {"n_train": len(y)})
 
     def _mean_y(self, c: Array) -> Array:
         y, ct = self.arrays["y"], self.arrays["c"]
         if ct.shape[1] == 0:
             return np.repeat(y.mean(axis=0, keepdims=True), len(c), axis=0)
         d = np.linalg.norm(c[:, None, :] - ct[None, :, :], axis=-1)
-        nearest = np.argsort(d, axis=1, kind="stable")[:, : self.config["k"]]
-        return y[nearest].mean(axis=1)
+        nearest = np.argsort(d, axis=1, kind="stable")[:, : self.config.k]
+        return cast(Array, y[nearest].mean(axis=1))
 
     def _sample_y(self, c: Array, n: int, rng: np.random.Generator) -> Array:
         return self._mean_y(c) + rng.standard_normal((n, self.arrays["y"].shape[1])) * self.arrays["spread"]
 
 
+@register
 class PPCATrajectory(_CodecModel):
     """Probabilistic PCA ``y = mu + W z + eps``, ``z ~ N(A c + b, S_res)``, ``eps ~ N(0, s2 I)``."""
 
-    kind = "ppca"
+    kind: ClassVar[str] = "ppca"
+    config_class: ClassVar[type[PPCAConfig]] = PPCAConfig
 
     @classmethod
     def fit(
         cls,
         trajs: ArrayLike,
         context: ArrayLike | None = None,
-        epochs: int = 0,
-        seed: int = 0,
+        config: PPCAConfig | None = None,
         *,
-        latent_dim: int = 4,
-        ridge: float | str = "auto",
-        start_cols: Sequence[int] | None = None,
-        quat_slice: tuple[int, int] | None = None,
-        context_stats: dict[str, ArrayLike] | None = None,
-        mirror_dims: Sequence[int] | None = None,
+        codec: CodecConfig | None = None,
+        seed: int = 0,
         free_cols: Sequence[int] = (),
-        **_: Any,
+        context_stats: dict[str, ArrayLike] | None = None,
     ) -> PPCATrajectory:
-        """Closed-form ML fit; ``latent_dim`` clipped to ``n_demos - 1``; ridge ``ridge * n`` on A
-        (``"auto"``: chosen by leave-one-out, :func:`hil.skills.reactive.ridge_fit`)."""
-        codec, y, c = cls._prepare(trajs, context, start_cols, quat_slice, context_stats, mirror_dims)
-        n, dflat = y.shape
-        mu = y.mean(axis=0)
-        q = int(max(1, min(latent_dim, n - 1, dflat - 1)))
-        _, sv, vt = np.linalg.svd(y - mu, full_matrices=False)
-        lam = sv**2 / n
-        s2 = float(max(lam[q:].sum() / (dflat - q), 1e-8))
-        W = vt[:q].T * np.sqrt(np.maximum(lam[:q] - s2, 1e-12))
-        M = W.T @ W + s2 * np.eye(q)
-        z = np.linalg.solve(M, W.T @ (y - mu).T).T  # posterior means (n, q)
-        X = np.concatenate([c, np.ones((n, 1))], axis=1)
-        A, ridge = ridge_fit(c, z, ridge, free=free_cols)  # (n_ctx + 1, q); leave-one-out lambda with "auto"
-        res = z - X @ A
-        S_res = res.T @ res / max(n - 1, 1) + s2 * np.linalg.inv(M)
+        """Closed-form ML fit (:func:`ppca_fit`); ``latent_dim`` clipped to ``n_demos - 1``; the
+        latent posterior means regressed on the context (:func:`latent_regression`). No randomness:
+        ``seed`` is accepted for parity."""
+        cfg = fit_config(cls, config)
+        tc, y, c = cls._prepare(trajs, context, codec, context_stats)
+        mu, W, s2, M = ppca_fit(y, cfg.latent_dim)
+        # solve/inv of float64 arrays are float64; numpy's stubs only promise a float dtype.
+        z = cast(Array, np.linalg.solve(M, W.T @ (y - mu).T).T)  # posterior means (n, q)
+        A, S_res, lam = latent_regression(c, z, cfg.ridge, free_cols, cast(Array, s2 * np.linalg.inv(M)))
         arrays = {"mu": mu, "W": W, "A": A, "S_res": S_res, "s2": np.array([s2]), "M": M}
-        # The latent regression is gated like the VAE's trend (hil.skills.reactive.gated_trend).
-        arrays.update(prefixed(trend_gate(c, float(ridge), free_cols), "gate"))
-        return cls(codec, arrays, {"kind": cls.kind, "latent_dim": q, "ridge": float(ridge), "n_train": n})
+        # The latent regression is gated like the VAE's trend (hil.skills.trend.gated_trend).
+        arrays.update(prefixed(trend_gate(c, lam, free_cols), "gate"))
+        resolved = cfg.model_copy(update={"latent_dim": W.shape[1], "ridge": lam})
+        return cls(tc, arrays, resolved, {"n_train": y.shape[0]})
 
     def _latent_mean(self, c: Array) -> Array:
         """Latent mean ``(m, q)`` for standardised contexts ``c (m, n_ctx)``."""
@@ -226,7 +208,7 @@ class PPCATrajectory(_CodecModel):
         L = np.linalg.cholesky(self.arrays["S_res"] + 1e-12 * np.eye(len(zm)))
         z = zm + rng.standard_normal((n, len(zm))) @ L.T
         eps = rng.standard_normal((n, self.arrays["W"].shape[0])) * np.sqrt(self.arrays["s2"][0])
-        return self.arrays["mu"] + z @ self.arrays["W"].T + eps
+        return cast(Array, self.arrays["mu"] + z @ self.arrays["W"].T + eps)
 
     def reconstruct(self, trajs: ArrayLike, context: ArrayLike | None = None) -> Array:
         """Projection onto the principal subspace (posterior mean of z): the PPCA training fit."""
@@ -238,53 +220,36 @@ class PPCATrajectory(_CodecModel):
         return self._out(mu + z @ W.T, rows)
 
 
+@register
 class GMRTrajectory(_CodecModel):
     """GMM over ``(phase, context, state_t)`` per step; GMR predicts ``state_t`` given phase and context."""
 
-    kind = "gmr"
+    kind: ClassVar[str] = "gmr"
+    config_class: ClassVar[type[GMRConfig]] = GMRConfig
+    fitted_keys: ClassVar[tuple[str, ...]] = ("seed", "n_train")
 
     @classmethod
     def fit(
         cls,
         trajs: ArrayLike,
         context: ArrayLike | None = None,
-        epochs: int = 100,
-        seed: int = 0,
+        config: GMRConfig | None = None,
         *,
-        n_components: int = 6,
-        reg: float = 1e-4,
-        start_cols: Sequence[int] | None = None,
-        quat_slice: tuple[int, int] | None = None,
+        codec: CodecConfig | None = None,
+        seed: int = 0,
+        free_cols: Sequence[int] = (),
         context_stats: dict[str, ArrayLike] | None = None,
-        mirror_dims: Sequence[int] | None = None,
-        **_: Any,
     ) -> GMRTrajectory:
-        """EM (``epochs`` iterations, k-means++ init) on ``gmr``'s GMM; ``reg`` is added to every
-        covariance diagonal at each M step (``gmr``'s own EM has no such term and breaks down on
-        primitives with a constant dimension, e.g. a tile at rest)."""
-        codec, y, c = cls._prepare(trajs, context, start_cols, quat_slice, context_stats, mirror_dims)
-        n = y.shape[0]
-        s, d = codec.n_steps, codec.dim
-        phase = np.linspace(0.0, 1.0, s)
-        # Phase scaled to unit variance like the standardised features.
-        ph = (phase - phase.mean()) / phase.std()
-        X = np.concatenate(
-            [np.repeat(ph[None, :, None], n, 0), np.repeat(c[:, None, :], s, 1), y.reshape(n, s, d)], axis=2
-        ).reshape(n * s, -1)
-        gmm = _fit_gmm(X, int(n_components), max(int(epochs), 1), float(reg), int(seed))
-        cov = gmm.covariances
-        arrays = {"priors": gmm.priors, "means": gmm.means, "covariances": cov, "phase": ph}
-        return cls(
-            codec,
-            arrays,
-            {
-                "kind": cls.kind,
-                "n_components": int(n_components),
-                "reg": float(reg),
-                "seed": int(seed),
-                "n_train": n,
-            },
-        )
+        """EM (``epochs`` iterations, k-means++ init, seeded) on ``gmr``'s GMM over the rows of
+        :func:`gmr_design`; ``reg`` is added to every covariance diagonal at each M step (``gmr``'s
+        own EM has no such term and breaks down on primitives with a constant dimension, e.g. a tile
+        at rest). ``free_cols`` is accepted for parity (the indicators are inputs like the rest)."""
+        cfg = fit_config(cls, config)
+        tc, y, c = cls._prepare(trajs, context, codec, context_stats)
+        ph, X = gmr_design(y, c, tc.n_steps, tc.dim)
+        gmm = _fit_gmm(X, int(cfg.n_components), max(int(cfg.epochs), 1), float(cfg.reg), int(seed))
+        arrays = {"priors": gmm.priors, "means": gmm.means, "covariances": gmm.covariances, "phase": ph}
+        return cls(tc, arrays, cfg, {"seed": int(seed), "n_train": y.shape[0]})
 
     def _gmm(self) -> Any:
         from gmr import GMM
@@ -326,6 +291,53 @@ class GMRTrajectory(_CodecModel):
         return np.stack(out, axis=1).reshape(n, -1)
 
 
+def ppca_fit(y: Array, latent_dim: int) -> tuple[Array, Array, float, Array]:
+    """Closed-form maximum-likelihood PPCA (Tipping & Bishop) of ``y (n, d)`` with
+    ``q = clip(latent_dim, 1, min(n, d) - 1)`` latents: mean ``mu (d,)``, loadings ``W (d, q)``, noise
+    variance ``s2`` and ``M = W^T W + s2 I (q, q)``."""
+    n, dflat = y.shape
+    mu = y.mean(axis=0)
+    q = int(max(1, min(latent_dim, n - 1, dflat - 1)))
+    _, sv, vt = np.linalg.svd(y - mu, full_matrices=False)
+    lam = sv**2 / n
+    s2 = float(max(lam[q:].sum() / (dflat - q), 1e-8))
+    W = vt[:q].T * np.sqrt(np.maximum(lam[:q] - s2, 1e-12))
+    M = W.T @ W + s2 * np.eye(q)
+    return mu, W, s2, M
+
+
+def latent_regression(
+    c: Array, z: Array, ridge: float | str, free_cols: Sequence[int], posterior_cov: Array
+) -> tuple[Array, Array, float]:
+    """Ridge regression of latents ``z (n, q)`` on contexts ``c (n, n_ctx)``
+    (:func:`hil.skills.trend.ridge_fit`; ``"auto"``: leave-one-out lambda): ``A (n_ctx + 1, q)``, the
+    latent covariance about it ``S_res (q, q)`` (residuals plus ``posterior_cov``) and lambda."""
+    n = c.shape[0]
+    X = np.concatenate([c, np.ones((n, 1))], axis=1)
+    A, lam = ridge_fit(c, z, ridge, free=free_cols)
+    res = z - X @ A
+    S_res = res.T @ res / max(n - 1, 1) + posterior_cov
+    return A, S_res, float(lam)
+
+
+def gmr_design(y: Array, c: Array, n_steps: int, dim: int) -> tuple[Array, Array]:
+    """The phase ``(n_steps,)`` (scaled to unit variance like the standardised features) and the GMM
+    rows ``(n * n_steps, 1 + n_ctx + dim)``: ``(phase_t, context, state_t)`` per demo and step, from
+    standardised targets ``y (n, n_steps * dim)`` and contexts ``c (n, n_ctx)``."""
+    n = y.shape[0]
+    phase = np.linspace(0.0, 1.0, n_steps)
+    ph = (phase - phase.mean()) / phase.std()
+    X = np.concatenate(
+        [
+            np.repeat(ph[None, :, None], n, 0),
+            np.repeat(c[:, None, :], n_steps, 1),
+            y.reshape(n, n_steps, dim),
+        ],
+        axis=2,
+    ).reshape(n * n_steps, -1)
+    return ph, X
+
+
 def _fit_gmm(X: Array, k: int, n_iter: int, reg: float, seed: int) -> Any:
     """Regularised EM for a full-covariance GMM: ``X (n, d)`` -> ``gmr.GMM`` (E step by ``gmr``)."""
     from gmr import GMM
@@ -353,19 +365,3 @@ def _fit_gmm(X: Array, k: int, n_iter: int, reg: float, seed: int) -> Any:
             break
         R_prev = R
     return gmm
-
-
-MODELS: dict[str, Any] = {
-    "vae": ReactiveSkill,
-    "mean": MeanTrajectory,
-    "ppca": PPCATrajectory,
-    "gmr": GMRTrajectory,
-}
-
-
-def model_class(kind: str) -> Any:
-    """The registered model class for ``kind`` (as stored in a model's JSON config)."""
-    try:
-        return MODELS[kind]
-    except KeyError:
-        raise ValueError(f"unknown model kind {kind!r}; registered: {sorted(MODELS)}") from None

@@ -16,7 +16,6 @@ other file, ``sha256sum`` format). :meth:`HILPolicy.load` verifies the manifest 
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -28,8 +27,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from hil.geometry import normalize_quat, transform_poses
 from hil.io import sha256_file
-from hil.skills.reactive import prefixed, unprefixed
-from hil.skills.sequential import END, SEQUENCERS
+from hil.lake.knowledge import KnowledgePush
+from hil.skills.base import SEQUENCERS, model_class, sequencer_class
+from hil.skills.sequential import END
+from hil.skills.storage import prefixed, unprefixed
 from hil.skills.strategies import one_hot
 from hil.task import Task
 
@@ -69,19 +70,22 @@ def observation(n_cells: int, pose_cell: ArrayLike) -> Array:
 
 
 def model_id(name: str, policy_dir: str | Path) -> str:
-    """The lake / registry id of a saved policy: ``<name>-<sha256 of its MANIFEST.sha256, 16 hex>``.
+    """The lake / registry id of a saved policy: ``<name>-<sha256 of its MANIFEST.sha256, 16 hex>``
+    (:func:`hil.lake.knowledge.knowledge_id`).
 
     The manifest lists the sha256 of every policy file, so the id names these exact bytes: the same
     policy saved again gets the same id, and any other content (weights, config or metrics) another.
     """
-    return f"{name.lower()}-{sha256_file(Path(policy_dir) / MANIFEST)[:16]}"
+    from hil.lake.knowledge import knowledge_id
+
+    return knowledge_id(name, policy_dir)
 
 
 def write_manifest(directory: Path, files: tuple[str, ...] = POLICY_FILES) -> str:
     """Write ``MANIFEST.sha256`` over ``files``; returns the manifest's own sha256."""
-    lines = [f"{sha256_file(directory / f)}  {f}\n" for f in files]
-    (directory / MANIFEST).write_text("".join(lines))
-    return sha256_file(directory / MANIFEST)
+    from hil.lake.knowledge import write_manifest as write
+
+    return write(directory, files)
 
 
 def verify_manifest(directory: Path) -> dict[str, str]:
@@ -187,10 +191,7 @@ class HILPolicy:
         the segment's end is kept. After a ``release`` an ``approach`` starts the next tile (next
         cell) from ``start_pose_world`` again.
         """
-        n_strat = len(self.strategies)
-        if not 0 <= int(strategy) < n_strat:
-            raise ValueError(f"strategy {strategy} is not one of the policy's 0..{n_strat - 1}")
-        way = one_hot(int(strategy), n_strat)
+        way = self._strategy_vector(strategy)
         rng = np.random.default_rng(seed)
         start = np.asarray(start_pose_world, dtype=float).reshape(7)
         start = np.concatenate([start[:3], normalize_quat(start[3:])])
@@ -199,10 +200,7 @@ class HILPolicy:
         pose = transform_poses(task.T_cell_world(cell), start[None])[0]
         history: list[str] = []
         feats: list[Array] = []
-        t_all, cell_poses, world_poses, names, cells = [], [], [], [], []
-        uncertainty: dict[str, float] = {}
-        segments: list[tuple[str, int, int]] = []
-        t0 = 0.0
+        trace = _Trace()
         for _ in range(int(self.config["max_len"])):
             feats.append(observation(task.n_cells, pose))
             nxt = self._next(history, np.array(feats))
@@ -213,52 +211,39 @@ class HILPolicy:
                 if cell >= task.n_cells:
                     break  # the sequencer asks for more tiles than the task has cells
                 pose = transform_poses(task.T_cell_world(cell), start[None])[0]
-            model = self.primitives[nxt]
-            ctx = primitive_context(side, pose, way)
-            traj = (
-                model.sample(ctx, n=1, seed=int(rng.integers(2**31 - 1)))[0]
-                if sample
-                else model.generate(ctx)
-            )
-            traj = _join(traj, pose)
-            # Predictive where the model has it: a new demonstration here could vary as much (the
-            # demos' spread and the trend's own error), not only as the training demos did.
-            kw = {"predictive": True} if getattr(model, "predictive", False) else {}
-            spread = model.sample(ctx, n=int(self.config["samples"]), seed=int(rng.integers(2**31 - 1)), **kw)
-            u = float(
-                np.sqrt(np.mean(np.sum((spread[..., :3] - spread[..., :3].mean(axis=0)) ** 2, axis=-1)))
-            )
-            uncertainty[nxt] = max(uncertainty.get(nxt, 0.0), u)
-            n = traj.shape[0]
-            tt = t0 + self.durations[nxt] * np.linspace(0.0, 1.0, n)
-            keep = slice(0, n) if not t_all else slice(1, n)  # the first step repeats the previous end
-            t_all.append(tt[keep])
-            cell_poses.append(traj[keep])
-            world_poses.append(transform_poses(task.T_world_cell(cell), traj[keep]))
-            first = len(names)
-            names.extend([nxt] * len(tt[keep]))
-            segments.append((nxt, first, len(names)))
-            cells.extend([cell] * len(tt[keep]))
-            t0 = float(tt[-1])
+            traj, u = self._primitive(nxt, primitive_context(side, pose, way), pose, rng, sample)
+            trace.add(nxt, cell, traj, task.T_world_cell(cell), self.durations[nxt], u)
             pose = traj[-1]
             history.append(nxt)
-        if not t_all:
-            raise ValueError("the sequencer ended the task before any primitive")
-        return Rollout(
-            t=np.concatenate(t_all),
-            pose_world=np.concatenate(world_poses),
-            pose_cell=np.concatenate(cell_poses),
-            primitive=np.array(names),
-            cell=np.array(cells, dtype=np.int64),
-            uncertainty=uncertainty,
-            segments=segments,
-        )
+        return trace.rollout()
+
+    def _strategy_vector(self, strategy: int) -> Array:
+        """One-hot ``(k,)`` of demonstrated strategy ``strategy``; ``ValueError`` if the policy has none such."""
+        n_strat = len(self.strategies)
+        if not 0 <= int(strategy) < n_strat:
+            raise ValueError(f"strategy {strategy} is not one of the policy's 0..{n_strat - 1}")
+        return one_hot(int(strategy), n_strat)
+
+    def _primitive(
+        self, name: str, ctx: Array, pose: Array, rng: np.random.Generator, sample: bool
+    ) -> tuple[Array, float]:
+        """Primitive ``name``'s trajectory ``(n, 7)`` from ``pose (7,)`` (cell frame) in context ``ctx``,
+        and its uncertainty (m). Draws from ``rng``: one seed for the sample (only if ``sample``), then
+        one for the spread samples."""
+        model = self.primitives[name]
+        traj = model.sample(ctx, n=1, seed=int(rng.integers(2**31 - 1)))[0] if sample else model.generate(ctx)
+        traj = _join(traj, pose)
+        # Predictive where the model has it: a new demonstration here could vary as much (the
+        # demos' spread and the trend's own error), not only as the training demos did.
+        kw = {"predictive": True} if getattr(model, "predictive", False) else {}
+        spread = model.sample(ctx, n=int(self.config["samples"]), seed=int(rng.integers(2**31 - 1)), **kw)
+        return traj, _position_spread(spread)
 
     def _next(self, history: list[str], feats: Array) -> str:
         """The sequencer's most likely next token among those the policy can do: :data:`END` or a
         primitive it has a model for (a sequencer that learned from other datasets' sequences, see
         ``train.sequencer_pool``, may know a step none of this dataset's demos took)."""
-        p = self.sequencer.predict_proba(history, feats)
+        p: dict[str, float] = self.sequencer.predict_proba(history, feats)
         doable = [k for k in p if k == END or k in self.primitives]
         return max(doable, key=lambda k: p[k])
 
@@ -331,8 +316,6 @@ class HILPolicy:
         from safetensors import SafetensorError
         from safetensors.numpy import load_file
 
-        from hil.skills.baselines import model_class
-
         d = Path(directory)
         verify_manifest(d)
         try:
@@ -348,7 +331,7 @@ class HILPolicy:
         seq_kind = doc["sequencer"].get("kind")
         if seq_kind not in SEQUENCERS:
             raise ManifestError(f"{d / 'policy.json'}: unknown sequencer kind {seq_kind!r}")
-        seq = SEQUENCERS[seq_kind].from_state(unprefixed(arrays, "seq"), doc["sequencer"])
+        seq = sequencer_class(seq_kind).from_state(unprefixed(arrays, "seq"), doc["sequencer"])
         prims = {
             name: model_class(cfg.get("kind", "")).from_state(unprefixed(arrays, f"prim.{name}"), cfg)
             for name, cfg in doc["primitives"].items()
@@ -359,102 +342,21 @@ class HILPolicy:
     # -- the lake ---------------------------------------------------------------------------
     @staticmethod
     def push(directory: str | Path, store: Any, model_id: str) -> KnowledgePush:
-        """Upload a saved policy to ``knowledge/<model_id>/``, its manifest last: the knowledge is
-        visible (:func:`stored_models`) only once complete. Idempotent and repairing: files already
-        stored are verified and uploaded again when damaged or missing, a damaged manifest is
-        rewritten. Different, complete knowledge already under ``model_id`` is a ``ValueError``."""
-        from hil.lake.integrity import ensure_object
+        """Upload a saved policy to ``knowledge/<model_id>/``, manifest last, verifying and repairing
+        what is already stored (:func:`hil.lake.knowledge.push_knowledge`)."""
+        from hil.lake.knowledge import push_knowledge
 
         d = Path(directory)
         verify_manifest(d)
-        prefix = f"knowledge/{model_id}"
-        mkey = f"{prefix}/{MANIFEST}"
-        ours = (d / MANIFEST).read_bytes()
-        stored = _get_or_none(store, mkey)
-        if stored is not None and stored != ours and _sound(store, prefix, stored):
-            raise ValueError(f"{store.url}: {mkey} already holds different bytes; pick a new model id")
-        out = KnowledgePush(model_id, [f"{prefix}/{n}" for n in (*POLICY_FILES, MANIFEST)])
-        for name in POLICY_FILES:
-            outcome = ensure_object(store, f"{prefix}/{name}", d / name)
-            if outcome != "present":
-                (out.created if outcome == "created" else out.repaired).append(f"{prefix}/{name}")
-        if stored is None:
-            if store.put_bytes(mkey, ours):
-                out.created.append(mkey)
-            elif store.get_bytes(mkey) != ours:  # a concurrent push of other knowledge won the key
-                raise ValueError(f"{store.url}: {mkey} already holds different bytes; pick a new model id")
-        elif stored != ours:
-            store.replace_bytes(mkey, ours)
-            out.repaired.append(mkey)
-        return out
+        return push_knowledge(store, d, model_id, required=POLICY_FILES)
 
     @classmethod
     def pull(cls, store: Any, model_id: str, dest: str | Path) -> HILPolicy:
-        """Download ``knowledge/<model_id>/`` to ``dest`` and load it: only the files its manifest
-        lists, each verified; ``dest`` is replaced only by a complete, verified copy."""
-        from hil.io import staged_dir
-        from hil.lake.integrity import parse_manifest
+        """Download ``knowledge/<model_id>/`` to ``dest`` (verified, :func:`hil.lake.knowledge.
+        pull_knowledge`) and load it."""
+        from hil.lake.knowledge import pull_knowledge
 
-        prefix = f"knowledge/{model_id}"
-        raw = _get_or_none(store, f"{prefix}/{MANIFEST}")
-        if raw is None:
-            raise ManifestError(
-                f"{store.url}: {prefix}/ has no {MANIFEST} (no such model, or an unfinished push)"
-            )
-        listed = parse_manifest(raw.decode("utf-8", "replace"), f"{store.url}/{prefix}/{MANIFEST}")
-        with staged_dir(Path(dest)) as tmp:
-            for name in listed:
-                store.get_file(f"{prefix}/{name}", tmp / name)
-            (tmp / MANIFEST).write_bytes(raw)
-            verify_manifest(tmp)
-        return cls.load(dest)
-
-
-@dataclass
-class KnowledgePush:
-    """What :meth:`HILPolicy.push` did: every key of the knowledge, and which it wrote or repaired."""
-
-    model_id: str
-    keys: list[str]
-    created: list[str] = field(default_factory=list)
-    repaired: list[str] = field(default_factory=list)
-
-
-def stored_models(store: Any) -> list[str]:
-    """Model ids of the lake's complete knowledge: ``knowledge/<id>/`` holding a manifest."""
-    suffix = f"/{MANIFEST}"
-    return sorted(
-        k[len("knowledge/") : -len(suffix)]
-        for k in store.list("knowledge/")
-        if k.endswith(suffix) and k.count("/") == 2
-    )
-
-
-def _get_or_none(store: Any, key: str) -> bytes | None:
-    from hil.lake.store import ObjectNotFound
-
-    try:
-        return bytes(store.get_bytes(key))
-    except ObjectNotFound:
-        return None
-
-
-def _sound(store: Any, prefix: str, manifest: bytes) -> bool:
-    """Whether stored knowledge is complete and intact: its manifest parses, lists every policy
-    file, and every file it lists holds the bytes it says."""
-    from hil.lake.integrity import parse_manifest
-
-    try:
-        listed = parse_manifest(manifest.decode("utf-8"), prefix)
-    except (ValueError, UnicodeDecodeError):
-        return False
-    if any(n not in listed for n in POLICY_FILES):
-        return False
-    for name, digest in listed.items():
-        data = _get_or_none(store, f"{prefix}/{name}")
-        if data is None or hashlib.sha256(data).hexdigest() != digest:
-            return False
-    return True
+        return cls.load(pull_knowledge(store, model_id, dest))
 
 
 def _join(traj: Array, start: Array) -> Array:
@@ -468,3 +370,52 @@ def _join(traj: Array, start: Array) -> Array:
     out[:, 3:] += w * (sq - q0)
     out[:, 3:] = normalize_quat(out[:, 3:])
     return out
+
+
+def _position_spread(samples: Array) -> float:
+    """RMS position spread (m) of trajectory samples ``(K, n, 7)`` about their mean."""
+    return float(np.sqrt(np.mean(np.sum((samples[..., :3] - samples[..., :3].mean(axis=0)) ** 2, axis=-1))))
+
+
+@dataclass
+class _Trace:
+    """A rollout being built, one primitive segment at a time (see :class:`Rollout`)."""
+
+    t: list[Array] = field(default_factory=list)
+    pose_cell: list[Array] = field(default_factory=list)
+    pose_world: list[Array] = field(default_factory=list)
+    names: list[str] = field(default_factory=list)
+    cells: list[int] = field(default_factory=list)
+    uncertainty: dict[str, float] = field(default_factory=dict)
+    segments: list[tuple[str, int, int]] = field(default_factory=list)
+    t0: float = 0.0
+
+    def add(self, name: str, cell: int, traj: Array, T_world_cell: Array, duration: float, u: float) -> None:
+        """Append primitive ``name``'s trajectory ``traj (n, 7)`` (cell frame, over ``duration`` s) on
+        ``cell``; its uncertainty ``u`` (m) raises the primitive's maximum."""
+        self.uncertainty[name] = max(self.uncertainty.get(name, 0.0), u)
+        n = traj.shape[0]
+        tt = self.t0 + duration * np.linspace(0.0, 1.0, n)
+        keep = slice(0, n) if not self.t else slice(1, n)  # the first step repeats the previous end
+        self.t.append(tt[keep])
+        self.pose_cell.append(traj[keep])
+        self.pose_world.append(transform_poses(T_world_cell, traj[keep]))
+        first = len(self.names)
+        self.names.extend([name] * len(tt[keep]))
+        self.segments.append((name, first, len(self.names)))
+        self.cells.extend([cell] * len(tt[keep]))
+        self.t0 = float(tt[-1])
+
+    def rollout(self) -> Rollout:
+        """The finished :class:`Rollout`; ``ValueError`` if no primitive was added."""
+        if not self.t:
+            raise ValueError("the sequencer ended the task before any primitive")
+        return Rollout(
+            t=np.concatenate(self.t),
+            pose_world=np.concatenate(self.pose_world),
+            pose_cell=np.concatenate(self.pose_cell),
+            primitive=np.array(self.names),
+            cell=np.array(self.cells, dtype=np.int64),
+            uncertainty=self.uncertainty,
+            segments=self.segments,
+        )

@@ -8,6 +8,8 @@ last primitive. Optional observation features ``(len(seq) + 1, n_feat)`` per seq
 ``len(seq)`` is what is observed when deciding to end. The GRU sees the token history and features;
 the HMM sees tokens only (it cannot use the observation that explains an optional ``adjust``).
 
+Configured by :class:`hil.components.GRUConfig` / :class:`hil.components.HMMConfig`,
+registered as sequencers ``"gru"`` / ``"hmm"`` (:mod:`hil.skills.base`).
 Files: ``model.safetensors`` + ``model.json``; never pickle.
 """
 
@@ -15,13 +17,13 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hil.skills.reactive import load_state, save_state
+from hil.components import GRUConfig, HMMConfig
+from hil.skills.base import Stored, check_kind, fit_config, register_sequencer, stored_config
 
 Array = NDArray[np.float64]
 
@@ -74,34 +76,34 @@ def _targets(seq: Sequence[str], vocab: list[str]) -> list[int]:
 
 
 def _build_gru(n_in: int, hidden: int, n_out: int) -> Any:
+    from hil.skills.nets import GRUSeq
+
+    return GRUSeq(n_in, hidden, n_out)
+
+
+def _class_weights(y: Any, mask: Any, n_classes: int) -> Any:
+    """``n / (classes seen * count)`` per next-token class seen over the training positions (as
+    scikit-learn's ``"balanced"``), 0 for a class never seen."""
     import torch
-    from torch import nn
 
-    class GRUSeq(nn.Module):
-        """One GRU layer and a linear head over the next-token vocabulary."""
-
-        def __init__(self) -> None:
-            super().__init__()
-            self.gru = nn.GRU(n_in, hidden, batch_first=True)
-            self.head = nn.Linear(hidden, n_out)
-
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            """Logits ``(batch, steps, vocab)`` from inputs ``(batch, steps, n_in)``."""
-            h, _ = self.gru(x)
-            return self.head(h)
-
-    return GRUSeq()
+    counts = torch.bincount(y[mask], minlength=n_classes).double()
+    seen = counts > 0
+    return torch.where(seen, counts.sum() / seen.sum() / counts.clamp(min=1), 0.0).float()
 
 
-class SequentialSkill:
+@register_sequencer
+class SequentialSkill(Stored):
     """GRU over (previous token one-hot, observation features) -> logits of the next token.
 
     A small ensemble: ``members`` GRUs trained alike from different seeds, their next-token
     probabilities averaged (with a dozen demonstrations one GRU's decision boundary, e.g. where a
     tile's offset calls for an ``adjust``, or when its tile count says "end", depends on its seed).
+    ``config``: its :class:`GRUConfig`; ``fitted``: the seed and the feature width ``n_feat``.
     """
 
-    kind = "gru"
+    kind: ClassVar[str] = "gru"
+    config_class: ClassVar[type[GRUConfig]] = GRUConfig
+    fitted_keys: ClassVar[tuple[str, ...]] = ("seed", "n_feat")
 
     def __init__(
         self,
@@ -109,13 +111,15 @@ class SequentialSkill:
         vocab: list[str],
         feat_mean: Array,
         feat_std: Array,
-        config: dict[str, Any],
+        config: GRUConfig,
+        fitted: dict[str, Any],
     ) -> None:
         self.nets: list[Any] = list(net) if isinstance(net, (list, tuple)) else [net]
         self.vocab = vocab
         self.feat_mean = np.asarray(feat_mean, dtype=float)
         self.feat_std = np.asarray(feat_std, dtype=float)
         self.config = config
+        self.fitted = fitted
         self.history: dict[str, list[float]] = {}
 
     @property
@@ -152,19 +156,15 @@ class SequentialSkill:
         cls,
         sequences: Sequence[Sequence[str]],
         features: Sequence[ArrayLike] | None = None,
-        epochs: int = 300,
-        seed: int = 0,
+        config: GRUConfig | None = None,
         *,
-        hidden: int = 32,
-        lr: float = 1e-2,
-        feature_noise: float = 0.2,
-        members: int = 3,
-        class_weight: str | None = "balanced",
+        seed: int = 0,
     ) -> SequentialSkill:
         """Train by teacher forcing (cross-entropy over every next-token position incl. END).
 
         ``sequences``: lists of primitive names; ``features``: per sequence ``(len + 1, n_feat)`` or
-        ``(n_feat,)``, or ``None``. Full-batch Adam; seeded (torch RNG forked, nothing global).
+        ``(n_feat,)``, or ``None``; ``config``: :class:`GRUConfig` (default its defaults). Full-batch
+        Adam; seeded (torch RNG forked, nothing global).
         ``feature_noise``: std of Gaussian noise added to the standardised features each epoch (why:
         with a dozen sequences the GRU otherwise keys on incidental feature values, e.g. a tile's
         sub-millimetre offset, instead of counting tiles in its history; small enough, about a quarter
@@ -178,68 +178,61 @@ class SequentialSkill:
         more than any lowered tile's 2.6 mm, was lowered unadjusted); balanced, it lies about
         midway between the two groups (``tests/test_skills.py``).
         """
-        if class_weight not in ("balanced", None):
-            raise ValueError(f"class_weight must be 'balanced' or None, got {class_weight!r}")
         import torch
 
+        cfg = fit_config(cls, config)
         if not sequences:
             raise ValueError("no sequences to fit")
-        if members < 1:
-            raise ValueError(f"members must be >= 1, got {members}")
         feats = _features_for(sequences, features)
         allf = np.concatenate(feats, axis=0)
         mean = allf.mean(axis=0)
         std = np.maximum(allf.std(axis=0), 1e-6)
         vocab = build_vocab(sequences)
-        config = {
-            "kind": cls.kind,
-            "hidden": int(hidden),
-            "epochs": int(epochs),
-            "seed": int(seed),
-            "lr": float(lr),
-            "n_feat": int(allf.shape[1]),
-            "feature_noise": float(feature_noise),
-            "members": int(members),
-            "class_weight": class_weight,
-        }
         nets = []
-        for m in range(members):
+        for m in range(cfg.members):
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed + 7919 * m)
-                nets.append(_build_gru(len(vocab) + allf.shape[1], hidden, len(vocab)))
-        model = cls(nets, vocab, mean, std, config)
+                nets.append(_build_gru(len(vocab) + allf.shape[1], cfg.hidden, len(vocab)))
+        model = cls(nets, vocab, mean, std, cfg, {"seed": int(seed), "n_feat": int(allf.shape[1])})
         x, y, mask = model._batch(sequences, feats)
-        weight = None
-        if class_weight == "balanced":  # n / (classes seen * count) per class seen, as scikit-learn's
-            counts = torch.bincount(y[mask], minlength=len(vocab)).double()
-            seen = counts > 0
-            weight = torch.where(seen, counts.sum() / seen.sum() / counts.clamp(min=1), 0.0).float()
-        n_tok = model.n_in_tokens
-        losses = np.zeros(epochs)
+        weight = _class_weights(y, mask, len(vocab)) if cfg.class_weight == "balanced" else None
+        losses = np.zeros(cfg.epochs)
         for m, net in enumerate(nets):
-            opt = torch.optim.Adam(net.parameters(), lr=lr)
-            gen = torch.Generator().manual_seed(seed + 7919 * m + 1)
-            for e in range(epochs):
-                xi = x
-                if feature_noise > 0 and x.shape[2] > n_tok:
-                    noise = torch.zeros_like(x)
-                    noise[..., n_tok:] = feature_noise * torch.randn(x[..., n_tok:].shape, generator=gen)
-                    xi = x + noise * mask[..., None]
-                logits = net(xi)
-                loss = torch.nn.functional.cross_entropy(logits[mask], y[mask], weight=weight)
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                losses[e] += float(loss.detach()) / members
-            net.eval()
+            losses += model._train_member(net, (x, y, mask), weight, seed + 7919 * m + 1)
         model.history = {"loss": losses.tolist()}  # mean over members, per epoch
         return model
+
+    def _train_member(self, net: Any, batch: tuple[Any, Any, Any], weight: Any, seed: int) -> Array:
+        """Train one member on ``batch`` (inputs, targets, mask of :meth:`_batch`); its per-epoch loss
+        divided by the member count. Feature noise drawn from a generator seeded with ``seed``."""
+        import torch
+
+        x, y, mask = batch
+        cfg = self.config
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        gen = torch.Generator().manual_seed(seed)
+        n_tok = self.n_in_tokens
+        losses = np.zeros(cfg.epochs)
+        for e in range(cfg.epochs):
+            xi = x
+            if cfg.feature_noise > 0 and x.shape[2] > n_tok:
+                noise = torch.zeros_like(x)
+                noise[..., n_tok:] = cfg.feature_noise * torch.randn(x[..., n_tok:].shape, generator=gen)
+                xi = x + noise * mask[..., None]
+            logits = net(xi)
+            loss = torch.nn.functional.cross_entropy(logits[mask], y[mask], weight=weight)
+            opt.zero_grad()
+            loss.backward()  # type: ignore[no-untyped-call]  # torch leaves Tensor.backward unannotated
+            opt.step()
+            losses[e] = float(loss.detach()) / cfg.members
+        net.eval()
+        return losses
 
     def _batch(self, sequences: Sequence[Sequence[str]], feats: list[Array]) -> tuple[Any, Any, Any]:
         import torch
 
         L = max(len(s) for s in sequences) + 1
-        width = self.n_in_tokens + self.config["n_feat"]
+        width = self.n_in_tokens + self.fitted["n_feat"]
         x = np.zeros((len(sequences), L, width))
         y = np.zeros((len(sequences), L), dtype=np.int64)
         mask = np.zeros((len(sequences), L), dtype=bool)
@@ -255,8 +248,8 @@ class SequentialSkill:
         import torch
 
         f = _features_for([list(history)], None if features is None else [features])[0]
-        if f.shape[1] != self.config["n_feat"]:
-            raise ValueError(f"features must have {self.config['n_feat']} columns, got {f.shape[1]}")
+        if f.shape[1] != self.fitted["n_feat"]:
+            raise ValueError(f"features must have {self.fitted['n_feat']} columns, got {f.shape[1]}")
         x = torch.as_tensor(self._inputs(history, f)[None], dtype=torch.float32)
         p = self._proba(x)[0, -1].double().numpy()
         return dict(zip(self.vocab, p.tolist(), strict=True))
@@ -296,21 +289,23 @@ class SequentialSkill:
         }
         out["feat_mean"] = self.feat_mean
         out["feat_std"] = self.feat_std
-        return out, {**self.config, "vocab": self.vocab}
+        return out, {**self.config.model_dump(), **self.fitted, "vocab": self.vocab}
 
     @classmethod
     def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> SequentialSkill:
-        """Rebuild from what :meth:`state` returned (inverse of it)."""
+        """Rebuild from what :meth:`state` returned (inverse of it); the config part validated
+        through :class:`GRUConfig` (a :class:`ValueError` naming a bad field)."""
         import torch
 
-        if config.get("kind") != cls.kind:
-            raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
+        check_kind(cls, config)
+        single = "members" not in config  # a single-GRU model stored before ensembles
+        stored = {**config, "members": 1} if single else config
+        cfg, fitted = stored_config(cls, stored, skip=("vocab",), required=("vocab", "n_feat"))
         vocab = list(config["vocab"])
-        members = int(config.get("members", 0))  # 0: a single-GRU model stored before ensembles
         nets = []
-        for m in range(max(members, 1)):
-            prefix = f"net.{m}." if members else "net."
-            net = _build_gru(len(vocab) + config["n_feat"], config["hidden"], len(vocab))
+        for m in range(cfg.members):
+            prefix = "net." if single else f"net.{m}."
+            net = _build_gru(len(vocab) + fitted["n_feat"], cfg.hidden, len(vocab))
             net.load_state_dict(
                 {
                     k[len(prefix) :]: torch.from_numpy(np.array(v))
@@ -320,59 +315,61 @@ class SequentialSkill:
             )
             net.eval()
             nets.append(net)
-        cfg = {k: v for k, v in config.items() if k != "vocab"}
-        return cls(nets, vocab, tensors["feat_mean"], tensors["feat_std"], cfg)
-
-    def save(self, directory: str | Path) -> None:
-        """Write ``model.safetensors`` + ``model.json`` to ``directory``."""
-        save_state(directory, *self.state())
-
-    @classmethod
-    def load(cls, directory: str | Path) -> SequentialSkill:
-        """Inverse of :meth:`save` (no pickle involved)."""
-        return cls.from_state(*load_state(directory))
+        return cls(nets, vocab, tensors["feat_mean"], tensors["feat_std"], cfg, fitted)
 
 
-class HMMSequencer:
+@register_sequencer
+class HMMSequencer(Stored):
     """Discrete HMM over token sequences (each ending in END), fitted by hmmlearn's EM.
 
     Prediction: forward-filter the history, then ``p(next) = alpha @ A @ B``. Features are accepted
-    for interface parity and ignored: an HMM over tokens cannot see observations.
+    for interface parity and ignored: an HMM over tokens cannot see observations. ``config``: its
+    resolved :class:`HMMConfig` (``n_states`` as used); ``fitted``: the seed.
     """
 
-    kind = "hmm"
+    kind: ClassVar[str] = "hmm"
+    config_class: ClassVar[type[HMMConfig]] = HMMConfig
+    fitted_keys: ClassVar[tuple[str, ...]] = ("seed",)
 
     def __init__(
-        self, startprob: Array, transmat: Array, emission: Array, vocab: list[str], config: dict[str, Any]
+        self,
+        startprob: Array,
+        transmat: Array,
+        emission: Array,
+        vocab: list[str],
+        config: HMMConfig,
+        fitted: dict[str, Any],
     ) -> None:
         self.startprob = np.asarray(startprob, dtype=float)
         self.transmat = np.asarray(transmat, dtype=float)
         self.emission = np.asarray(emission, dtype=float)
         self.vocab = vocab
         self.config = config
+        self.fitted = fitted
 
     @classmethod
     def fit(
         cls,
         sequences: Sequence[Sequence[str]],
         features: Sequence[ArrayLike] | None = None,
-        epochs: int = 100,
-        seed: int = 0,
+        config: HMMConfig | None = None,
         *,
-        n_states: int | None = None,
+        seed: int = 0,
     ) -> HMMSequencer:
-        """EM for ``epochs`` iterations; ``n_states`` defaults to the number of distinct tokens + 1."""
+        """EM for ``epochs`` iterations (seeded); ``n_states`` defaults to the number of distinct
+        tokens + 1. ``features`` are ignored (parity with the GRU)."""
         from hmmlearn.hmm import CategoricalHMM
 
+        cfg = fit_config(cls, config)
         if not sequences:
             raise ValueError("no sequences to fit")
         vocab = build_vocab(sequences)
         ids = [_targets(s, vocab) for s in sequences]
         distinct = len({i for s in ids for i in s})
-        k = int(n_states or distinct + 1)
+        k = int(cfg.n_states or distinct + 1)
         X = np.concatenate(ids).reshape(-1, 1)
         hmm = CategoricalHMM(
-            n_components=k, n_features=len(vocab), n_iter=int(epochs), random_state=int(seed), tol=1e-4
+            n_components=k, n_features=len(vocab), n_iter=int(cfg.epochs), random_state=int(seed), tol=1e-4
         )
         log = logging.getLogger("hmmlearn")
         level = log.level
@@ -381,8 +378,8 @@ class HMMSequencer:
             hmm.fit(X, lengths=[len(s) for s in ids])
         finally:
             log.setLevel(level)
-        cfg = {"kind": cls.kind, "n_states": k, "epochs": int(epochs), "seed": int(seed)}
-        return cls(hmm.startprob_, hmm.transmat_, hmm.emissionprob_, vocab, cfg)
+        resolved = cfg.model_copy(update={"n_states": k})
+        return cls(hmm.startprob_, hmm.transmat_, hmm.emissionprob_, vocab, resolved, {"seed": int(seed)})
 
     def predict_proba(self, history: Sequence[str], features: ArrayLike | None = None) -> dict[str, float]:
         """Next-token probabilities after ``history`` (scaled forward algorithm)."""
@@ -417,24 +414,12 @@ class HMMSequencer:
     def state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Arrays and JSON config to store the model (no pickle)."""
         t = {"startprob": self.startprob, "transmat": self.transmat, "emission": self.emission}
-        return t, {**self.config, "vocab": self.vocab}
+        return t, {**self.config.model_dump(), **self.fitted, "vocab": self.vocab}
 
     @classmethod
     def from_state(cls, tensors: dict[str, np.ndarray], config: dict[str, Any]) -> HMMSequencer:
-        """Rebuild from what :meth:`state` returned (inverse of it)."""
-        if config.get("kind") != cls.kind:
-            raise ValueError(f"model config kind is {config.get('kind')!r}, expected {cls.kind!r}")
-        cfg = {k: v for k, v in config.items() if k != "vocab"}
-        return cls(tensors["startprob"], tensors["transmat"], tensors["emission"], list(config["vocab"]), cfg)
-
-    def save(self, directory: str | Path) -> None:
-        """Write ``model.safetensors`` + ``model.json`` to ``directory``."""
-        save_state(directory, *self.state())
-
-    @classmethod
-    def load(cls, directory: str | Path) -> HMMSequencer:
-        """Inverse of :meth:`save` (no pickle involved)."""
-        return cls.from_state(*load_state(directory))
-
-
-SEQUENCERS = {"gru": SequentialSkill, "hmm": HMMSequencer}
+        """Rebuild from what :meth:`state` returned (inverse of it); the config part validated
+        through :class:`HMMConfig` (a :class:`ValueError` naming a bad field)."""
+        cfg, fitted = stored_config(cls, config, skip=("vocab",), required=("vocab",))
+        vocab = list(config["vocab"])
+        return cls(tensors["startprob"], tensors["transmat"], tensors["emission"], vocab, cfg, fitted)

@@ -16,6 +16,7 @@ closer than the threshold, so a group never chains two ways together through int
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,7 +30,7 @@ def pairwise_rms(features: Array) -> Array:
     """RMS position distance ``(n, n)`` between demos; ``features (n, steps, 3)``."""
     f = np.asarray(features, dtype=float)
     diff = f[:, None] - f[None, :]
-    return np.sqrt(np.mean(np.sum(diff**2, axis=-1), axis=-1))
+    return cast(Array, np.sqrt(np.mean(np.sum(diff**2, axis=-1), axis=-1)))
 
 
 def find_strategies(
@@ -59,7 +60,7 @@ def find_strategies(
     dist = pairwise_rms(feats)
     z = linkage(squareform(dist, checks=False), method="complete")
     raw = fcluster(z, t=threshold_m, criterion="distance")
-    first = {}
+    first: dict[int, int] = {}
     for i, r in enumerate(raw):
         first.setdefault(int(r), i)
     sizes = {r: int(np.sum(raw == r)) for r in first}

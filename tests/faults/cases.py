@@ -210,7 +210,8 @@ def pulled(n: int, out: str = "out") -> Callable[[Workspace, Result], None]:
 def lake_sound(s3: bool = False) -> Callable[[Workspace, Result], None]:
     def go(ws: Workspace, r: Result) -> None:
         from hil.lake.integrity import deep_check
-        from hil.lake.store import LocalStore, open_store
+        from hil.lake.local import LocalStore
+        from hil.lake.store import open_store
 
         store = (
             open_store(ws.s3_url, endpoint_url=ws.servers.s3) if s3 else LocalStore(ws.root / "data" / "lake")
@@ -1034,7 +1035,7 @@ case(
 case(
     "execute-demo-missing",
     "models",
-    (*EX, "--demo", "nope.bag"),
+    (*EX, "--replay", "nope.bag"),
     1,
     r"nope\.bag",
     check=no_dir("ev"),
@@ -1209,7 +1210,7 @@ def _interrupt(sig: int, group: bool) -> Callable[[Workspace], Result]:
     signal it (the process, or its whole process group as a terminal's Ctrl-C does)."""
 
     def go(ws: Workspace) -> Result:
-        argv = ["train", "--no-track", "--set", "train.epochs=3000", "--set", "train.workers=2"]
+        argv = ["train", "--no-track", "--set", "train.epochs=3000", "--set", "runtime.workers=2"]
         proc = ws.start(argv, env={"PREFECT_API_URL": None})
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:

@@ -39,7 +39,6 @@ PARAMS: dict[str, Any] = {
         "samples": 4,
         "gmr_components": 2,
         "sequencer_pool": [],
-        "workers": 1,
     },
     "assemble": {"datasets": {"D1": {"sets": ["d1"]}}},
     "demos": {
@@ -48,7 +47,8 @@ PARAMS: dict[str, Any] = {
         ],
         "calibration": {"readings": 60},
     },
-    "execute": {"datasets": ["D1"], "trials": 2, "workers": 1},
+    "execute": {"datasets": ["D1"], "trials": 2},
+    "runtime": {"workers": 1},
     "lake": {"retries": 3, "timeout_s": 5.0, "cache_dir": None},
 }
 
@@ -69,13 +69,13 @@ def tree_hashes(root: Path, rel: str) -> dict[str, str]:
 
 def build_golden(root: Path) -> None:
     """Write the golden project (see the module docstring) into ``root``."""
-    from hil.calibration import run_calibrate
+    from hil.calibration import calibration_task, run_calibrate
     from hil.capture.bags import write_demo_bag
     from hil.capture.demonstrator import simulate_set
     from hil.capture.record import record_calibration
     from hil.config import params_from_dict
     from hil.lake import push_bag
-    from hil.lake.store import LocalStore
+    from hil.lake.local import LocalStore
     from hil.task import Task
     from hil.train import train_one
     from tests.test_train import small_tasks, write_dataset
@@ -91,17 +91,20 @@ def build_golden(root: Path) -> None:
     write_demo_bag(
         simulate_set(task, 1, 9, 0.0, params.demos.noise, params.demos.dtec)[0], bags / "demo_ros2", "ros2"
     )
-    cal_bag = record_calibration(params, root / "data" / "incoming" / "calibration", "site-a")
-    run_calibrate(params, [cal_bag], None, root / "data" / "calibration" / "site-a.json", site="site-a")
+    cal_bag = record_calibration(params.demos, root / "data" / "incoming" / "calibration", "site-a")
+    cell = calibration_task(params.demos.calibration, params.demos.sets, "site-a")
+    run_calibrate(
+        params.calibrate, [cal_bag], cell, root / "data" / "calibration" / "site-a.json", site="site-a"
+    )
     lake = LocalStore(root / "data" / "lake")
     for b in sorted(bags.iterdir()):
         push_bag(lake, b)
     write_dataset(root / "data" / "datasets" / "D1", small_tasks(), seed=0, n_steps=12)
-    r = train_one(params, "D1", root / "data" / "datasets", root / "data" / "models")
+    r = train_one(params.train, "D1", root / "data" / "datasets", root / "data" / "models")
     from hil.skills.policy import HILPolicy
 
-    HILPolicy.push(Path(r["policy_dir"]), lake, r["model_id"])
-    (root / "model_id").write_text(r["model_id"])
+    HILPolicy.push(Path(r.policy_dir), lake, r.model_id)
+    (root / "model_id").write_text(r.model_id)
 
 
 @dataclass

@@ -1,0 +1,457 @@
+"""Dataset assembly: ingested DTEC tables -> world -> smoothed -> admitted -> cell-frame segments.
+
+Reads the ingest stage's ``trajectories.parquet`` (``demo_id, t`` (s), DTEC-frame pose columns
+``x, y, z, qx, qy, qz, qw`` (metres, scalar-last quaternions), ``primitive``, ``collision``) and
+``demos.parquet``, and builds a dataset in memory: ``segments.parquet`` (target cell frames,
+:mod:`hil.federated.segments`), ``demos.parquet`` (one provenance row per admitted demo),
+``stats.json`` (per primitive mean/std of the features and context) and the manifest (counts,
+transforms, calibration ids, file sha256s, content hash). The steps are described in
+:mod:`hil.federated`; :func:`run_assemble` is the ``assemble`` stage entry.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from hil.calibration import calibration_set_id
+from hil.config import AssembleConfig
+from hil.federated.grid import tiles_hit_grid
+from hil.federated.segments import resampled_segments
+from hil.federated.selection import (
+    SiteCalibrations,
+    dataset_queries,
+    select_demos,
+    site_calibrations,
+    source_task,
+)
+from hil.federated.transforms import (
+    AssemblyError,
+    apply_transform,
+    target_task_for,
+    task_transform,
+    transform_record,
+)
+from hil.geometry import Array
+from hil.task import Task
+from hil.trajectory import POSE_COLUMNS, smooth_table
+
+UNINFLATED = ("lower", "release")  # contact with the flanges is the goal here
+FEATURES = POSE_COLUMNS
+CONTEXT = ["tile_side", "duration_s"]
+_BATCH_DEMOS = 1000  # demos per batch: bounded memory, linear cost
+_HMM_TRAIN_DEMOS = 50  # labelled demos the PrimitiveHMM for unlabelled ones is fitted on
+
+# admit(demo_id, target-world table of that demo (t, x..qw, primitive), target task) -> admitted?
+AdmitFn = Callable[[str, pd.DataFrame, Task], bool]
+
+
+def _read_ingested(ingested_dir: Path, ids: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    traj_p = Path(ingested_dir) / "trajectories.parquet"
+    demos_p = Path(ingested_dir) / "demos.parquet"
+    for p in (traj_p, demos_p):
+        if not p.exists():
+            raise FileNotFoundError(f"{p}: no ingested table (run `hil ingest` first)")
+    cols = ["demo_id", "t", *POSE_COLUMNS, "primitive", "collision"]
+    traj = (
+        pd.read_parquet(traj_p, columns=cols, filters=[("demo_id", "in", ids)])
+        if ids
+        else pd.DataFrame(columns=cols)
+    )
+    demos = pd.read_parquet(demos_p)
+    demos = demos[demos["demo_id"].isin(ids)]
+    have = set(traj["demo_id"].unique())
+    lacking = [d for d in ids if d not in have]
+    if lacking:
+        raise AssemblyError(f"{traj_p}: no ingested samples for demos {lacking} (ingest their bags first)")
+    # Ingest writes each demo's rows contiguously and in time order; sorting is only paid when not.
+    d = traj["demo_id"].to_numpy()
+    t = traj["t"].to_numpy()
+    change = d[1:] != d[:-1]
+    contiguous = int(change.sum()) + 1 == traj["demo_id"].nunique() if len(d) else True
+    if not (contiguous and bool(np.all(change | (t[1:] > t[:-1])))):
+        traj = traj.sort_values(["demo_id", "t"], kind="stable").reset_index(drop=True)
+    return traj, demos.set_index("demo_id")
+
+
+def _stats(segs: pd.DataFrame) -> dict[str, Any]:
+    """Per primitive mean/std of features and context (normalisation lives outside the networks)."""
+    out: dict[str, Any] = {}
+    cols = FEATURES + CONTEXT
+    g = segs.groupby("primitive")[cols]
+    mean, std, count = g.mean(), g.std(ddof=0), segs.groupby("primitive").size()
+    for prim in mean.index:
+        out[str(prim)] = {
+            "n_steps": int(count[prim]),
+            "features": FEATURES,
+            "context": CONTEXT,
+            "mean": {c: float(mean.loc[prim, c]) for c in cols},
+            "std": {c: float(std.loc[prim, c]) for c in cols},
+        }
+    return out
+
+
+def _sha256(b: bytes) -> str:
+    return hashlib.sha256(b).hexdigest()
+
+
+def _parquet_bytes(df: pd.DataFrame) -> bytes:
+    buf = io.BytesIO()
+    df.to_parquet(buf, index=False)
+    return buf.getvalue()
+
+
+@dataclass(frozen=True)
+class _Selection:
+    """The demos a dataset selected and, per good (non-poor) demo, what assembly maps it with (internal).
+
+    ``ids`` every selected demo, ``poor_ids`` those left out (a collision flag), ``good_ids`` the rest,
+    sorted; ``by_id`` their lake records; ``src`` / ``tgt`` source and target task, ``M`` the task
+    transform ``(4, 4)`` and ``calibration`` the site calibrations of the good demos.
+    """
+
+    ids: list[str]
+    poor_ids: list[str]
+    good_ids: list[str]
+    by_id: dict[str, Any]
+    src: dict[str, Task]
+    tgt: dict[str, Task]
+    M: dict[str, Array]
+    calibration: SiteCalibrations
+
+
+def assemble_dataset(
+    params: AssembleConfig,
+    name: str,
+    records: Sequence[Any],
+    ingested_dir: Path,
+    calibrations: dict[str, dict[str, Any]],
+    admit: AdmitFn | None = None,
+) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """Build dataset ``name`` in memory: ``({file name: bytes}, manifest)`` (see module docstring).
+
+    ``records`` are the lake's demo records (:func:`hil.lake.all_demos`), ``calibrations`` the
+    calibration artifacts by site (:func:`hil.calibration.load_calibrations`); each demo is mapped
+    with its own site's. Nothing is written here.
+    """
+    chosen = select_demos(params, name, records)
+    if not chosen:
+        raise AssemblyError(
+            f"dataset {name}: its queries {dataset_queries(params, name)} match no demo in the lake"
+        )
+    ids = [r.demo_id for r in chosen]
+    traj, ing_demos = _read_ingested(ingested_dir, ids)
+    traj, poor_ids = _without_poor(traj)
+    sel = _selection(params, name, chosen, poor_ids, ing_demos, calibrations)
+    hmm = _hmm_if_needed(traj, sel.src, sel.calibration, params, name)
+    segs, rejected, auto_labelled = _process_batches(traj, sel, params, hmm, admit)
+    admitted = [d for d in sel.good_ids if d not in rejected]
+    demos_df = _demo_rows(
+        admitted, sel.by_id, sel.src, sel.tgt, params.assemble.transform, sel.calibration, segs, ing_demos
+    )
+    files = {
+        "segments.parquet": _parquet_bytes(segs),
+        "demos.parquet": _parquet_bytes(demos_df),
+        "stats.json": json.dumps(_stats(segs), indent=1, sort_keys=True).encode(),
+    }
+    manifest = _manifest(params, name, sel, admitted, rejected, auto_labelled, segs, files)
+    return files, manifest
+
+
+def _without_poor(traj: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
+    """The table without its poor demonstrations (any collision flag), and their ids, sorted.
+
+    They are left out before any work is spent on them.
+    """
+    poor_ids = sorted(traj.loc[traj["collision"].astype(bool), "demo_id"].unique().tolist())
+    return traj[~traj["demo_id"].isin(poor_ids)].reset_index(drop=True), poor_ids
+
+
+def _selection(
+    params: AssembleConfig,
+    name: str,
+    chosen: list[Any],
+    poor_ids: list[str],
+    ing_demos: pd.DataFrame,
+    calibrations: dict[str, dict[str, Any]],
+) -> _Selection:
+    """Source and target task, task transform and site calibration of every good demo of ``chosen``."""
+    spec = params.assemble.datasets[name]
+    kind = params.assemble.transform
+    ids = [r.demo_id for r in chosen]
+    by_id = {r.demo_id: r for r in chosen}
+    good_ids = sorted(set(ids) - set(poor_ids))
+    src = {d: source_task(by_id[d], ing_demos.loc[d] if d in ing_demos.index else None) for d in good_ids}
+    tgt = {d: target_task_for(src[d], spec) for d in good_ids}
+    M = {d: task_transform(kind, src[d], tgt[d]) for d in good_ids}
+    calibration = site_calibrations(name, good_ids, by_id, calibrations)
+    return _Selection(ids, poor_ids, good_ids, by_id, src, tgt, M, calibration)
+
+
+def _process_batches(
+    traj: pd.DataFrame, sel: _Selection, params: AssembleConfig, hmm: Any | None, admit: AdmitFn | None
+) -> tuple[pd.DataFrame, dict[str, str], list[str]]:
+    """Every good demo through :func:`_process_batch`, ``_BATCH_DEMOS`` demos at a time.
+
+    Demos are processed in batches of contiguous rows (the table is sorted by demo id), which
+    bounds memory for big lakes while every step inside a batch stays vectorised. Returns
+    ``(segments of the admitted demos, rejected {id: reason}, auto-labelled ids)``.
+    """
+    cfg = params.trajectory
+    demo_col = traj["demo_id"].to_numpy()
+    bounds = np.flatnonzero(np.r_[True, demo_col[1:] != demo_col[:-1], True])
+    seg_parts: list[pd.DataFrame] = []
+    rejected: dict[str, str] = {}
+    auto_labelled: list[str] = []
+    for b0 in range(0, len(bounds) - 1, _BATCH_DEMOS):
+        b1 = min(b0 + _BATCH_DEMOS, len(bounds) - 1)
+        part = traj.iloc[bounds[b0] : bounds[b1]].reset_index(drop=True)
+        segs_b, rej_b, auto_b = _process_batch(
+            part, sel.src, sel.tgt, sel.M, sel.calibration, params, hmm, admit
+        )
+        seg_parts.append(segs_b)
+        rejected.update(rej_b)
+        auto_labelled += auto_b
+    segs = (
+        pd.concat(seg_parts, ignore_index=True)
+        if seg_parts
+        else resampled_segments(traj.iloc[:0], sel.src, sel.tgt, sel.M, cfg.steps_per_primitive, cfg.interp)
+    )
+    return segs, rejected, auto_labelled
+
+
+def _manifest(
+    params: AssembleConfig,
+    name: str,
+    sel: _Selection,
+    admitted: list[str],
+    rejected: dict[str, str],
+    auto_labelled: list[str],
+    segs: pd.DataFrame,
+    files: dict[str, bytes],
+) -> dict[str, Any]:
+    """The dataset's manifest (docs/contracts.md): selection, provenance, counts, file hashes and
+    ``content_hash`` (sha256 over the files' sha256s)."""
+    kind = params.assemble.transform
+    cfg = params.trajectory
+    calibration = sel.calibration
+    n_considered = len(sel.good_ids)
+    manifest = {
+        "dataset": name,
+        "spec": params.assemble.datasets[name].model_dump(mode="json"),
+        "transform_kind": kind,
+        "calibration_id": calibration_set_id(calibration.used()),
+        "calibration_ids": calibration.used(),
+        "demo_calibration_ids": {d: calibration.id_of(d) for d in admitted},
+        "demo_ids": admitted,
+        "transforms": {d: transform_record(kind, sel.src[d], sel.tgt[d]) for d in admitted},
+        "rejected": rejected,
+        "poor_ids": sel.poor_ids,
+        "auto_labelled_ids": auto_labelled,
+        "counts": {
+            "selected": len(sel.ids),
+            "poor_left_out": len(sel.poor_ids),
+            "considered": n_considered,
+            "auto_labelled": len(auto_labelled),
+            "admitted": len(admitted),
+            "rejected": len(rejected),
+            "segments": int(segs[["demo_id", "seg"]].drop_duplicates().shape[0]),
+            "steps_per_primitive": cfg.steps_per_primitive,
+        },
+        "admission_rate": (len(admitted) / n_considered) if n_considered else 0.0,
+        "trajectory": cfg.model_dump(mode="json"),
+        "files": {k: _sha256(v) for k, v in files.items()},
+    }
+    manifest["content_hash"] = _sha256(json.dumps(manifest["files"], sort_keys=True).encode())
+    return manifest
+
+
+def _world_smoothed(
+    traj: pd.DataFrame, calibration: SiteCalibrations, params: AssembleConfig
+) -> pd.DataFrame:
+    """DTEC rows -> world (each demo's site calibration) -> smoothed per demo (``trajectory.filter``)."""
+    out = traj.copy()
+    out[POSE_COLUMNS] = calibration.apply(traj)
+    return smooth_table(out, params.trajectory)
+
+
+def _cell_view(traj: pd.DataFrame, d: str, task: Task) -> tuple[Array, Array, NDArray[np.str_]]:
+    rows = (traj["demo_id"] == d).to_numpy()
+    pose = apply_transform(task.T_cell_world(0), traj.loc[rows, POSE_COLUMNS].to_numpy(dtype=float))
+    return traj.loc[rows, "t"].to_numpy(dtype=float), pose, traj.loc[rows, "primitive"].astype(str).to_numpy()
+
+
+def _hmm_if_needed(
+    traj: pd.DataFrame, src: dict[str, Task], calibration: SiteCalibrations, params: AssembleConfig, name: str
+) -> Any | None:
+    """A :class:`hil.trajectory.PrimitiveHMM` fitted on up to 50 labelled demos, if any demo lacks labels.
+
+    Features are computed in each demo's own cell-0 frame (:func:`hil.trajectory.motion_features`);
+    a dataset where no demo carries labels cannot be segmented: :class:`AssemblyError`.
+    """
+    from hil.trajectory import PrimitiveHMM
+
+    labelled = traj["primitive"].astype(str).ne("").groupby(traj["demo_id"]).any()
+    if labelled.all():
+        return None
+    have = labelled.index[labelled].tolist()[:_HMM_TRAIN_DEMOS]
+    if not have:
+        raise AssemblyError(f"dataset {name}: no demo carries primitive labels, so none can be segmented")
+    world = _world_smoothed(traj[traj["demo_id"].isin(have)].reset_index(drop=True), calibration, params)
+    return PrimitiveHMM.fit([_cell_view(world, d, src[d]) for d in have])
+
+
+def _process_batch(
+    part: pd.DataFrame,
+    src: dict[str, Task],
+    tgt: dict[str, Task],
+    M: dict[str, Array],
+    calibration: SiteCalibrations,
+    params: AssembleConfig,
+    hmm: Any | None,
+    admit: AdmitFn | None,
+) -> tuple[pd.DataFrame, dict[str, str], list[str]]:
+    """One batch of good demos: world, smoothing, labels, clearance + admit, segments in the cell frame.
+
+    Returns ``(segments, rejected {id: reason}, auto-labelled ids)``.
+    """
+    cfg = params.trajectory
+    traj = _world_smoothed(part, calibration, params)
+    auto: list[str] = []
+    if hmm is not None:
+        labelled = traj["primitive"].astype(str).ne("").groupby(traj["demo_id"]).any()
+        for d in labelled.index[~labelled]:
+            t, pose, _ = _cell_view(traj, d, src[d])
+            traj.loc[(traj["demo_id"] == d).to_numpy(), "primitive"] = hmm.predict(t, pose)
+            auto.append(str(d))
+
+    # Admission: the transformed tile must clear the target grid (by clearance_m before lower).
+    demo_codes, demo_uniques = pd.factorize(traj["demo_id"], sort=False)
+    M_stack = np.stack([M[d] for d in demo_uniques])
+    pose_target = apply_transform(M_stack, traj[POSE_COLUMNS].to_numpy(dtype=float), demo_codes)
+    resting = traj["primitive"].isin(UNINFLATED).to_numpy()
+    inflate = np.where(resting, 0.0, params.assemble.clearance_m)
+    # Resting on the flanges is the goal of lower/release; measured poses sit ~1-3 mm off the truth
+    # (tracker distortion left after calibration), so contact there is allowed that much penetration.
+    tol = np.where(resting, params.assemble.contact_tol_m, 1e-6)
+    hit = np.zeros(len(traj), dtype=bool)
+    task_key = np.array([json.dumps(tgt[d].as_dict(), sort_keys=True) for d in demo_uniques])
+    for key in np.unique(task_key):
+        rows = np.isin(demo_codes, np.flatnonzero(task_key == key))
+        hit[rows] = tiles_hit_grid(
+            pose_target[rows], inflate[rows], Task.from_dict(json.loads(key)), tol[rows]
+        )
+    hit_ids = set(traj.loc[hit, "demo_id"].unique().tolist())
+    rejected = {str(d): "touches the target grid" for d in demo_uniques if d in hit_ids}
+    if admit is not None:
+        for d in demo_uniques:
+            if d in rejected:
+                continue
+            rows = demo_codes == demo_uniques.get_loc(d)
+            sub = pd.DataFrame(pose_target[rows], columns=POSE_COLUMNS)
+            sub.insert(0, "t", traj.loc[rows, "t"].to_numpy())
+            sub["primitive"] = traj.loc[rows, "primitive"].to_numpy()
+            if not admit(str(d), sub, tgt[d]):
+                rejected[str(d)] = "refused by the admit check"
+    keep = ~traj["demo_id"].isin(list(rejected)).to_numpy()
+    traj = traj[keep].reset_index(drop=True)
+    return resampled_segments(traj, src, tgt, M, cfg.steps_per_primitive, cfg.interp), rejected, auto
+
+
+def _demo_rows(
+    admitted: list[str],
+    by_id: dict[str, Any],
+    src: dict[str, Task],
+    tgt: dict[str, Task],
+    kind: str,
+    calibration: SiteCalibrations,
+    segs: pd.DataFrame,
+    ing_demos: pd.DataFrame,
+) -> pd.DataFrame:
+    """One provenance row per admitted demo (see docs/contracts.md)."""
+    seq = segs[segs["step"] == 0].groupby("demo_id", sort=False)["primitive"].agg(list)
+    rows = []
+    for d in admitted:
+        r, s = by_id[d], src[d]
+        rows.append(
+            {
+                "demo_id": d,
+                "source": str(getattr(r, "source", "")),
+                "site": getattr(r, "site", None),
+                "demonstrator": getattr(r, "demonstrator", None),
+                "recorded_at": getattr(r, "recorded_at", None),
+                "tile": s.tile,
+                "tile_side": s.spec.side,
+                "n_cells": s.n_cells,
+                "source_location_x": s.location[0],
+                "source_location_y": s.location[1],
+                "source_location_z": s.location[2],
+                "target_location_x": tgt[d].location[0],
+                "target_location_y": tgt[d].location[1],
+                "target_location_z": tgt[d].location[2],
+                "calibration_id": calibration.id_of(d),
+                "transform": json.dumps(transform_record(kind, s, tgt[d]), sort_keys=True),
+                "sequence": json.dumps(list(seq.get(d, []))),
+            }
+        )
+    return pd.DataFrame(rows, columns=None if rows else ["demo_id"])
+
+
+def write_dataset(files: dict[str, bytes], manifest: dict[str, Any], out: Path) -> None:
+    """Write a dataset directory atomically: all files into a temp sibling, then swap it in
+    (:func:`hil.io.staged_dir`). A failed or interrupted assembly never leaves a half-written
+    dataset, and the previous one survives until the new one is complete."""
+    from hil.io import staged_dir
+
+    with staged_dir(Path(out)) as tmp:
+        for k, v in files.items():
+            (tmp / k).write_bytes(v)
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
+
+
+def run_assemble(
+    params: AssembleConfig,
+    name: str,
+    out: Path,
+    ingested_dir: Path,
+    calibration: Path,
+    store: Any | None = None,
+    records: Sequence[Any] | None = None,
+    admit: AdmitFn | None = None,
+) -> dict[str, Any]:
+    """Stage entry: assemble dataset ``name`` into ``out/`` (segments, demos, stats, manifest).
+
+    ``calibration`` is the directory of per-site artifacts (``data/calibration``) or one artifact
+    file (:func:`hil.calibration.load_calibrations`). Demo records come from ``records`` if given,
+    else from ``store`` (a lake, :mod:`hil.lake`). Returns a summary: counts, admission rate,
+    calibration ids, content hash.
+    """
+    from hil.calibration import load_calibrations
+
+    calibrations = load_calibrations(Path(calibration))
+    if records is None:
+        if store is None:
+            raise AssemblyError("run_assemble needs a lake store or the demo records")
+        from hil.lake import all_demos
+
+        records = all_demos(store)
+    files, manifest = assemble_dataset(params, name, records, Path(ingested_dir), calibrations, admit=admit)
+    write_dataset(files, manifest, Path(out))
+    return {
+        "dataset": name,
+        "out": str(out),
+        **manifest["counts"],
+        "admission_rate": manifest["admission_rate"],
+        "calibration_id": manifest["calibration_id"],
+        "calibration_ids": manifest["calibration_ids"],
+        "content_hash": manifest["content_hash"],
+    }

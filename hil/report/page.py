@@ -1,0 +1,191 @@
+"""``reports/index.html``: the page, assembled section by section from the stage outputs.
+
+Each ``_*_section`` function returns the HTML fragments of one section (joined by newlines into the
+page) and writes that section's PNGs into ``img``. Sections whose stage has not run say so instead
+of showing numbers.
+"""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+from typing import Any
+
+from hil import paths
+from hil.io import atomic_write_text
+from hil.paper import PAPER_VAE_ERROR_M
+from hil.report.inputs import ReportInputs, read_calibrations, read_json
+from hil.report.plots import (
+    plot_calibration,
+    plot_demos_vs_learned,
+    plot_error_curves,
+    plot_rollout_timeline,
+)
+from hil.report.rollout import read_rollout
+from hil.report.tables import (
+    calibration_header,
+    calibration_rows,
+    comparison_header,
+    comparison_rows,
+    html_table,
+    primitive_header,
+    primitive_rows,
+    table2_header,
+    table2_rows,
+    table3_header,
+    table3_rows,
+)
+from hil.report.trials import failed_trials, failed_trials_html
+
+CSS = """
+body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:.6em 0 1.4em;font-size:.9em}
+td,th{border:1px solid #ccc;padding:.3em .6em;text-align:right}th{background:#f3f3f3}
+td:first-child,th:first-child{text-align:left}img{max-width:100%;border:1px solid #ddd}
+.note{color:#666;font-size:.9em}
+"""
+
+
+def _note(text: str) -> str:
+    return f"<p class='note'>{text}</p>"
+
+
+def _head() -> list[str]:
+    return [
+        f"<html><head><meta charset='utf-8'><title>hil-cloud report</title><style>{CSS}</style></head><body>",
+        "<h1>hil-cloud: teaching a KR120 to install ceiling tiles</h1>",
+    ]
+
+
+def _calibration_site(cal: dict[str, Any], img: Path) -> list[str]:
+    """One site's calibration: its table beside the paper's and its residual plot."""
+    site = str(cal.get("site") or "calibration")
+    parts = [
+        f"<h3>{html.escape(site)} (calibration {html.escape(str(cal.get('id')))})</h3>",
+        html_table(calibration_header(), calibration_rows(cal)),
+    ]
+    if plot_calibration(cal, img / f"calibration-{site}.png"):
+        parts.append(f"<img src='img/calibration-{html.escape(site)}.png' alt='calibration residuals'>")
+    return parts
+
+
+def _calibration_section(inp: ReportInputs, img: Path) -> list[str]:
+    """Paper Table 1: every site's calibration."""
+    cals = read_calibrations(inp.calibration)
+    parts = ["<h2>Calibration (paper Table 1)</h2>"]
+    for cal in cals:
+        parts += _calibration_site(cal, img)
+    if not cals:
+        parts.append(_note(f"No calibration yet ({inp.calibration})."))
+    return parts
+
+
+def _table2(train: dict[str, Any]) -> list[str]:
+    """Paper Table 2: the learned skill's errors and training time per dataset."""
+    return [
+        html_table(table2_header(), table2_rows(train)),
+        _note(
+            f"Paper: VAE error {1000 * PAPER_VAE_ERROR_M:.3f} mm after 500 epochs; GRU error 0. "
+            "Training error is the reconstruction RMSE (what the paper reports); held-out is k-fold by "
+            "demonstration; nearest-demo is what replaying the closest recording would give."
+        ),
+    ]
+
+
+def _comparison(train: dict[str, Any]) -> list[str]:
+    """The VAE beside the baselines (held-out RMSE), and the sequencers' accuracies."""
+    return [
+        "<h3>Model comparison (held-out position RMSE, mm) and sequencing accuracy</h3>",
+        html_table(comparison_header(train), comparison_rows(train)),
+    ]
+
+
+def _per_primitive(train: dict[str, Any]) -> list[str]:
+    """Errors and spreads per primitive; nothing when no dataset reports primitives."""
+    prims = primitive_rows(train)
+    if not prims:
+        return []
+    return [
+        "<h3>Per primitive (position, mm)</h3>",
+        html_table(primitive_header(), prims),
+        _note(
+            "Spreads are RMS about the prior mean over the training contexts: the "
+            "samples (each execution trial's path is one) beside the demonstrations themselves. "
+            "Held-out is where a new demonstration lands from the prior mean."
+        ),
+    ]
+
+
+def _learning_plots(inp: ReportInputs, train: dict[str, Any], img: Path) -> list[str]:
+    """Error against epochs, and per dataset its demonstrations against the learned mean."""
+    parts = []
+    if plot_error_curves(inp.train_curve, img / "error_vs_epochs.png"):
+        parts.append("<img src='img/error_vs_epochs.png' alt='error against epochs'>")
+    for name in sorted(train):
+        png = img / f"demos_vs_learned_{name}.png"
+        if plot_demos_vs_learned(inp.datasets / name, inp.models / name, png):
+            parts.append(f"<img src='img/{png.name}' alt='{name} demonstrations vs learned'>")
+    return parts
+
+
+def _learning_section(inp: ReportInputs, img: Path) -> list[str]:
+    """Paper Table 2, the model comparison, per-primitive errors and the learning plots."""
+    train = read_json(inp.train_metrics)
+    parts = ["<h2>Learning (paper Table 2)</h2>"]
+    if not train:
+        return [*parts, _note(f"No training metrics yet ({inp.train_metrics}).")]
+    return [
+        *parts,
+        *_table2(train),
+        *_comparison(train),
+        *_per_primitive(train),
+        *_learning_plots(inp, train, img),
+    ]
+
+
+def _rollout(inp: ReportInputs, name: str, by_location: dict[str, Any], img: Path) -> list[str]:
+    """Dataset ``name``'s policy rolled out at its evaluated task; nothing without an evaluation or policy."""
+    shown = read_rollout(inp.evals, name, by_location)
+    if shown is None:
+        return []
+    rollout, where = shown
+    way = rollout.get("strategy", 0)
+    plot_rollout_timeline(rollout, img / f"rollout_{name}.png")
+    return [
+        f"<h3>Rollout of the {html.escape(name)} policy at {html.escape(where)} "
+        f"(demonstrated strategy {way}, the one executed): primitive timeline and uncertainty</h3>",
+        f"<img src='img/rollout_{name}.png' alt='rollout timeline'>",
+        _note(
+            "Uncertainty: RMS position spread of predictive samples per primitive, "
+            "the demonstrators' variability and the learned trend's own error at this task."
+        ),
+    ]
+
+
+def _execution_section(inp: ReportInputs, img: Path) -> list[str]:
+    """Paper Table 3, each dataset's rollout and the failed trials with their key frames."""
+    execution = (read_json(inp.execution_metrics) or {}).get("table3")
+    parts = ["<h2>Execution on the KR120 in simulation (paper Table 3)</h2>"]
+    if not execution:
+        return [*parts, _note(f"No execution metrics yet ({inp.execution_metrics}).")]
+    parts.append(html_table(table3_header(), table3_rows(execution)))
+    for name in sorted(execution):
+        parts += _rollout(inp, name, execution[name], img)
+    parts.append("<h3>Failed trials</h3>")
+    return parts + failed_trials_html(failed_trials(inp.evals), img)
+
+
+def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None) -> Path:
+    """Write ``out_dir/index.html`` (default ``reports/``) with its PNGs; returns the HTML path."""
+    inp = inputs or ReportInputs()
+    out = Path(out_dir) if out_dir is not None else paths.reports_dir()
+    img = out / "img"
+    img.mkdir(parents=True, exist_ok=True)
+    parts = [
+        *_head(),
+        *_calibration_section(inp, img),
+        *_learning_section(inp, img),
+        *_execution_section(inp, img),
+        "</body></html>",
+    ]
+    return atomic_write_text(out / "index.html", "\n".join(parts))

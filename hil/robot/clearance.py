@@ -1,0 +1,149 @@
+"""The tile's clearance to the T-bar grid along an object path, and the push that restores it.
+
+Frames and units: world frame (z up), metres, seconds; poses ``(n, 7)`` scalar-last. Kinematic
+checks only (no physics): the tile box is placed at each waypoint in a
+:class:`hil.robot.sim.CeilingScene` and measured against the task's T-bar boxes with pybullet's
+closest points (distance ``d`` m, negative = penetration; the contact normal points from the grid
+to the tile). A given scene's tile is moved by the checks: put it back before simulating.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hil.config import RobotParams
+from hil.geometry import Array
+from hil.robot.object_path import ObjectPath
+from hil.robot.sim import CeilingScene
+from hil.task import Task
+
+# Primitives where the tile passes through the grid and must keep the margin (clear_grid); in
+# lower/release the tile rests on the flanges by design.
+_CLEAR_PRIMITIVES = ("tilt", "insert", "level")
+_SMOOTH_S = 0.15  # standard deviation (s) of the Gaussian that spreads a push along the path
+
+
+def transit_clearance(
+    path: ObjectPath, task: Task, robot: RobotParams, every: int = 2, scene: CeilingScene | None = None
+) -> float:
+    """Smallest tile-to-grid distance (m, negative = penetration) over ``path`` before ``lower``
+    (kinematic: the tile box against the T-bar boxes, pybullet closest points; in ``scene`` if
+    given, whose tile it moves, else in a scene of its own for ``robot``)."""
+    if scene is None:
+        with CeilingScene(task, robot, None) as own:
+            return transit_clearance(path, task, robot, every, own)
+    end = path.first("lower")
+    poses = path.pose_world[: end if end is not None else len(path.t)][::every]
+    p, c = scene.p, scene.client
+    best = math.inf
+    for pose in poses:
+        scene.place_tile(pose)
+        for cp in p.getClosestPoints(scene.tile, scene.grid, 0.05, physicsClientId=c):
+            best = min(best, float(cp[8]))
+    return best if math.isfinite(best) else 0.05
+
+
+def clear_grid(
+    path: ObjectPath,
+    task: Task,
+    robot: RobotParams,
+    margin_m: float,
+    rounds: int = 6,
+    max_shift_m: float = 0.03,
+    scene: CeilingScene | None = None,
+) -> tuple[ObjectPath, dict[str, float]]:
+    """Move the tile's path out of the T-bars where it passes closer than ``margin_m`` (m).
+
+    A learned path is a few millimetres off a demonstrated one; where the grid leaves 1-3 cm of
+    room that can be a touch that jams the tile or pulls the wrist into a bar. The robot knows the
+    grid of its task, so during ``tilt``/``insert``/``level`` each waypoint closer than the margin is
+    pushed along the contact normals by the missing distance (translation only), the push is
+    smoothed along the path (Gaussian, 0.15 s) so the motion stays smooth, and that is repeated
+    ``rounds`` times. ``lower``/``release`` (resting on the flanges is intended) are not checked;
+    a push next to them fades out within 0.45 s into them.
+    A path that would need a push of more than ``max_shift_m``, or that ends no clearer, is
+    returned unchanged. Returns the path and ``{before_m, after_m, max_shift_m}`` (smallest
+    clearance, largest push). The checks move the tile of ``scene`` if given (else of a scene of
+    their own, for ``robot``): put it back before simulating.
+    """
+    idx = np.flatnonzero(np.isin(path.primitive, _CLEAR_PRIMITIVES))
+    if margin_m <= 0 or len(idx) == 0:
+        return path, {"before_m": math.nan, "after_m": math.nan, "max_shift_m": 0.0}
+    if scene is None:
+        with CeilingScene(task, robot, None) as own:
+            return clear_grid(path, task, robot, margin_m, rounds, max_shift_m, own)
+    offsets, kernel = _push_kernel(path.t)
+    shift = np.zeros((len(path.t), 3))
+    before = after = math.inf
+    for r in range(rounds + 1):
+        need, worst = _grid_pushes(scene, path.pose_world, shift, idx, margin_m)
+        if r == 0:
+            before = worst
+        after = worst
+        if r == rounds or not np.any(need):
+            break
+        shift += _spread(need, offsets, kernel)
+        if np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
+            break  # wedged: more than a small correction would be a different path
+    if not after >= min(before, 0.0) or np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
+        # Never hand on a path made worse, or moved further than a small correction.
+        return path, {"before_m": before, "after_m": before, "max_shift_m": 0.0}
+    out = path.pose_world.copy()
+    out[:, :3] += shift
+    info = {
+        "before_m": before if math.isfinite(before) else margin_m,
+        "after_m": after if math.isfinite(after) else margin_m,
+        "max_shift_m": float(np.max(np.linalg.norm(shift, axis=1))),
+    }
+    return ObjectPath(path.t, out, path.primitive), info
+
+
+def _push_kernel(t: Array) -> tuple[NDArray[np.intp], Array]:
+    """Sample offsets ``(k,)`` and weights ``(k,)`` of the Gaussian (``_SMOOTH_S``, to 3 sigma) that
+    spreads a push along a path sampled at ``t (n,)`` s; peak-preserving (weight 1 at offset 0)."""
+    dt = float(np.median(np.diff(t)))
+    sigma = max(1.0, _SMOOTH_S / dt)
+    offsets = np.arange(-math.ceil(3 * sigma), math.ceil(3 * sigma) + 1)
+    kernel = np.exp(-0.5 * (offsets / sigma) ** 2)
+    kernel /= kernel.max()  # peak-preserving: a lone waypoint's push is kept in full
+    return offsets, kernel
+
+
+def _grid_pushes(
+    scene: CeilingScene, pose: Array, shift: Array, idx: NDArray[np.intp], margin_m: float
+) -> tuple[Array, float]:
+    """Per waypoint ``i`` in ``idx``, with the tile at ``pose[i] (7,)`` moved by ``shift[i] (3,)``: the
+    push ``(n, 3)`` m along the contact normal that would restore ``margin_m``, and the smallest
+    clearance found (m; inf when nothing is within the margin)."""
+    p, c = scene.p, scene.client
+    need = np.zeros((len(pose), 3))
+    worst = math.inf
+    for i in idx:
+        scene.place_tile(pose[i] + np.r_[shift[i], 0, 0, 0, 0])
+        cps = p.getClosestPoints(scene.tile, scene.grid, margin_m, physicsClientId=c)
+        if not cps:
+            continue
+        # The deepest point only (box-box pairs report several points of one touch).
+        cp = min(cps, key=lambda q: q[8])
+        worst = min(worst, float(cp[8]))
+        n = np.asarray(cp[7], dtype=float)  # on the grid (B), pointing to the tile (A)
+        need[i] = (margin_m - float(cp[8])) * n
+    return need, worst
+
+
+def _spread(need: Array, offsets: NDArray[np.intp], kernel: Array) -> Array:
+    """Each push of ``need (n, 3)`` spread over its neighbours: per waypoint the largest of the
+    weighted pushes around it (max over the kernel, so pushes never shrink); no wrap-around."""
+    spread = np.zeros_like(need)
+    for j, w in zip(offsets, kernel, strict=True):
+        rolled = np.roll(need, j, axis=0)
+        if j > 0:
+            rolled[:j] = 0
+        elif j < 0:
+            rolled[j:] = 0
+        bigger = np.linalg.norm(w * rolled, axis=1) > np.linalg.norm(spread, axis=1)
+        spread[bigger] = w * rolled[bigger]
+    return spread

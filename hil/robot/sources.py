@@ -1,0 +1,239 @@
+"""Path sources: where a trial's object path comes from (a demonstration replay or a saved policy).
+
+A source is a ``make_path(pickup_pose (7,), trial_seed) -> ObjectPath`` callable: the tile's path
+(world frame, metres, seconds, poses ``(n, 7)`` scalar-last) picked up at ``pickup_pose`` on the
+robot's stand. :func:`replay_source` replays one demonstration; :func:`policy_source` rolls a saved
+:class:`hil.skills.policy.HILPolicy` out with a fresh latent sample per seed, along the
+demonstrated strategy :func:`choose_strategy` finds executable at the task. A policy source also
+carries ``strategy`` (that choice), ``samples`` (each seed is a new sample) and ``redraw``
+(:class:`PolicyDraws`: further samples rolled out in the trial worker, only when needed).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.config import ExecuteParams, TrajectoryParams
+from hil.geometry import Array
+from hil.robot.clearance import transit_clearance
+from hil.robot.object_path import (
+    ObjectPath,
+    control_path,
+    demo_path,
+    offset_after_pickup,
+    retarget_start,
+    rollout_path,
+    stand_pose,
+)
+from hil.robot.planning import cached_kinematics, plan_path
+from hil.robot.sim import CeilingScene
+from hil.task import Task
+
+DRAW_SEED_STEP = 7919  # draw k of a trial rolls the policy out with seed trial_seed + 7919 k
+# The robot's own margin to the grid a strategy's mean path must keep (trials add their variation).
+_ROBOT_MARGIN_M = 0.01
+_POLICY_CACHE: dict[tuple[str, bytes], Any] = {}  # one loaded policy per process
+
+
+# ---------------------------------------------------------------------------------- replays
+def replay_source(ep: ExecuteParams, task: Task, demo: str) -> Any:
+    """``make_path`` for a demonstration replay: ``demo`` = ``sim[:SEED]`` or a bag file.
+
+    ``sim[:SEED]`` simulates a clean demonstration of ``task`` (:func:`simulate_demo`; SEED defaults
+    to ``execute.seed``); a bag is ingested (:mod:`hil.ingest`) and its world-frame path used as
+    recorded (it must already be in the world frame at ``task``). Each trial retargets the pick-up
+    (:func:`retarget_start`).
+    """
+    if demo == "sim" or demo.startswith("sim:"):
+        from hil.capture.demonstrator import simulate_demo
+
+        seed = int(demo.split(":", 1)[1]) if ":" in demo else ep.seed
+        base = demo_path(simulate_demo(task, seed))
+    else:
+        base = _bag_path(Path(demo))
+
+    def make(pickup: Array, trial_seed: int) -> ObjectPath:
+        held = base.held()
+        return retarget_start(held, pickup)
+
+    return make
+
+
+def _bag_path(bag: Path) -> ObjectPath:
+    """A bag's tile path (:func:`hil.ingest.read_bag`); it must already be in the world frame."""
+    if not bag.exists():
+        raise FileNotFoundError(f"--demo: no such bag {bag}")
+    from hil import ingest
+
+    df = ingest.read_bag(bag)
+    frames = sorted({str(f) for f in df["frame"].unique()}) if "frame" in df.columns else []
+    if frames and frames != ["world"]:
+        raise ValueError(
+            f"--demo {bag}: poses are in frame(s) {frames}, not 'world'; replay needs the calibrated "
+            "world-frame path (use a dataset's demo or --demo sim[:SEED])"
+        )
+    cols = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    return ObjectPath(
+        df["t"].to_numpy(float), df[cols].to_numpy(float), df["primitive"].astype(str).to_numpy()
+    )
+
+
+# ---------------------------------------------------------------------------------- policies
+def cached_policy(model_dir: str | Path) -> Any:
+    """The :class:`HILPolicy` saved in ``model_dir``, loaded once per process (trials run in-process
+    with ``execute.workers=1`` share the one :func:`policy_source` loaded). Keyed by the manifest
+    too: a policy re-trained into the same directory is loaded again."""
+    from hil.skills.policy import MANIFEST, HILPolicy
+
+    key = (str(model_dir), (Path(model_dir) / MANIFEST).read_bytes())
+    if key not in _POLICY_CACHE:
+        _POLICY_CACHE.clear()
+        _POLICY_CACHE[key] = HILPolicy.load(model_dir)
+    return _POLICY_CACHE[key]
+
+
+def policy_source(
+    model_dir: Path, ep: ExecuteParams | None = None, tp: TrajectoryParams | None = None
+) -> Any:
+    """``make_for(task)`` -> ``make_path`` rolling a saved :class:`HILPolicy` out with a fresh latent
+    sample per trial, along the demonstrated strategy the robot can execute at ``task``
+    (:func:`choose_strategy`; ``make_path.strategy`` holds the choice and its checks). ``ep`` /
+    ``tp`` default to the embedded defaults."""
+    policy = cached_policy(model_dir)
+    ep = ep if ep is not None else ExecuteParams()
+    tp = tp if tp is not None else TrajectoryParams()
+
+    def make_for(task: Task) -> Any:
+        choice = choose_strategy(policy, task, ep, tp)
+        way = int(choice["strategy"])
+
+        def make(pickup: Array, trial_seed: int) -> ObjectPath:
+            return _policy_path(policy, task, pickup, trial_seed, way, sample=True)
+
+        make.strategy = choice  # type: ignore[attr-defined]
+        make.samples = True  # type: ignore[attr-defined]  # each seed is a new latent sample (redraws)
+        make.redraw = PolicyDraws(str(model_dir), way)  # type: ignore[attr-defined]  # ... rolled out in the worker
+        make.policy = policy  # type: ignore[attr-defined]  # for the rollout the report shows
+        return make
+
+    return make_for
+
+
+def _policy_path(
+    policy: Any, task: Task, pickup: Array, seed: int, strategy: int, sample: bool
+) -> ObjectPath:
+    from hil.capture.demonstrator import STAND_POSITION
+
+    # The skills were learned from demonstrations picked up at the worker's stand; a start state far
+    # from it is outside what they know. Roll out from there (with this trial's pick-up orientation),
+    # then move the pick-up to the robot's stand exactly as a replay does: the installation part of
+    # the learned path is untouched.
+    worker = np.asarray(pickup, dtype=float).copy()
+    worker[:3] = STAND_POSITION
+    learned = rollout_path(policy.rollout(task, worker, seed=seed, sample=sample, strategy=strategy))
+    return retarget_start(learned.held(), pickup)
+
+
+@dataclass(frozen=True)
+class PolicyDraws:
+    """Draw ``k`` of a policy trial, rolled out where it is needed (plain data: it crosses process
+    boundaries; each worker loads the policy once). Why: most trials execute their first sample, so
+    rolling every further one out up front (``execute.draws`` of them per trial, in the parent
+    process) costs more than the trials that use them."""
+
+    model_dir: str
+    strategy: int
+
+    def path(
+        self,
+        task: Task,
+        pickup: Array,
+        trial_seed: int,
+        k: int,
+        calib: Array,
+        ep: ExecuteParams,
+        tp: TrajectoryParams,
+    ) -> ObjectPath:
+        """The control path of draw ``k`` (the same as :func:`hil.robot.trials.trial_specs` builds
+        for draw 0)."""
+        from hil.parallel import single_threaded
+
+        policy = cached_policy(self.model_dir)
+
+        def make(pick: Array, seed: int) -> ObjectPath:
+            return _policy_path(policy, task, pick, seed, self.strategy, sample=True)
+
+        with single_threaded():  # two trial workers on two cores: no torch thread pools on top
+            return draw_path(make, pickup, trial_seed, k, calib, ep, tp)
+
+
+def draw_path(
+    make_path: Any,
+    pickup: Array,
+    trial_seed: int,
+    k: int,
+    calib: Array,
+    ep: ExecuteParams,
+    tp: TrajectoryParams,
+) -> ObjectPath:
+    """Draw ``k`` of a trial as the controller follows it: ``make_path``'s tile path for seed
+    ``trial_seed + 7919 k``, with the trial's calibration offset ``calib (3,)`` m after the pick-up."""
+    path = make_path(pickup, trial_seed + DRAW_SEED_STEP * k)
+    return control_path(offset_after_pickup(path.held(), calib), ep, tp)
+
+
+def choose_strategy(policy: Any, task: Task, ep: ExecuteParams, tp: TrajectoryParams) -> dict[str, Any]:
+    """Pick the demonstrated strategy to execute at ``task``: the most demonstrated one whose mean
+    rollout (from the nominal pick-up) the robot can plan (IK on one branch, within the limits),
+    whose tile clears the grid in transit and whose links stay 1 cm from it (kinematic checks);
+    if none passes all three, the one with the largest smallest margin.
+
+    Returns ``{strategy, strategies (demos per strategy), q_start, checks: [{strategy, plan,
+    clearance_m, robot_clearance_m, q_start}]}`` (``q_start``: the chosen plan's start joints, from
+    which every trial's IK starts).
+    """
+    counts = policy.strategies
+    checks: list[dict[str, Any]] = []
+    pickup = stand_pose(ep, task)
+    kin = cached_kinematics(ep.robot)
+    with CeilingScene(task, ep.robot, None) as scene:
+        for way in range(len(counts)):
+            path = control_path(_policy_path(policy, task, pickup, ep.seed, way, sample=False), ep, tp)
+            plan = plan_path(kin, path, ep, np.random.default_rng(ep.seed))
+            clearance = transit_clearance(path, task, ep.robot, scene=scene)
+            robot_clear = math.nan
+            if plan.reason is None:
+                robot_clear = scene.robot_grid_clearance(plan.q[:: max(1, len(plan.q) // 400)])[0]
+            checks.append(
+                {
+                    "strategy": way,
+                    "plan": plan.reason or "ok",
+                    "clearance_m": clearance,
+                    "robot_clearance_m": robot_clear,
+                    # The start joints of this plan: trials of this strategy (a few mm and a latent
+                    # sample away) start their IK from them, on the same branch and wrist turn.
+                    "q_start": plan.q[0].tolist() if plan.reason is None else None,
+                }
+            )
+            ok = plan.reason is None and clearance >= 0.0 and robot_clear >= _ROBOT_MARGIN_M
+            if ok or len(counts) == 1:
+                return {
+                    "strategy": way,
+                    "strategies": counts,
+                    "checks": checks,
+                    "q_start": checks[-1]["q_start"],
+                }
+    best = max(checks, key=_strategy_margin)
+    return {"strategy": best["strategy"], "strategies": counts, "checks": checks, "q_start": best["q_start"]}
+
+
+def _strategy_margin(check: dict[str, Any]) -> tuple[bool, float, int]:
+    """Sort key of a strategy check: plannable first, then the smallest of its tile clearance and its
+    links' margin over ``_ROBOT_MARGIN_M`` (m), then the more demonstrated (lower index)."""
+    robot = check["robot_clearance_m"] if check["plan"] == "ok" else -1.0
+    return (check["plan"] == "ok", min(check["clearance_m"], robot - _ROBOT_MARGIN_M), -check["strategy"])
