@@ -8,6 +8,7 @@ stages:
     deps:
     - flows/__init__.py
     - flows/_common.py
+    - flows/_dask.py
     - flows/demos.py
     - hil/__init__.py
     - hil/capture/__init__.py
@@ -32,6 +33,7 @@ stages:
     - hil/io.py
     - hil/lake/__init__.py
     - hil/lake/catalog.py
+    - hil/lake/index.py
     - hil/lake/integrity.py
     - hil/lake/knowledge.py
     - hil/lake/local.py
@@ -40,9 +42,9 @@ stages:
     - hil/lake/records.py
     - hil/lake/s3.py
     - hil/lake/store.py
-    - hil/parallel.py
     - hil/paths.py
     - hil/task.py
+    - hil/threads.py
     params:
     - demos.format
     - demos.poor_share
@@ -74,6 +76,7 @@ stages:
     deps:
     - flows/__init__.py
     - flows/_common.py
+    - flows/_dask.py
     - flows/ingest.py
     - hil/__init__.py
     - hil/calibration/__init__.py
@@ -88,6 +91,7 @@ stages:
     - hil/federated/grid.py
     - hil/federated/segments.py
     - hil/federated/selection.py
+    - hil/federated/stream.py
     - hil/federated/transforms.py
     - hil/geometry.py
     - hil/ingest/__init__.py
@@ -100,6 +104,7 @@ stages:
     - hil/io.py
     - hil/lake/__init__.py
     - hil/lake/catalog.py
+    - hil/lake/index.py
     - hil/lake/integrity.py
     - hil/lake/knowledge.py
     - hil/lake/local.py
@@ -108,9 +113,9 @@ stages:
     - hil/lake/records.py
     - hil/lake/s3.py
     - hil/lake/store.py
-    - hil/parallel.py
     - hil/paths.py
     - hil/task.py
+    - hil/threads.py
     - hil/trajectory/__init__.py
     - hil/trajectory/hmm.py
     - hil/trajectory/segments.py
@@ -132,6 +137,7 @@ stages:
     deps:
     - flows/__init__.py
     - flows/_common.py
+    - flows/_dask.py
     - flows/calibrate.py
     - hil/__init__.py
     - hil/calibration/__init__.py
@@ -160,6 +166,7 @@ stages:
     - hil/io.py
     - hil/lake/__init__.py
     - hil/lake/catalog.py
+    - hil/lake/index.py
     - hil/lake/integrity.py
     - hil/lake/knowledge.py
     - hil/lake/local.py
@@ -168,9 +175,9 @@ stages:
     - hil/lake/records.py
     - hil/lake/s3.py
     - hil/lake/store.py
-    - hil/parallel.py
     - hil/paths.py
     - hil/task.py
+    - hil/threads.py
     - data/incoming/calibration
     params:
     - demos.format
@@ -197,6 +204,7 @@ stages:
     deps:
     - flows/__init__.py
     - flows/_common.py
+    - flows/_dask.py
     - flows/assemble.py
     - hil/__init__.py
     - hil/calibration/__init__.py
@@ -211,6 +219,7 @@ stages:
     - hil/federated/grid.py
     - hil/federated/segments.py
     - hil/federated/selection.py
+    - hil/federated/stream.py
     - hil/federated/transforms.py
     - hil/geometry.py
     - hil/ingest/__init__.py
@@ -223,6 +232,7 @@ stages:
     - hil/io.py
     - hil/lake/__init__.py
     - hil/lake/catalog.py
+    - hil/lake/index.py
     - hil/lake/integrity.py
     - hil/lake/knowledge.py
     - hil/lake/local.py
@@ -231,9 +241,9 @@ stages:
     - hil/lake/records.py
     - hil/lake/s3.py
     - hil/lake/store.py
-    - hil/parallel.py
     - hil/paths.py
     - hil/task.py
+    - hil/threads.py
     - hil/trajectory/__init__.py
     - hil/trajectory/hmm.py
     - hil/trajectory/segments.py
@@ -262,6 +272,7 @@ stages:
     deps:
     - flows/__init__.py
     - flows/_common.py
+    - flows/_dask.py
     - flows/train.py
     - hil/__init__.py
     - hil/components.py
@@ -278,6 +289,7 @@ stages:
     - hil/io.py
     - hil/lake/__init__.py
     - hil/lake/catalog.py
+    - hil/lake/index.py
     - hil/lake/integrity.py
     - hil/lake/knowledge.py
     - hil/lake/local.py
@@ -286,7 +298,6 @@ stages:
     - hil/lake/records.py
     - hil/lake/s3.py
     - hil/lake/store.py
-    - hil/parallel.py
     - hil/paths.py
     - hil/skills/__init__.py
     - hil/skills/base.py
@@ -300,6 +311,7 @@ stages:
     - hil/skills/trend.py
     - hil/skills/vae.py
     - hil/task.py
+    - hil/threads.py
     - hil/tracking.py
     - hil/train/__init__.py
     - hil/train/data.py
@@ -348,6 +360,7 @@ stages:
     deps:
     - flows/__init__.py
     - flows/_common.py
+    - flows/_dask.py
     - flows/execute.py
     - hil/__init__.py
     - hil/capture/__init__.py
@@ -369,6 +382,7 @@ stages:
     - hil/io.py
     - hil/lake/__init__.py
     - hil/lake/catalog.py
+    - hil/lake/index.py
     - hil/lake/integrity.py
     - hil/lake/knowledge.py
     - hil/lake/local.py
@@ -378,7 +392,6 @@ stages:
     - hil/lake/s3.py
     - hil/lake/store.py
     - hil/paper.py
-    - hil/parallel.py
     - hil/paths.py
     - hil/robot/__init__.py
     - hil/robot/clearance.py
@@ -389,6 +402,7 @@ stages:
     - hil/robot/sim.py
     - hil/robot/sources.py
     - hil/robot/trials.py
+    - hil/robots/kuka_kr120
     - hil/skills/__init__.py
     - hil/skills/base.py
     - hil/skills/baselines.py
@@ -401,12 +415,12 @@ stages:
     - hil/skills/trend.py
     - hil/skills/vae.py
     - hil/task.py
+    - hil/threads.py
     - hil/tracking.py
     - hil/trajectory/__init__.py
     - hil/trajectory/hmm.py
     - hil/trajectory/segments.py
     - hil/trajectory/smoothing.py
-    - hil/robots/kuka_kr120
     - data/models
     params:
     - trajectory.filter
@@ -455,6 +469,7 @@ stages:
     deps:
     - flows/__init__.py
     - flows/_common.py
+    - flows/_dask.py
     - flows/report.py
     - hil/__init__.py
     - hil/components.py
@@ -463,7 +478,6 @@ stages:
     - hil/interrupt.py
     - hil/io.py
     - hil/paper.py
-    - hil/parallel.py
     - hil/paths.py
     - hil/report/__init__.py
     - hil/report/inputs.py
@@ -472,6 +486,7 @@ stages:
     - hil/report/rollout.py
     - hil/report/tables.py
     - hil/report/trials.py
+    - hil/threads.py
     - data/metrics/train.json
     - data/metrics/execution.json
     - data/calibration

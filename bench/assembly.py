@@ -80,30 +80,41 @@ def base_demos() -> tuple[list[Any], list[dict[str, Any]]]:
 
 
 def build_lake(root: Path, n: int, tables: list[Any], records: list[dict[str, Any]]) -> tuple[Any, Path]:
-    """A LocalStore with ``n`` demo records and ``root/ingested`` with their tables (replicas)."""
+    """A LocalStore with ``n`` demo records (metadata JSON and the catalog index) and
+    ``root/ingested`` with their tables (replicas), written 1,000 demos at a time."""
     import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
 
-    from hil.lake import LocalStore, put_json
+    from hil.lake import DemoRecord, LocalStore, index, put_json
 
     store = LocalStore(root / "lake")
     ids = [hashlib.sha256(f"bench-{i}".encode()).hexdigest() for i in range(n)]
     which = np.arange(n) % len(tables)
+    recs = []
     for did, w in zip(ids, which, strict=True):
-        put_json(
-            store,
-            f"demos/{did}.json",
-            {
-                **records[w],
-                "demo_id": did,
-                "files": [{"key": f"demos/{did}.bag", "path": "", "size": 1, "sha256": did}],
-            },
-        )
-    lengths = np.array([len(tables[w]) for w in which])
-    big = pd.concat([tables[w] for w in which], ignore_index=True)
-    big.insert(0, "demo_id", np.repeat(np.array(ids, dtype=object), lengths))
+        doc = {
+            **records[w],
+            "demo_id": did,
+            "files": [{"key": f"demos/{did}.bag", "path": "", "size": 1, "sha256": did}],
+        }
+        put_json(store, f"demos/{did}.json", doc)
+        recs.append(DemoRecord.from_json(doc))
+    index.reindex(store, lambda: recs)
     ing = root / "ingested"
     ing.mkdir(parents=True, exist_ok=True)
-    big.to_parquet(ing / "trajectories.parquet", row_group_size=1_000_000)
+    writer = None
+    for a in range(0, n, 1000):
+        part_ids, part_which = ids[a : a + 1000], which[a : a + 1000]
+        lengths = np.array([len(tables[w]) for w in part_which])
+        big = pd.concat([tables[w] for w in part_which], ignore_index=True)
+        big.insert(0, "demo_id", np.repeat(np.array(part_ids, dtype=object), lengths))
+        table = pa.Table.from_pandas(big, preserve_index=False)
+        if writer is None:
+            writer = pq.ParquetWriter(ing / "trajectories.parquet", table.schema)
+        writer.write_table(table)
+    if writer is not None:
+        writer.close()
     pd.DataFrame({"demo_id": ids}).to_parquet(ing / "demos.parquet")
     return store, ing
 

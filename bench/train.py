@@ -217,7 +217,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     from hil.config import load_params
-    from hil.parallel import single_threaded
+    from hil.threads import single_threaded
     from hil.train import heldout_sequential, load_dataset, load_sequence_pool, train_dataset
 
     params = load_params(HERE.parent / "params.yaml", [f"train.folds={args.folds}"] if args.folds else None)

@@ -199,9 +199,9 @@ def mlflow_params(params: Params) -> dict[str, Any]:
 def _init_worker() -> None:
     """A worker process of the local task runner: Ctrl-C is the parent's to handle, and one thread
     per math library (the matrices are small; workers run side by side)."""
-    from hil.parallel import _init_worker as single_threaded_worker
+    from hil.threads import worker_start
 
-    single_threaded_worker()
+    worker_start()
 
 
 def _share_temporary_server() -> None:
@@ -237,11 +237,15 @@ def task_runner(runtime: RuntimeParams) -> Iterator[Any]:
 
 
 def _terminate_pool(runner: Any) -> None:
-    from hil.parallel import terminate
-
+    """Stop a process pool now: queued tasks dropped, running workers terminated."""
     executor = getattr(runner, "_executor", None)
-    if executor is not None:
-        terminate(executor)
+    if executor is None:
+        return
+    procs = list((getattr(executor, "_processes", None) or {}).values())
+    executor.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
 
 
 def run_tasks(runner: Any, task: Any, items: Sequence[Any], names: Sequence[str] | None = None) -> list[Any]:

@@ -13,8 +13,16 @@ from typing import TYPE_CHECKING, Any
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NONE
 
-from flows._common import resolve_params
-from hil.config import AssembleConfig, AssembleParams, DemoSets, IngestParams, LakeParams, Params
+from flows._common import resolve_params, run_tasks, task_runner
+from hil.config import (
+    AssembleConfig,
+    AssembleParams,
+    DemoSets,
+    IngestParams,
+    LakeParams,
+    Params,
+    RuntimeParams,
+)
 
 if TYPE_CHECKING:
     from hil.ingest import IngestSummary
@@ -37,13 +45,24 @@ def pull_needed(
 
 
 @task(cache_policy=NONE)
-def ingest(bags: list[str], out: str, cfg: IngestParams) -> IngestSummary:
-    """Ingest the bags into ``out`` (an error names every bad file; the good ones are still written)."""
-    from hil.ingest import ingest_many
+def ingest_bag_task(job: tuple[str, IngestParams]) -> Any:
+    """One bag: its ingested table and metadata, or the reason it could not be read."""
+    from hil.ingest import ingest_one
 
-    return ingest_many(
-        [Path(b) for b in bags], Path(out), topic=cfg.topic, field=cfg.field, child_frame=cfg.child_frame
-    )
+    bag, cfg = job
+    return ingest_one(Path(bag), topic=cfg.topic, field=cfg.field, child_frame=cfg.child_frame)
+
+
+def ingest(bags: list[str], out: str, cfg: IngestParams, runtime: RuntimeParams) -> IngestSummary:
+    """Ingest the bags into ``out``, one task per bag on the task runner ``runtime`` names (an error
+    names every bad file; the good ones are still written)."""
+    from hil.ingest import write_ingested
+
+    if len(bags) < 2:  # one bag: here, not worth starting a worker
+        runtime = runtime.model_copy(update={"task_runner": "local", "workers": 1})
+    with task_runner(runtime) as runner:
+        outcomes = run_tasks(runner, ingest_bag_task, [(b, cfg) for b in bags], [Path(b).name for b in bags])
+    return write_ingested([Path(b) for b in bags], outcomes, Path(out))
 
 
 @flow(name="ingest")
@@ -68,7 +87,7 @@ def ingest_flow(
     names = list(datasets or params.assemble.datasets)
     bags = pull_needed(selection, params.lake, names, str(Path(out_dir) / "bags"), lake_url)
     log.info("pulled %d demonstrations from the lake", len(bags))
-    summary = ingest(bags, out_dir, params.ingest)
+    summary = ingest(bags, out_dir, params.ingest, params.runtime)
     if not summary.ok:
         raise ValueError("ingest failed for: " + "; ".join(summary.errors.values()))
     log.info("ingested %d demonstrations into %s", len(summary.results), out_dir)
@@ -95,4 +114,4 @@ def ingest_bags_flow(
             if v is not None
         }
     )
-    return ingest(bags, out, cfg)
+    return ingest(bags, out, cfg, params.runtime)

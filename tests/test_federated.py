@@ -442,3 +442,52 @@ def test_a_failed_assembly_keeps_the_previous_dataset(lake: dict[str, Any]) -> N
     with pytest.raises(FileNotFoundError, match="no calibration artifact"):
         run_assemble(PARAMS, "D1", out, lake["ing"], lake["root"] / "missing.json", store=lake["store"])
     assert (out / "manifest.json").read_text() == before
+
+
+def test_streamed_batches_give_the_dataset_built_in_one_batch(
+    lake: dict[str, Any], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """Assembly streams the ingested table in batches of whole demos and writes the segments batch
+    by batch: two demos per batch give the same dataset as one batch (stats to rounding), and a table
+    whose demo rows are not kept together is read whole and sorted instead."""
+    import hil.federated.assembly as asm
+
+    _, out_one = _assemble(lake, "D3")
+    monkeypatch.setattr(asm, "_BATCH_DEMOS", 2)
+    _, out_many = _assemble(lake, "D3")
+    seg_one = pd.read_parquet(out_one / "segments.parquet")
+    seg_many = pd.read_parquet(out_many / "segments.parquet")
+    pd.testing.assert_frame_equal(seg_one, seg_many)
+    assert pq_row_groups(out_many / "segments.parquet") > 1  # written batch by batch
+    assert (out_one / "demos.parquet").read_bytes() == (out_many / "demos.parquet").read_bytes()
+    s1, s2 = (json.loads((o / "stats.json").read_text()) for o in (out_one, out_many))
+    assert s1.keys() == s2.keys()
+    for p in s1:
+        assert s1[p]["n_steps"] == s2[p]["n_steps"]
+        for k in ("mean", "std"):
+            for c, v in s1[p][k].items():
+                assert s2[p][k][c] == pytest.approx(v, rel=1e-9, abs=1e-12)
+    m1, m2 = (json.loads((o / "manifest.json").read_text()) for o in (out_one, out_many))
+    assert (m1["counts"], m1["demo_ids"], m1["rejected"]) == (m2["counts"], m2["demo_ids"], m2["rejected"])
+
+    # Rows of the demos interleaved: not streamable, so read whole and sorted (same segments by demo).
+    traj = pd.read_parquet(lake["ing"] / "trajectories.parquet")
+    shuffled = tmp_path / "ingested"
+    shuffled.mkdir()
+    traj.iloc[np.r_[0 : len(traj) : 2, 1 : len(traj) : 2]].to_parquet(shuffled / "trajectories.parquet")
+    (shuffled / "demos.parquet").write_bytes((lake["ing"] / "demos.parquet").read_bytes())
+    monkeypatch.setattr(asm, "_BATCH_DEMOS", 1000)
+    out = lake["root"] / "out" / "D3-shuffled"
+    run_assemble(PARAMS, "D3", out, shuffled, lake["cal"], store=lake["store"])
+    by_demo = ["demo_id", "seg", "step"]
+    pd.testing.assert_frame_equal(
+        pd.read_parquet(out / "segments.parquet").sort_values(by_demo, kind="stable").reset_index(drop=True),
+        seg_one.sort_values(by_demo, kind="stable").reset_index(drop=True),
+    )
+    assert not list(lake["root"].glob("out/.hil-segments-*"))  # no scratch file left behind
+
+
+def pq_row_groups(path: Path) -> int:
+    import pyarrow.parquet as pq
+
+    return pq.ParquetFile(path).num_row_groups

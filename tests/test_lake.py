@@ -33,6 +33,7 @@ from hil.lake import (
     check_sufficiency,
     get_json,
     get_tree,
+    json_records,
     list_demos,
     open_store,
     pull,
@@ -164,6 +165,11 @@ class LakeSpec:
 
 @pytest.fixture(params=["local", "s3"])
 def lake(request: pytest.FixtureRequest, tmp_path: Path) -> LakeSpec:
+    return make_lake(request, tmp_path)
+
+
+def make_lake(request: pytest.FixtureRequest, tmp_path: Path) -> LakeSpec:
+    """The lake of a ``lake`` fixture: a directory, or a fresh bucket on the test S3 server."""
     if request.param == "local":
         root = tmp_path / "lake"
         return LakeSpec("local", str(root), None, root=root)
@@ -349,8 +355,9 @@ def test_listing_skips_bad_metadata(store: ObjectStore, bags: dict[str, Path], c
     good = push_bag(store, bags["a"]).demo_id
     store.put_bytes("demos/" + "0" * 64 + ".json", b"{not json")
     store.put_bytes("demos/" + "1" * 64 + ".json", json.dumps({"demo_id": "1" * 64}).encode())
+    assert [r.demo_id for r in list_demos(store)] == [good]  # the index holds pushed records only
     with caplog.at_level("WARNING"):
-        recs = list_demos(store)
+        recs = json_records(store)  # the JSON itself, as a rebuild of the index reads it
     assert [r.demo_id for r in recs] == [good]
     assert "0" * 64 in caplog.text and "lacks field" in caplog.text
 
@@ -375,21 +382,21 @@ def test_s3_metadata_cache_is_keyed_by_etag(
     url = f"s3://{s3_bucket}/cached"
     store = open_store(url, s3_endpoint, cache_dir=tmp_path / "cache")
     ids = sorted(push_bag(store, p).demo_id for p in bags.values())
-    assert sorted(r.demo_id for r in list_demos(store)) == ids  # fills the cache
-    assert len(list((tmp_path / "cache").rglob("*.json.*"))) == len(ids)
+    assert sorted(r.demo_id for r in json_records(store)) == ids  # fills the cache
+    assert len(list((tmp_path / "cache").rglob("demos/*.json.*"))) == len(ids)
 
     def no_get(key: str) -> bytes:
         raise AssertionError(f"unexpected GET of {key}")
 
     monkeypatch.setattr(store, "get_bytes", no_get)
-    assert sorted(r.demo_id for r in list_demos(store)) == ids  # served from the cache, no GET
+    assert sorted(r.demo_id for r in json_records(store)) == ids  # served from the cache, no GET
     monkeypatch.undo()
     # Rewriting a metadata object behind the store's back changes its ETag: the copy is not used.
     spec = LakeSpec("s3", url, s3_endpoint)
     meta = json.loads(store.get_bytes(f"demos/{ids[0]}.json"))
     meta["site"] = "rewritten"
     spec.tamper(f"demos/{ids[0]}.json", json.dumps(meta).encode())
-    assert {r.demo_id: r.site for r in list_demos(store)}[ids[0]] == "rewritten"
+    assert {r.demo_id: r.site for r in json_records(store)}[ids[0]] == "rewritten"
 
 
 def test_simulated_demo_and_calibration_bags(store: ObjectStore, tmp_path: Path) -> None:
@@ -768,7 +775,8 @@ def test_a_repush_repairs_a_damaged_bag_and_rewrites_broken_metadata(
     fixed = push_bag(store, bags["a"])
     assert fixed.repaired == (f"demos/{first.demo_id}.bag",) and not fixed.created
     lake.tamper(f"demos/{first.demo_id}.json", b"{broken")
-    assert list_demos(store) == []  # hidden while broken
+    assert json_records(store) == []  # the source of truth no longer shows it...
+    assert [r.demo_id for r in list_demos(store)] == [first.demo_id]  # ...the index still does
     fixed = push_bag(store, bags["a"])
     assert f"demos/{first.demo_id}.json" in fixed.repaired
     assert [r.demo_id for r in list_demos(store)] == [first.demo_id]
@@ -794,13 +802,15 @@ def test_deep_check_and_repair_report_what_they_found_and_fixed(
             ("invalid-metadata", f"demos/{ids[1]}.json"),
             ("orphan", f"demos/{ids[1]}.bag"),  # its metadata is broken: not visible
             ("missing", f"demos/{ids[2]}.bag"),
+            ("index", "catalog/"),  # the index still lists the demo whose metadata broke
         ]
     )
     only_a = tmp_path / "copies"
     only_a.mkdir()
     shutil.copy(bags["a"], only_a / "renamed.bag")  # found by content, not by name
     partial = repair(store, [only_a])
-    assert set(partial.repaired) == {f"demos/{ids[0]}.bag"} and not partial.ok
+    # The index is rebuilt from the metadata: the broken demo leaves it until its bag is found.
+    assert set(partial.repaired) == {f"demos/{ids[0]}.bag", "catalog/"} and not partial.ok
     assert {f.owner for f in partial.unrepaired} == {f"demo:{ids[1]}", f"demo:{ids[2]}"}
     full = repair(store, [bags["a"].parent])
     assert full.ok and deep_check(store).ok

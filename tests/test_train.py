@@ -249,34 +249,6 @@ def test_demo_folds_partition_the_demos() -> None:
         demo_folds(["a"], 3, 0)
 
 
-def _pid_after(seconds: float) -> int:
-    import os
-    import time
-
-    time.sleep(seconds)
-    return os.getpid()
-
-
-def test_jobs_run_in_a_worker_and_the_caller_and_keep_their_order() -> None:
-    import os
-
-    from hil.parallel import Jobs, shutdown
-
-    try:
-        jobs = Jobs(2)
-        ids = [jobs.submit(_pid_after, 0.2) for _ in range(8)]
-        pids = [jobs.result(i) for i in ids]
-        # The pool's queue holds calls a worker has claimed; the caller takes the rest while it waits.
-        assert os.getpid() in pids and len(set(pids)) == 2
-        bad = jobs.submit(int, "not a number")
-        with pytest.raises(ValueError, match="invalid literal"):
-            jobs.result(bad)
-        serial = Jobs(1)
-        assert [serial.result(serial.submit(_pid_after, 0.0)) for _ in range(2)] == [os.getpid()] * 2
-    finally:
-        shutdown()
-
-
 def _in_spawned_workers(jobs: list) -> list:
     """A runner like a flow's: every job in one of two spawned worker processes, submitted last
     first (results come back in job order, as a task runner's futures do)."""

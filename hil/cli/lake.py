@@ -1,4 +1,4 @@
-"""``hil lake push|ls|pull|check``: the demonstration lake from the command line.
+"""``hil lake push|ls|pull|check|repair|reindex``: the demonstration lake from the command line.
 
 Every command takes ``--lake URL`` (default ``$HIL_LAKE_URL``, else params ``lake.url``), ``--params``
 and ``--set``. The S3 endpoint comes from ``$AWS_ENDPOINT_URL`` or ``lake.endpoint_url``.
@@ -90,12 +90,20 @@ def push(
     params_path: Path | None = ParamsOpt,
     overrides: list[str] | None = SetOpt,
 ) -> None:
-    """Upload bags (write-once, by content hash); exit 1 if any bag failed (the others are still pushed)."""
-    from hil.lake.push import push_bags
+    """Upload bags (write-once, by content hash; lake.workers at once); exit 1 if any bag failed (the
+    others are still pushed)."""
+    from hil.lake.push import INDEX_CHUNK, push_bags
 
-    _, store = _open(params_path, overrides, lake)
+    params, store = _open(params_path, overrides, lake)
+
+    def progress(n: int, total: int) -> None:
+        if total > INDEX_CHUNK:
+            echo_err(f"pushed {n}/{total}")
+
     with _errors():
-        done, errors = push_bags(store, bags, site=site, demonstrator=demonstrator)
+        done, errors = push_bags(
+            store, bags, site=site, demonstrator=demonstrator, workers=params.workers, progress=progress
+        )
     for path, res in done:
         state = "pushed" if res.created else "already in lake"
         typer.echo(f"{state}: {path} -> {res.demo_id[:12]}")
@@ -296,6 +304,30 @@ def repair_cmd(
             typer.echo(summary)
         return
     fail(f"lake not fully repaired: {summary}")
+
+
+@command(lake_app, "reindex")
+def reindex_cmd(
+    lake: str | None = LakeOpt,
+    params_path: Path | None = ParamsOpt,
+    overrides: list[str] | None = SetOpt,
+) -> None:
+    """Rebuild the catalog index (catalog/) from the demos' metadata JSON, the source of truth: after
+    a warning that the index is missing or corrupt, or a `check --deep` finding about it."""
+    from hil.lake import index
+    from hil.lake.catalog import json_records
+
+    params, store = _open(params_path, overrides, lake)
+    with _errors():
+        counted: list[int] = []
+
+        def load() -> list[DemoRecord]:
+            recs = json_records(store, workers=params.workers)
+            counted.append(len(recs))
+            return recs
+
+        gen = index.reindex(store, load)
+    typer.echo(f"reindexed {counted[-1]} demos -> {store.url} (index generation {gen})")
 
 
 def register(app: typer.Typer) -> None:

@@ -28,8 +28,10 @@ on the measured (calibrated, smoothed) poses, which sit 1-3 mm off the truth nea
 training environment's 1 cm collider flags contact on the true pose, so asking the measured pose for
 the full 1 cm would reject good demonstrations that passed within a few mm of that margin. Resting on
 the flanges during ``lower``/``release`` is allowed ``assemble.contact_tol_m`` of penetration. Demos without primitive labels are labelled by a
-:class:`hil.trajectory.PrimitiveHMM` fitted on the dataset's labelled demos. Demos are processed in
-batches of 1,000 (bounded memory, linear cost).
+:class:`hil.trajectory.PrimitiveHMM` fitted on the dataset's labelled demos. The ingested table is
+streamed in batches of 1,000 whole demos and the segments are written batch by batch
+(:mod:`hil.federated.stream`): memory is bounded by the batch, not by the lake, and the cost per demo
+stays flat.
 
 A demonstration that needs calibrating (every one that is not poor) from a site without a
 calibration, or without a site at all, is an :class:`AssemblyError` naming the demos and sites:
@@ -40,7 +42,8 @@ calibration id and the calibrations used per site.
 Modules: :mod:`~hil.federated.transforms` (task-parameter transforms, :class:`AssemblyError`),
 :mod:`~hil.federated.grid` (grid clearance), :mod:`~hil.federated.selection` (which demos, their
 tasks and site calibrations), :mod:`~hil.federated.segments` (segments in the target cell frame),
-:mod:`~hil.federated.assembly` (the per-batch processing, :func:`assemble_dataset`,
+:mod:`~hil.federated.stream` (streamed reading, the segment sink), :mod:`~hil.federated.assembly`
+(the per-batch processing, :func:`assemble_dataset`,
 :func:`write_dataset`, the stage entry :func:`run_assemble`). Everything public is re-exported here.
 """
 

@@ -2,7 +2,8 @@
 
 Reads the ingest stage's ``trajectories.parquet`` (``demo_id, t`` (s), DTEC-frame pose columns
 ``x, y, z, qx, qy, qz, qw`` (metres, scalar-last quaternions), ``primitive``, ``collision``) and
-``demos.parquet``, and builds a dataset in memory: ``segments.parquet`` (target cell frames,
+``demos.parquet``, streamed in batches of whole demos (:mod:`hil.federated.stream`), and builds a
+dataset: ``segments.parquet`` (target cell frames,
 :mod:`hil.federated.segments`), ``demos.parquet`` (one provenance row per admitted demo),
 ``stats.json`` (per primitive mean/std of the features and context) and the manifest (counts,
 transforms, calibration ids, file sha256s, content hash). The steps are described in
@@ -14,7 +15,11 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-from collections.abc import Callable, Sequence
+import os
+import shutil
+import tempfile
+import uuid
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,6 +39,7 @@ from hil.federated.selection import (
     site_calibrations,
     source_task,
 )
+from hil.federated.stream import NotStreamable, Scan, SegmentSink, demo_batches, read_demos, scan
 from hil.federated.transforms import (
     AssemblyError,
     apply_transform,
@@ -42,6 +48,7 @@ from hil.federated.transforms import (
     transform_record,
 )
 from hil.geometry import Array
+from hil.io import sha256_file
 from hil.task import Task
 from hil.trajectory import POSE_COLUMNS, smooth_table
 
@@ -55,49 +62,38 @@ _HMM_TRAIN_DEMOS = 50  # labelled demos the PrimitiveHMM for unlabelled ones is 
 AdmitFn = Callable[[str, pd.DataFrame, Task], bool]
 
 
-def _read_ingested(ingested_dir: Path, ids: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
+_COLUMNS = ["demo_id", "t", *POSE_COLUMNS, "primitive", "collision"]
+
+
+def _ingested(ingested_dir: Path, ids: list[str]) -> tuple[Path, pd.DataFrame]:
+    """The ingested trajectory table's path and the selected demos' rows of ``demos.parquet``."""
     traj_p = Path(ingested_dir) / "trajectories.parquet"
     demos_p = Path(ingested_dir) / "demos.parquet"
     for p in (traj_p, demos_p):
         if not p.exists():
             raise FileNotFoundError(f"{p}: no ingested table (run `hil ingest` first)")
-    cols = ["demo_id", "t", *POSE_COLUMNS, "primitive", "collision"]
-    traj = (
-        pd.read_parquet(traj_p, columns=cols, filters=[("demo_id", "in", ids)])
-        if ids
-        else pd.DataFrame(columns=cols)
-    )
     demos = pd.read_parquet(demos_p)
-    demos = demos[demos["demo_id"].isin(ids)]
-    have = set(traj["demo_id"].unique())
-    lacking = [d for d in ids if d not in have]
-    if lacking:
-        raise AssemblyError(f"{traj_p}: no ingested samples for demos {lacking} (ingest their bags first)")
-    # Ingest writes each demo's rows contiguously and in time order; sorting is only paid when not.
-    d = traj["demo_id"].to_numpy()
-    t = traj["t"].to_numpy()
-    change = d[1:] != d[:-1]
-    contiguous = int(change.sum()) + 1 == traj["demo_id"].nunique() if len(d) else True
-    if not (contiguous and bool(np.all(change | (t[1:] > t[:-1])))):
-        traj = traj.sort_values(["demo_id", "t"], kind="stable").reset_index(drop=True)
-    return traj, demos.set_index("demo_id")
+    return traj_p, demos[demos["demo_id"].isin(ids)].set_index("demo_id")
 
 
-def _stats(segs: pd.DataFrame) -> dict[str, Any]:
-    """Per primitive mean/std of features and context (normalisation lives outside the networks)."""
-    out: dict[str, Any] = {}
-    cols = FEATURES + CONTEXT
-    g = segs.groupby("primitive")[cols]
-    mean, std, count = g.mean(), g.std(ddof=0), segs.groupby("primitive").size()
-    for prim in mean.index:
-        out[str(prim)] = {
-            "n_steps": int(count[prim]),
-            "features": FEATURES,
-            "context": CONTEXT,
-            "mean": {c: float(mean.loc[prim, c]) for c in cols},
-            "std": {c: float(std.loc[prim, c]) for c in cols},
-        }
-    return out
+def _no_rows(traj_p: Path) -> pd.DataFrame:
+    """The ingested table's columns, with their types, and no rows."""
+    import pyarrow.parquet as pq
+
+    schema = pq.read_schema(traj_p)
+    return schema.empty_table().select(_COLUMNS).to_pandas()
+
+
+def _sorted_batches(traj_p: Path, ids: set[str]) -> Iterator[pd.DataFrame]:
+    """The demos ``ids`` of a table that does not keep each demo's rows together and in time order:
+    read whole, sorted by demo and time, then cut into batches of ``_BATCH_DEMOS`` demos."""
+    traj = pd.read_parquet(traj_p, columns=_COLUMNS, filters=[("demo_id", "in", sorted(ids))])
+    traj = traj.sort_values(["demo_id", "t"], kind="stable").reset_index(drop=True)
+    demo_col = traj["demo_id"].to_numpy()
+    bounds = np.flatnonzero(np.r_[True, demo_col[1:] != demo_col[:-1], True])
+    for b0 in range(0, len(bounds) - 1, _BATCH_DEMOS):
+        b1 = min(b0 + _BATCH_DEMOS, len(bounds) - 1)
+        yield traj.iloc[bounds[b0] : bounds[b1]].reset_index(drop=True)
 
 
 def _sha256(b: bytes) -> str:
@@ -136,8 +132,12 @@ def assemble_dataset(
     ingested_dir: Path,
     calibrations: dict[str, dict[str, Any]],
     admit: AdmitFn | None = None,
-) -> tuple[dict[str, bytes], dict[str, Any]]:
-    """Build dataset ``name`` in memory: ``({file name: bytes}, manifest)`` (see module docstring).
+    scratch: Path | None = None,
+) -> tuple[dict[str, bytes | Path], dict[str, Any]]:
+    """Build dataset ``name``: ``({file name: bytes, or the path of a big file}, manifest)`` (see
+    module docstring). The ingested table is streamed in batches of whole demos; a dataset of more
+    than one batch has its ``segments.parquet`` written to a file under ``scratch`` (default: the
+    system's temporary directory), which the caller moves or removes.
 
     ``records`` are the lake's demo records (:func:`hil.lake.all_demos`), ``calibrations`` the
     calibration artifacts by site (:func:`hil.calibration.load_calibrations`); each demo is mapped
@@ -149,31 +149,41 @@ def assemble_dataset(
             f"dataset {name}: its queries {dataset_queries(params, name)} match no demo in the lake"
         )
     ids = [r.demo_id for r in chosen]
-    traj, ing_demos = _read_ingested(ingested_dir, ids)
-    traj, poor_ids = _without_poor(traj)
+    traj_p, ing_demos = _ingested(ingested_dir, ids)
+    found = scan(traj_p, ids)
+    lacking = [d for d in ids if d not in found.present]
+    if lacking:
+        raise AssemblyError(f"{traj_p}: no ingested samples for demos {lacking} (ingest their bags first)")
+    poor_ids = sorted(found.poor)  # left out before any work is spent on them
     sel = _selection(params, name, chosen, poor_ids, ing_demos, calibrations)
-    hmm = _hmm_if_needed(traj, sel.src, sel.calibration, params, name)
-    segs, rejected, auto_labelled = _process_batches(traj, sel, params, hmm, admit)
-    admitted = [d for d in sel.good_ids if d not in rejected]
-    demos_df = _demo_rows(
-        admitted, sel.by_id, sel.src, sel.tgt, params.assemble.transform, sel.calibration, segs, ing_demos
-    )
-    files = {
-        "segments.parquet": _parquet_bytes(segs),
+    hmm = _hmm_if_needed(traj_p, found, sel, params, name)
+    with tempfile.TemporaryDirectory(dir=scratch) as tmp:
+        try:
+            batches = demo_batches(traj_p, set(sel.good_ids), _COLUMNS, _BATCH_DEMOS)
+            sink, rejected, auto_labelled = _process_batches(batches, sel, params, hmm, admit, Path(tmp))
+        except NotStreamable:
+            batches = _sorted_batches(traj_p, set(sel.good_ids))
+            sink, rejected, auto_labelled = _process_batches(batches, sel, params, hmm, admit, Path(tmp))
+        admitted = [d for d in sel.good_ids if d not in rejected]
+        demos_df = _demo_rows(
+            admitted, sel.by_id, sel.src, sel.tgt, params.assemble.transform, sel.calibration, sink, ing_demos
+        )
+        cfg = params.trajectory
+        empty = resampled_segments(
+            _no_rows(traj_p), sel.src, sel.tgt, sel.M, cfg.steps_per_primitive, cfg.interp
+        )
+        segments = sink.finish(empty)
+        if isinstance(segments, Path):  # a big dataset: the file moves out of the scratch directory
+            keep = Path(scratch or tempfile.gettempdir()) / f".hil-segments-{uuid.uuid4().hex}.parquet"
+            os.replace(segments, keep)
+            segments = keep
+    files: dict[str, bytes | Path] = {
+        "segments.parquet": segments,
         "demos.parquet": _parquet_bytes(demos_df),
-        "stats.json": json.dumps(_stats(segs), indent=1, sort_keys=True).encode(),
+        "stats.json": json.dumps(sink.stats(FEATURES, CONTEXT), indent=1, sort_keys=True).encode(),
     }
-    manifest = _manifest(params, name, sel, admitted, rejected, auto_labelled, segs, files)
+    manifest = _manifest(params, name, sel, admitted, rejected, auto_labelled, sink.segments, files)
     return files, manifest
-
-
-def _without_poor(traj: pd.DataFrame) -> tuple[pd.DataFrame, list[str]]:
-    """The table without its poor demonstrations (any collision flag), and their ids, sorted.
-
-    They are left out before any work is spent on them.
-    """
-    poor_ids = sorted(traj.loc[traj["collision"].astype(bool), "demo_id"].unique().tolist())
-    return traj[~traj["demo_id"].isin(poor_ids)].reset_index(drop=True), poor_ids
 
 
 def _selection(
@@ -198,35 +208,30 @@ def _selection(
 
 
 def _process_batches(
-    traj: pd.DataFrame, sel: _Selection, params: AssembleConfig, hmm: Any | None, admit: AdmitFn | None
-) -> tuple[pd.DataFrame, dict[str, str], list[str]]:
-    """Every good demo through :func:`_process_batch`, ``_BATCH_DEMOS`` demos at a time.
+    batches: Iterator[pd.DataFrame],
+    sel: _Selection,
+    params: AssembleConfig,
+    hmm: Any | None,
+    admit: AdmitFn | None,
+    scratch: Path,
+) -> tuple[SegmentSink, dict[str, str], list[str]]:
+    """Every batch of good demos through :func:`_process_batch` into a :class:`SegmentSink`.
 
-    Demos are processed in batches of contiguous rows (the table is sorted by demo id), which
-    bounds memory for big lakes while every step inside a batch stays vectorised. Returns
-    ``(segments of the admitted demos, rejected {id: reason}, auto-labelled ids)``.
+    Batches hold ``_BATCH_DEMOS`` whole demos (:mod:`hil.federated.stream`): memory stays bounded
+    for big lakes while every step inside a batch is vectorised. Returns ``(the sink, rejected
+    {id: reason}, auto-labelled ids)``.
     """
-    cfg = params.trajectory
-    demo_col = traj["demo_id"].to_numpy()
-    bounds = np.flatnonzero(np.r_[True, demo_col[1:] != demo_col[:-1], True])
-    seg_parts: list[pd.DataFrame] = []
+    sink = SegmentSink(scratch / "segments.parquet", FEATURES + CONTEXT)
     rejected: dict[str, str] = {}
     auto_labelled: list[str] = []
-    for b0 in range(0, len(bounds) - 1, _BATCH_DEMOS):
-        b1 = min(b0 + _BATCH_DEMOS, len(bounds) - 1)
-        part = traj.iloc[bounds[b0] : bounds[b1]].reset_index(drop=True)
+    for part in batches:
         segs_b, rej_b, auto_b = _process_batch(
             part, sel.src, sel.tgt, sel.M, sel.calibration, params, hmm, admit
         )
-        seg_parts.append(segs_b)
+        sink.add(segs_b)
         rejected.update(rej_b)
         auto_labelled += auto_b
-    segs = (
-        pd.concat(seg_parts, ignore_index=True)
-        if seg_parts
-        else resampled_segments(traj.iloc[:0], sel.src, sel.tgt, sel.M, cfg.steps_per_primitive, cfg.interp)
-    )
-    return segs, rejected, auto_labelled
+    return sink, rejected, auto_labelled
 
 
 def _manifest(
@@ -236,8 +241,8 @@ def _manifest(
     admitted: list[str],
     rejected: dict[str, str],
     auto_labelled: list[str],
-    segs: pd.DataFrame,
-    files: dict[str, bytes],
+    n_segments: int,
+    files: dict[str, bytes | Path],
 ) -> dict[str, Any]:
     """The dataset's manifest (docs/contracts.md): selection, provenance, counts, file hashes and
     ``content_hash`` (sha256 over the files' sha256s)."""
@@ -264,12 +269,12 @@ def _manifest(
             "auto_labelled": len(auto_labelled),
             "admitted": len(admitted),
             "rejected": len(rejected),
-            "segments": int(segs[["demo_id", "seg"]].drop_duplicates().shape[0]),
+            "segments": n_segments,
             "steps_per_primitive": cfg.steps_per_primitive,
         },
         "admission_rate": (len(admitted) / n_considered) if n_considered else 0.0,
         "trajectory": cfg.model_dump(mode="json"),
-        "files": {k: _sha256(v) for k, v in files.items()},
+        "files": {k: _sha256(v) if isinstance(v, bytes) else sha256_file(v) for k, v in files.items()},
     }
     manifest["content_hash"] = _sha256(json.dumps(manifest["files"], sort_keys=True).encode())
     return manifest
@@ -291,23 +296,24 @@ def _cell_view(traj: pd.DataFrame, d: str, task: Task) -> tuple[Array, Array, ND
 
 
 def _hmm_if_needed(
-    traj: pd.DataFrame, src: dict[str, Task], calibration: SiteCalibrations, params: AssembleConfig, name: str
+    traj_p: Path, found: Scan, sel: _Selection, params: AssembleConfig, name: str
 ) -> Any | None:
-    """A :class:`hil.trajectory.PrimitiveHMM` fitted on up to 50 labelled demos, if any demo lacks labels.
+    """A :class:`hil.trajectory.PrimitiveHMM` fitted on up to 50 labelled demos, if any good demo
+    lacks labels.
 
     Features are computed in each demo's own cell-0 frame (:func:`hil.trajectory.motion_features`);
     a dataset where no demo carries labels cannot be segmented: :class:`AssemblyError`.
     """
     from hil.trajectory import PrimitiveHMM
 
-    labelled = traj["primitive"].astype(str).ne("").groupby(traj["demo_id"]).any()
-    if labelled.all():
+    if all(d in found.labelled for d in sel.good_ids):
         return None
-    have = labelled.index[labelled].tolist()[:_HMM_TRAIN_DEMOS]
+    have = [d for d in sel.good_ids if d in found.labelled][:_HMM_TRAIN_DEMOS]
     if not have:
         raise AssemblyError(f"dataset {name}: no demo carries primitive labels, so none can be segmented")
-    world = _world_smoothed(traj[traj["demo_id"].isin(have)].reset_index(drop=True), calibration, params)
-    return PrimitiveHMM.fit([_cell_view(world, d, src[d]) for d in have])
+    rows = read_demos(traj_p, have, _COLUMNS).sort_values(["demo_id", "t"], kind="stable")
+    world = _world_smoothed(rows.reset_index(drop=True), sel.calibration, params)
+    return PrimitiveHMM.fit([_cell_view(world, d, sel.src[d]) for d in have])
 
 
 def _process_batch(
@@ -374,11 +380,11 @@ def _demo_rows(
     tgt: dict[str, Task],
     kind: str,
     calibration: SiteCalibrations,
-    segs: pd.DataFrame,
+    sink: SegmentSink,
     ing_demos: pd.DataFrame,
 ) -> pd.DataFrame:
     """One provenance row per admitted demo (see docs/contracts.md)."""
-    seq = segs[segs["step"] == 0].groupby("demo_id", sort=False)["primitive"].agg(list)
+    seq = sink.sequences
     rows = []
     for d in admitted:
         r, s = by_id[d], src[d]
@@ -406,7 +412,7 @@ def _demo_rows(
     return pd.DataFrame(rows, columns=None if rows else ["demo_id"])
 
 
-def write_dataset(files: dict[str, bytes], manifest: dict[str, Any], out: Path) -> None:
+def write_dataset(files: dict[str, bytes | Path], manifest: dict[str, Any], out: Path) -> None:
     """Write a dataset directory atomically: all files into a temp sibling, then swap it in
     (:func:`hil.io.staged_dir`). A failed or interrupted assembly never leaves a half-written
     dataset, and the previous one survives until the new one is complete."""
@@ -414,7 +420,10 @@ def write_dataset(files: dict[str, bytes], manifest: dict[str, Any], out: Path) 
 
     with staged_dir(Path(out)) as tmp:
         for k, v in files.items():
-            (tmp / k).write_bytes(v)
+            if isinstance(v, Path):
+                shutil.move(v, tmp / k)  # a big file written while assembling
+            else:
+                (tmp / k).write_bytes(v)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True))
 
 
@@ -444,8 +453,17 @@ def run_assemble(
         from hil.lake import all_demos
 
         records = all_demos(store)
-    files, manifest = assemble_dataset(params, name, records, Path(ingested_dir), calibrations, admit=admit)
-    write_dataset(files, manifest, Path(out))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    files, manifest = assemble_dataset(
+        params, name, records, Path(ingested_dir), calibrations, admit=admit, scratch=out.parent
+    )
+    try:
+        write_dataset(files, manifest, out)
+    finally:
+        for v in files.values():
+            if isinstance(v, Path):
+                v.unlink(missing_ok=True)
     return {
         "dataset": name,
         "out": str(out),

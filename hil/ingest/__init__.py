@@ -55,8 +55,10 @@ from hil.ingest.tables import (
     IngestSummary,
     ingest_bag,
     ingest_many,
+    ingest_one,
     quality_dict,
     read_bag,
+    write_ingested,
 )
 
 __all__ = [
@@ -83,6 +85,7 @@ __all__ = [
     "find_pose_streams",
     "ingest_bag",
     "ingest_many",
+    "ingest_one",
     "label_latest",
     "open_reader",
     "pose_fields",
@@ -93,4 +96,5 @@ __all__ = [
     "sha256_of_bag",
     "storage_of",
     "timing_report",
+    "write_ingested",
 ]

@@ -151,6 +151,9 @@ def read_bag_task(path: Path) -> dict[str, Any] | None:
     Raises ``IngestError`` naming the file when the bag is unreadable or the task is not a JSON object.
     """
     path = Path(path)
+    if bag_kind(path) == "ros1" and path.suffix == ".bag":
+        text = _ros1_task_text(path)
+        return None if text is None else _parse_task(path, text)
     reader = open_reader(path)
     try:
         conns = [c for c in reader.connections if c.topic == TASK_TOPIC]
@@ -166,6 +169,39 @@ def read_bag_task(path: Path) -> dict[str, Any] | None:
             raise IngestError(f"{path}: cannot read {TASK_TOPIC} ({type(e).__name__}: {e})") from None
     finally:
         reader.close()
+    return _parse_task(path, text)
+
+
+def _ros1_task_text(path: Path) -> str | None:
+    """The first ``/dtec/task`` string of a ROS1 bag, read with the plain ROS1 reader: a
+    ``std_msgs/String`` is a length-prefixed UTF-8 string, no type system needed (35x faster than
+    the high-level reader on a small bag, which a lake push of many bags feels)."""
+    from rosbags.rosbag1 import Reader
+
+    try:
+        reader = Reader(path)
+        reader.open()
+    except Exception as e:  # rosbags raises many types for corrupt input; all mean "unreadable"
+        raise IngestError(f"{path}: unreadable ros1 bag ({type(e).__name__}: {e})") from None
+    try:
+        conns = [c for c in reader.connections if c.topic == TASK_TOPIC]
+        if not conns:  # (no connections given would mean every message)
+            return None
+        for conn, _t, raw in reader.messages(connections=conns):
+            if conn.msgtype != "std_msgs/msg/String":
+                raise ValueError(f"it has type {conn.msgtype}, not std_msgs/String")
+            n = int.from_bytes(raw[:4], "little")
+            if n > len(raw) - 4:
+                raise ValueError("truncated string")
+            return bytes(raw[4 : 4 + n]).decode()
+    except Exception as e:
+        raise IngestError(f"{path}: cannot read {TASK_TOPIC} ({type(e).__name__}: {e})") from None
+    finally:
+        reader.close()
+    return None
+
+
+def _parse_task(path: Path, text: str) -> dict[str, Any]:
     try:
         task = json.loads(text)
     except (json.JSONDecodeError, TypeError) as e:

@@ -287,6 +287,18 @@ def _write_tables(files: dict[Path, Callable[[Path], object]]) -> None:
             tmp.unlink(missing_ok=True)
 
 
+def ingest_one(
+    path: Path, topic: str | None = None, field: str | None = None, child_frame: str | None = None
+) -> IngestResult | str:
+    """One bag of :func:`ingest_many`: its result, or the one-line reason it could not be ingested
+    (a pure function of the file: the unit a task runner spreads over workers)."""
+    p = Path(path)
+    try:
+        return ingest_bag(p, topic=topic, field=field, child_frame=child_frame)
+    except (IngestError, OSError) as e:
+        return str(e) if str(p) in str(e) else f"{p}: {e}"
+
+
 def ingest_many(
     paths: list[Path],
     out_dir: Path,
@@ -300,17 +312,21 @@ def ingest_many(
     written. The same bag given twice (same sha256) is kept once. When no file ingests, nothing is
     written, so earlier good outputs survive.
     """
+    outcomes = [ingest_one(Path(p), topic, field, child_frame) for p in paths]
+    return write_ingested([Path(p) for p in paths], outcomes, Path(out_dir))
+
+
+def write_ingested(paths: list[Path], outcomes: list[IngestResult | str], out_dir: Path) -> IngestSummary:
+    """Combine the outcomes of :func:`ingest_one` for ``paths`` (in their order) and write the
+    tables, as :func:`ingest_many` describes."""
     results: list[IngestResult] = []
     reports: list[dict[str, Any]] = []
     errors: dict[str, str] = {}
     seen: dict[str, str] = {}
-    for p in map(Path, paths):
-        try:
-            res = ingest_bag(p, topic=topic, field=field, child_frame=child_frame)
-        except (IngestError, OSError) as e:
-            msg = str(e) if str(p) in str(e) else f"{p}: {e}"
-            errors[str(p)] = msg
-            reports.append({"source": str(p), "ok": False, "error": msg})
+    for p, res in zip(paths, outcomes, strict=True):
+        if isinstance(res, str):
+            errors[str(p)] = res
+            reports.append({"source": str(p), "ok": False, "error": res})
             continue
         if res.meta["demo_id"] in seen:
             res.report["notes"].append(f"same content as {seen[res.meta['demo_id']]}: not written twice")

@@ -5,14 +5,16 @@
 - ``records``: what the lake stores about a demo (:class:`DemoRecord`) and the filters over them.
 - ``push`` / ``pull``: bags in and out, verified and repaired.
 - ``catalog``: listing, task queries, sufficiency, JSON helpers.
+- ``index``: the catalog index (Parquet under ``catalog/``) that listing and queries read.
 - ``knowledge``: a model's files under ``knowledge/<id>/``, manifest last.
 - ``integrity``: the deep check and repair.
 
-Importing this package loads neither boto3 nor rosbags; they are imported when used.
+Importing this package loads neither boto3, pyarrow nor rosbags; they are imported when used.
 """
 
 from __future__ import annotations
 
+from hil.lake import index
 from hil.lake.catalog import (
     Sufficiency,
     all_demos,
@@ -20,6 +22,7 @@ from hil.lake.catalog import (
     check_sufficiency,
     get_json,
     get_tree,
+    json_records,
     knowledge_key,
     list_demos,
     put_json,
@@ -60,6 +63,8 @@ __all__ = [
     "default_lake_url",
     "get_json",
     "get_tree",
+    "index",
+    "json_records",
     "knowledge_key",
     "list_demos",
     "open_store",

@@ -1,8 +1,12 @@
 """The lake's catalog: listing demo records, task queries, sufficiency, and JSON / file helpers.
 
-Listing reads the ``demos/*.json`` records (:mod:`hil.lake.records`) concurrently, through the S3
-store's metadata cache where it has one; an unreadable record is skipped with a warning naming its
-key (``hil lake check --deep`` reports it). ``calibrations/<id>.json`` and ``knowledge/<model_id>/``
+Listing and queries read the catalog index (:mod:`hil.lake.index`, Parquet under ``catalog/``), with
+the query's filters applied on its columns. When the index cannot answer (a lake without one, or a
+missing or corrupt index file) the answer comes from the ``demos/*.json`` records themselves
+(:func:`json_records`), with a warning that names the problem and ``hil lake reindex``; it is never
+a silently short answer. :func:`json_records` reads concurrently, through the S3 store's metadata
+cache where it has one; an unreadable record is skipped with a warning naming its key
+(``hil lake check --deep`` reports it). ``calibrations/<id>.json`` and ``knowledge/<model_id>/``
 are written with the helpers at the end (:mod:`hil.lake.knowledge` for a model's files).
 """
 
@@ -38,8 +42,30 @@ def _read_record(store: ObjectStore, key: str, fetch: Callable[[], bytes]) -> De
     return rec
 
 
-def all_demos(store: ObjectStore, workers: int = 8) -> list[DemoRecord]:
-    """Every complete demo in the lake (metadata present and valid), sorted by demo id.
+def all_demos(store: ObjectStore, workers: int = 8, query: DemoQuery | None = None) -> list[DemoRecord]:
+    """Every demo in the lake (matching ``query`` if given), sorted by demo id: from the catalog
+    index, or from the metadata JSON when the index cannot answer (module docstring)."""
+    from hil.lake import index
+
+    try:
+        return index.read_records(store, query)
+    except index.IndexMissing:
+        recs = json_records(store, workers=workers)
+        if recs:
+            log.warning(
+                "lake %s has no catalog index; read %d metadata objects instead (run `hil lake reindex`)",
+                store.url,
+                len(recs),
+            )
+    except index.IndexUnavailable as e:
+        log.warning("%s; answering from the metadata JSON (run `hil lake reindex`)", e)
+        recs = json_records(store, workers=workers)
+    return recs if query is None else [r for r in recs if query.matches(r)]
+
+
+def json_records(store: ObjectStore, workers: int = 8) -> list[DemoRecord]:
+    """Every complete demo in the lake (metadata present and valid), sorted by demo id, read from
+    the ``demos/*.json`` objects themselves (the source of truth the index is built from).
 
     Reads ``demos/*.json`` with ``workers`` threads (through the store's metadata cache when it has
     one, see :class:`hil.lake.s3.S3Store`); an unreadable metadata object is skipped with a
@@ -93,7 +119,7 @@ def list_demos(
         demonstrator=demonstrator,
         demo_ids=tuple(demo_ids),
     )
-    return query_demos(all_demos(store, workers=workers), q)
+    return query_demos(all_demos(store, workers=workers, query=q), q)
 
 
 def query_demos(records: Iterable[DemoRecord], q: DemoQuery) -> list[DemoRecord]:

@@ -10,10 +10,13 @@ good. Three tools fix that:
   content-addressed, so the local file *is* what the key must hold.
 - :func:`deep_check` reads every object of the lake: each demo's metadata, every file it lists
   (size and sha256 of the stored bytes), objects no valid record lists, each knowledge directory's
-  manifest and files, each calibration. It changes nothing and reports what it found.
+  manifest and files, each calibration, and the catalog index against the valid metadata (a demo
+  the index lacks or lists wrongly, an unreadable index file). It changes nothing and reports
+  what it found.
 - :func:`repair` runs the check, finds local copies of what is damaged (bags by their content hash,
   policy directories by their model id) under the given paths and re-pushes them through the
-  repairing writers. What no local copy can fix is reported, never guessed.
+  repairing writers, and rebuilds the index from the metadata when it is off. What no local copy
+  can fix is reported, never guessed.
 
 Multi-object writes become visible only when complete: a demo is listed once its metadata JSON
 (written last) exists, a model once its ``MANIFEST.sha256`` (written last) does; readers trust only
@@ -70,7 +73,7 @@ class Finding:
     belongs to (``owner``: ``demo:<id>``, ``model:<id>``, ``calibration:<id>`` or ``""``)."""
 
     key: str
-    problem: str  # damaged | missing | invalid-metadata | orphan | incomplete | invalid
+    problem: str  # damaged | missing | invalid-metadata | orphan | incomplete | invalid | index
     detail: str
     owner: str = ""
 
@@ -116,9 +119,14 @@ def _remote_sha(store: ObjectStore, key: str) -> str | None:
 
 
 def _check_demos(
-    store: ObjectStore, listing: dict[str, ObjectInfo], report: CheckReport, pool: ThreadPoolExecutor
+    store: ObjectStore,
+    listing: dict[str, ObjectInfo],
+    report: CheckReport,
+    pool: ThreadPoolExecutor,
+    valid: set[str],
 ) -> set[str]:
-    """Verify every demo record and the files it lists; returns the keys the valid records own."""
+    """Verify every demo record and the files it lists; returns the keys the valid records own and
+    adds the valid records' demo ids to ``valid``."""
     from hil.lake.records import DemoRecord
 
     owned: set[str] = set()
@@ -136,6 +144,7 @@ def _check_demos(
             continue
         report.demos += 1
         report.checked += 1
+        valid.add(demo_id)
         for f in rec.files:
             owned.add(f.key)
             info = listing.get(f.key)
@@ -233,15 +242,46 @@ def deep_check(store: ObjectStore, workers: int = 8) -> CheckReport:
     """Read and verify every object of the lake (see the module docstring); changes nothing."""
     listing = store.list_info("")
     report = CheckReport(store.url)
+    valid: set[str] = set()
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        owned = _check_demos(store, listing, report, pool)
+        owned = _check_demos(store, listing, report, pool, valid)
         owned |= _check_knowledge(store, listing, report, pool)
     owned |= _check_calibrations(store, listing, report)
+    _check_index(store, valid, report)
     for key in sorted(k for k in listing if k.startswith("demos/") and k not in owned):
         demo = re.match(r"^demos/([0-9a-f]{64})", key)
         owner = f"demo:{demo.group(1)}" if demo else ""
         report.findings.append(Finding(key, "orphan", "no valid metadata lists it (not visible)", owner))
     return report
+
+
+def _check_index(store: ObjectStore, valid: set[str], report: CheckReport) -> None:
+    """The catalog index against the valid metadata: every demo in it once, nothing else, every
+    file readable. Findings are owned by ``index`` (:func:`repair` rebuilds it)."""
+    from hil.lake import index
+    from hil.lake.records import meta_key
+
+    try:
+        indexed = index.demo_ids(store)
+    except index.IndexMissing:
+        if valid:
+            report.findings.append(
+                Finding(index.PREFIX, "index", f"no catalog index for {len(valid)} demos", "index")
+            )
+        return
+    except index.IndexUnavailable as e:
+        report.findings.append(Finding(index.PREFIX, "index", str(e), "index"))
+        return
+    for demo_id in sorted(valid - indexed):
+        report.findings.append(
+            Finding(meta_key(demo_id), "index", "not in the catalog index (queries miss it)", "index")
+        )
+    for demo_id in sorted(indexed - valid):
+        report.findings.append(
+            Finding(
+                index.PREFIX, "index", f"lists demo {demo_id}, whose metadata is missing or invalid", "index"
+            )
+        )
 
 
 # ------------------------------------------------------------------------------------------ repair
@@ -315,7 +355,8 @@ def repair(store: ObjectStore, sources: Sequence[Path], workers: int = 8) -> Rep
     out = RepairReport(store.url, before)
     bags, knowledge = local_copies(sources)
     used: dict[str, str] = {}
-    for owner in dict.fromkeys(f.owner for f in before.findings if f.owner):
+    owners = list(dict.fromkeys(f.owner for f in before.findings if f.owner))
+    for owner in owners:
         kind, _, ident = owner.partition(":")
         if kind == "demo" and ident in bags:
             push_bag(store, bags[ident])
@@ -325,6 +366,12 @@ def repair(store: ObjectStore, sources: Sequence[Path], workers: int = 8) -> Rep
             if local is not None:
                 push_knowledge(store, local, ident)
                 used[owner] = str(local)
+    if "index" in owners or any(o.startswith("demo:") for o in used):
+        from hil.lake import index
+        from hil.lake.catalog import json_records
+
+        index.reindex(store, lambda: json_records(store, workers=workers))  # the index follows the JSON
+        used["index"] = "the lake's metadata JSON"
     after = deep_check(store, workers)
     left = {f.key for f in after.findings}
     out.repaired = {f.key: used[f.owner] for f in before.findings if f.key not in left and f.owner in used}

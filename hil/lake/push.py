@@ -4,6 +4,10 @@ A push is idempotent: the demo id is the bag's content hash, and a demo already 
 written again; what it stores is verified against the local bag instead, and damaged or missing
 objects are uploaded again (:func:`hil.lake.integrity.ensure_object`). A failed push deletes the
 objects it created, so nothing becomes visible (a demo is listed once its metadata exists).
+
+After the metadata, the catalog index (:mod:`hil.lake.index`) gets a new segment with the pushed
+records: one per :func:`push_bag` call, one per chunk of :func:`push_bags`. A re-push of a demo that
+the index lacks (a push killed between its metadata and its segment) adds it.
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ import contextlib
 import json
 import logging
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -35,6 +39,7 @@ class PushResult:
     created: bool
     keys: tuple[str, ...] = field(default_factory=tuple)
     repaired: tuple[str, ...] = field(default_factory=tuple)  # keys re-uploaded because damaged or missing
+    record: DemoRecord | None = None  # the demo's metadata as stored
 
 
 def _bag_objects(bag: Path, kind: str, demo_id: str) -> tuple[str, list[tuple[str, str, Path]]]:
@@ -162,7 +167,12 @@ def _now() -> str:
 
 
 def push_bag(
-    store: ObjectStore, bag_path: str | Path, site: str | None = None, demonstrator: str | None = None
+    store: ObjectStore,
+    bag_path: str | Path,
+    site: str | None = None,
+    demonstrator: str | None = None,
+    update_index: bool = True,
+    indexed: Collection[str] | None = None,
 ) -> PushResult:
     """Upload one bag (ROS1 file, ROS2 directory or bare .mcap/.db3) and its metadata; idempotent,
     and repairing.
@@ -173,7 +183,11 @@ def push_bag(
     object is verified against the local bag and a damaged or missing one is uploaded again; a
     metadata object that does not parse (or describes another demo) is rewritten from the bag. What
     was fixed is in ``repaired``. ``site`` / ``demonstrator`` override what the bag's ``/dtec/task``
-    says (for a new demo: stored metadata is write-once). Raises ``ValueError``
+    says (for a new demo: stored metadata is write-once). A record written (or rewritten) goes to the
+    catalog index as a segment of its own unless ``update_index`` is False (:func:`push_bags` writes
+    one per chunk). A demo not among ``indexed`` (the ids the index lists) skips the first read of the
+    metadata: the bag objects and the metadata are written conditionally, and a metadata key found
+    taken leads to the same verification. Raises ``ValueError``
     (``hil.ingest.IngestError``) naming the bag if it is not a readable bag, :class:`LakeError` if the
     store fails.
     """
@@ -188,12 +202,30 @@ def push_bag(
     layout, objs = _bag_objects(bag, kind, demo_id)
     # A single-file bag's demo id already is the sha256 of its bytes (hil.ingest.sha256_of_bag).
     sha = {k: demo_id if layout == "file" else sha256_file(p) for k, _rel, p in objs}
-    stored = _stored_record(store, mkey, demo_id)
+    stored = None if indexed is not None and demo_id not in indexed else _stored_record(store, mkey, demo_id)
     if isinstance(stored, DemoRecord):
         return _verify_stored(store, stored, bag, objs)
     files = [DemoFile(key=k, path=rel, size=p.stat().st_size, sha256=sha[k]) for k, rel, p in objs]
     rec = _new_record(bag, kind, demo_id, layout, files, task, site, demonstrator)
-    return _publish(store, rec, bag, objs, sha, rewrite_meta=stored is _INVALID)
+    result = _publish(store, rec, bag, objs, sha, rewrite_meta=stored is _INVALID)
+    if update_index and (result.created or mkey in result.repaired):
+        _index(store, [rec])
+    return result
+
+
+def _index(store: ObjectStore, records: Sequence[DemoRecord]) -> None:
+    """Add pushed records to the catalog index; a failure says the demos are stored, not indexed."""
+    from hil.lake import index
+    from hil.lake.catalog import json_records
+
+    try:
+        index.add(store, records, lambda: json_records(store))
+    except LakeError as e:
+        ids = ", ".join(r.demo_id[:12] for r in records[:5]) + (" ..." if len(records) > 5 else "")
+        raise LakeError(
+            f"{len(records)} demos ({ids}) are stored but not in the catalog index yet ({e}); "
+            "`hil lake push` of the same bags or `hil lake reindex` adds them"
+        ) from e
 
 
 def _new_record(
@@ -244,20 +276,31 @@ def _publish(
     mkey = rec.meta_key
     created: list[str] = []
     repaired: list[str] = []
+    stored: DemoRecord | None = None
     try:
         for key, _rel, path in objs:
             outcome = ensure_object(store, key, path, sha[key])
             (created if outcome == "created" else repaired if outcome == "repaired" else []).append(key)
         body = json.dumps(rec.to_json(), indent=1, sort_keys=True).encode()
         if rewrite_meta:
-            log.warning("lake %s: %s does not parse; rewriting it from %s", store.url, mkey, bag)
-            store.replace_bytes(mkey, body)
+            _rewrite_meta(store, mkey, body, bag)
             repaired.append(mkey)
             wrote_meta = False
         else:
-            # A lost answer to our own write (a connection cut after the server stored it) makes the
-            # retried conditional write find the key taken: it is ours if it holds our bytes.
-            wrote_meta = store.put_bytes(mkey, body) or store.get_bytes(mkey) == body
+            wrote_meta = store.put_bytes(mkey, body)
+            if not wrote_meta:
+                # Taken: by our own write whose answer was lost (it holds our bytes), by another
+                # pusher of the same bag (a valid record: the objects above are verified against it),
+                # or by metadata that does not parse (rewritten).
+                held = store.get_bytes(mkey)
+                wrote_meta = held == body
+                if not wrote_meta:
+                    parsed = _parse_record(held, mkey, rec.demo_id)
+                    if isinstance(parsed, DemoRecord):
+                        stored = parsed
+                    else:
+                        _rewrite_meta(store, mkey, body, bag)
+                        repaired.append(mkey)
     except BaseException as e:
         _cleanup(store, created, mkey)
         if isinstance(e, Exception) and not isinstance(e, LakeError):
@@ -266,8 +309,17 @@ def _publish(
             ) from e
         raise
     return PushResult(
-        rec.demo_id, created=wrote_meta, keys=(*(k for k, _r, _p in objs), mkey), repaired=tuple(repaired)
+        rec.demo_id,
+        created=wrote_meta,
+        keys=(*(k for k, _r, _p in objs), mkey),
+        repaired=tuple(repaired),
+        record=stored or rec,
     )
+
+
+def _rewrite_meta(store: ObjectStore, mkey: str, body: bytes, bag: Path) -> None:
+    log.warning("lake %s: %s does not parse; rewriting it from %s", store.url, mkey, bag)
+    store.replace_bytes(mkey, body)
 
 
 _INVALID = object()  # a metadata object that exists but does not parse
@@ -281,6 +333,11 @@ def _stored_record(store: ObjectStore, mkey: str, demo_id: str) -> DemoRecord | 
         raw = store.get_bytes(mkey)
     except ObjectNotFound:
         return None
+    return _parse_record(raw, mkey, demo_id)
+
+
+def _parse_record(raw: bytes, mkey: str, demo_id: str) -> DemoRecord | object:
+    """The record in ``raw``, or ``_INVALID`` if it does not parse or describes another demo."""
     try:
         rec = DemoRecord.from_json(json.loads(raw), mkey)
     except ValueError:
@@ -304,7 +361,11 @@ def _verify_stored(
         if ensure_object(store, f.key, src, f.sha256) != "present":
             repaired.append(f.key)
     return PushResult(
-        rec.demo_id, created=False, keys=(*(f.key for f in rec.files), rec.meta_key), repaired=tuple(repaired)
+        rec.demo_id,
+        created=False,
+        keys=(*(f.key for f in rec.files), rec.meta_key),
+        repaired=tuple(repaired),
+        record=rec,
     )
 
 
@@ -325,19 +386,59 @@ def _cleanup(store: ObjectStore, created: list[str], mkey: str) -> None:
             log.warning("lake %s: could not delete partial object %s: %s", store.url, key, e)
 
 
+INDEX_CHUNK = 500  # records per index segment written by push_bags
+
+
 def push_bags(
     store: ObjectStore,
     bags: Iterable[str | Path],
     site: str | None = None,
     demonstrator: str | None = None,
+    workers: int = 8,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[list[tuple[Path, PushResult]], list[tuple[Path, str]]]:
-    """Push several bags; one bad bag does not stop the others. Returns ``(pushed, errors)``."""
-    done: list[tuple[Path, PushResult]] = []
-    errors: list[tuple[Path, str]] = []
-    for b in bags:
-        p = Path(b)
+    """Push several bags with ``workers`` threads; one bad bag does not stop the others. Returns
+    ``(pushed, errors)`` in the bags' order. Each chunk of :data:`INDEX_CHUNK` pushes ends with one
+    index segment holding the records that the index lacks; ``progress(done, total)`` follows."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from hil.lake import index
+
+    paths = [Path(b) for b in bags]
+    indexed = _indexed_ids(store)
+    known = frozenset(indexed)
+    outcomes: list[PushResult | str] = []
+
+    def one(p: Path) -> PushResult | str:
         try:
-            done.append((p, push_bag(store, p, site=site, demonstrator=demonstrator)))
+            return push_bag(store, p, site=site, demonstrator=demonstrator, update_index=False, indexed=known)
         except (ValueError, OSError, LakeError) as e:
-            errors.append((p, str(e)))
+            return str(e)
+
+    with ThreadPoolExecutor(max_workers=max(1, min(workers, len(paths) or 1))) as pool:
+        for start in range(0, len(paths), INDEX_CHUNK):
+            chunk = list(pool.map(one, paths[start : start + INDEX_CHUNK]))
+            outcomes += chunk
+            new = {r.record.demo_id: r.record for r in chunk if isinstance(r, PushResult) and r.record}
+            _index(store, [rec for k, rec in sorted(new.items()) if k not in indexed])
+            indexed |= set(new)
+            if progress is not None:
+                progress(len(outcomes), len(paths))
+    index.maybe_compact(store)
+    done = [(p, r) for p, r in zip(paths, outcomes, strict=True) if isinstance(r, PushResult)]
+    errors = [(p, r) for p, r in zip(paths, outcomes, strict=True) if isinstance(r, str)]
     return done, errors
+
+
+def _indexed_ids(store: ObjectStore) -> set[str]:
+    """The demo ids the index holds (empty when it cannot answer: then every pushed record is
+    appended again, which readers merge)."""
+    from hil.lake import index
+
+    try:
+        return index.demo_ids(store)
+    except index.IndexMissing:
+        return set()
+    except LakeError as e:
+        log.warning("lake %s: %s; pushed records are indexed again", store.url, e)
+        return set()

@@ -161,7 +161,7 @@ class PolicyDraws:
     ) -> ObjectPath:
         """The control path of draw ``k`` (the same as :func:`hil.robot.trials.trial_specs` builds
         for draw 0)."""
-        from hil.parallel import single_threaded
+        from hil.threads import single_threaded
 
         policy = cached_policy(self.model_dir)
 

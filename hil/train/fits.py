@@ -233,7 +233,7 @@ Output = FinalOutput | HeldoutOutput | SequencerOutput | SequencerHeldoutOutput
 def run_job(job: Job) -> Output:
     """Run one job in this process, single-threaded (torch and BLAS: the matrices are small, and
     workers run side by side), and return its plain-data output."""
-    from hil.parallel import single_threaded
+    from hil.threads import single_threaded
 
     with single_threaded():
         if isinstance(job, FinalFit):

@@ -655,9 +655,7 @@ case(
     ("lake", "ls"),
     0,
     setup=break_local_meta,
-    check=all_of(
-        stdout_has("3 demos in"), lambda ws, r: _stderr_has(r, r"skipping demos/[0-9a-f]{64}\.json")
-    ),
+    check=stdout_has("4 demos in"),  # the catalog index still lists it; `check --deep` reports it
     protect=LAKE,
 )
 case(

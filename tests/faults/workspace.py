@@ -164,13 +164,21 @@ class Workspace:
                 push_bag(store, b)
 
     def s3_keys(self, suffix: str = "") -> list[str]:
+        """The bucket's keys ending in ``suffix``, the catalog index aside (tests/test_index.py)."""
         pages = self.s3_client().get_paginator("list_objects_v2").paginate(Bucket=self.bucket)
         return sorted(
-            o["Key"] for page in pages for o in page.get("Contents", []) if o["Key"].endswith(suffix)
+            o["Key"]
+            for page in pages
+            for o in page.get("Contents", [])
+            if o["Key"].endswith(suffix) and "/catalog/" not in f"/{o['Key']}"
         )
 
     def local_keys(self, suffix: str = "") -> list[Path]:
-        return sorted(p for p in (self.root / "data" / "lake").rglob(f"*{suffix}") if p.is_file())
+        """The local lake's files ending in ``suffix``, the catalog index aside."""
+        lake = self.root / "data" / "lake"
+        return sorted(
+            p for p in lake.rglob(f"*{suffix}") if p.is_file() and p.relative_to(lake).parts[0] != "catalog"
+        )
 
     def base_env(self) -> dict[str, str]:
         env = dict(os.environ)
