@@ -83,6 +83,16 @@ def s3_bucket(s3_endpoint: str) -> str:
     return name
 
 
+@pytest.fixture(scope="module")
+def datasets_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny synthetic dataset D1 (tests/test_train.py's writer), once per test module."""
+    from tests.test_train import small_tasks, write_dataset
+
+    root = tmp_path_factory.mktemp("datasets")
+    write_dataset(root / "D1", small_tasks(), seed=0, n_steps=12)
+    return root
+
+
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     if not SHARED.is_dir():

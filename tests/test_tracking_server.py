@@ -15,14 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_train import fast_params, small_tasks, write_dataset
-
-
-@pytest.fixture(scope="module")
-def datasets_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("datasets")
-    write_dataset(root / "D1", small_tasks(), seed=0, n_steps=12)
-    return root
+from tests.test_train import fast_params
 
 
 def _free_port() -> int:

@@ -193,13 +193,6 @@ def small_tasks() -> list[Task]:
     return [Task(ORIGINAL, "2x2")] * 3 + [Task(ORIGINAL, "1x1")] * 2 + [Task(NEW, "2x2")] * 3
 
 
-@pytest.fixture(scope="module")
-def datasets_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("datasets")
-    write_dataset(root / "D1", small_tasks(), seed=0, n_steps=12)
-    return root
-
-
 def test_load_dataset_follows_the_contract(datasets_dir: Path) -> None:
     from hil.train import load_dataset
 
