@@ -156,6 +156,7 @@ stages:
     - hil/config.py
     - hil/env.py
     - hil/geometry.py
+    - hil/headline.py
     - hil/ingest/__init__.py
     - hil/ingest/bagfiles.py
     - hil/ingest/cleaning.py
@@ -196,8 +197,10 @@ stages:
     - data/calibration
     - data/lake/calibrations:
         persist: true
-    metrics:
     - data/metrics/calibration.json:
+        cache: false
+    metrics:
+    - data/metrics/headline/calibration.json:
         cache: false
   assemble:
     cmd: hil assemble --out data/datasets
@@ -279,6 +282,7 @@ stages:
     - hil/config.py
     - hil/env.py
     - hil/geometry.py
+    - hil/headline.py
     - hil/ingest/__init__.py
     - hil/ingest/bagfiles.py
     - hil/ingest/cleaning.py
@@ -312,7 +316,10 @@ stages:
     - hil/skills/vae.py
     - hil/task.py
     - hil/threads.py
-    - hil/tracking.py
+    - hil/tracking/__init__.py
+    - hil/tracking/client.py
+    - hil/tracking/live.py
+    - hil/tracking/runs.py
     - hil/train/__init__.py
     - hil/train/data.py
     - hil/train/fits.py
@@ -346,8 +353,10 @@ stages:
     - data/models
     - data/lake/knowledge:
         persist: true
-    metrics:
     - data/metrics/train.json:
+        cache: false
+    metrics:
+    - data/metrics/headline/train.json:
         cache: false
     plots:
     - data/plots/train_error_vs_epochs.csv:
@@ -372,6 +381,7 @@ stages:
     - hil/config.py
     - hil/env.py
     - hil/geometry.py
+    - hil/headline.py
     - hil/ingest/__init__.py
     - hil/ingest/bagfiles.py
     - hil/ingest/cleaning.py
@@ -416,7 +426,10 @@ stages:
     - hil/skills/vae.py
     - hil/task.py
     - hil/threads.py
-    - hil/tracking.py
+    - hil/tracking/__init__.py
+    - hil/tracking/client.py
+    - hil/tracking/live.py
+    - hil/tracking/runs.py
     - hil/trajectory/__init__.py
     - hil/trajectory/hmm.py
     - hil/trajectory/segments.py
@@ -461,8 +474,10 @@ stages:
     - execute.robot.joint_force_nm
     outs:
     - data/eval
-    metrics:
     - data/metrics/execution.json:
+        cache: false
+    metrics:
+    - data/metrics/headline/execution.json:
         cache: false
   report:
     cmd: hil report

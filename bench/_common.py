@@ -10,6 +10,7 @@ import sys
 import time
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -50,8 +51,16 @@ def start_moto() -> tuple[subprocess.Popen[bytes], str]:
     raise RuntimeError(f"moto_server at {url} did not answer within 20 s")
 
 
-def write_bag(path: Path, target_bytes: int, seed: int) -> Path:
-    """A ROS1 demo bag of about ``target_bytes``: ``/dtec/task`` + 90 Hz PoseStamped (random walk)."""
+def write_bag(
+    path: Path,
+    target_bytes: int,
+    seed: int,
+    task: dict[str, Any] | None = None,
+    origin: tuple[float, float, float] = (2.95, 1.5, 2.0),
+    t0: int = T0_NS,
+) -> Path:
+    """A ROS1 demo bag of about ``target_bytes``: ``/dtec/task`` (``task``, default one at ``origin``
+    of site ``bench``) + 90 Hz PoseStamped (a random walk from ``origin``) from bag time ``t0``."""
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -59,20 +68,20 @@ def write_bag(path: Path, target_bytes: int, seed: int) -> Path:
     m = ts.types
     rng = np.random.default_rng(seed)
     n = max(10, target_bytes // 128)  # ~128 bytes per PoseStamped record incl. index (measured)
-    xyz = np.cumsum(rng.normal(scale=1e-3, size=(n, 3)), axis=0) + np.array([2.95, 1.5, 2.0])
+    xyz = np.cumsum(rng.normal(scale=1e-3, size=(n, 3)), axis=0) + np.array(origin)
     task = json.dumps(
-        {"location": [2.95, 1.5, 2.0], "tile": "2x2", "n_cells": 1, "site": "bench", "seed": seed}
+        task or {"location": list(origin), "tile": "2x2", "n_cells": 1, "site": "bench", "seed": seed}
     )
     with Writer(path) as w:
         c_task = w.add_connection("/dtec/task", "std_msgs/msg/String", typestore=ts)
         c_pose = w.add_connection("/dtec/tile/pose", "geometry_msgs/msg/PoseStamped", typestore=ts)
-        w.write(c_task, T0_NS, ts.serialize_ros1(m["std_msgs/msg/String"](data=task), "std_msgs/msg/String"))
+        w.write(c_task, t0, ts.serialize_ros1(m["std_msgs/msg/String"](data=task), "std_msgs/msg/String"))
         Header, Time = m["std_msgs/msg/Header"], m["builtin_interfaces/msg/Time"]
         PoseStamped, Pose = m["geometry_msgs/msg/PoseStamped"], m["geometry_msgs/msg/Pose"]
         Point, Quat = m["geometry_msgs/msg/Point"], m["geometry_msgs/msg/Quaternion"]
         q = Quat(x=0.0, y=0.0, z=0.0, w=1.0)
         for i in range(n):
-            t = T0_NS + i * 11_111_111
+            t = t0 + i * 11_111_111
             msg = PoseStamped(
                 header=Header(seq=i, stamp=Time(sec=t // 10**9, nanosec=t % 10**9), frame_id="dtec"),
                 pose=Pose(position=Point(x=xyz[i, 0], y=xyz[i, 1], z=xyz[i, 2]), orientation=q),

@@ -44,7 +44,8 @@ def main() -> None:
         f"Table 3 equivalent: {trials} trials per cell, {params.runtime.workers} workers, {wall:.1f} s total"
     )
     print(
-        f"{'dataset':<8}{'location':<10}{'source':<8}{'success':>9}{'ci95':>16}{'paper':>8}  failures (non-zero)  median err mm  redrawn"
+        f"{'dataset':<8}{'location':<10}{'source':<8}{'success':>9}{'first sample':>13}{'ci95':>16}{'paper':>8}"
+        "  failures (non-zero)  median err mm  redrawn"
     )
     for name, locs in table.items():
         for loc, r in locs.items():
@@ -52,8 +53,10 @@ def main() -> None:
             med = r["placement_error_m"]["median"]
             paper = "-" if r["paper_success_rate"] is None else f"{100 * r['paper_success_rate']:.0f}%"
             ci = f"[{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]%"
+            first = r.get("first_sample_success_rate")
+            first_s = "-" if first is None else f"{100 * first:.0f}%"
             print(
-                f"{name:<8}{loc:<10}{r['source']:<8}{100 * r['success_rate']:>8.0f}%{ci:>16}{paper:>8}  {fails:<20} "
+                f"{name:<8}{loc:<10}{r['source']:<8}{100 * r['success_rate']:>8.0f}%{first_s:>13}{ci:>16}{paper:>8}  {fails:<20} "
                 f"{'-' if med is None else f'{1000 * med:.2f}':>13}  {r.get('redrawn', '-')}"
             )
     print(

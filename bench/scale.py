@@ -14,7 +14,8 @@ part and writes the same figures to ``bench/results/scale.json``.
   start and imports included). The same query over the metadata JSON (the pre-index path) is timed
   at the sizes that were pushed, as the reference.
 - **push**: 1,000 small bags through ``push_bags`` (8 threads) against plain boto3 ``put_object``
-  of the same bytes, one at a time and from 8 threads, in the same run.
+  of the same bytes, one at a time and from 8 threads, in the same run; and against boto3 putting
+  the objects a push writes (each bag and its metadata JSON: two requests per bag).
 - **assembly**: dataset D3 assembled from a lake of N demos (``bench/assembly.py``'s synthetic lake),
   each size in a fresh process so its peak RSS is its own.
 - **train**: D1-D3 (built by the pipeline's stages, ``bench/train.py``) trained with
@@ -42,7 +43,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench._common import local_s3_environment, start_moto  # noqa: E402
+from bench._common import T0_NS, local_s3_environment, start_moto, write_bag  # noqa: E402
 
 local_s3_environment()
 
@@ -59,36 +60,9 @@ def _location(i: int) -> tuple[float, float, float]:
 
 def tiny_bag(path: Path, i: int) -> Path:
     """A 12-message ROS1 demo bag whose task is at :func:`_location` ``(i)``."""
-    from rosbags.rosbag1 import Writer
-    from rosbags.typesys import Stores, get_typestore
-
-    ts = get_typestore(Stores.ROS1_NOETIC)
-    m = ts.types
     loc = _location(i)
     task = {"location": list(loc), "tile": "2x2" if i % 3 else "1x1", "n_cells": 1, "site": f"site-{i % 97}"}
-    t0 = 1_700_000_000_000_000_000 + i
-    with Writer(path) as w:
-        c_task = w.add_connection("/dtec/task", "std_msgs/msg/String", typestore=ts)
-        c_pose = w.add_connection("/dtec/tile/pose", "geometry_msgs/msg/PoseStamped", typestore=ts)
-        w.write(
-            c_task,
-            t0,
-            ts.serialize_ros1(m["std_msgs/msg/String"](data=json.dumps(task)), "std_msgs/msg/String"),
-        )
-        Header, Time = m["std_msgs/msg/Header"], m["builtin_interfaces/msg/Time"]
-        P, Pose = m["geometry_msgs/msg/PoseStamped"], m["geometry_msgs/msg/Pose"]
-        Point, Quat = m["geometry_msgs/msg/Point"], m["geometry_msgs/msg/Quaternion"]
-        for k in range(12):
-            t = t0 + k * 11_111_111
-            msg = P(
-                header=Header(seq=k, stamp=Time(sec=t // 10**9, nanosec=t % 10**9), frame_id="dtec"),
-                pose=Pose(
-                    position=Point(x=loc[0], y=loc[1], z=loc[2] + 1e-3 * k),
-                    orientation=Quat(x=0.0, y=0.0, z=0.0, w=1.0),
-                ),
-            )
-            w.write(c_pose, t, ts.serialize_ros1(msg, "geometry_msgs/msg/PoseStamped"))
-    return path
+    return write_bag(path, 12 * 128, seed=i, task=task, origin=loc, t0=T0_NS + i)
 
 
 def synthetic_record(i: int) -> Any:
@@ -216,6 +190,8 @@ def _cli_ls(endpoint: str, url: str, cache: Path) -> float:
 
 
 def push_part(endpoint: str, n: int, work: Path) -> dict[str, Any]:
+    """``push_bags`` of ``n`` small bags (8 threads) against plain boto3 puts in the same run: of
+    the bags alone, and of the same objects a push writes (each bag and its metadata JSON)."""
     import boto3
 
     from hil.lake import open_store, push_bags
@@ -228,25 +204,37 @@ def push_part(endpoint: str, n: int, work: Path) -> dict[str, Any]:
     client = boto3.client("s3", endpoint_url=endpoint)
     bucket = f"push-{uuid.uuid4().hex[:8]}"
     client.create_bucket(Bucket=bucket)
-    seq_s, _ = _timed(lambda: [client.put_object(Bucket=bucket, Key=f"seq/{k}", Body=b) for k, b in data])
-    with ThreadPoolExecutor(8) as pool:
-        par_s, _ = _timed(
-            lambda: list(
-                pool.map(lambda kb: client.put_object(Bucket=bucket, Key=f"par/{kb[0]}", Body=kb[1]), data)
-            )
-        )
+
+    def put_all(prefix: str, objects: list[tuple[str, bytes]], threads: int) -> float:
+        def put(kb: tuple[str, bytes]) -> Any:
+            return client.put_object(Bucket=bucket, Key=f"{prefix}/{kb[0]}", Body=kb[1])
+
+        if threads == 1:
+            return _timed(lambda: [put(kb) for kb in objects])[0]
+        with ThreadPoolExecutor(threads) as pool:
+            return _timed(lambda: list(pool.map(put, objects)))[0]
+
+    seq_s, par_s = put_all("seq", data, 1), put_all("par", data, 8)
     store = open_store(f"s3://{bucket}/lake", endpoint, cache_dir=work / "push-cache")
     lake_s, (done, errors) = _timed(lambda: push_bags(store, bags, workers=8))
     assert not errors and sum(r.created for _, r in done) == n
+    # The push's own objects: each bag and its metadata as stored.
+    metas = [(f"{p.name}.json", store.get_bytes(r.record.meta_key)) for p, r in done if r.record]
+    pairs = [x for pair in zip(data, metas, strict=True) for x in pair]
+    same_seq_s, same_par_s = put_all("same-seq", pairs, 1), put_all("same-par", pairs, 8)
     out = {
         "bags": n,
         "bytes_per_bag": total // n,
         "push_bags_s": round(lake_s, 2),
         "boto3_sequential_s": round(seq_s, 2),
         "boto3_8_threads_s": round(par_s, 2),
+        "boto3_same_objects_sequential_s": round(same_seq_s, 2),
+        "boto3_same_objects_8_threads_s": round(same_par_s, 2),
         "bags_per_s": round(n / lake_s, 1),
         "vs_boto3_sequential": round(seq_s / lake_s, 2),
         "vs_boto3_8_threads": round(par_s / lake_s, 2),
+        "vs_boto3_same_objects_sequential": round(same_seq_s / lake_s, 2),
+        "vs_boto3_same_objects_8_threads": round(same_par_s / lake_s, 2),
     }
     print(f"push: {out}", flush=True)
     return out
@@ -403,6 +391,11 @@ def _print(out: dict[str, Any]) -> None:
             f"\npush {p['bags']} bags ({p['bytes_per_bag']} B): push_bags {p['push_bags_s']} s "
             f"({p['bags_per_s']} bags/s) | boto3 one at a time {p['boto3_sequential_s']} s -> "
             f"{p['vs_boto3_sequential']}x | boto3 8 threads {p['boto3_8_threads_s']} s -> {p['vs_boto3_8_threads']}x"
+        )
+        print(
+            f"  the push's own objects (bag + metadata JSON) by boto3: one at a time "
+            f"{p['boto3_same_objects_sequential_s']} s -> {p['vs_boto3_same_objects_sequential']}x | "
+            f"8 threads {p['boto3_same_objects_8_threads_s']} s -> {p['vs_boto3_same_objects_8_threads']}x"
         )
     if "assembly" in out:
         print(f"\n{'demos':>7} | {'assemble s':>10} {'ms/demo':>8} {'peak RSS MB':>11}")

@@ -27,6 +27,7 @@ import logging
 import os
 import subprocess
 import sys
+from collections import deque
 from collections.abc import Iterator, Sequence
 from typing import Any
 
@@ -252,18 +253,31 @@ def run_tasks(runner: Any, task: Any, items: Sequence[Any], names: Sequence[str]
     """Run ``task(item)`` for every item on ``runner`` (``None``: here, one after the other) and
     return the results in the items' order; the first failure cancels what has not started and is
     raised."""
+    return list(iter_tasks(runner, task, items, names))
+
+
+def iter_tasks(
+    runner: Any, task: Any, items: Sequence[Any], names: Sequence[str] | None = None
+) -> Iterator[Any]:
+    """:func:`run_tasks` as a generator: each result in the items' order as soon as it and those
+    before it are done, and let go of once yielded, so a caller that writes results as they come
+    holds only the ones not yet written. With ``runner=None`` each task runs when its result is asked
+    for."""
     if runner is None:
-        return [
-            task.with_options(task_run_name=n)(item) if n else task(item) for item, n in _named(items, names)
-        ]
+        for item, n in _named(items, names):
+            yield task.with_options(task_run_name=n)(item) if n else task(item)
+        return
     with interrupt.deferred():  # workers spawned here must not see a Ctrl-C before they ignore it
-        futures = [
+        futures = deque(
             runner.submit(task.with_options(task_run_name=n) if n else task, {"job": item})
             for item, n in _named(items, names)
-        ]
+        )
     try:
-        return [f.result() for f in futures]
-    except BaseException:
+        while futures:
+            result = futures[0].result()
+            futures.popleft()
+            yield result
+    except BaseException:  # a failure, an interrupt, or the caller closing the generator early
         for f in futures:
             with contextlib.suppress(Exception):
                 f.cancel()

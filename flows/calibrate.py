@@ -73,6 +73,7 @@ def calibrate_flow(
     from hil import paths
     from hil.calibration import artifact_path, calibration_task
     from hil.capture.record import calibration_bag_path
+    from hil.headline import calibration_headline, headline_path, write_headline
     from hil.io import atomic_write_text
 
     log = get_run_logger()
@@ -102,6 +103,7 @@ def calibrate_flow(
     metrics = Path(metrics_path) if metrics_path is not None else paths.metrics_dir() / "calibration.json"
     metrics.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(metrics, json.dumps(results, indent=1, sort_keys=True))
+    write_headline(headline_path("calibration", metrics.parent), calibration_headline(results))
     return results
 
 

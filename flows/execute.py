@@ -11,14 +11,17 @@ function of its spec, so the records do not depend on where they ran).
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NONE
 
-from flows._common import resolve_params, run_tasks, task_runner
+from flows._common import iter_tasks, resolve_params, task_runner
 from hil.config import ExecuteParams, Params, RuntimeParams, TrajectoryParams
+from hil.tracking import EXECUTE_EXPERIMENT, Tracker
 
 
 @task(cache_policy=NONE)
@@ -29,14 +32,20 @@ def trials_task(job: list[Any]) -> list[Any]:
     return run_trials(job)
 
 
-def _runner(runner: Any, runtime: RuntimeParams) -> Any:
-    """Run trial specs as chunked tasks on ``runner``; returns the records in spec order."""
+def _runner(runner: Any, runtime: RuntimeParams, done: Callable[[list[Any]], None] | None = None) -> Any:
+    """Run trial specs as chunked tasks on ``runner``; returns the records in spec order.
+    ``done(records)`` is called with each chunk's records as soon as they are in (live tracking)."""
     from hil.robot.trials import trial_chunks
 
     def run(specs: Any) -> list[Any]:
         chunks = trial_chunks(specs, runtime.workers)
         names = [f"trials-{c[0].trial}-{c[-1].trial}" for c in chunks]
-        return [rec for part in run_tasks(runner, trials_task, chunks, names) for rec in part]
+        records = []
+        for part in iter_tasks(runner, trials_task, chunks, names):
+            if done is not None:
+                done(part)
+            records += part
+        return records
 
     return run
 
@@ -51,13 +60,6 @@ def model_source(model_dir: Path, ep: ExecuteParams, tp: TrajectoryParams) -> An
     return policy_source(Path(model_dir), ep, tp)
 
 
-@task(cache_policy=NONE)
-def log_task(table: dict[str, Any], ep: ExecuteParams, models: str) -> list[str]:
-    from hil.tracking import log_execution
-
-    return log_execution(table, ep, Path(models))
-
-
 @flow(name="execute")
 def execute_flow(
     params: Params | None = None,
@@ -69,6 +71,7 @@ def execute_flow(
     """The Table-3 stage: every dataset x location; writes ``<out>/<dataset>/<location>/`` and the
     metrics file (default ``data/metrics/execution.json``); returns ``{"table3", "metrics"}``."""
     from hil import paths
+    from hil.headline import execution_headline, headline_path, write_headline
     from hil.robot.execute import execute_run, table3_cell, write_rollout, write_table3
     from hil.task import Task
 
@@ -79,23 +82,27 @@ def execute_flow(
     out_dir = Path(out) if out else paths.eval_dir()
     sources = {name: model_source(models_dir / name, ep, tp) for name in ep.datasets}
     table: dict[str, Any] = {}
+    tracker = Tracker(experiment=EXECUTE_EXPERIMENT)
     with task_runner(params.runtime) as runner:
-        run = _runner(runner, params.runtime)
         for name, make_for in sources.items():
             table[name] = {}
-            for where, loc in ep.locations.items():
-                t = Task(location=tuple(loc), tile=ep.tile)  # type: ignore[arg-type]
-                make = make_for(t)
-                source = {"kind": "policy", "model": str(models_dir / name), "strategy": make.strategy}
-                cell_dir = out_dir / name / where
-                summary = execute_run(ep, tp, t, make, cell_dir, source=source, run=run)
-                write_rollout(make.policy, t, int(make.strategy["strategy"]), cell_dir)
-                table[name][where] = table3_cell(name, where, summary, source)
-                log.info(
-                    "%s at %s: %d of %d trials succeeded", name, where, summary.successes, summary.trials
-                )
+            # The dataset's run is open while its trials run; each chunk of trials is logged as it ends.
+            with tracker.execution(name, ep, models_dir / name, paths.datasets_dir() / name) as xrun:
+                for where, loc in ep.locations.items():
+                    run = _runner(runner, params.runtime, functools.partial(xrun.trials, where))
+                    t = Task(location=tuple(loc), tile=ep.tile)  # type: ignore[arg-type]
+                    make = make_for(t)
+                    source = {"kind": "policy", "model": str(models_dir / name), "strategy": make.strategy}
+                    cell_dir = out_dir / name / where
+                    summary = execute_run(ep, tp, t, make, cell_dir, source=source, run=run)
+                    write_rollout(make.policy, t, int(make.strategy["strategy"]), cell_dir)
+                    table[name][where] = table3_cell(name, where, summary, source)
+                    log.info(
+                        "%s at %s: %d of %d trials succeeded", name, where, summary.successes, summary.trials
+                    )
+                xrun.finish(table[name])
     target = write_table3(table, Path(metrics) if metrics else paths.metrics_dir() / "execution.json")
-    log_task(table, ep, str(models_dir))
+    write_headline(headline_path("execution", target.parent), execution_headline(table))
     return {"table3": table, "metrics": str(target)}
 
 

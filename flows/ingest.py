@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NONE
 
-from flows._common import resolve_params, run_tasks, task_runner
+from flows._common import iter_tasks, resolve_params, task_runner
 from hil.config import (
     AssembleConfig,
     AssembleParams,
@@ -61,8 +61,9 @@ def ingest(bags: list[str], out: str, cfg: IngestParams, runtime: RuntimeParams)
     if len(bags) < 2:  # one bag: here, not worth starting a worker
         runtime = runtime.model_copy(update={"task_runner": "local", "workers": 1})
     with task_runner(runtime) as runner:
-        outcomes = run_tasks(runner, ingest_bag_task, [(b, cfg) for b in bags], [Path(b).name for b in bags])
-    return write_ingested([Path(b) for b in bags], outcomes, Path(out))
+        # Each table is written as it comes back, so memory holds a row group, not the whole ingest.
+        outcomes = iter_tasks(runner, ingest_bag_task, [(b, cfg) for b in bags], [Path(b).name for b in bags])
+        return write_ingested([Path(b) for b in bags], outcomes, Path(out))
 
 
 @flow(name="ingest")
@@ -90,8 +91,8 @@ def ingest_flow(
     summary = ingest(bags, out_dir, params.ingest, params.runtime)
     if not summary.ok:
         raise ValueError("ingest failed for: " + "; ".join(summary.errors.values()))
-    log.info("ingested %d demonstrations into %s", len(summary.results), out_dir)
-    return {"ingested": len(summary.results), "outputs": {k: str(v) for k, v in summary.outputs.items()}}
+    log.info("ingested %d demonstrations into %s", len(summary.demos), out_dir)
+    return {"ingested": len(summary.demos), "outputs": {k: str(v) for k, v in summary.outputs.items()}}
 
 
 @flow(name="ingest-bags")

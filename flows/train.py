@@ -9,6 +9,8 @@ pushes it to the lake and records the run in MLflow.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -53,29 +55,41 @@ def push_task(lake: LakeParams, policy_dir: str, model_id: str, lake_url: str | 
     return len(push_policy(lake, policy_dir, model_id, lake_url))
 
 
-@task(cache_policy=NONE)
-def track_task(result: TrainResult, run_params: dict[str, Any]) -> int | None:
-    """One MLflow run (nested per primitive) and a registry version for the policy."""
-    from hil.tracking import Tracker
-
-    return Tracker().log_training(result, run_params)
-
-
 def train_datasets(
-    tp: TrainParams, names: list[str], datasets_dir: str, out: str | None, runtime: Any
-) -> list[TrainResult]:
-    """Train each dataset, its fits on the task runner ``runtime`` names."""
+    tp: TrainParams,
+    names: list[str],
+    datasets_dir: str,
+    out: str | None,
+    runtime: Any,
+    finish: Callable[[TrainResult, Any], Any] | None = None,
+    tracker: Any | None = None,
+    run_params: dict[str, Any] | None = None,
+    source: str | None = None,
+) -> list[tuple[TrainResult, Any]]:
+    """Train each dataset, its fits on the task runner ``runtime`` names; ``finish(result, run)``
+    follows each (push, record) while the dataset's run is still open. With a ``tracker`` each
+    dataset's MLflow run spans its training: opened before the first fit, its nested runs logging
+    while the fits train (from the workers too), closed KILLED or FAILED if training stops."""
     from hil.train import train_one
 
-    results = []
+    done = []
     with task_runner(runtime) as runner:
 
         def run(jobs: Any) -> list[Any]:
             return run_tasks(runner, fit_task, jobs, [j.name for j in jobs])
 
         for name in names:
-            results.append(train_one(tp, name, datasets_dir, out, run=run))
-    return results
+            ddir = Path(datasets_dir) / name
+            ctx = (
+                tracker.training(name, run_params or {}, dataset_dir=ddir, source=source)
+                if tracker is not None
+                else contextlib.nullcontext(None)
+            )
+            with ctx as live_run:
+                live = live_run.live if live_run is not None else None
+                result = train_one(tp, name, datasets_dir, out, run=run, live=live)
+                done.append((result, finish(result, live_run) if finish is not None else None))
+    return done
 
 
 @flow(name="train")
@@ -101,12 +115,32 @@ def train_flow(
     names = list(datasets or params.train.datasets)
     ddir = datasets_dir or str(paths.datasets_dir())
     check_task(params.train, names, list(params.assemble.datasets), ddir)
-    results = train_datasets(params.train, names, ddir, out, params.runtime)
-    summary: dict[str, Any] = {}
-    for r in results:
+
+    def finish(r: TrainResult, live_run: Any) -> dict[str, Any]:
         keys = push_task(params.lake, r.policy_dir, r.model_id, lake_url) if push else 0
-        version = track_task(r, mlflow_params(params)) if track else None
-        summary[r.dataset] = {**r.summary(), "lake_keys": keys, "registry_version": version}
+        version = live_run.finish(r) if live_run is not None else None
+        return {"lake_keys": keys, "registry_version": version}
+
+    tracker = None
+    if track:
+        from hil.tracking import Tracker
+
+        tracker = Tracker()
+    done = train_datasets(
+        params.train,
+        names,
+        ddir,
+        out,
+        params.runtime,
+        finish,
+        tracker,
+        mlflow_params(params),
+        lake_url or params.lake.url,
+    )
+    results = [r for r, _ in done]
+    summary: dict[str, Any] = {}
+    for r, extra in done:
+        summary[r.dataset] = {**r.summary(), **extra}
         m = r.metrics
         log.info(
             "%s: train %.2f mm, held-out %.2f mm (nearest demo %.2f mm), GRU %.3f vs HMM %.3f, %s",

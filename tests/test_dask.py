@@ -91,12 +91,12 @@ def dask_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
                 p.kill()
 
 
-def _train(tmp: Path, datasets: Path, overrides: list[str]) -> object:
+def _train(tmp: Path, datasets: Path, overrides: list[str], track: bool = False) -> object:
     from flows.train import train_flow
-    from hil.config import params_from_dict
+    from hil.config import params_from_dict, parse_overrides
 
     params = fast_params(epochs=20, gru_epochs=20, folds=2)
-    params = params_from_dict({**params.model_dump(mode="json"), "runtime": _runtime(overrides)})
+    params = params_from_dict({**params.model_dump(mode="json"), **parse_overrides(overrides)})
     train_flow(
         params=params,
         datasets=["D1"],
@@ -105,7 +105,7 @@ def _train(tmp: Path, datasets: Path, overrides: list[str]) -> object:
         metrics_path=str(tmp / "m.json"),
         plots_path=str(tmp / "p.csv"),
         lake_url=str(tmp / "lake"),
-        track=False,
+        track=track,
     )
     return _without_clock(json.loads((tmp / "m.json").read_text())["D1"])
 
@@ -117,27 +117,37 @@ def _without_clock(d: object) -> object:
     return d
 
 
-def _runtime(overrides: list[str]) -> dict:
-    out: dict = {}
-    for o in overrides:
-        k, _, v = o.partition("=")
-        out[k] = int(v) if v.isdigit() else v
-    return out
-
-
 def test_training_on_a_dask_cluster_gives_the_local_metrics(
     dask_cluster: str, datasets_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
-    local = _train(tmp_path / "local", datasets_dir, ["task_runner=local", "workers=1"])
+    local = _train(tmp_path / "local", datasets_dir, ["runtime.task_runner=local", "runtime.workers=1"])
     monkeypatch.setenv("HIL_DASK_ADDRESS", dask_cluster)  # overrides runtime.dask_address
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
     on_dask = _train(
-        tmp_path / "dask", datasets_dir, ["task_runner=dask", "workers=2", "dask_address=tcp://nowhere:1"]
+        tmp_path / "dask",
+        datasets_dir,
+        ["runtime.task_runner=dask", "runtime.workers=2", "runtime.dask_address=tcp://nowhere:1"],
+        track=True,
     )
     assert on_dask == local
     a = (tmp_path / "local" / "models" / "D1" / "MANIFEST.sha256").read_text()
     b = (tmp_path / "dask" / "models" / "D1" / "MANIFEST.sha256").read_text()
     assert a == b  # the same model, byte for byte
+    # The fits on the workers logged to the run they were handed: every epoch of every final fit.
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("hil-train").experiment_id])
+    (top,) = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    kids = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert kids and all(r.info.status == "FINISHED" for r in runs)
+    trained_until_ms = top.info.start_time + 1e3 * top.data.metrics["train_wall_s"]
+    for k in kids:
+        points = client.get_metric_history(k.info.run_id, "train_loss")
+        assert sorted(p.step for p in points) == list(range(1, 21)), k.data.tags["primitive"]
+        assert max(p.timestamp for p in points) <= trained_until_ms  # written while training, not after
 
 
 def test_execution_on_a_dask_cluster_gives_the_local_trials(

@@ -491,3 +491,23 @@ def pq_row_groups(path: Path) -> int:
     import pyarrow.parquet as pq
 
     return pq.ParquetFile(path).num_row_groups
+
+
+def test_demo_batches_hold_at_most_batch_demos(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """However many demos one read of the file holds, every batch holds ``batch_demos`` whole demos
+    (the last one fewer): memory follows the batch, not the file."""
+    import hil.federated.stream as stream
+
+    n_demos, rows = 23, 7
+    ids = [f"{i:02d}" * 32 for i in range(n_demos)]
+    traj = pd.DataFrame(
+        {"demo_id": np.repeat(ids, rows), "t": np.tile(np.arange(rows, dtype=float), n_demos)}
+    )
+    traj.to_parquet(tmp_path / "t.parquet", row_group_size=60)
+    for read_rows in (50, 10_000):  # a read ending inside a demo, and one read holding them all
+        monkeypatch.setattr(stream, "READ_ROWS", read_rows)
+        sizes = [
+            b["demo_id"].nunique()
+            for b in stream.demo_batches(tmp_path / "t.parquet", set(ids), ["demo_id", "t"], batch_demos=3)
+        ]
+        assert sizes == [3] * 7 + [2], read_rows

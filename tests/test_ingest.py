@@ -684,3 +684,36 @@ def test_round_trip_with_our_bag_writer(tmp_path: Path, fmt: str) -> None:
     )
     assert (meta["location_x"], meta["location_y"], meta["location_z"]) == tuple(demo.task.location)
     assert read_bag_task(bag)["recorded_at"] == demo.meta["recorded_at"]
+
+
+def test_ingest_writes_whole_demos_per_row_group(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Tables go to disk as they come: row groups of whole demos (never a demo split across two),
+    and the file reads back as the demos' own tables one after the other; assembly streams it."""
+    import pyarrow.parquet as pq
+
+    import hil.ingest.tables as tables
+    from hil.federated.stream import demo_batches
+
+    monkeypatch.setattr(tables, "ROW_GROUP_ROWS", 20)
+    bags = [our_bag(tmp_path / f"d{i}.bag", "ros1", demo_poses(8 + i, seed=i)) for i in range(5)]
+    out = tmp_path / "out"
+    summary = ingest_many(bags, out)
+    assert summary.ok and [m["demo_id"] for m in summary.demos] == [sha256_of_bag(b) for b in bags]
+    own = [ingest_bag(b).table for b in bags]
+    want, rows, group = [], 0, set()  # a group is cut after the demo that brings it to 20 rows
+    for t in own:
+        group, rows = group | {t["demo_id"].iloc[0]}, rows + len(t)
+        if rows >= 20:
+            want, rows, group = [*want, group], 0, set()
+    want += [group] if group else []
+    f = pq.ParquetFile(out / "trajectories.parquet")
+    groups = [
+        set(f.read_row_group(i, columns=["demo_id"]).column(0).to_pylist()) for i in range(f.num_row_groups)
+    ]
+    assert len(groups) > 1 and groups == want
+    expected = pd.concat(own, ignore_index=True)
+    pd.testing.assert_frame_equal(pd.read_parquet(out / "trajectories.parquet"), expected)
+    ids = {sha256_of_bag(b) for b in bags}
+    streamed = pd.concat(demo_batches(out / "trajectories.parquet", ids, ["demo_id", "t"], batch_demos=2))
+    assert streamed["demo_id"].nunique() == 5 and len(streamed) == len(expected)
+    assert not list(out.glob(".*tmp*"))  # no temporary left behind

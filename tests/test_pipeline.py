@@ -117,6 +117,18 @@ def test_hil_run_produces_the_report_with_measured_numbers(tmp_path: Path) -> No
     assert all(f"{1000 * c['mean_error_m']:.3f}" in page for c in cal.values())
     rate = execution["D3"]["original"]["success_rate"]
     assert f"{100 * rate:.0f}%" in page
+    # The DVC metrics are the headline figures, numbers only, taken from the full records.
+    head = {
+        s: json.loads((tmp_path / "data" / "metrics" / "headline" / f"{s}.json").read_text())
+        for s in ("calibration", "train", "execution")
+    }
+    assert all(isinstance(v, float) for doc in head.values() for _, v in _leaves(doc))
+    assert head["execution"]["D3"]["original"]["success"] == rate
+    first = execution["D3"]["original"]["first_sample_success_rate"]
+    assert head["execution"]["D3"]["original"]["first_sample_success"] == first <= rate
+    assert head["train"]["D3"]["heldout_error_mm"] == pytest.approx(
+        1e3 * train["D3"]["reactive"]["heldout_rmse_m"]
+    )
     assert execution["D3"]["original"]["trials"] == 2
     # A policy trial may draw further latent samples (execute.draws); each record says how many it drew.
     records = json.loads((tmp_path / "data" / "eval" / "D3" / "original" / "execution.json").read_text())
@@ -199,6 +211,35 @@ def test_dvc_repro_then_nothing_to_do_then_an_experiment(
     assert "Running stage 'train'" in exp.stdout and "Running stage 'demos'" not in exp.stdout, exp.stdout
     show = run([dvc, "exp", "show", "--json"], tmp_path, env)
     assert '"epochs": 10' in show.stdout.replace(" ", "").replace('"epochs":10', '"epochs": 10')
+    # Its MLflow runs carry the experiment's name, which `dvc exp show` lists too.
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(env["MLFLOW_TRACKING_URI"])
+    trained = client.search_runs(
+        [client.get_experiment_by_name("hil-train").experiment_id],
+        filter_string="params.`train.epochs` = '10' and tags.stage = 'train'",
+    )
+    names = {r.data.tags.get("dvc.exp_name") for r in trained if "mlflow.parentRunId" not in r.data.tags}
+    assert len(names) == 1 and None not in names, names
+    assert f'"{names.pop()}"' in show.stdout
+    # Every metric `dvc exp show` lists is a number: the headline figures, led by calibration.
+    leaves = []
+    for row in json.loads(show.stdout):
+        for exp in [row, *[e for ex in (row.get("experiments") or []) for e in ex.get("revs", [])]]:
+            for path, doc in ((exp.get("data") or {}).get("metrics") or {}).items():
+                leaves += [(path, k, v) for k, v in _leaves(doc.get("data", {}))]
+    assert leaves and all(isinstance(v, (int, float)) and not isinstance(v, bool) for _, _, v in leaves), [
+        x for x in leaves if not isinstance(x[2], (int, float))
+    ][:5]
+    assert {p for p, _, _ in leaves} == {
+        f"data/metrics/headline/{s}.json" for s in ("calibration", "train", "execution")
+    }
+
+
+def _leaves(d: object, prefix: str = "") -> list[tuple[str, object]]:
+    if isinstance(d, dict):
+        return [x for k, v in d.items() for x in _leaves(v, f"{prefix}.{k}" if prefix else str(k))]
+    return [(prefix, d)]
 
 
 @pytest.mark.slow

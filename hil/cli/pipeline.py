@@ -104,13 +104,16 @@ def task(
 
 def compare(
     experiment: str | None = typer.Option(None, "--experiment", help="MLflow experiment (default hil-train)"),
+    dataset: str | None = typer.Option(
+        None, "--dataset", help="only runs with this dataset as input (e.g. D3)"
+    ),
     as_json: bool = typer.Option(False, "--json", help="print the rows as JSON"),
 ) -> None:
-    """Table of MLflow runs: dataset, params that differ, held-out error, success rates."""
+    """Table of MLflow runs: dataset, DVC experiment, params that differ, held-out error, success rates."""
     from hil.tracking import compare_runs
 
     with user_errors():
-        columns, rows = compare_runs(experiment)
+        columns, rows = compare_runs(experiment, dataset=dataset)
     if as_json:
         typer.echo(json.dumps(rows, indent=2, default=str))
         return

@@ -55,7 +55,7 @@ from hil.trajectory import POSE_COLUMNS, smooth_table
 UNINFLATED = ("lower", "release")  # contact with the flanges is the goal here
 FEATURES = POSE_COLUMNS
 CONTEXT = ["tile_side", "duration_s"]
-_BATCH_DEMOS = 1000  # demos per batch: bounded memory, linear cost
+_BATCH_DEMOS = 500  # demos per batch: bounded memory, linear cost
 _HMM_TRAIN_DEMOS = 50  # labelled demos the PrimitiveHMM for unlabelled ones is fitted on
 
 # admit(demo_id, target-world table of that demo (t, x..qw, primitive), target task) -> admitted?
@@ -200,11 +200,31 @@ def _selection(
     ids = [r.demo_id for r in chosen]
     by_id = {r.demo_id: r for r in chosen}
     good_ids = sorted(set(ids) - set(poor_ids))
-    src = {d: source_task(by_id[d], ing_demos.loc[d] if d in ing_demos.index else None) for d in good_ids}
-    tgt = {d: target_task_for(src[d], spec) for d in good_ids}
-    M = {d: task_transform(kind, src[d], tgt[d]) for d in good_ids}
+    # Equal tasks (and their transforms) are one object each: a big lake holds few distinct tasks.
+    tasks: dict[Task, Task] = {}
+    transforms: dict[tuple[Task, Task], Array] = {}
+    src: dict[str, Task] = {}
+    tgt: dict[str, Task] = {}
+    M: dict[str, Array] = {}
+    for d in good_ids:
+        r = by_id[d]
+        own = None if _task_complete(r) or d not in ing_demos.index else ing_demos.loc[d]
+        s = src[d] = _one(tasks, source_task(r, own))
+        g = tgt[d] = _one(tasks, target_task_for(s, spec))
+        if (s, g) not in transforms:
+            transforms[(s, g)] = task_transform(kind, s, g)
+        M[d] = transforms[(s, g)]
     calibration = site_calibrations(name, good_ids, by_id, calibrations)
     return _Selection(ids, poor_ids, good_ids, by_id, src, tgt, M, calibration)
+
+
+def _one(tasks: dict[Task, Task], task: Task) -> Task:
+    return tasks.setdefault(task, task)
+
+
+def _task_complete(rec: Any) -> bool:
+    """Whether the lake record alone gives the demo's task (no need to look at its ingest row)."""
+    return all(getattr(rec, k, None) is not None for k in ("location", "tile", "n_cells"))
 
 
 def _process_batches(
@@ -250,6 +270,7 @@ def _manifest(
     cfg = params.trajectory
     calibration = sel.calibration
     n_considered = len(sel.good_ids)
+    records = _transform_records(kind, sel.src, sel.tgt, admitted)
     manifest = {
         "dataset": name,
         "spec": params.assemble.datasets[name].model_dump(mode="json"),
@@ -258,7 +279,7 @@ def _manifest(
         "calibration_ids": calibration.used(),
         "demo_calibration_ids": {d: calibration.id_of(d) for d in admitted},
         "demo_ids": admitted,
-        "transforms": {d: transform_record(kind, sel.src[d], sel.tgt[d]) for d in admitted},
+        "transforms": {d: records[(sel.src[d], sel.tgt[d])] for d in admitted},
         "rejected": rejected,
         "poor_ids": sel.poor_ids,
         "auto_labelled_ids": auto_labelled,
@@ -278,6 +299,17 @@ def _manifest(
     }
     manifest["content_hash"] = _sha256(json.dumps(manifest["files"], sort_keys=True).encode())
     return manifest
+
+
+def _transform_records(
+    kind: str, src: dict[str, Task], tgt: dict[str, Task], ids: Sequence[str]
+) -> dict[tuple[Task, Task], dict[str, Any]]:
+    """The transform record of each distinct (source, target) task pair of the demos ``ids``."""
+    out: dict[tuple[Task, Task], dict[str, Any]] = {}
+    for d in ids:
+        if (src[d], tgt[d]) not in out:
+            out[(src[d], tgt[d])] = transform_record(kind, src[d], tgt[d])
+    return out
 
 
 def _world_smoothed(
@@ -385,31 +417,33 @@ def _demo_rows(
 ) -> pd.DataFrame:
     """One provenance row per admitted demo (see docs/contracts.md)."""
     seq = sink.sequences
-    rows = []
-    for d in admitted:
-        r, s = by_id[d], src[d]
-        rows.append(
-            {
-                "demo_id": d,
-                "source": str(getattr(r, "source", "")),
-                "site": getattr(r, "site", None),
-                "demonstrator": getattr(r, "demonstrator", None),
-                "recorded_at": getattr(r, "recorded_at", None),
-                "tile": s.tile,
-                "tile_side": s.spec.side,
-                "n_cells": s.n_cells,
-                "source_location_x": s.location[0],
-                "source_location_y": s.location[1],
-                "source_location_z": s.location[2],
-                "target_location_x": tgt[d].location[0],
-                "target_location_y": tgt[d].location[1],
-                "target_location_z": tgt[d].location[2],
-                "calibration_id": calibration.id_of(d),
-                "transform": json.dumps(transform_record(kind, s, tgt[d]), sort_keys=True),
-                "sequence": json.dumps(list(seq.get(d, []))),
-            }
-        )
-    return pd.DataFrame(rows, columns=None if rows else ["demo_id"])
+    records = {
+        pair: json.dumps(rec, sort_keys=True)
+        for pair, rec in _transform_records(kind, src, tgt, admitted).items()
+    }
+    if not admitted:
+        return pd.DataFrame(columns=["demo_id"])
+    recs = [by_id[d] for d in admitted]
+    own = [src[d] for d in admitted]
+    target = [tgt[d].location for d in admitted]
+    # Column by column: a dataset of 100,000 demos does not build 100,000 row dicts.
+    return pd.DataFrame(
+        {
+            "demo_id": admitted,
+            "source": [str(getattr(r, "source", "")) for r in recs],
+            "site": [getattr(r, "site", None) for r in recs],
+            "demonstrator": [getattr(r, "demonstrator", None) for r in recs],
+            "recorded_at": [getattr(r, "recorded_at", None) for r in recs],
+            "tile": [s.tile for s in own],
+            "tile_side": [s.spec.side for s in own],
+            "n_cells": [s.n_cells for s in own],
+            **{f"source_location_{a}": [s.location[i] for s in own] for i, a in enumerate("xyz")},
+            **{f"target_location_{a}": [loc[i] for loc in target] for i, a in enumerate("xyz")},
+            "calibration_id": [calibration.id_of(d) for d in admitted],
+            "transform": [records[(s, tgt[d])] for d, s in zip(admitted, own, strict=True)],
+            "sequence": [json.dumps(list(seq.get(d, []))) for d in admitted],
+        }
+    )
 
 
 def write_dataset(files: dict[str, bytes | Path], manifest: dict[str, Any], out: Path) -> None:

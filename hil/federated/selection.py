@@ -45,7 +45,8 @@ class SiteCalibrations:
 
         pose: Array = traj[POSE_COLUMNS].to_numpy(dtype=float)
         out = np.empty_like(pose)
-        site = traj["demo_id"].map(self.site_of).to_numpy()
+        codes, demos = pd.factorize(traj["demo_id"])  # look up each demo of the batch once
+        site = np.array([self.site_of[d] for d in demos], dtype=object)[codes]
         for s in pd.unique(site):
             rows = site == s
             out[rows] = apply_calibration(self.by_site[s], pose[rows])

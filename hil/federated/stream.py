@@ -50,12 +50,12 @@ def scan(traj_path: Path, ids: Sequence[str]) -> Scan:
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
-    want = pa.array(sorted(set(ids)), type=pa.string())
+    want = set(ids)
     out = Scan()
     pf = pq.ParquetFile(traj_path)
     for batch in pf.iter_batches(batch_size=READ_ROWS, columns=["demo_id", "primitive", "collision"]):
-        b = batch.filter(pc.is_in(batch.column("demo_id"), value_set=want))
-        if b.num_rows == 0:
+        b = _wanted(batch, want)
+        if b is None:
             continue
         d = b.column("demo_id")
         out.present.update(pc.unique(d).to_pylist())
@@ -64,6 +64,22 @@ def scan(traj_path: Path, ids: Sequence[str]) -> Scan:
         prim = pc.fill_null(pc.cast(b.column("primitive"), pa.string()), "")
         out.labelled.update(pc.unique(d.filter(pc.not_equal(prim, ""))).to_pylist())
     return out
+
+
+def _wanted(batch: Any, want: set[str]) -> Any | None:
+    """The rows of a record batch whose demo is in ``want`` (``None`` if none is). The batch's few
+    distinct ids are looked up in ``want``, so the cost follows the batch, not the selection."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    col = batch.column("demo_id")
+    present = pc.unique(col).to_pylist()
+    keep = [d for d in present if d in want]
+    if not keep:
+        return None
+    if len(keep) == len(present):
+        return batch
+    return batch.filter(pc.is_in(col, value_set=pa.array(keep, type=pa.string())))
 
 
 def read_demos(traj_path: Path, ids: Sequence[str], columns: Sequence[str]) -> pd.DataFrame:
@@ -75,29 +91,27 @@ def demo_batches(
     traj_path: Path, ids: set[str], columns: Sequence[str], batch_demos: int
 ) -> Iterator[pd.DataFrame]:
     """Rows of the demos ``ids``, ``batch_demos`` whole demos per frame, in file order (module doc)."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
-    want = pa.array(sorted(ids), type=pa.string())
     done: set[str] = set()
     pending: list[pd.DataFrame] = []
     pf = pq.ParquetFile(traj_path)
     for batch in pf.iter_batches(batch_size=READ_ROWS, columns=list(columns)):
-        b = batch.filter(pc.is_in(batch.column("demo_id"), value_set=want))
-        if b.num_rows == 0:
+        b = _wanted(batch, ids)
+        if b is None:
             continue
         pending.append(b.to_pandas())
         frame = pd.concat(pending, ignore_index=True) if len(pending) > 1 else pending[0]
         d = frame["demo_id"].to_numpy()
         starts = np.flatnonzero(np.r_[True, d[1:] != d[:-1]])
-        # All demos but the last are complete (the last may go on in the next record batch).
-        if len(starts) - 1 >= batch_demos:
-            cut = int(starts[batch_demos])
-            yield _checked(frame.iloc[:cut].reset_index(drop=True), done)
-            pending = [frame.iloc[cut:].reset_index(drop=True)]
-        else:
-            pending = [frame]
+        # All demos but the last are complete (the last may go on in the next record batch); a
+        # record batch may complete several batches of demos.
+        first = 0
+        while len(starts) - 1 - first >= batch_demos:
+            a, z = int(starts[first]), int(starts[first + batch_demos])
+            yield _checked(frame.iloc[a:z].reset_index(drop=True), done)
+            first += batch_demos
+        pending = [frame.iloc[int(starts[first]) :].reset_index(drop=True) if first else frame]
     if pending and len(pending[0]):
         yield _checked(pending[0], done)
 

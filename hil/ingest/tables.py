@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -41,9 +41,10 @@ class IngestResult:
 
 @dataclass
 class IngestSummary:
-    """An ``ingest_many`` call: results of the good files, errors by input path, files written."""
+    """An ``ingest_many`` call: the demos row of each good file (tables are on disk, not kept),
+    errors by input path, quality reports, files written."""
 
-    results: list[IngestResult]
+    demos: list[dict[str, Any]]
     errors: dict[str, str]
     reports: list[dict[str, Any]]
     outputs: dict[str, Path]
@@ -316,48 +317,128 @@ def ingest_many(
     return write_ingested([Path(p) for p in paths], outcomes, Path(out_dir))
 
 
-def write_ingested(paths: list[Path], outcomes: list[IngestResult | str], out_dir: Path) -> IngestSummary:
+def write_ingested(paths: list[Path], outcomes: Iterable[IngestResult | str], out_dir: Path) -> IngestSummary:
     """Combine the outcomes of :func:`ingest_one` for ``paths`` (in their order) and write the
-    tables, as :func:`ingest_many` describes."""
-    results: list[IngestResult] = []
+    tables, as :func:`ingest_many` describes.
+
+    ``outcomes`` may be a generator: each table goes to disk as it comes (:class:`_TrajectoryWriter`)
+    and is let go of, so memory holds one row group, not the whole ingest. The files appear only once
+    every outcome is in.
+    """
+    out_dir = Path(out_dir)
+    traj_path = out_dir / "trajectories.parquet"
+    metas: list[dict[str, Any]] = []
     reports: list[dict[str, Any]] = []
     errors: dict[str, str] = {}
     seen: dict[str, str] = {}
-    for p, res in zip(paths, outcomes, strict=True):
-        if isinstance(res, str):
-            errors[str(p)] = res
-            reports.append({"source": str(p), "ok": False, "error": res})
-            continue
-        if res.meta["demo_id"] in seen:
-            res.report["notes"].append(f"same content as {seen[res.meta['demo_id']]}: not written twice")
+    writer: _TrajectoryWriter | None = None
+    try:
+        for p, res in zip(paths, outcomes, strict=True):
+            if isinstance(res, str):
+                errors[str(p)] = res
+                reports.append({"source": str(p), "ok": False, "error": res})
+                continue
+            if res.meta["demo_id"] in seen:
+                res.report["notes"].append(f"same content as {seen[res.meta['demo_id']]}: not written twice")
+                reports.append(res.report)
+                continue
+            if writer is None:
+                from hil.io import remove_stale_temporaries
+
+                out_dir.mkdir(parents=True, exist_ok=True)
+                remove_stale_temporaries(traj_path)
+                writer = _TrajectoryWriter(traj_path.with_name(f".{traj_path.name}.tmp-{os.getpid()}-rows"))
+            writer.add(res.table)
+            seen[res.meta["demo_id"]] = str(p)
+            metas.append(res.meta)
             reports.append(res.report)
-            continue
-        seen[res.meta["demo_id"]] = str(p)
-        results.append(res)
-        reports.append(res.report)
-    outputs: dict[str, Path] = {}
-    if results:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        traj = pd.concat([r.table for r in results], ignore_index=True)
+        if writer is None:  # nothing ingested: earlier outputs stay as they are
+            return IngestSummary(metas, errors, reports, {})
+        writer.close()
         # Fixed dtypes, so a batch whose bags all lack a task still writes numeric/string columns.
-        demos = pd.DataFrame([r.meta for r in results]).astype(_DEMO_DTYPES)
+        demos = pd.DataFrame(metas).astype(_DEMO_DTYPES)
         quality = {"n_ok": len(reports) - len(errors), "n_failed": len(errors), "inputs": reports}
         outputs = {
-            "trajectories": out_dir / "trajectories.parquet",
+            "trajectories": traj_path,
             "demos": out_dir / "demos.parquet",
             "quality": out_dir / "quality.json",
         }
+        rows = writer.path
         _write_tables(
             {
-                outputs["trajectories"]: lambda f: traj.to_parquet(f, index=False),
+                outputs["trajectories"]: lambda f: os.replace(rows, f),
                 outputs["demos"]: lambda f: demos.to_parquet(f, index=False),
                 outputs["quality"]: lambda f: f.write_text(
                     json.dumps(quality, indent=2, default=_json_default)
                 ),
             }
         )
-    return IngestSummary(results, errors, reports, outputs)
+    finally:
+        if writer is not None:
+            writer.discard()
+    return IngestSummary(metas, errors, reports, outputs)
+
+
+ROW_GROUP_ROWS = 131_072  # a row group of trajectories.parquet is cut after the demo that reaches this
+
+_TRAJECTORY_SCHEMA_FIELDS: list[tuple[str, str]] = [
+    ("demo_id", "string"),
+    ("t", "float64"),
+    *((k, "float64") for k in ("x", "y", "z", "qx", "qy", "qz", "qw")),
+    ("primitive", "string"),
+    ("collision", "bool"),
+    ("frame", "string"),
+]
+
+
+class _TrajectoryWriter:
+    """``trajectories.parquet`` written demo by demo to ``path`` (a temporary): each demo's rows
+    contiguous and in time order, whole demos per row group (cut once it holds ROW_GROUP_ROWS rows),
+    one fixed schema. Assembly streams it back in batches of whole demos (:mod:`hil.federated.stream`).
+
+    One file rather than a file per demo: a lake of 150,000 demos would otherwise be 150,000 small
+    files to list and open; row groups give the same unit of reading without that cost.
+    """
+
+    def __init__(self, path: Path) -> None:
+        import pyarrow as pa
+
+        self.path = path
+        self.schema = pa.schema([pa.field(n, pa.type_for_alias(t)) for n, t in _TRAJECTORY_SCHEMA_FIELDS])
+        self._pending: list[pd.DataFrame] = []
+        self._rows = 0
+        self._writer: Any = None
+
+    def add(self, table: pd.DataFrame) -> None:
+        self._pending.append(table)
+        self._rows += len(table)
+        if self._rows >= ROW_GROUP_ROWS:
+            self._flush()
+
+    def _flush(self) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        frame = pd.concat(self._pending, ignore_index=True) if len(self._pending) > 1 else self._pending[0]
+        table = pa.Table.from_pandas(frame[COLUMNS], schema=self.schema, preserve_index=False)
+        if self._writer is None:
+            self._writer = pq.ParquetWriter(self.path, table.schema, compression="snappy")
+        self._writer.write_table(table, row_group_size=len(frame))
+        self._pending, self._rows = [], 0
+
+    def close(self) -> None:
+        if self._pending:
+            self._flush()
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def discard(self) -> None:
+        """Close and remove the temporary (a no-op once it has been moved into place)."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        self.path.unlink(missing_ok=True)
 
 
 def quality_dict(summary: IngestSummary) -> dict[str, Any]:

@@ -17,13 +17,21 @@ import json
 import logging
 import os
 import uuid
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.lake.records import DEFAULT_RADIUS_M, DEMO_PREFIX, META_KEY, DemoQuery, DemoRecord, safe_relpath
+from hil.lake.records import (
+    DEFAULT_RADIUS_M,
+    DEMO_PREFIX,
+    META_KEY,
+    DemoQuery,
+    DemoRecord,
+    meta_key,
+    safe_relpath,
+)
 from hil.lake.store import TMP_PREFIX, LakeError, ObjectStore, validate_key
 
 log = logging.getLogger(__name__)
@@ -63,14 +71,19 @@ def all_demos(store: ObjectStore, workers: int = 8, query: DemoQuery | None = No
     return recs if query is None else [r for r in recs if query.matches(r)]
 
 
-def json_records(store: ObjectStore, workers: int = 8) -> list[DemoRecord]:
+def json_records(
+    store: ObjectStore, workers: int = 8, known: Collection[DemoRecord] = ()
+) -> list[DemoRecord]:
     """Every complete demo in the lake (metadata present and valid), sorted by demo id, read from
     the ``demos/*.json`` objects themselves (the source of truth the index is built from).
 
     Reads ``demos/*.json`` with ``workers`` threads (through the store's metadata cache when it has
     one, see :class:`hil.lake.s3.S3Store`); an unreadable metadata object is skipped with a
-    warning naming its key, so one bad record does not hide the rest.
+    warning naming its key, so one bad record does not hide the rest. ``known``: records whose
+    metadata the caller has just written or read (a pusher's own), taken as they are when their key
+    is listed, not read again.
     """
+    mine = {meta_key(r.demo_id): r for r in known}
     get_cached = getattr(store, "get_cached", None)
     if callable(get_cached):
         # S3: the listing carries ETags, so unchanged metadata comes from the local cache, not a GET.
@@ -85,14 +98,16 @@ def json_records(store: ObjectStore, workers: int = 8) -> list[DemoRecord]:
         def read(k: str) -> DemoRecord | None:
             return _read_record(store, k, lambda: store.get_bytes(k))
 
-    if not keys:
-        return []
-    if workers <= 1 or len(keys) == 1:
-        recs = [read(k) for k in keys]
+    todo = [k for k in keys if k not in mine]
+    if not todo:
+        recs: list[DemoRecord | None] = []
+    elif workers <= 1 or len(todo) == 1:
+        recs = [read(k) for k in todo]
     else:
-        with ThreadPoolExecutor(max_workers=min(workers, len(keys))) as pool:
-            recs = list(pool.map(read, keys))
-    return [r for r in recs if r is not None]
+        with ThreadPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+            recs = list(pool.map(read, todo))
+    found = [r for r in recs if r is not None] + [mine[k] for k in keys if k in mine]
+    return sorted(found, key=lambda r: r.demo_id)
 
 
 def list_demos(

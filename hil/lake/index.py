@@ -34,9 +34,10 @@ import itertools
 import json
 import logging
 import re
+import sys
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from typing import Any
 
@@ -62,10 +63,11 @@ class IndexMissing(IndexUnavailable):
     """The lake has no index at all (a lake written before it, or an empty one)."""
 
 
-def _schema() -> Any:
+def _schema(columns: Sequence[str] | None = None) -> Any:
+    """The index files' schema (``columns``: just those fields, in the schema's order)."""
     import pyarrow as pa
 
-    return pa.schema(
+    full = pa.schema(
         [
             ("demo_id", pa.string()),
             ("kind", pa.string()),
@@ -88,6 +90,9 @@ def _schema() -> Any:
             ("task", pa.string()),
         ]
     )
+    if columns is None:
+        return full
+    return pa.schema([f for f in full if f.name in set(columns)])
 
 
 def _row(r: DemoRecord) -> dict[str, Any]:
@@ -110,31 +115,44 @@ def _row(r: DemoRecord) -> dict[str, Any]:
         "pushed_at": r.pushed_at,
         "purpose": r.purpose,
         "schema": r.schema,
-        "files": json.dumps([f.__dict__ for f in r.files], separators=(",", ":")),
+        "files": json.dumps([asdict(f) for f in r.files], separators=(",", ":")),
         "task": None if r.task is None else json.dumps(r.task, sort_keys=True, separators=(",", ":")),
     }
 
 
 def _record(row: dict[str, Any]) -> DemoRecord:
     x, y, z = row["x"], row["y"], row["z"]
+    demo_id = row["demo_id"]
     return DemoRecord(
-        demo_id=row["demo_id"],
-        kind=row["kind"],
-        layout=row["layout"],
-        source=row["source"],
-        files=tuple(DemoFile(**f) for f in json.loads(row["files"])),
+        demo_id=demo_id,
+        kind=sys.intern(row["kind"]),
+        layout=sys.intern(row["layout"]),
+        source=sys.intern(row["source"]),
+        files=tuple(_file(f, demo_id) for f in json.loads(row["files"])),
         size=int(row["size"]),
-        site=row["site"],
-        demonstrator=row["demonstrator"],
-        tile=row["tile"],
+        site=_shared(row["site"]),
+        demonstrator=_shared(row["demonstrator"]),
+        tile=_shared(row["tile"]),
         location=None if x is None else (float(x), float(y), float(z)),
         n_cells=None if row["n_cells"] is None else int(row["n_cells"]),
         recorded_at=row["recorded_at"],
-        software_version=row["software_version"] or "",
+        software_version=sys.intern(row["software_version"] or ""),
         pushed_at=row["pushed_at"] or "",
         task=None if row["task"] is None else json.loads(row["task"]),
-        purpose=row["purpose"],
+        purpose=_shared(row["purpose"]),
         schema=int(row["schema"]),
+    )
+
+
+def _shared(v: str | None) -> str | None:
+    """One string object for the values many records repeat (sites, tiles, kinds, versions)."""
+    return None if v is None else sys.intern(v)
+
+
+def _file(f: dict[str, Any], demo_id: str) -> DemoFile:
+    sha = f["sha256"]
+    return DemoFile(
+        key=f["key"], path=f["path"], size=int(f["size"]), sha256=demo_id if sha == demo_id else sha
     )
 
 
@@ -231,7 +249,7 @@ def read_records(store: ObjectStore, query: DemoQuery | None = None) -> list[Dem
 def demo_ids(store: ObjectStore) -> set[str]:
     """The demo ids the index holds (reads only that column's values)."""
     snap, etags = snapshot(store)
-    table = _table(store, [*snap.compacted, *snap.uncovered], etags)
+    table = _table(store, [*snap.compacted, *snap.uncovered], etags, columns=["demo_id"])
     return set(table.column("demo_id").to_pylist())
 
 
@@ -253,29 +271,33 @@ def _moved(store: ObjectStore, snap: Snapshot) -> bool:
     return snapshot(store)[0].generation != snap.generation
 
 
-def _table(store: ObjectStore, keys: Iterable[str], etags: dict[str, str]) -> Any:
-    """The index files ``keys`` as one pyarrow table (read concurrently)."""
+def _table(
+    store: ObjectStore, keys: Iterable[str], etags: dict[str, str], columns: Sequence[str] | None = None
+) -> Any:
+    """The index files ``keys`` as one pyarrow table (read concurrently); ``columns``: only those."""
     from concurrent.futures import ThreadPoolExecutor
 
     import pyarrow as pa
 
     keys = list(keys)
     if not keys:
-        return _schema().empty_table()
+        return _schema(columns).empty_table()
     with ThreadPoolExecutor(max_workers=min(16, len(keys))) as pool:
-        tables = list(pool.map(lambda k: decode_table(_read(store, k, etags.get(k, "")), k), keys))
+        tables = list(pool.map(lambda k: decode_table(_read(store, k, etags.get(k, "")), k, columns), keys))
     return pa.concat_tables(tables)
 
 
-def decode_table(data: bytes, key: str) -> Any:
-    """An index file as a pyarrow table; :class:`IndexUnavailable` naming ``key`` when it does not parse."""
+def decode_table(data: bytes, key: str, columns: Sequence[str] | None = None) -> Any:
+    """An index file as a pyarrow table (``columns``: only those are decoded);
+    :class:`IndexUnavailable` naming ``key`` when it does not parse."""
     import pyarrow.parquet as pq
 
+    want = _schema(columns)
     try:
-        table = pq.read_table(io.BytesIO(data))
-        if table.schema.names != _schema().names:
-            raise ValueError(f"columns {table.schema.names}")
-        return table.cast(_schema())
+        f = pq.ParquetFile(io.BytesIO(data))
+        if f.schema_arrow.names != _schema().names:
+            raise ValueError(f"columns {f.schema_arrow.names}")
+        return f.read(columns=want.names).cast(want)
     except Exception as e:  # any parse failure of a lake object is a corrupt index file
         raise IndexUnavailable(f"lake index file {key!r} is corrupt ({type(e).__name__}: {e})") from None
 

@@ -163,7 +163,9 @@ def _task_fields(task: dict[str, Any] | None) -> dict[str, Any]:
 
 
 def _now() -> str:
-    return datetime.now(tz=UTC).isoformat(timespec="milliseconds")
+    # Microseconds: two pushers of the same bag write different metadata bytes, so the one whose
+    # conditional write lost never mistakes the winner's record for its own.
+    return datetime.now(tz=UTC).isoformat(timespec="microseconds")
 
 
 def push_bag(
@@ -219,7 +221,7 @@ def _index(store: ObjectStore, records: Sequence[DemoRecord]) -> None:
     from hil.lake.catalog import json_records
 
     try:
-        index.add(store, records, lambda: json_records(store))
+        index.add(store, records, lambda: json_records(store, known=records))
     except LakeError as e:
         ids = ", ".join(r.demo_id[:12] for r in records[:5]) + (" ..." if len(records) > 5 else "")
         raise LakeError(

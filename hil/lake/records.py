@@ -47,7 +47,7 @@ _DEMO_ID = re.compile(r"^[0-9a-f]{64}$")
 Vec3 = tuple[float, float, float]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class DemoFile:
     """One stored object of a demo: its key, its path inside the bag (``""`` for a single-file bag)."""
 
@@ -57,7 +57,7 @@ class DemoFile:
     sha256: str
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)  # slots: a catalog of 150,000 records in memory stays small
 class DemoRecord:
     """A demo's metadata + provenance, as stored in ``demos/<demo_id>.json``.
 

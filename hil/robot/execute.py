@@ -129,6 +129,7 @@ def table3_cell(
         "failures": summary.failures,
         "placement_error_m": summary.placement_error_m,
         "redrawn": summary.redrawn,
+        "first_sample_success_rate": summary.first_sample_success_rate,
         "wall_s_per_trial": summary.wall_s_per_trial,
         "source": source["kind"],
         "strategy": chosen.get("strategy"),

@@ -404,6 +404,12 @@ class ExecutionSummary:
     jerk_rms: float
     wall_s_per_trial: float
     wall_s: float = 0.0
+    first_sample_successes: int = 0  # successes on the first latent sample drawn (no redraw)
+
+    @property
+    def first_sample_success_rate(self) -> float:
+        """The success rate had no trial been allowed to redraw its sample (beside ``success_rate``)."""
+        return self.first_sample_successes / self.trials if self.trials else 0.0
 
     def to_json(self, run_facts: bool = True) -> dict[str, Any]:
         """The JSON form; without ``run_facts``, no wall times (``execution.json`` holds none)."""
@@ -436,4 +442,5 @@ def summarize(records: Sequence[TrialRecord], wall_s: float = 0.0) -> ExecutionS
         jerk_rms=float(np.median([r.jerk_rms for r in records if r.duration_s > 0] or [0.0])),
         wall_s_per_trial=float(np.median([r.wall_s for r in records])) if records else 0.0,
         wall_s=wall_s,
+        first_sample_successes=sum(r.success and r.draws == 1 for r in records),
     )

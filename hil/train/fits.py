@@ -13,9 +13,9 @@ position RMSE in metres over all steps; trajectories ``(n, n_steps, 7)`` in the 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,6 +24,13 @@ from hil.components import CodecConfig, ComponentConfig
 from hil.config import TrainParams
 from hil.skills.policy import MIRROR_DIMS, QUAT_SLICE, START_COLS
 from hil.train.data import Dataset, PrimitiveData, SequencePool
+
+if TYPE_CHECKING:
+    from hil.tracking import LiveRun
+
+# What a primitive's fits log live (hil.tracking.LiveRun): (key of the fit's epoch logs, metric name).
+FINAL_METRICS = (("loss", "train_loss"), ("train_rmse", "train_rmse_m_vs_epoch"))
+VAL_METRICS = (("val_loss", "val_loss"),)
 
 Array = NDArray[np.float64]
 EPOCH_GRID = (10, 20, 50, 100, 150, 200, 250, 300, 350, 400, 450, 500)
@@ -133,6 +140,7 @@ class FinalFit:
     data: PrimitiveData
     tp: TrainParams
     eval_epochs: tuple[int, ...]
+    live: LiveRun | None = None  # where the fit logs its loss while it trains (changes no result)
 
     @property
     def name(self) -> str:
@@ -150,6 +158,7 @@ class HeldoutFit:
     kinds: tuple[str, ...]
     tp: TrainParams
     val: bool
+    live: LiveRun | None = None  # where the fit that records the validation loss logs it
 
     @property
     def name(self) -> str:
@@ -239,7 +248,7 @@ def run_job(job: Job) -> Output:
         if isinstance(job, FinalFit):
             return _final_fit(job)
         if isinstance(job, HeldoutFit):
-            preds, curve = _heldout_fit(job.data, job.held, job.kinds, job.tp, job.val)
+            preds, curve = _heldout_fit(job.data, job.held, job.kinds, job.tp, job.val, job.live)
             return HeldoutOutput(job.fold, job.data.name, preds, curve)
         if isinstance(job, SequencerFit):
             arrays, config = fit_sequencer("gru", job.pool.sequences, job.pool.features, job.tp).state()
@@ -249,7 +258,12 @@ def run_job(job: Job) -> Output:
 
 def _final_fit(job: FinalFit) -> FinalOutput:
     data, tp = job.data, job.tp
-    model = fit_model("vae", data, np.arange(len(data.trajs)), tp, eval_epochs=job.eval_epochs)
+    hook = job.live.logger() if job.live is not None else None
+    model = fit_model(
+        "vae", data, np.arange(len(data.trajs)), tp, eval_epochs=job.eval_epochs, **_hooked(hook)
+    )
+    if hook is not None:
+        hook.flush()
     sq, spread, demo_spread = SqErr(), SqErr(), SqErr()
     sq.add("x", model.reconstruct(data.trajs, data.context), data.trajs)
     # How far samples vary about the prior mean at the demos' contexts, beside how far the demos do:
@@ -273,8 +287,17 @@ def _final_fit(job: FinalFit) -> FinalOutput:
     )
 
 
+def _hooked(hook: Any | None) -> dict[str, Any]:
+    return {} if hook is None else {"on_epoch": hook}
+
+
 def _heldout_fit(
-    data: PrimitiveData, held: Sequence[str], kinds: Sequence[str], tp: TrainParams, val: bool
+    data: PrimitiveData,
+    held: Sequence[str],
+    kinds: Sequence[str],
+    tp: TrainParams,
+    val: bool,
+    live: LiveRun | None = None,
 ) -> tuple[dict[str, Array], list[float] | None]:
     """One (fold, primitive) of :func:`heldout_reactive`: the held-out segments as predicted by the
     nearest training demo and by each model kind trained on the rest; with ``val``, also the VAE's
@@ -287,6 +310,8 @@ def _heldout_fit(
     curve = None
     for kind in kinds:
         extra: dict[str, Any] = {"val": (xt, ct)} if kind == "vae" and val else {}
+        hook = live.logger() if live is not None and extra else None
+        extra.update(_hooked(hook))
         config = None
         if kind == "vae" and not val:
             # The VAE's prediction is its prior mean, which its centred decoder maps exactly to the
@@ -295,6 +320,8 @@ def _heldout_fit(
             config = tp.vae().model_copy(update={"epochs": 0})
         model = fit_model(kind, data, np.flatnonzero(train), tp, config, **extra)
         preds[kind] = model.generate(ct)
+        if hook is not None:
+            hook.flush()
         if kind == "vae" and val:
             curve = list(model.history.get("val_loss", []))
     return preds, curve
@@ -306,20 +333,31 @@ def plan_jobs(
     kinds: Sequence[str],
     pool: SequencePool,
     eval_epochs: Sequence[int] = EPOCH_GRID,
+    live: Callable[[str], LiveRun | None] | None = None,
 ) -> list[Job]:
     """Every fit of one dataset, in the order their outputs are combined: the final sequencer, its
     held-out accuracies, the final model per primitive, then the held-out fits fold by fold (the
-    validation curve is kept for each primitive's first fold only, so only that fit records it)."""
+    validation curve is kept for each primitive's first fold only, so only that fit records it).
+
+    ``live(primitive)``: the run a primitive's fits log to while they train (the final fit its
+    training loss and RMSE, the first fold its validation loss); logging changes no result."""
     ds = c_order(ds)
     grid = tuple(sorted({e for e in eval_epochs if e <= tp.epochs} | {tp.epochs}))
+
+    def logged(name: str, names: tuple[tuple[str, str], ...]) -> LiveRun | None:
+        run = live(name) if live is not None else None
+        return None if run is None else dataclasses.replace(run, names=names)
+
     jobs: list[Job] = [SequencerFit(pool, tp), SequencerHeldout(ds, pool, tp)]
-    jobs += [FinalFit(data, tp, grid) for data in ds.primitives.values()]
+    jobs += [FinalFit(data, tp, grid, logged(n, FINAL_METRICS)) for n, data in ds.primitives.items()]
     curved: set[str] = set()
     for fi, held in enumerate(demo_folds(ds.demo_ids, tp.folds, tp.seed)):
         for name, data in ds.primitives.items():
             if fold_mask(data, held) is None:
                 continue
-            jobs.append(HeldoutFit(fi, data, tuple(held), tuple(kinds), tp, name not in curved))
+            first = name not in curved
+            run = logged(name, VAL_METRICS) if first else None
+            jobs.append(HeldoutFit(fi, data, tuple(held), tuple(kinds), tp, first, run))
             curved.add(name)
     return jobs
 

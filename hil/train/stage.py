@@ -13,12 +13,13 @@ import hashlib
 import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from hil import paths
 from hil.config import LakeParams, TrainParams
+from hil.headline import headline_path, train_headline, write_headline
 from hil.io import atomic_write_text
 from hil.skills.policy import HILPolicy
 from hil.skills.policy import model_id as policy_model_id
@@ -45,6 +46,9 @@ from hil.train.results import (
     TrainResult,
 )
 
+if TYPE_CHECKING:
+    from hil.tracking import LiveRun
+
 Runner = Callable[[Sequence[Job]], list[Any]]
 Progress = Callable[[str], None]
 
@@ -61,15 +65,17 @@ def train_dataset(
     pool: SequencePool | None = None,
     run: Runner = run_here,
     eval_epochs: Sequence[int] = EPOCH_GRID,
+    live: Callable[[str], LiveRun | None] | None = None,
 ) -> tuple[HILPolicy, TrainMetrics, dict[str, Any]]:
     """Everything for one dataset: the policy, its metrics, and the curves and held-out errors
     (``{"epochs", "train_rmse_vs_epoch_m", "primitives", "heldout"}``) for the run record.
-    The sequencer learns from ``pool`` (:func:`load_sequence_pool`; default: ``ds``'s own demos)."""
+    The sequencer learns from ``pool`` (:func:`load_sequence_pool`; default: ``ds``'s own demos);
+    ``live(primitive)``: the run each primitive's fits log to while they train (:func:`plan_jobs`)."""
     from hil.skills.base import model_kinds
 
     kinds = list(kinds or model_kinds())
     pool = pool or SequencePool.of(ds)
-    jobs = plan_jobs(ds, tp, kinds, pool, eval_epochs)
+    jobs = plan_jobs(ds, tp, kinds, pool, eval_epochs, live)
     outputs = run(jobs)
     seq, seq_heldout = outputs[0], outputs[1]
     finals = [o for o in outputs if isinstance(o, FinalOutput)]
@@ -254,14 +260,15 @@ def train_one(
     datasets_dir: str | Path | None = None,
     out: str | Path | None = None,
     run: Runner = run_here,
+    live: Callable[[str], LiveRun | None] | None = None,
 ) -> TrainResult:
     """Train dataset ``name`` from ``datasets_dir/<name>/`` and save its policy to ``out/<name>/``
     (replaced only once the new one is complete); the sequencer also learns from
-    ``train.sequencer_pool``'s datasets in ``datasets_dir``."""
+    ``train.sequencer_pool``'s datasets in ``datasets_dir``. ``live``: see :func:`train_dataset`."""
     ddir = Path(datasets_dir) if datasets_dir is not None else paths.datasets_dir()
     ds = load_dataset(ddir / name, name, tp.strategy_primitives, tp.strategy_threshold_m)
     pool = load_sequence_pool(ds, ddir, tp.sequencer_pool)
-    policy, metrics, curves = train_dataset(ds, tp, pool=pool, run=run)
+    policy, metrics, curves = train_dataset(ds, tp, pool=pool, run=run, live=live)
     pdir = (Path(out) if out is not None else paths.models_dir()) / name
     policy.save(pdir)
     model_id = policy_model_id(name, pdir)
@@ -346,7 +353,8 @@ def write_train_outputs(
     plots_path: str | Path | None = None,
 ) -> dict[str, str]:
     """Merge the results into ``data/metrics/train.json`` and ``data/plots/train_error_vs_epochs.csv``
-    (entries of datasets not in ``results`` are kept); both written atomically."""
+    (entries of datasets not in ``results`` are kept), and the headline figures beside the metrics
+    (:mod:`hil.headline`); each written atomically."""
     import pandas as pd
 
     mpath = Path(metrics_path) if metrics_path is not None else paths.metrics_dir() / "train.json"
@@ -361,6 +369,7 @@ def write_train_outputs(
         ]
     mpath.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(mpath, json.dumps(all_metrics, indent=1, sort_keys=True))
+    write_headline(headline_path("train", mpath.parent), train_headline(all_metrics))
     names = {r.dataset for r in results}
     plot = pd.DataFrame(curves, columns=["dataset", "epoch", "train_rmse_m"])
     if ppath.is_file():

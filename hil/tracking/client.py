@@ -1,14 +1,11 @@
-"""MLflow, and only here: runs, params, per-epoch metrics, tags, plain-file artifacts, the registry.
-
-MLflow is imported lazily (never at ``hil`` import time). Tracking URI: ``$MLFLOW_TRACKING_URI`` or
-``sqlite:///<project root>/mlflow.db`` (:func:`hil.paths.mlflow_uri`; MLflow 3.18 refuses a plain file
-store). With a sqlite store, artifacts go to ``mlartifacts/`` beside the database. Models are logged
-as plain files (safetensors + JSON), never through ``mlflow.pytorch`` (which pickles).
-"""
+"""The :class:`Tracker`: MLflow's client for the project's experiments, and the run table of
+``hil compare`` (:func:`compare_runs`)."""
 
 from __future__ import annotations
 
+import logging
 import subprocess
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -17,11 +14,18 @@ from hil import paths
 from hil.config import ExecuteParams, flatten
 
 if TYPE_CHECKING:
+    from hil.tracking.runs import ExecutionRun, TrainingRun
     from hil.train.results import TrainResult
+
+log = logging.getLogger(__name__)
 
 REGISTERED_MODEL = "hil-ceiling"
 EXPERIMENT = "hil-train"
+EXECUTE_EXPERIMENT = "hil-execute"
 MAX_PARAM_CHARS = 500
+# MLflow 3 opens an experiment on the view its kind names: runs and charts, not GenAI traces.
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
 
 
 def git_commit(cwd: Path | None = None) -> str:
@@ -67,10 +71,14 @@ class Tracker:
             exp = client.get_experiment_by_name(self.experiment)
             if exp is None:
                 self._exp_id = client.create_experiment(
-                    self.experiment, artifact_location=_artifact_root(self.uri)
+                    self.experiment,
+                    artifact_location=_artifact_root(self.uri),
+                    tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND},
                 )
             else:
                 self._exp_id = exp.experiment_id
+                if exp.tags.get(EXPERIMENT_KIND_TAG) != EXPERIMENT_KIND:  # made before the tag was set
+                    client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
             self._client = client
         return self._client
 
@@ -85,10 +93,10 @@ class Tracker:
         t["mlflow.runName"] = name
         return str(client.create_run(self._exp_id, tags=t, run_name=name).info.run_id)
 
-    def end(self, run_id: str | None, failed: bool = False) -> None:
-        """Close a run (FINISHED, or FAILED)."""
+    def end(self, run_id: str | None, failed: bool = False, status: str | None = None) -> None:
+        """Close a run: FINISHED, FAILED (``failed``), or the ``status`` given (e.g. KILLED)."""
         if run_id is not None:
-            self._setup().set_terminated(run_id, status="FAILED" if failed else "FINISHED")
+            self._setup().set_terminated(run_id, status=status or ("FAILED" if failed else "FINISHED"))
 
     def log_params(self, run_id: str | None, params: dict[str, Any]) -> None:
         """Log flat params; long values are cut (MLflow rejects long param strings)."""
@@ -106,17 +114,24 @@ class Tracker:
             return
         self.log_series(run_id, {k: [float(v)] for k, v in metrics.items() if v is not None}, first_step=step)
 
-    def log_series(self, run_id: str | None, series: dict[str, list[float]], first_step: int = 1) -> None:
-        """Log per-step values (e.g. per-epoch losses) in batches: ``{key: [v_step1, v_step2, ...]}``."""
+    def log_series(
+        self,
+        run_id: str | None,
+        series: dict[str, list[float]],
+        first_step: int = 1,
+        steps: list[int] | None = None,
+    ) -> None:
+        """Log per-step values (e.g. per-epoch losses) in batches: ``{key: [v_step1, v_step2, ...]}``
+        at steps ``first_step, first_step + 1, ...`` or at ``steps``."""
         if run_id is None:
             return
-        import time
-
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
         items = [
-            Metric(k, float(v), now, first_step + i) for k, vs in series.items() for i, v in enumerate(vs)
+            Metric(k, float(v), now, steps[i] if steps is not None else first_step + i)
+            for k, vs in series.items()
+            for i, v in enumerate(vs)
         ]
         for i in range(0, len(items), 1000):
             self._setup().log_batch(run_id, metrics=items[i : i + 1000])
@@ -151,120 +166,76 @@ class Tracker:
         return int(mv.version)
 
     def log_training(self, result: TrainResult, run_params: dict[str, Any]) -> int | None:
-        """The ``train`` stage's MLflow record for one dataset; returns the registry version.
-
-        One run per dataset (``run_params``: the flattened config; tags incl. git commit; overall
-        metrics; the policy directory and params.yaml as artifacts; the registry version) with a
-        nested run per primitive (per-epoch train loss, the first fold's per-epoch validation loss,
-        train/held-out RMSE, train time).
-        """
+        """The ``train`` stage's MLflow record for one dataset trained without a live run (the
+        per-epoch curves are logged from the result); returns the registry version. See
+        :meth:`training` for the live record ``hil train`` writes."""
         if not self.enabled:
             return None
-        m = result.metrics
-        tags = result.tags
-        run = self.start(f"train-{result.dataset}", {**tags, "git_commit": git_commit(), "stage": "train"})
-        try:
-            self.log_params(run, run_params)
-            doc = m.to_json()
-            flat = {
-                k: v
-                for k, v in flatten({k: doc[k] for k in ("reactive", "sequential", "baselines")}).items()
-                if isinstance(v, (int, float))
-            }
-            self.log_metrics(run, flat)
-            self.log_series(run, {"train_rmse_m_vs_epoch": result.train_rmse_vs_epoch_m})
-            for name, curves in result.primitives.items():
-                child = self.start(f"{result.dataset}-{name}", {**tags, "primitive": name}, parent=run)
-                self.log_series(child, {"train_loss": curves.loss, "val_loss": curves.val_loss})
-                per = m.reactive.per_primitive[name]
-                self.log_metrics(
-                    child,
-                    {
-                        "train_rmse_m": per.train_rmse_m,
-                        "heldout_rmse_m": per.heldout_rmse_m,
-                        "nearest_demo_rmse_m": per.nearest_demo_rmse_m,
-                        "sample_spread_m": per.sample_spread_m,
-                        "demo_spread_m": per.demo_spread_m,
-                        "train_time_s": curves.train_time_s,
-                    },
-                )
-                self.end(child)
-            self.log_artifacts(run, Path(result.policy_dir), "policy")
-            for pfile in (paths.params_file(), paths.root() / "dvc.lock"):
-                if pfile.is_file():
-                    self.log_artifact(run, pfile)
-            version = self.register(run, "policy")
-            self._setup().set_tag(run, "registry_version", str(version))
-        except Exception:
-            self.end(run, failed=True)
-            raise
-        self.end(run)
-        return version
+        with self.training(result.dataset, run_params, result.tags) as run:
+            return run.finish(result, curves=True)
 
+    def training(
+        self,
+        dataset: str,
+        run_params: dict[str, Any],
+        tags: Mapping[str, str] | None = None,
+        dataset_dir: Path | None = None,
+        source: str | None = None,
+    ) -> TrainingRun:
+        """A dataset's training run, opened now (RUNNING) and closed when the ``with`` block ends:
+        FINISHED after :meth:`TrainingRun.finish`, KILLED on Ctrl-C / SIGTERM, FAILED on an error.
 
-EXECUTE_EXPERIMENT = "hil-execute"
+        Tags: ``tags``, ``stage=train``, the git commit, dvc.lock's sha256 and, under ``dvc exp
+        run``, the DVC experiment (:func:`dvc_tags`). ``dataset_dir``: the dataset is logged as the
+        run's input (name, content hash as digest, ``source``: where it came from). Nested runs per
+        primitive are opened on demand (:meth:`TrainingRun.live`) and log while their fits train.
+        """
+        from hil.tracking.live import log_dataset_input, run_facts
+        from hil.tracking.runs import TrainingRun
 
+        base = {**(tags or {}), "dataset": dataset, "stage": "train", **run_facts()}
+        run = TrainingRun(self, dataset, self.start(f"train-{dataset}", base), dict(base))
+        self.log_params(run.run_id, run_params)
+        if dataset_dir is not None and run.run_id is not None:
+            log_dataset_input(self._setup(), run.run_id, dataset, Path(dataset_dir), source, "training")
+        return run
 
-def model_id_of(dataset: str, model_dir: Path) -> str | None:
-    """The lake/registry id of a saved policy (as ``hil train`` names it), or None if absent."""
-    from hil.skills.policy import model_id
+    def execution(
+        self, dataset: str, ep: ExecuteParams, model_dir: Path, dataset_dir: Path | None = None
+    ) -> ExecutionRun:
+        """A dataset's execution run (experiment ``hil-execute`` for a :class:`Tracker` made with
+        it), opened now: trials are logged as they finish (:meth:`ExecutionRun.trials`), the cells
+        at the end (:meth:`ExecutionRun.finish`); closed as :class:`OpenRun` says."""
+        from hil.tracking.live import log_dataset_input, run_facts
+        from hil.tracking.runs import ExecutionRun, model_id_of
 
-    return model_id(dataset, model_dir) if (Path(model_dir) / "policy.safetensors").is_file() else None
-
-
-def log_execution(
-    table3: dict[str, Any], ep: ExecuteParams, models: Path, uri: str | None = None
-) -> list[str]:
-    """The ``execute`` stage's MLflow record: one run per dataset (experiment ``hil-execute``) with
-    ``execute.<location>.success_rate`` etc.; the same metrics are added to the training run of the
-    executed policy (tag ``model_id``), so one row of the UI / ``hil compare`` holds both."""
-    tracker = Tracker(uri=uri, experiment=EXECUTE_EXPERIMENT)
-    client = tracker._setup()
-    runs = []
-    for dataset, by_loc in table3.items():
-        mid = model_id_of(dataset, Path(models) / dataset) or "none"
-        metrics: dict[str, float] = {}
-        for loc, r in by_loc.items():
-            metrics[f"execute.{loc}.success_rate"] = float(r["success_rate"])
-            metrics[f"execute.{loc}.trials"] = float(r["trials"])
-            pe = r.get("placement_error_m") or {}
-            if pe.get("median") is not None:
-                metrics[f"execute.{loc}.placement_median_m"] = float(pe["median"])
-        run = tracker.start(
-            f"execute-{dataset}",
-            {"dataset": dataset, "model_id": mid, "stage": "execute", "git_commit": git_commit()},
-        )
-        tracker.log_params(run, flatten(ep, "execute."))
-        tracker.log_metrics(run, metrics)
-        tracker.end(run)
-        runs.append(str(run))
-        train_exp = client.get_experiment_by_name(EXPERIMENT)
-        if train_exp is not None and mid != "none":
-            found = client.search_runs(
-                [train_exp.experiment_id],
-                filter_string=f"tags.model_id = '{mid}' and tags.stage = 'train'",
-                max_results=1,
-            )
-            for tr in found:
-                for k, v in metrics.items():
-                    client.log_metric(tr.info.run_id, k, v)
-    return runs
+        mid = model_id_of(dataset, Path(model_dir)) or "none"
+        tags = {"dataset": dataset, "model_id": mid, "stage": "execute", **run_facts()}
+        run = ExecutionRun(self, dataset, self.start(f"execute-{dataset}", tags), tags)
+        self.log_params(run.run_id, flatten(ep, "execute."))
+        if dataset_dir is not None and run.run_id is not None:
+            log_dataset_input(self._setup(), run.run_id, dataset, Path(dataset_dir), None, "evaluation")
+        return run
 
 
 def compare_runs(
-    experiment: str | None = None, uri: str | None = None, max_runs: int = 50
+    experiment: str | None = None, uri: str | None = None, max_runs: int = 50, dataset: str | None = None
 ) -> tuple[list[str], list[dict[str, Any]]]:
-    """Top-level runs of ``experiment`` (default the training experiment) via MLflow's search API.
+    """Top-level runs of ``experiment`` (default the training experiment) via MLflow's search API;
+    ``dataset``: only those with that dataset as an input.
 
-    Returns ``(columns, rows)``: run, dataset, the params that differ between the runs, the held-out
-    and training errors and the execution success rates.
+    Returns ``(columns, rows)``: run, dataset, DVC experiment, the params that differ between the
+    runs, the held-out and training errors and the execution success rates.
     """
     import mlflow
 
     mlflow.set_tracking_uri(uri or paths.mlflow_uri())
+    where = "attributes.status = 'FINISHED'"
+    if dataset is not None:
+        where += " and datasets.name = '" + dataset.replace("'", "") + "'"
     df = mlflow.search_runs(
         experiment_names=[experiment or EXPERIMENT],
-        filter_string="attributes.status = 'FINISHED'",
+        filter_string=where,
         max_results=max_runs,
         order_by=["attributes.start_time DESC"],
         search_all_experiments=False,
@@ -287,6 +258,7 @@ def compare_runs(
         "run",
         "started",
         "dataset",
+        "dvc_exp",
         *[c[len("params.") :] for c in differing],
         *[c[len("metrics.") :] for c in mcols],
     ]
@@ -296,6 +268,7 @@ def compare_runs(
             "run": r.get("tags.mlflow.runName", r["run_id"][:8]),
             "started": str(r["start_time"])[:19],
             "dataset": r.get("tags.dataset", ""),
+            "dvc_exp": r.get("tags.dvc.exp_name") or "",
         }
         for c in differing:
             row[c[len("params.") :]] = r[c]

@@ -1,0 +1,53 @@
+"""MLflow, and only here: runs, params, per-epoch metrics, tags, dataset inputs, plain-file
+artifacts, the registry.
+
+Runs span the work they record (:meth:`Tracker.training`, :meth:`Tracker.execution`): opened
+before it, written to while it runs (fits in worker processes log through a :class:`LiveRun`
+they are handed), closed FINISHED, KILLED (Ctrl-C / SIGTERM) or FAILED. Experiments are tagged
+``mlflow.experimentKind=custom_model_development``, so MLflow 3 opens them on their runs.
+
+MLflow is imported lazily (never at ``hil`` import time). Tracking URI: ``$MLFLOW_TRACKING_URI`` or
+``sqlite:///<project root>/mlflow.db`` (:func:`hil.paths.mlflow_uri`; MLflow 3.18 refuses a plain file
+store). With a sqlite store, artifacts go to ``mlartifacts/`` beside the database. Models are logged
+as plain files (safetensors + JSON), never through ``mlflow.pytorch`` (which pickles).
+
+Modules: :mod:`hil.tracking.client` (the :class:`Tracker`, the run table of ``hil compare``),
+:mod:`hil.tracking.runs` (runs open for the length of the work: training and execution),
+:mod:`hil.tracking.live` (what a fit in any process logs through, the tags that tie a run to its
+code, DVC experiment and dataset).
+"""
+
+from hil.tracking.client import (
+    EXECUTE_EXPERIMENT,
+    EXPERIMENT,
+    EXPERIMENT_KIND,
+    EXPERIMENT_KIND_TAG,
+    REGISTERED_MODEL,
+    Tracker,
+    compare_runs,
+    git_commit,
+)
+from hil.tracking.live import DIGEST_CHARS, EpochLogger, LiveRun, dvc_tags, log_dataset_input, run_facts
+from hil.tracking.runs import ExecutionRun, OpenRun, TrainingRun, log_execution, model_id_of
+
+__all__ = [
+    "DIGEST_CHARS",
+    "EXECUTE_EXPERIMENT",
+    "EXPERIMENT",
+    "EXPERIMENT_KIND",
+    "EXPERIMENT_KIND_TAG",
+    "REGISTERED_MODEL",
+    "EpochLogger",
+    "ExecutionRun",
+    "LiveRun",
+    "OpenRun",
+    "Tracker",
+    "TrainingRun",
+    "compare_runs",
+    "dvc_tags",
+    "git_commit",
+    "log_dataset_input",
+    "log_execution",
+    "model_id_of",
+    "run_facts",
+]

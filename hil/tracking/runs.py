@@ -1,0 +1,220 @@
+"""Runs open for the length of the work they record: a dataset's training run (with a nested run
+per primitive) and its execution run, closed FINISHED, KILLED or FAILED as the work ended."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from hil import paths
+from hil.config import ExecuteParams, flatten
+from hil.tracking.client import EXECUTE_EXPERIMENT, EXPERIMENT, Tracker
+
+if TYPE_CHECKING:
+    from hil.tracking.live import LiveRun
+    from hil.train.results import TrainResult
+
+log = logging.getLogger(__name__)
+
+
+class OpenRun:
+    """A run opened for the length of some work, with its nested runs; as a context manager it
+    closes them all: FINISHED once :attr:`finished`, KILLED on Ctrl-C / SIGTERM, FAILED otherwise."""
+
+    def __init__(self, tracker: Tracker, dataset: str, run_id: str | None, tags: dict[str, str]) -> None:
+        self.tracker, self.dataset, self.run_id, self.tags = tracker, dataset, run_id, tags
+        self.children: dict[str, str | None] = {}
+        self.finished = False
+        self.opened = time.monotonic()
+
+    def __enter__(self) -> OpenRun:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None, tb: Any) -> None:
+        from hil.interrupt import Interrupted
+
+        if kind is None:
+            status = "FINISHED" if self.finished else "FAILED"  # left without a result: a failure
+        elif issubclass(kind, (KeyboardInterrupt, Interrupted)):
+            status = "KILLED"
+        else:
+            status = "FAILED"
+        for child in self.children.values():
+            _quietly(lambda c=child: self.tracker.end(c, status=status))
+        _quietly(lambda: self.tracker.end(self.run_id, status=status))
+
+
+class TrainingRun(OpenRun):
+    """An open training run (see :meth:`Tracker.training`): the parent run and its nested runs."""
+
+    def __enter__(self) -> TrainingRun:
+        return self
+
+    def _fill(self, run_id: str | None, key: str, values: list[float], live: bool) -> None:
+        """Log the per-epoch ``values`` of ``key`` (steps 1, 2, ...) that the run lacks."""
+        if run_id is None or not values:
+            return
+        have = {m.step for m in self.tracker._setup().get_metric_history(run_id, key)} if live else set()
+        missing = [(i + 1, v) for i, v in enumerate(values) if i + 1 not in have]
+        if missing:
+            self.tracker.log_series(run_id, {key: [v for _, v in missing]}, steps=[i for i, _ in missing])
+
+    def child(self, primitive: str) -> str | None:
+        """The nested run of ``primitive`` (opened on first use)."""
+        if primitive not in self.children:
+            self.children[primitive] = self.tracker.start(
+                f"{self.dataset}-{primitive}", {**self.tags, "primitive": primitive}, parent=self.run_id
+            )
+        return self.children[primitive]
+
+    def live(self, primitive: str) -> LiveRun | None:
+        """Where a fit of ``primitive`` logs while it trains (handed to the worker that runs it)."""
+        from hil.tracking.live import LiveRun
+
+        run_id = self.child(primitive)
+        return None if run_id is None else LiveRun(self.tracker.uri, run_id)
+
+    def finish(self, result: TrainResult, curves: bool = False) -> int | None:
+        """Log what training measured (``curves``: the per-epoch curves are not in the run yet, no
+        fit logged them live), the policy and params as artifacts, register the policy; returns
+        its version."""
+        t = self.tracker
+        if self.run_id is None:
+            return None
+        m = result.metrics
+        # How long the run trained (from its opening to now): the run's duration adds the record.
+        t.log_metrics(self.run_id, {"train_wall_s": time.monotonic() - self.opened})
+        t._setup().log_batch(self.run_id, tags=_tag_list(result.tags))
+        doc = m.to_json()
+        flat = {
+            k: v
+            for k, v in flatten({k: doc[k] for k in ("reactive", "sequential", "baselines")}).items()
+            if isinstance(v, (int, float))
+        }
+        t.log_metrics(self.run_id, flat)
+        t.log_series(
+            self.run_id,
+            {"train_rmse_m_vs_epoch": result.train_rmse_vs_epoch_m},
+            steps=list(result.epochs),
+        )
+        for name, c in result.primitives.items():
+            child = self.child(name)
+            # What the fits logged live, completed from the result (all of it for a run that was
+            # not live, the steps a failed live write missed otherwise).
+            for key, values in (("train_loss", c.loss), ("val_loss", c.val_loss)):
+                self._fill(child, key, values, live=not curves)
+            per = m.reactive.per_primitive[name]
+            t.log_metrics(
+                child,
+                {
+                    "train_rmse_m": per.train_rmse_m,
+                    "heldout_rmse_m": per.heldout_rmse_m,
+                    "nearest_demo_rmse_m": per.nearest_demo_rmse_m,
+                    "sample_spread_m": per.sample_spread_m,
+                    "demo_spread_m": per.demo_spread_m,
+                    "train_time_s": c.train_time_s,
+                },
+                step=_after(c.loss),
+            )
+        t.log_artifacts(self.run_id, Path(result.policy_dir), "policy")
+        for pfile in (paths.params_file(), paths.root() / "dvc.lock"):
+            if pfile.is_file():
+                t.log_artifact(self.run_id, pfile)
+        version = t.register(self.run_id, "policy")
+        t._setup().set_tag(self.run_id, "registry_version", str(version))
+        self.finished = True
+        return version
+
+
+def _after(series: list[float]) -> int:
+    """The step after a per-epoch series (so a summary metric is the run's latest value)."""
+    return len(series)
+
+
+def _quietly(fn: Any) -> None:
+    """Run ``fn``; a tracking failure while closing runs is logged, never raised over the real error."""
+    try:
+        fn()
+    except Exception as e:  # the store may be what failed
+        log.warning("could not close an MLflow run: %s", e)
+
+
+def _tag_list(tags: Mapping[str, str]) -> list[Any]:
+    from mlflow.entities import RunTag
+
+    return [RunTag(k, str(v)) for k, v in tags.items()]
+
+
+def model_id_of(dataset: str, model_dir: Path) -> str | None:
+    """The lake/registry id of a saved policy (as ``hil train`` names it), or None if absent."""
+    from hil.skills.policy import model_id
+
+    return model_id(dataset, model_dir) if (Path(model_dir) / "policy.safetensors").is_file() else None
+
+
+def log_execution(
+    table3: dict[str, Any], ep: ExecuteParams, models: Path, uri: str | None = None
+) -> list[str]:
+    """The ``execute`` stage's MLflow record after the fact: one run per dataset (experiment
+    ``hil-execute``, see :class:`ExecutionRun`), for results computed without a live run."""
+    tracker = Tracker(uri=uri, experiment=EXECUTE_EXPERIMENT)
+    runs = []
+    for dataset, by_loc in table3.items():
+        with tracker.execution(dataset, ep, Path(models) / dataset) as run:
+            run.finish(by_loc)
+        runs.append(str(run.run_id))
+    return runs
+
+
+class ExecutionRun(OpenRun):
+    """A dataset's execution run, open while its trials run (:meth:`Tracker.execution`)."""
+
+    def __enter__(self) -> ExecutionRun:
+        return self
+
+    def trials(self, where: str, records: Sequence[Any]) -> None:
+        """Log finished trials at ``where`` (a location): ``execute.<where>.trial_success`` (1 or 0)
+        and ``execute.<where>.placement_error_m`` at the trial's number."""
+        series: dict[str, list[tuple[int, float]]] = {}
+        for r in records:
+            series.setdefault(f"execute.{where}.trial_success", []).append((r.trial, float(r.success)))
+            err = getattr(r, "placement_error_m", None)
+            if err is not None:
+                series.setdefault(f"execute.{where}.placement_error_m", []).append((r.trial, float(err)))
+        for key, points in series.items():
+            self.tracker.log_series(
+                self.run_id, {key: [v for _, v in points]}, steps=[int(k) for k, _ in points]
+            )
+
+    def finish(self, by_loc: Mapping[str, Any]) -> None:
+        """Log the dataset's Table-3 cells (``execute.<location>.success_rate`` etc.); the same
+        metrics go on the training run of the executed policy (tag ``model_id``), so one row of the
+        UI / ``hil compare`` holds both."""
+        if self.run_id is None:
+            return
+        metrics: dict[str, float] = {}
+        for loc, r in by_loc.items():
+            metrics[f"execute.{loc}.success_rate"] = float(r["success_rate"])
+            if r.get("first_sample_success_rate") is not None:
+                metrics[f"execute.{loc}.first_sample_success_rate"] = float(r["first_sample_success_rate"])
+            metrics[f"execute.{loc}.trials"] = float(r["trials"])
+            pe = r.get("placement_error_m") or {}
+            if pe.get("median") is not None:
+                metrics[f"execute.{loc}.placement_median_m"] = float(pe["median"])
+        self.tracker.log_metrics(self.run_id, metrics)
+        client = self.tracker._setup()
+        mid = self.tags.get("model_id", "none")
+        train_exp = client.get_experiment_by_name(EXPERIMENT)
+        if train_exp is not None and mid != "none":
+            found = client.search_runs(
+                [train_exp.experiment_id],
+                filter_string=f"tags.model_id = '{mid}' and tags.stage = 'train'",
+                max_results=1,
+            )
+            for tr in found:
+                for k, v in metrics.items():
+                    client.log_metric(tr.info.run_id, k, v)
+        self.finished = True
