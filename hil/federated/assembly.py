@@ -165,9 +165,8 @@ def assemble_dataset(
             batches = _sorted_batches(traj_p, set(sel.good_ids))
             sink, rejected, auto_labelled = _process_batches(batches, sel, params, hmm, admit, Path(tmp))
         admitted = [d for d in sel.good_ids if d not in rejected]
-        demos_df = _demo_rows(
-            admitted, sel.by_id, sel.src, sel.tgt, params.assemble.transform, sel.calibration, sink, ing_demos
-        )
+        transforms = _transform_records(params.assemble.transform, sel.src, sel.tgt, admitted)
+        demos_df = _demo_rows(admitted, sel.by_id, sel.src, sel.tgt, transforms, sel.calibration, sink)
         cfg = params.trajectory
         empty = resampled_segments(
             _no_rows(traj_p), sel.src, sel.tgt, sel.M, cfg.steps_per_primitive, cfg.interp
@@ -182,7 +181,9 @@ def assemble_dataset(
         "demos.parquet": _parquet_bytes(demos_df),
         "stats.json": json.dumps(sink.stats(FEATURES, CONTEXT), indent=1, sort_keys=True).encode(),
     }
-    manifest = _manifest(params, name, sel, admitted, rejected, auto_labelled, sink.segments, files)
+    manifest = _manifest(
+        params, name, sel, admitted, transforms, rejected, auto_labelled, sink.segments, files
+    )
     return files, manifest
 
 
@@ -259,18 +260,18 @@ def _manifest(
     name: str,
     sel: _Selection,
     admitted: list[str],
+    transforms: dict[tuple[Task, Task], dict[str, Any]],
     rejected: dict[str, str],
     auto_labelled: list[str],
     n_segments: int,
     files: dict[str, bytes | Path],
 ) -> dict[str, Any]:
     """The dataset's manifest (docs/contracts.md): selection, provenance, counts, file hashes and
-    ``content_hash`` (sha256 over the files' sha256s)."""
+    ``content_hash`` (sha256 over the files' sha256s); ``transforms``: :func:`_transform_records`."""
     kind = params.assemble.transform
     cfg = params.trajectory
     calibration = sel.calibration
     n_considered = len(sel.good_ids)
-    records = _transform_records(kind, sel.src, sel.tgt, admitted)
     manifest = {
         "dataset": name,
         "spec": params.assemble.datasets[name].model_dump(mode="json"),
@@ -279,7 +280,7 @@ def _manifest(
         "calibration_ids": calibration.used(),
         "demo_calibration_ids": {d: calibration.id_of(d) for d in admitted},
         "demo_ids": admitted,
-        "transforms": {d: records[(sel.src[d], sel.tgt[d])] for d in admitted},
+        "transforms": {d: transforms[(sel.src[d], sel.tgt[d])] for d in admitted},
         "rejected": rejected,
         "poor_ids": sel.poor_ids,
         "auto_labelled_ids": auto_labelled,
@@ -410,19 +411,16 @@ def _demo_rows(
     by_id: dict[str, Any],
     src: dict[str, Task],
     tgt: dict[str, Task],
-    kind: str,
+    transforms: dict[tuple[Task, Task], dict[str, Any]],
     calibration: SiteCalibrations,
     sink: SegmentSink,
-    ing_demos: pd.DataFrame,
 ) -> pd.DataFrame:
-    """One provenance row per admitted demo (see docs/contracts.md)."""
-    seq = sink.sequences
-    records = {
-        pair: json.dumps(rec, sort_keys=True)
-        for pair, rec in _transform_records(kind, src, tgt, admitted).items()
-    }
+    """One provenance row per admitted demo (see docs/contracts.md); ``transforms``:
+    :func:`_transform_records`."""
     if not admitted:
         return pd.DataFrame(columns=["demo_id"])
+    seq = sink.sequences
+    records = {pair: json.dumps(rec, sort_keys=True) for pair, rec in transforms.items()}
     recs = [by_id[d] for d in admitted]
     own = [src[d] for d in admitted]
     target = [tgt[d].location for d in admitted]

@@ -51,6 +51,12 @@ def _artifact_root(uri: str) -> str | None:
     return None
 
 
+def log_metric_batches(client: Any, run_id: str, metrics: list[Any]) -> None:
+    """Log MLflow ``Metric`` entities through ``client``, 1000 a request (MLflow's batch limit)."""
+    for i in range(0, len(metrics), 1000):
+        client.log_batch(run_id, metrics=metrics[i : i + 1000])
+
+
 class Tracker:
     """A thin MLflow wrapper; with ``enabled=False`` every call is a no-op (returns ``None``)."""
 
@@ -133,8 +139,7 @@ class Tracker:
             for k, vs in series.items()
             for i, v in enumerate(vs)
         ]
-        for i in range(0, len(items), 1000):
-            self._setup().log_batch(run_id, metrics=items[i : i + 1000])
+        log_metric_batches(self._setup(), run_id, items)
 
     def log_artifacts(self, run_id: str | None, local_dir: Path, artifact_path: str | None = None) -> None:
         """Copy a directory's files into the run's artifacts (plain files)."""
@@ -172,7 +177,7 @@ class Tracker:
         if not self.enabled:
             return None
         with self.training(result.dataset, run_params, result.tags) as run:
-            return run.finish(result, curves=True)
+            return run.finish(result)
 
     def training(
         self,

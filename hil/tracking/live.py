@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from hil import paths
-from hil.tracking.client import git_commit
+from hil.tracking.client import git_commit, log_metric_batches
 
 log = logging.getLogger(__name__)
 
@@ -73,9 +73,7 @@ class EpochLogger:
         try:
             from mlflow.entities import Metric
 
-            client = _client(self.live.uri)
-            for i in range(0, len(self.pending), 1000):  # MLflow takes at most 1000 metrics a batch
-                client.log_batch(self.live.run_id, metrics=[Metric(*p) for p in self.pending[i : i + 1000]])
+            log_metric_batches(_client(self.live.uri), self.live.run_id, [Metric(*p) for p in self.pending])
         except Exception as e:  # tracking must not fail training
             self._broken = True
             log.warning("live metrics of MLflow run %s stopped: %s", self.live.run_id, e)

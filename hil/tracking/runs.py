@@ -53,11 +53,11 @@ class TrainingRun(OpenRun):
     def __enter__(self) -> TrainingRun:
         return self
 
-    def _fill(self, run_id: str | None, key: str, values: list[float], live: bool) -> None:
+    def _fill(self, run_id: str | None, key: str, values: list[float]) -> None:
         """Log the per-epoch ``values`` of ``key`` (steps 1, 2, ...) that the run lacks."""
         if run_id is None or not values:
             return
-        have = {m.step for m in self.tracker._setup().get_metric_history(run_id, key)} if live else set()
+        have = {m.step for m in self.tracker._setup().get_metric_history(run_id, key)}
         missing = [(i + 1, v) for i, v in enumerate(values) if i + 1 not in have]
         if missing:
             self.tracker.log_series(run_id, {key: [v for _, v in missing]}, steps=[i for i, _ in missing])
@@ -77,10 +77,9 @@ class TrainingRun(OpenRun):
         run_id = self.child(primitive)
         return None if run_id is None else LiveRun(self.tracker.uri, run_id)
 
-    def finish(self, result: TrainResult, curves: bool = False) -> int | None:
-        """Log what training measured (``curves``: the per-epoch curves are not in the run yet, no
-        fit logged them live), the policy and params as artifacts, register the policy; returns
-        its version."""
+    def finish(self, result: TrainResult) -> int | None:
+        """Log what training measured (per-epoch curves the fits did not log live included), the
+        policy and params as artifacts, register the policy; returns its version."""
         t = self.tracker
         if self.run_id is None:
             return None
@@ -105,7 +104,7 @@ class TrainingRun(OpenRun):
             # What the fits logged live, completed from the result (all of it for a run that was
             # not live, the steps a failed live write missed otherwise).
             for key, values in (("train_loss", c.loss), ("val_loss", c.val_loss)):
-                self._fill(child, key, values, live=not curves)
+                self._fill(child, key, values)
             per = m.reactive.per_primitive[name]
             t.log_metrics(
                 child,
@@ -215,6 +214,5 @@ class ExecutionRun(OpenRun):
                 max_results=1,
             )
             for tr in found:
-                for k, v in metrics.items():
-                    client.log_metric(tr.info.run_id, k, v)
+                self.tracker.log_metrics(tr.info.run_id, metrics)
         self.finished = True
