@@ -6,13 +6,13 @@ trials -> Table 3.
 - :func:`execute_task_flow`: one task, from one policy or one demonstration replay.
 
 Trials run as Prefect tasks on the task runner ``runtime`` names, in chunks (a trial is a pure
-function of its spec, so the records do not depend on where they ran).
+function of its spec, so the records do not depend on where they ran). The process that runs a
+chunk logs each trial's outcome to the dataset's MLflow run as the trial finishes.
 """
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,31 +21,41 @@ from prefect.cache_policies import NONE
 
 from flows._common import iter_tasks, resolve_params, task_runner
 from hil.config import ExecuteParams, Params, RuntimeParams, TrajectoryParams
-from hil.tracking import EXECUTE_EXPERIMENT, Tracker
+from hil.tracking import EXECUTE_EXPERIMENT, LiveRun, Tracker, trial_logs
+
+
+@dataclass(frozen=True)
+class TrialChunk:
+    """A trials task's job: consecutive trial specs, and the run (if any) their outcomes go to."""
+
+    specs: list[Any]
+    live: LiveRun | None = None
 
 
 @task(cache_policy=NONE)
-def trials_task(job: list[Any]) -> list[Any]:
-    """A chunk of trials (compute: no retries, no cache)."""
-    from hil.robot.trials import run_trials
+def trials_task(job: TrialChunk) -> list[Any]:
+    """A chunk of trials (compute: no retries, no cache); each trial is logged as it finishes."""
+    from hil.robot.trials import run_trial
 
-    return run_trials(job)
+    logger = job.live.logger() if job.live is not None else None
+    records = []
+    for spec in job.specs:
+        records.append(run_trial(spec))
+        if logger is not None:
+            logger(spec.trial, trial_logs(records[-1]))
+    return records
 
 
-def _runner(runner: Any, runtime: RuntimeParams, done: Callable[[list[Any]], None] | None = None) -> Any:
-    """Run trial specs as chunked tasks on ``runner``; returns the records in spec order.
-    ``done(records)`` is called with each chunk's records as soon as they are in (live tracking)."""
+def _runner(runner: Any, runtime: RuntimeParams, live: LiveRun | None = None) -> Any:
+    """Run trial specs as chunked tasks on ``runner``; returns the records in spec order. ``live``:
+    the run each trial's outcome is logged to as it finishes (from the process that ran it)."""
     from hil.robot.trials import trial_chunks
 
     def run(specs: Any) -> list[Any]:
         chunks = trial_chunks(specs, runtime.workers)
         names = [f"trials-{c[0].trial}-{c[-1].trial}" for c in chunks]
-        records = []
-        for part in iter_tasks(runner, trials_task, chunks, names):
-            if done is not None:
-                done(part)
-            records += part
-        return records
+        jobs = [TrialChunk(c, live) for c in chunks]
+        return [r for part in iter_tasks(runner, trials_task, jobs, names) for r in part]
 
     return run
 
@@ -86,10 +96,10 @@ def execute_flow(
     with task_runner(params.runtime) as runner:
         for name, make_for in sources.items():
             table[name] = {}
-            # The dataset's run is open while its trials run; each chunk of trials is logged as it ends.
+            # The dataset's run is open while its trials run; each trial is logged as it ends.
             with tracker.execution(name, ep, models_dir / name, paths.datasets_dir() / name) as xrun:
                 for where, loc in ep.locations.items():
-                    run = _runner(runner, params.runtime, functools.partial(xrun.trials, where))
+                    run = _runner(runner, params.runtime, xrun.live(where))
                     t = Task(location=tuple(loc), tile=ep.tile)  # type: ignore[arg-type]
                     make = make_for(t)
                     source = {"kind": "policy", "model": str(models_dir / name), "strategy": make.strategy}

@@ -151,3 +151,39 @@ def test_existing_experiments_are_marked_as_model_training(tmp_path: Path) -> No
     assert EXPERIMENT_KIND_TAG not in client.get_experiment(exp_id).tags
     Tracker(uri=uri).start("probe")
     assert client.get_experiment(exp_id).tags[EXPERIMENT_KIND_TAG] == EXPERIMENT_KIND
+
+
+def test_each_trial_is_logged_to_the_execution_run_as_it_finishes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A trials task logs each trial's outcome when the trial ends, not its chunk's at the end."""
+    from mlflow.tracking import MlflowClient
+
+    import hil.robot.trials as trials
+    from flows.execute import TrialChunk, trials_task
+    from hil.config import Params
+    from hil.robot.sources import replay_source
+    from hil.task import ORIGINAL_LOCATION, Task
+    from hil.tracking import EXECUTE_EXPERIMENT, Tracker
+
+    ep, tp = Params().execute, Params().trajectory
+    task = Task(location=ORIGINAL_LOCATION, tile=ep.tile)
+    specs = trials.trial_specs(ep, tp, task, replay_source(ep, task, "sim:2"), 3, 0)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(uri)
+    key = "execute.original.trial_success"
+    seen: list[int] = []  # how many trials the store held as each trial started
+    run_trial = trials.run_trial
+
+    def watched(spec: Any) -> Any:
+        seen.append(len(client.get_metric_history(xrun.run_id, key)))
+        return run_trial(spec)
+
+    monkeypatch.setattr(trials, "run_trial", watched)
+    with Tracker(uri=uri, experiment=EXECUTE_EXPERIMENT).execution("D1", ep, tmp_path / "no-model") as xrun:
+        records = trials_task.fn(TrialChunk(specs, xrun.live("original")))
+    assert seen == [0, 1, 2]
+    points = sorted(client.get_metric_history(xrun.run_id, key), key=lambda p: p.step)
+    assert [(p.step, p.value) for p in points] == [(r.trial, float(r.success)) for r in records]
+    errors = client.get_metric_history(xrun.run_id, "execute.original.placement_error_m")
+    assert len(errors) == sum(r.placement_error_m is not None for r in records)

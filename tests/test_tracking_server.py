@@ -4,6 +4,8 @@ artifact store)."""
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import shutil
 import subprocess
@@ -26,31 +28,20 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-@pytest.fixture()
-def mlflow_server(s3_endpoint: str, s3_bucket: str, tmp_path: Path) -> Iterator[tuple[str, str]]:
-    """``(tracking URI, bucket)`` of an ``mlflow server`` storing artifacts under ``s3://bucket/mlflow``."""
+@contextlib.contextmanager
+def serving(
+    args: list[str], log_path: Path, cwd: Path | None = None, env: dict[str, str] | None = None
+) -> Iterator[str]:
+    """Run ``mlflow server ARGS`` on a free 127.0.0.1 port until the block ends; yields its URL."""
     port = _free_port()
     exe = shutil.which("mlflow") or str(Path(sys.executable).with_name("mlflow"))
-    env = {**os.environ, "MLFLOW_S3_ENDPOINT_URL": s3_endpoint, "AWS_EC2_METADATA_DISABLED": "true"}
-    log = open(tmp_path / "mlflow-server.log", "w")  # noqa: SIM115  (closed below)
+    log = open(log_path, "w")  # noqa: SIM115  (closed below)
     proc = subprocess.Popen(
-        [
-            exe,
-            "server",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--workers",
-            "1",
-            "--backend-store-uri",
-            f"sqlite:///{tmp_path / 'server.db'}",
-            "--artifacts-destination",
-            f"s3://{s3_bucket}/mlflow",
-        ],
+        [exe, "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1", *args],
         stdout=log,
         stderr=subprocess.STDOUT,
-        env=env,
+        cwd=cwd,
+        env={**os.environ, "AWS_EC2_METADATA_DISABLED": "true", **(env or {})},
     )
     url = f"http://127.0.0.1:{port}"
     try:
@@ -62,9 +53,9 @@ def mlflow_server(s3_endpoint: str, s3_bucket: str, tmp_path: Path) -> Iterator[
             except OSError:
                 if proc.poll() is not None or time.monotonic() > deadline:
                     log.flush()
-                    raise RuntimeError((tmp_path / "mlflow-server.log").read_text()[-3000:]) from None
+                    raise RuntimeError(log_path.read_text()[-3000:]) from None
                 time.sleep(0.5)
-        yield url, s3_bucket
+        yield url
     finally:
         proc.terminate()
         try:
@@ -72,6 +63,15 @@ def mlflow_server(s3_endpoint: str, s3_bucket: str, tmp_path: Path) -> Iterator[
         except subprocess.TimeoutExpired:
             proc.kill()
         log.close()
+
+
+@pytest.fixture()
+def mlflow_server(s3_endpoint: str, s3_bucket: str, tmp_path: Path) -> Iterator[tuple[str, str]]:
+    """``(tracking URI, bucket)`` of an ``mlflow server`` storing artifacts under ``s3://bucket/mlflow``."""
+    args = ["--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}"]
+    args += ["--artifacts-destination", f"s3://{s3_bucket}/mlflow"]
+    with serving(args, tmp_path / "mlflow-server.log", env={"MLFLOW_S3_ENDPOINT_URL": s3_endpoint}) as url:
+        yield url, s3_bucket
 
 
 def test_training_runs_and_policies_reach_a_shared_server_with_s3_artifacts(
@@ -103,3 +103,45 @@ def test_training_runs_and_policies_reach_a_shared_server_with_s3_artifacts(
     assert any(k.endswith("policy/MANIFEST.sha256") and mv.run_id in k for k in keys), keys[:10]
     local = client.download_artifacts(mv.run_id, "policy/MANIFEST.sha256", str(tmp_path / "dl"))
     assert Path(local).read_bytes() == (tmp_path / "models" / "D1" / "MANIFEST.sha256").read_bytes()
+
+
+def test_a_copied_project_still_opens_its_artifacts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The embedded store's artifacts are addressed relative to the project, so a copy of the
+    project (the original deleted) opens them: through the client, the registry, and the UI's
+    server started in the copy."""
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    from hil.tracking import Tracker
+
+    original, copy = tmp_path / "original", tmp_path / "copy"
+    (original / "src").mkdir(parents=True)
+    (original / "src" / "policy.json").write_text('{"kind": "probe"}')
+    monkeypatch.setenv("HIL_ROOT", str(original))
+    monkeypatch.chdir(original)
+    tracker = Tracker(uri=f"sqlite:///{original / 'mlflow.db'}")
+    run_id = tracker.start("train-D1")
+    tracker.log_artifacts(run_id, original / "src", "policy")
+    version = tracker.register(run_id, "policy")
+    tracker.end(run_id)
+    assert version == 1
+    assert str(original) not in MlflowClient(tracker.uri).get_run(run_id).info.artifact_uri
+
+    shutil.copytree(original, copy, ignore=shutil.ignore_patterns("src"))
+    shutil.rmtree(original)
+    monkeypatch.setenv("HIL_ROOT", str(copy))
+    monkeypatch.chdir(copy)
+    uri = f"sqlite:///{copy / 'mlflow.db'}"
+    got = Path(MlflowClient(uri).download_artifacts(run_id, "policy", str(tmp_path / "dl")))
+    assert json.loads((got / "policy.json").read_text()) == {"kind": "probe"}
+    mlflow.set_tracking_uri(uri)
+    model = Path(
+        mlflow.artifacts.download_artifacts("models:/hil-ceiling/1", dst_path=str(tmp_path / "model"))
+    )
+    assert json.loads((model / "policy.json").read_text()) == {"kind": "probe"}
+
+    monkeypatch.delenv("HIL_ROOT")  # the UI's server finds the project as `mlflow ui` would: started in it
+    with serving(["--backend-store-uri", "sqlite:///mlflow.db"], tmp_path / "ui.log", cwd=copy) as url:
+        q = f"{url}/get-artifact?path=policy/policy.json&run_uuid={run_id}"
+        with urllib.request.urlopen(q, timeout=30) as resp:
+            assert json.loads(resp.read()) == {"kind": "probe"}

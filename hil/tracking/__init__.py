@@ -8,13 +8,15 @@ they are handed), closed FINISHED, KILLED (Ctrl-C / SIGTERM) or FAILED. Experime
 
 MLflow is imported lazily (never at ``hil`` import time). Tracking URI: ``$MLFLOW_TRACKING_URI`` or
 ``sqlite:///<project root>/mlflow.db`` (:func:`hil.paths.mlflow_uri`; MLflow 3.18 refuses a plain file
-store). With a sqlite store, artifacts go to ``mlartifacts/`` beside the database. Models are logged
+store). With the embedded sqlite store, artifacts go to ``mlartifacts/`` beside the database, at
+``hil-project:`` URIs that resolve relative to the project (:mod:`hil.tracking.artifacts`), so a moved
+or copied project keeps them. Models are logged
 as plain files (safetensors + JSON), never through ``mlflow.pytorch`` (which pickles).
 
 Modules: :mod:`hil.tracking.client` (the :class:`Tracker`, the run table of ``hil compare``),
 :mod:`hil.tracking.runs` (runs open for the length of the work: training and execution),
 :mod:`hil.tracking.live` (what a fit in any process logs through, the tags that tie a run to its
-code, DVC experiment and dataset).
+code, DVC experiment and dataset), :mod:`hil.tracking.artifacts` (the ``hil-project:`` artifact store).
 """
 
 from hil.tracking.client import (
@@ -28,7 +30,7 @@ from hil.tracking.client import (
     git_commit,
 )
 from hil.tracking.live import DIGEST_CHARS, EpochLogger, LiveRun, dvc_tags, log_dataset_input, run_facts
-from hil.tracking.runs import ExecutionRun, OpenRun, TrainingRun, log_execution, model_id_of
+from hil.tracking.runs import ExecutionRun, OpenRun, TrainingRun, log_execution, model_id_of, trial_logs
 
 __all__ = [
     "DIGEST_CHARS",
@@ -50,4 +52,5 @@ __all__ = [
     "log_execution",
     "model_id_of",
     "run_facts",
+    "trial_logs",
 ]

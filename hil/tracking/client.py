@@ -44,13 +44,6 @@ def git_commit(cwd: Path | None = None) -> str:
     return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
 
 
-def _artifact_root(uri: str) -> str | None:
-    if uri.startswith("sqlite:///"):
-        db = Path(uri[len("sqlite:///") :])
-        return (db.parent / "mlartifacts").resolve().as_uri()
-    return None
-
-
 def log_metric_batches(client: Any, run_id: str, metrics: list[Any]) -> None:
     """Log MLflow ``Metric`` entities through ``client``, 1000 a request (MLflow's batch limit)."""
     for i in range(0, len(metrics), 1000):
@@ -72,13 +65,15 @@ class Tracker:
             import mlflow
             from mlflow.tracking import MlflowClient
 
+            from hil.tracking.artifacts import artifact_location
+
             mlflow.set_tracking_uri(self.uri)
             client = MlflowClient(self.uri)
             exp = client.get_experiment_by_name(self.experiment)
             if exp is None:
                 self._exp_id = client.create_experiment(
                     self.experiment,
-                    artifact_location=_artifact_root(self.uri),
+                    artifact_location=artifact_location(self.uri),
                     tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND},
                 )
             else:
@@ -209,7 +204,7 @@ class Tracker:
         self, dataset: str, ep: ExecuteParams, model_dir: Path, dataset_dir: Path | None = None
     ) -> ExecutionRun:
         """A dataset's execution run (experiment ``hil-execute`` for a :class:`Tracker` made with
-        it), opened now: trials are logged as they finish (:meth:`ExecutionRun.trials`), the cells
+        it), opened now: trials are logged as they finish (:meth:`ExecutionRun.live`), the cells
         at the end (:meth:`ExecutionRun.finish`); closed as :class:`OpenRun` says."""
         from hil.tracking.live import log_dataset_input, run_facts
         from hil.tracking.runs import ExecutionRun, model_id_of

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -154,6 +154,17 @@ def model_id_of(dataset: str, model_dir: Path) -> str | None:
     return model_id(dataset, model_dir) if (Path(model_dir) / "policy.safetensors").is_file() else None
 
 
+TRIAL_METRICS = ("trial_success", "placement_error_m")
+
+
+def trial_logs(record: Any) -> dict[str, float]:
+    """A finished trial's :data:`TRIAL_METRICS` (``placement_error_m`` only when it was measured)."""
+    logs = {"trial_success": float(record.success)}
+    if getattr(record, "placement_error_m", None) is not None:
+        logs["placement_error_m"] = float(record.placement_error_m)
+    return logs
+
+
 def log_execution(
     table3: dict[str, Any], ep: ExecuteParams, models: Path, uri: str | None = None
 ) -> list[str]:
@@ -174,19 +185,16 @@ class ExecutionRun(OpenRun):
     def __enter__(self) -> ExecutionRun:
         return self
 
-    def trials(self, where: str, records: Sequence[Any]) -> None:
-        """Log finished trials at ``where`` (a location): ``execute.<where>.trial_success`` (1 or 0)
-        and ``execute.<where>.placement_error_m`` at the trial's number."""
-        series: dict[str, list[tuple[int, float]]] = {}
-        for r in records:
-            series.setdefault(f"execute.{where}.trial_success", []).append((r.trial, float(r.success)))
-            err = getattr(r, "placement_error_m", None)
-            if err is not None:
-                series.setdefault(f"execute.{where}.placement_error_m", []).append((r.trial, float(err)))
-        for key, points in series.items():
-            self.tracker.log_series(
-                self.run_id, {key: [v for _, v in points]}, steps=[int(k) for k, _ in points]
-            )
+    def live(self, where: str) -> LiveRun | None:
+        """What the trials at ``where`` (a location) log through, from whichever process runs them:
+        ``execute.<where>.trial_success`` (1 or 0) and ``execute.<where>.placement_error_m`` at the
+        trial's number, written as each trial finishes (:func:`trial_logs`)."""
+        from hil.tracking.live import LiveRun
+
+        if self.run_id is None:
+            return None
+        names = tuple((k, f"execute.{where}.{k}") for k in TRIAL_METRICS)
+        return LiveRun(self.tracker.uri, self.run_id, names, every_s=0.0)
 
     def finish(self, by_loc: Mapping[str, Any]) -> None:
         """Log the dataset's Table-3 cells (``execute.<location>.success_rate`` etc.); the same
