@@ -317,6 +317,7 @@ stages:
     - hil/task.py
     - hil/threads.py
     - hil/tracking/__init__.py
+    - hil/tracking/artifacts.py
     - hil/tracking/client.py
     - hil/tracking/live.py
     - hil/tracking/runs.py
@@ -324,6 +325,7 @@ stages:
     - hil/train/data.py
     - hil/train/fits.py
     - hil/train/results.py
+    - hil/train/scores.py
     - hil/train/stage.py
     - data/datasets
     params:
@@ -338,6 +340,7 @@ stages:
     - train.beta
     - train.batch_size
     - train.folds
+    - train.sampled_folds
     - train.seed
     - train.gru_hidden
     - train.gru_epochs
@@ -427,6 +430,7 @@ stages:
     - hil/task.py
     - hil/threads.py
     - hil/tracking/__init__.py
+    - hil/tracking/artifacts.py
     - hil/tracking/client.py
     - hil/tracking/live.py
     - hil/tracking/runs.py

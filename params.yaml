@@ -76,6 +76,7 @@ train:
   beta: 0.001
   batch_size: 64
   folds: 5
+  sampled_folds: 1          # folds per primitive whose held-out demos are also scored on samples, no strategy given (NLL, minADE@6, coverage); each trains a VAE
   seed: 0
   gru_hidden: 32
   gru_epochs: 1000         # full-batch Adam steps of the sequencer (counting tiles in a 3-cell task needs ~1000)

@@ -10,11 +10,14 @@ Per dataset, with ``params.yaml``'s ``train`` section: training (reconstruction)
 after 500 epochs (the paper's measure) and its mean/variance over epochs 10..500 (Table 2),
 training time for all primitives, k-fold held-out RMSE of the VAE and every baseline beside the
 nearest-demonstration reference, GRU and HMM next-primitive accuracy on held-out demos, and the VAE
-samples' spread in and out of sample beside the demos' own (:func:`heldout_spread`). A second
-experiment runs the sequencers on simulated multi-tile tasks (1-3 cells).
+samples' spread in and out of sample beside the demos' own (:func:`heldout_spread`). Every model is
+also scored on its own samples with no strategy given (``hil/train/scores.py``: NLL, minADE@6,
+minFDE@6, the most likely strategy's RMSE, 90 % interval coverage), here on every fold
+(``train.sampled_folds`` = ``train.folds``; the pipeline scores the first fold of each primitive). A
+second experiment runs the sequencers on simulated multi-tile tasks (1-3 cells).
 
-Run: ``.venv/bin/python bench/train.py [--datasets DIR] [--folds K]``; prints a table and writes
-``bench/results/train.json``.
+Run: ``.venv/bin/python bench/train.py [--datasets DIR] [--folds K] [--sampled-folds K]``; prints a
+table and writes ``bench/results/train.json``.
 """
 
 from __future__ import annotations
@@ -211,6 +214,9 @@ def main() -> None:
         "--datasets", type=Path, default=None, help="existing datasets dir (default: build D1-D3 here)"
     )
     ap.add_argument("--folds", type=int, default=None, help="override train.folds")
+    ap.add_argument(
+        "--sampled-folds", type=int, default=None, help="folds scored on samples (default: every fold)"
+    )
     args = ap.parse_args()
 
     import torch
@@ -222,6 +228,9 @@ def main() -> None:
 
     params = load_params(HERE.parent / "params.yaml", [f"train.folds={args.folds}"] if args.folds else None)
     tp = params.train
+    tp = tp.model_copy(
+        update={"sampled_folds": args.sampled_folds if args.sampled_folds is not None else tp.folds}
+    )
     with tempfile.TemporaryDirectory(prefix="hil-bench-train-") as tmp:
         t0 = time.perf_counter()
         ddir = args.datasets or build_datasets(Path(tmp))
@@ -248,6 +257,7 @@ def main() -> None:
                 },
                 "nearest_demo_rmse_m": m["reactive"]["nearest_demo_rmse_m"],
                 "vae_minus_m": paired(curves["heldout"].per_demo_m),
+                "sampled": m["sampled"],
                 "gru_accuracy": m["sequential"]["accuracy"],
                 "hmm_accuracy": m["sequential"]["hmm_accuracy"],
                 "sequencer_pool_demos": m["sequential"]["pool_demos"],
@@ -298,6 +308,26 @@ def main() -> None:
             + "".join(f"{r['heldout_rmse_m'][k] * mm:>9.1f}" for k in kinds)
             + f"{r['nearest_demo_rmse_m'] * mm:>9.1f}{r['gru_accuracy']:>9.3f}{r['hmm_accuracy']:>9.3f}"
         )
+    print(
+        f"\nHeld-out on each model's own samples, no strategy given ({tp.sampled_folds} of {tp.folds} folds "
+        "per primitive): NLL (nats per position) / minADE@6 / minFDE@6 / most likely strategy's RMSE (mm) / "
+        "90% interval coverage"
+    )
+    print(
+        f"{'dataset':8}{'model':>7}{'segments':>9}{'NLL':>9}{'minADE6':>9}{'minFDE6':>9}{'mode':>8}{'cov90':>7}"
+    )
+    for n, r in per.items():
+        for k, v in r["sampled"].items():
+            print(
+                f"{n:8}{k:>7}{v['segments']:>9}{v['nll']:>9.1f}{v['min_ade_m'] * mm:>9.1f}{v['min_fde_m'] * mm:>9.1f}"
+                f"{v['mode_rmse_m'] * mm:>8.1f}{v['coverage90']:>7.2f}"
+            )
+    print("\nThe skill's 90% interval coverage per primitive (target 0.85-0.95)")
+    prims90 = sorted({p for r in per.values() for p in r["sampled"].get("vae", {}).get("per_primitive", {})})
+    print(f"{'primitive':10}" + "".join(f"{n:>8}" for n in per))
+    for p in prims90:
+        cells = [r["sampled"].get("vae", {}).get("per_primitive", {}).get(p) for r in per.values()]
+        print(f"{p:10}" + "".join(f"{'-':>8}" if c is None else f"{c['coverage90']:>8.2f}" for c in cells))
     print(
         f"\nSequencers learn from the dataset's training demos and those of train.sequencer_pool={tp.sequencer_pool} "
         "(the fold's held-out demos left out everywhere). GRU from the dataset's own training demos alone: "

@@ -214,6 +214,9 @@ class TrainParams(_Section):
     beta: float = Field(1e-3, ge=0)
     batch_size: int = Field(64, ge=1)
     folds: int = Field(5, ge=2)
+    sampled_folds: int = Field(
+        1, ge=0
+    )  # folds per primitive scored on the model's samples (hil/train/scores.py)
     seed: int = 0
     gru_hidden: int = Field(32, ge=1)
     gru_epochs: int = Field(1000, ge=1)

@@ -40,15 +40,20 @@ def calibration_headline(results: Mapping[str, Mapping[str, Any]]) -> dict[str, 
 
 
 def train_headline(metrics: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, float]]:
-    """Per dataset (entries of ``train.json``): held-out and training error (mm), GRU accuracy."""
+    """Per dataset (entries of ``train.json``): held-out and training error (mm), GRU accuracy, and
+    the skill's sampled held-out scores without the strategy (minADE@6 in mm, NLL, 90 % coverage)."""
     out = {}
     for name, m in sorted(metrics.items()):
         reactive, sequential = m.get("reactive", {}), m.get("sequential", {})
+        sampled = (m.get("sampled") or {}).get("vae", {})
         out[name] = _numbers(
             {
                 "heldout_error_mm": _mm(reactive.get("heldout_rmse_m")),
                 "train_error_mm": _mm(reactive.get("train_rmse_m")),
                 "sequencer_accuracy": sequential.get("accuracy"),
+                "heldout_min_ade6_mm": _mm(sampled.get("min_ade_m")),
+                "heldout_nll": sampled.get("nll"),
+                "heldout_coverage90": sampled.get("coverage90"),
             }
         )
     return out

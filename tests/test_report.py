@@ -85,3 +85,29 @@ def test_a_failed_trial_is_in_the_report_with_its_reason_and_key_frame(tmp_path:
 
     pixels = mpimg.imread(img)[..., :3].reshape(-1, 3)
     assert len(np.unique(np.round(pixels, 2), axis=0)) > 20
+
+
+def test_the_learning_section_shows_the_sampled_scores_of_every_model(tmp_path: Path) -> None:
+    from hil.report.page import _comparison
+
+    entry = {
+        "reactive": {"heldout_rmse_m": 0.07},
+        "baselines": {"ppca": {"heldout_rmse_m": 0.08}},
+        "sequential": {},
+        "sampled": {
+            kind: {
+                "nll": nll,
+                "min_ade_m": 0.035,
+                "min_fde_m": 0.05,
+                "mode_rmse_m": 0.11,
+                "coverage90": 0.63,
+                "segments": 45,
+                "per_primitive": {},
+            }
+            for kind, nll in (("vae", 157.9), ("ppca", 1862.6))
+        },
+    }
+    page = "".join(_comparison({"D1": entry}))
+    assert "no strategy given" in page
+    for cell in ("157.9", "1862.6", "35.0", "50.0", "110.0", "63"):
+        assert f"<td>{cell}" in page, cell

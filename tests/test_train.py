@@ -376,6 +376,12 @@ def test_train_one_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_p
     assert r["per_primitive"]["transport"]["demo_spread_m"] > 0
     assert set(m["baselines"]) == {"mean", "ppca", "gmr"}
     assert all(v["heldout_rmse_m"] > 0 for v in m["baselines"].values())
+    # Every model is also scored on its own samples, no strategy given, over the same segments.
+    assert set(m["sampled"]) == {"vae", "mean", "ppca", "gmr"}
+    assert len({v["segments"] for v in m["sampled"].values()}) == 1
+    for v in m["sampled"].values():
+        assert np.isfinite(v["nll"]) and min(v["min_ade_m"], v["min_fde_m"], v["mode_rmse_m"]) > 0
+        assert 0.0 <= v["coverage90"] <= 1.0 and set(v["per_primitive"]) <= set(r["per_primitive"])
     assert 0.0 <= m["sequential"]["hmm_accuracy"] <= 1.0 and 0.0 <= m["sequential"]["accuracy"] <= 1.0
     assert s["heldout_rmse_m"] == r["heldout_rmse_m"]
     # The conditional mean predicts a held-out demo better than replaying the closest recording.

@@ -30,6 +30,8 @@ from hil.report.tables import (
     html_table,
     primitive_header,
     primitive_rows,
+    sampled_header,
+    sampled_rows,
     table2_header,
     table2_rows,
     table3_header,
@@ -93,11 +95,30 @@ def _table2(train: dict[str, Any]) -> list[str]:
 
 
 def _comparison(train: dict[str, Any]) -> list[str]:
-    """The VAE beside the baselines (held-out RMSE), and the sequencers' accuracies."""
-    return [
+    """The VAE beside the baselines (held-out RMSE given the strategy, and scored on their own
+    samples without it), and the sequencers' accuracies."""
+    parts = [
         "<h3>Model comparison (held-out position RMSE, mm) and sequencing accuracy</h3>",
         html_table(comparison_header(train), comparison_rows(train)),
+        _note(
+            "Held-out RMSE here is of each model's mean for the held-out demonstration's own "
+            "strategy: the model is told which way the worker went."
+        ),
     ]
+    rows = sampled_rows(train)
+    if rows:
+        parts += [
+            "<h3>Held-out on the models' own samples, no strategy given</h3>",
+            html_table(sampled_header(), rows),
+            _note(
+                "Each model mixes the strategies it was trained on, weighted by how often they were "
+                "demonstrated. NLL: per step, a Gaussian per strategy from its samples (+1 mm); minADE/minFDE: "
+                "best of 6 samples; coverage: share of held-out coordinates inside the central 90% "
+                "interval of the samples (calibrated: about 90%). Scored on the first "
+                "train.sampled_folds folds of each primitive (bench/train.py: every fold)."
+            ),
+        ]
+    return parts
 
 
 def _per_primitive(train: dict[str, Any]) -> list[str]:

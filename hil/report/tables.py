@@ -150,6 +150,40 @@ def comparison_rows(train: dict[str, Any]) -> list[list[Any]]:
     return rows
 
 
+def sampled_header() -> list[str]:
+    """Columns of :func:`sampled_rows`."""
+    return [
+        "dataset",
+        "model",
+        "held-out segments",
+        "NLL (nats/position)",
+        "minADE@6 (mm)",
+        "minFDE@6 (mm)",
+        "most likely strategy RMSE (mm)",
+        "90% interval coverage",
+    ]
+
+
+def sampled_rows(train: dict[str, Any]) -> list[list[Any]]:
+    """Per dataset and model kind: the held-out scores on its own samples, no strategy given."""
+    rows = []
+    for name in sorted(train):
+        for kind, v in (train[name].get("sampled") or {}).items():
+            rows.append(
+                [
+                    name,
+                    kind,
+                    v.get("segments", "-"),
+                    "-" if v.get("nll") is None else f"{v['nll']:.1f}",
+                    fmt_mm(v.get("min_ade_m"), 1),
+                    fmt_mm(v.get("min_fde_m"), 1),
+                    fmt_mm(v.get("mode_rmse_m"), 1),
+                    fmt_pct(v.get("coverage90")),
+                ]
+            )
+    return rows
+
+
 def primitive_header() -> list[str]:
     return [
         "dataset",

@@ -34,7 +34,8 @@ class ReactiveModel(Protocol):
     """A generative model of one primitive's trajectories (the VAE and the baselines).
 
     ``generate`` gives the prior mean ``(n_steps, dim)`` (``(m, n_steps, dim)`` for a context batch
-    ``(m, n_ctx)``); ``sample`` ``n`` seeded draws ``(n, n_steps, dim)`` (``(m, n, ...)``);
+    ``(m, n_ctx)``); ``sample`` ``n`` seeded draws ``(n, n_steps, dim)`` (``(m, n, ...)``), with
+    ``predictive`` as a new demonstration may vary (the held-out scores, :mod:`hil.train.scores`);
     ``reconstruct`` the model's best reproduction of given demos ``(n, n_steps, dim)``.
     """
 
@@ -61,7 +62,9 @@ class ReactiveModel(Protocol):
 
     def generate(self, context: ArrayLike | None = None) -> Array: ...
 
-    def sample(self, context: ArrayLike | None = None, n: int = 16, seed: int | None = 0) -> Array: ...
+    def sample(
+        self, context: ArrayLike | None = None, n: int = 16, seed: int | None = 0, predictive: bool = False
+    ) -> Array: ...
 
     def reconstruct(self, trajs: ArrayLike, context: ArrayLike | None = None) -> Array: ...
 

@@ -88,8 +88,12 @@ class _CodecModel(Stored):
         out = self._out(self._mean_y(c), rows)
         return out if batched else out[0]
 
-    def sample(self, context: ArrayLike | None = None, n: int = 16, seed: int | None = 0) -> Array:
-        """``n`` draws ``(n, n_steps, dim)`` (``(m, n, n_steps, dim)`` for context ``(m, n_ctx)``)."""
+    def sample(
+        self, context: ArrayLike | None = None, n: int = 16, seed: int | None = 0, predictive: bool = False
+    ) -> Array:
+        """``n`` draws ``(n, n_steps, dim)`` (``(m, n, n_steps, dim)`` for context ``(m, n_ctx)``).
+        ``predictive`` is accepted for the model contract: these draws are already what the model
+        predicts for a new demonstration (it keeps no separate trend error)."""
         rng = np.random.default_rng(seed)
         rows, batched = context_batch(context)
         m = 1 if rows is None else rows.shape[0]

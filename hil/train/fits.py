@@ -54,15 +54,14 @@ def fit_model(
     ``train.seed``; ``extra``: data-dependent fit arguments (``val``, ``eval_epochs``)."""
     from hil.skills.base import model_class
 
-    # Context columns after the tile side and start pose are the strategy one-hot: group indicators.
-    free = tuple(range(1 + len(START_COLS), data.context.shape[1]))
+    # The strategy one-hot columns of the context are group indicators.
     return model_class(kind).fit(
         data.trajs[idx],
         data.context[idx],
         config if config is not None else tp.reactive(kind),
         codec=POSE_CODEC,
         seed=tp.seed,
-        free_cols=free,
+        free_cols=strategy_cols(data),
         **extra,
     )
 
@@ -150,7 +149,9 @@ class FinalFit:
 @dataclass(frozen=True)
 class HeldoutFit:
     """One (fold, primitive): every model kind fitted without the fold's demos, predicting them;
-    ``val``: the VAE records its per-epoch validation loss on them (one fold per primitive)."""
+    ``val``: the VAE records its per-epoch validation loss on them (one fold per primitive);
+    ``scored``: every kind is also scored on its samples, no strategy given (:mod:`hil.train.scores`;
+    the first ``train.sampled_folds`` folds of each primitive)."""
 
     fold: int
     data: PrimitiveData
@@ -159,6 +160,7 @@ class HeldoutFit:
     tp: TrainParams
     val: bool
     live: LiveRun | None = None  # where the fit that records the validation loss logs it
+    scored: bool = False
 
     @property
     def name(self) -> str:
@@ -219,6 +221,9 @@ class HeldoutOutput:
     primitive: str
     preds: dict[str, Array]
     val_loss: list[float] | None
+    scores: dict[str, tuple[float, ...]] = dataclasses.field(
+        default_factory=dict
+    )  # kind -> ScoreSums.as_tuple()
 
 
 @dataclass(frozen=True)
@@ -248,8 +253,10 @@ def run_job(job: Job) -> Output:
         if isinstance(job, FinalFit):
             return _final_fit(job)
         if isinstance(job, HeldoutFit):
-            preds, curve = _heldout_fit(job.data, job.held, job.kinds, job.tp, job.val, job.live)
-            return HeldoutOutput(job.fold, job.data.name, preds, curve)
+            preds, curve, scores = _heldout_fit(
+                job.data, job.held, job.kinds, job.tp, job.val, job.live, job.scored
+            )
+            return HeldoutOutput(job.fold, job.data.name, preds, curve, scores)
         if isinstance(job, SequencerFit):
             arrays, config = fit_sequencer("gru", job.pool.sequences, job.pool.features, job.tp).state()
             return SequencerOutput(arrays, config)
@@ -298,25 +305,32 @@ def _heldout_fit(
     tp: TrainParams,
     val: bool,
     live: LiveRun | None = None,
-) -> tuple[dict[str, Array], list[float] | None]:
+    scored: bool = False,
+) -> tuple[dict[str, Array], list[float] | None, dict[str, tuple[float, ...]]]:
     """One (fold, primitive) of :func:`heldout_reactive`: the held-out segments as predicted by the
     nearest training demo and by each model kind trained on the rest; with ``val``, also the VAE's
-    per-epoch validation loss (it does not change the fit: no gradient, no random draw)."""
+    per-epoch validation loss (it does not change the fit: no gradient, no random draw); with
+    ``scored``, every kind's sampled scores without the strategy (:func:`hil.train.scores.score`)."""
+    from hil.train.scores import score, strategy_modes
+
     test = np.isin(data.demo_ids, held)
     train = ~test
     xt, ct = data.trajs[test], data.context[test]
     d = np.sqrt(np.mean(np.sum((xt[:, None, :, :3] - data.trajs[train][None, :, :, :3]) ** 2, -1), -1))
     preds = {"nearest_demo": data.trajs[train][np.argmin(d, axis=1)]}
     curve = None
+    scores: dict[str, tuple[float, ...]] = {}
+    modes = strategy_modes(ct, data.context[train], strategy_cols(data)) if scored else None
     for kind in kinds:
         extra: dict[str, Any] = {"val": (xt, ct)} if kind == "vae" and val else {}
         hook = live.logger() if live is not None and extra else None
         extra.update(_hooked(hook))
         config = None
-        if kind == "vae" and not val:
+        if kind == "vae" and not (val or scored):
             # The VAE's prediction is its prior mean, which its centred decoder maps exactly to the
-            # closed-form context trend whatever the network weights: only the fold that records
-            # the validation curve trains the network (the others would give the same numbers).
+            # closed-form context trend whatever the network weights: only the folds that record
+            # the validation curve or score samples train the network (the others would give the
+            # same numbers).
             config = tp.vae().model_copy(update={"epochs": 0})
         model = fit_model(kind, data, np.flatnonzero(train), tp, config, **extra)
         preds[kind] = model.generate(ct)
@@ -324,7 +338,14 @@ def _heldout_fit(
             hook.flush()
         if kind == "vae" and val:
             curve = list(model.history.get("val_loss", []))
-    return preds, curve
+        if modes is not None:
+            scores[kind] = score(model, xt, modes, seed=tp.seed).as_tuple()
+    return preds, curve, scores
+
+
+def strategy_cols(data: PrimitiveData) -> tuple[int, ...]:
+    """The context columns after the tile side and start pose: the strategy one-hot."""
+    return tuple(range(1 + len(START_COLS), data.context.shape[1]))
 
 
 def plan_jobs(
@@ -337,7 +358,8 @@ def plan_jobs(
 ) -> list[Job]:
     """Every fit of one dataset, in the order their outputs are combined: the final sequencer, its
     held-out accuracies, the final model per primitive, then the held-out fits fold by fold (the
-    validation curve is kept for each primitive's first fold only, so only that fit records it).
+    validation curve is kept for each primitive's first fold only, so only that fit records it; the
+    first ``train.sampled_folds`` folds of each primitive are scored on samples too).
 
     ``live(primitive)``: the run a primitive's fits log to while they train (the final fit its
     training loss and RMSE, the first fold its validation loss); logging changes no result."""
@@ -350,15 +372,16 @@ def plan_jobs(
 
     jobs: list[Job] = [SequencerFit(pool, tp), SequencerHeldout(ds, pool, tp)]
     jobs += [FinalFit(data, tp, grid, logged(n, FINAL_METRICS)) for n, data in ds.primitives.items()]
-    curved: set[str] = set()
+    done: dict[str, int] = {}  # held-out fits planned per primitive so far
     for fi, held in enumerate(demo_folds(ds.demo_ids, tp.folds, tp.seed)):
         for name, data in ds.primitives.items():
             if fold_mask(data, held) is None:
                 continue
-            first = name not in curved
-            run = logged(name, VAL_METRICS) if first else None
-            jobs.append(HeldoutFit(fi, data, tuple(held), tuple(kinds), tp, first, run))
-            curved.add(name)
+            rank = done.get(name, 0)
+            run = logged(name, VAL_METRICS) if rank == 0 else None
+            scored = rank < tp.sampled_folds
+            jobs.append(HeldoutFit(fi, data, tuple(held), tuple(kinds), tp, rank == 0, run, scored))
+            done[name] = rank + 1
     return jobs
 
 

@@ -65,6 +65,21 @@ class SequentialMetrics:
 
 
 @dataclass(frozen=True)
+class SampledScores:
+    """Held-out scores of one model kind from its own samples, no strategy given
+    (:mod:`hil.train.scores`): pooled over the scored folds' held-out segments, and per primitive
+    (the same :data:`hil.train.scores.METRICS`)."""
+
+    nll: float  # nats per held-out position
+    min_ade_m: float  # best of K = 6
+    min_fde_m: float
+    mode_rmse_m: float  # the most likely strategy's mean
+    coverage90: float  # share of held-out coordinates inside the central 90 % interval
+    segments: int
+    per_primitive: dict[str, dict[str, float]]
+
+
+@dataclass(frozen=True)
 class TrainMetrics:
     """Everything measured for one dataset (the entry of ``data/metrics/train.json``)."""
 
@@ -74,8 +89,9 @@ class TrainMetrics:
     model_code_hash: str
     reactive: ReactiveMetrics
     sequential: SequentialMetrics
-    baselines: dict[str, float]  # model kind -> held-out RMSE (m)
+    baselines: dict[str, float]  # model kind -> held-out RMSE (m), given the strategy (an oracle)
     folds: int
+    sampled: dict[str, SampledScores] = field(default_factory=dict)  # model kind -> scores, no strategy given
 
     def to_json(self, run_facts: bool = True) -> dict[str, Any]:
         """The JSON entry; without ``run_facts`` (the policy's own copy), no timings."""
@@ -98,6 +114,7 @@ class TrainMetrics:
             sequential=SequentialMetrics(**d["sequential"]),
             baselines={k: float(v["heldout_rmse_m"]) for k, v in d["baselines"].items()},
             folds=int(d["folds"]),
+            sampled={k: SampledScores(**v) for k, v in d.get("sampled", {}).items()},
         )
 
 
@@ -115,13 +132,15 @@ class PrimitiveCurves:
 @dataclass(frozen=True)
 class HeldoutErrors:
     """k-fold held-out RMSE (m) per model kind (and ``nearest_demo``): pooled, per primitive, and
-    per held-out demo over all its primitives (for paired comparisons of the models)."""
+    per held-out demo over all its primitives (for paired comparisons of the models); and the
+    sampled scores of the scored folds, no strategy given."""
 
     folds: int
     rmse_m: dict[str, float]
     per_primitive_m: dict[str, dict[str, float]]
     per_demo_m: dict[str, dict[str, float]]
     val_loss: dict[str, list[float]]
+    sampled: dict[str, SampledScores] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -41,10 +41,12 @@ from hil.train.results import (
     PrimitiveCurves,
     PrimitiveMetrics,
     ReactiveMetrics,
+    SampledScores,
     SequentialMetrics,
     TrainMetrics,
     TrainResult,
 )
+from hil.train.scores import ScoreSums
 
 if TYPE_CHECKING:
     from hil.tracking import LiveRun
@@ -136,6 +138,7 @@ def combine_heldout(
     err = {k: SqErr() for k in [*kinds, "nearest_demo"]}
     by_demo = {k: SqErr() for k in [*kinds, "nearest_demo"]}  # the same errors, per held-out demo
     val_curves: dict[str, list[float]] = {}
+    sampled: dict[str, dict[str, ScoreSums]] = {}  # kind -> primitive -> sums
     for job, out in held:
         assert isinstance(job, HeldoutFit)
         data = ds.primitives[out.primitive]
@@ -148,6 +151,8 @@ def combine_heldout(
                 by_demo[k].add(demo, out.preds[k][of], xt[of])
         if out.val_loss is not None:
             val_curves[out.primitive] = out.val_loss
+        for k, sums in out.scores.items():
+            sampled.setdefault(k, {}).setdefault(out.primitive, ScoreSums()).add(ScoreSums.of(sums))
     names = [n for n in ds.primitives if n in err["nearest_demo"].n]
     if not names:
         raise ValueError(f"{ds.name}: no primitive had both training and held-out segments")
@@ -157,7 +162,16 @@ def combine_heldout(
         per_primitive_m={k: {n: e.rmse(n) for n in names} for k, e in err.items()},
         per_demo_m={k: {d: e.rmse(d) for d in sorted(e.n)} for k, e in by_demo.items()},
         val_loss=val_curves,
+        sampled={k: _sampled(by_prim, names) for k, by_prim in sampled.items()},
     )
+
+
+def _sampled(by_prim: dict[str, ScoreSums], names: Sequence[str]) -> SampledScores:
+    total = ScoreSums()
+    for s in by_prim.values():
+        total.add(s)
+    per = {n: by_prim[n].means() for n in names if n in by_prim}
+    return SampledScores(**total.means(), segments=total.segments, per_primitive=per)
 
 
 def build_policy(
@@ -242,6 +256,7 @@ def assemble_metrics(
         sequential=sequential,
         baselines={k: ho.rmse_m[k] for k in kinds if k != "vae"},
         folds=ho.folds,
+        sampled=ho.sampled,
     )
 
 
