@@ -127,7 +127,7 @@ def main() -> None:
         f"pybullet median calls per solve: {pb['median_calls']:.0f}; median time ratio pybullet/ours: {ratio:.2f}x"
     )
     print(
-        f"target: >= 99.9 % success and median <= 0.2 ms -> {'met' if ours['success_rate'] >= 0.999 and ours['median_ms'] <= 0.2 else 'NOT met'}"
+        f"target: 100 % success and median <= 0.15 ms -> {'met' if ours['success_rate'] == 1.0 and ours['median_ms'] <= 0.15 else 'NOT met'}"
     )
     out = ROOT / "bench" / "results" / "ik.json"
     out.parent.mkdir(parents=True, exist_ok=True)

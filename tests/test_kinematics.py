@@ -42,6 +42,27 @@ def test_fk_ik_round_trip_from_nominal_seed(kin: Kinematics) -> None:
         assert np.abs(T2[:3, :3] - T[:3, :3]).max() <= 1e-5
 
 
+# Ceiling poses (tool0, no TCP offset) from which the solve from the nominal seed turns the base
+# joint the long way round into its -185 deg limit (4 of the 10 such poses among bench/ik.py's 10,000).
+BASE_LIMIT_TRAPS_DEG = [
+    [-70.72, -59.14, -118.17, -19.7, 66.85, -80.05],
+    [-32.09, -58.18, -105.1, 22.56, 78.78, -112.26],
+    [-36.56, -55.2, -119.54, -32.32, 76.25, -94.36],
+    [-79.7, -59.42, -123.35, 14.38, 65.5, -29.3],
+]
+
+
+def test_ik_restarts_reach_poses_where_the_base_joint_runs_into_its_limit() -> None:
+    kin = Kinematics.from_params(RobotParams(tcp_offset_m=0.0))
+    for q_true in np.radians(BASE_LIMIT_TRAPS_DEG):
+        T = kin.fk(q_true)
+        near = kin.ik(T, kin.seed, wide=False)  # restarts about the seed only
+        assert not near.success and near.q[0] <= kin.lower[0] + 1e-6
+        r = kin.ik(T, kin.seed)
+        assert r.success and kin.within_limits(r.q)
+        assert np.linalg.norm(kin.fk(r.q)[:3, 3] - T[:3, 3]) <= 1e-5
+
+
 def test_tcp_offset_is_along_tool_z(kin: Kinematics) -> None:
     q = kin.seed
     T_tool = kin.fk(q, "tool0")

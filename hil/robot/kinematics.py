@@ -137,6 +137,7 @@ class Kinematics:
         from scipy.linalg import lapack
 
         self._dgesv = lapack.dgesv
+        self._azimuth: tuple[float, float] | None = None  # (sign, offset) of the base joint's azimuth
 
     @classmethod
     def from_params(cls, robot: RobotParams) -> Kinematics:
@@ -182,12 +183,18 @@ class Kinematics:
         damping: float = 1e-8,
         respect_limits: bool = True,
         rng: np.random.Generator | None = None,
+        wide: bool = True,
     ) -> IKResult:
         """Joints that put the TCP at ``T_world_tcp`` (``(4, 4)`` or a ``(7,)`` pose), world frame.
 
         Converged means position error <= ``tol`` m and rotation error <= ``tol`` rad. Starts from
         ``q_seed`` (default: the nominal seed); when stuck, restarts from the seed perturbed by
         N(0, 0.3 rad) using ``rng`` (default: a fixed-seed generator, so results are reproducible).
+        With ``restarts`` and ``wide``, when those fail too, it starts once more from the seed with the base joint
+        turned to face the target (:meth:`_aimed_seeds`: a solve whose base joint ran into its limit
+        on the way round then gets there from the right side), then from ``restarts`` seeds drawn
+        uniformly within the limits (fixed-seed, as TRAC-IK restarts): any branch that reaches the
+        pose is better than none, and a path planner sees a branch change as a jump.
         """
         T = np.asarray(T_world_tcp, dtype=float)
         if T.shape == (7,):
@@ -209,7 +216,52 @@ class Kinematics:
             if best is None or res.residual < best.residual:
                 best = res
         assert best is not None
+        if not (restarts and wide):
+            return best
+        # Then the seed turned to face the target, then seeds drawn across the joint ranges.
+        across = np.random.default_rng([restarts, 1])
+        starts = [
+            *self._aimed_seeds(target, q0),
+            *(across.uniform(self.lower, self.upper) for _ in range(restarts)),
+        ]
+        for attempt, start in enumerate(starts, restarts + 1):
+            res = self._dls(target, start, tol, max_iter, damping, respect_limits, attempt)
+            if res.success:
+                return res
+            if res.residual < best.residual:
+                best = res
         return best
+
+    def _aimed_seeds(self, target: Any, q0: Array) -> list[Array]:
+        """``q0`` with the base joint turned so the TCP faces the target's azimuth about the base
+        axis, once per turn of the joint's range that holds that angle (nearest ``q0`` first)."""
+        if self._azimuth is None:
+            here = self.fk_base(self.seed)
+            turned = self.seed.copy()
+            turned[0] += 0.1
+            there = self.fk_base(turned)
+            az = math.atan2(here[1], here[0])
+            sign = 1.0 if _wrap(math.atan2(there[1], there[0]) - az) > 0 else -1.0
+            self._azimuth = (sign, az - sign * float(self.seed[0]))
+        sign, offset = self._azimuth
+        p = np.asarray(target.translation, dtype=float)
+        aim = _wrap(sign * (math.atan2(p[1], p[0]) - offset))
+        turns = [aim + k * 2 * math.pi for k in (-1, 0, 1)]
+        angles = [a for a in turns if self.lower[0] <= a <= self.upper[0]]
+        out = []
+        for a in sorted(angles, key=lambda a: abs(a - float(q0[0]))):
+            q = np.asarray(q0, dtype=float).copy()
+            q[0] = a
+            out.append(q)
+        return out
+
+    def fk_base(self, q: Array) -> Array:
+        """TCP position ``(3,)`` in the arm's base frame at joints ``q``."""
+        pin = self._pin
+        pin.forwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
+        return np.asarray(
+            pin.updateFramePlacement(self.model, self.data, self.tcp_id).translation, dtype=float
+        )
 
     def ik_global(
         self,
@@ -397,8 +449,10 @@ class Kinematics:
             r = self.ik_global(T, tol=tol, rng=rng)
         else:
             r = self.ik(T, prev, tol=tol, restarts=4 if first else 0, respect_limits=respect_limits, rng=rng)
-        if not r.success and not first:
-            r = self.ik(T, prev, tol=tol, max_iter=200, restarts=2, respect_limits=respect_limits, rng=rng)
+        if not r.success and not first:  # near the previous joints only: another branch would jump
+            r = self.ik(
+                T, prev, tol=tol, max_iter=200, restarts=2, respect_limits=respect_limits, rng=rng, wide=False
+            )
         return r
 
     def _path_flags(self, q: Array) -> tuple[list[int], list[int]]:
@@ -431,6 +485,11 @@ class Kinematics:
         stretched = need > dt
         dt_new = np.maximum(dt, need)
         return np.concatenate([[t[0]], t[0] + np.cumsum(dt_new)]), int(stretched.sum())
+
+
+def _wrap(a: float) -> float:
+    """Angle ``a`` wrapped to (-pi, pi]."""
+    return math.atan2(math.sin(a), math.cos(a))
 
 
 def joint_jerk(q: Array, t: Array, rate_hz: float = 100.0) -> dict[str, float]:
