@@ -409,6 +409,7 @@ stages:
     - hil/robot/__init__.py
     - hil/robot/clearance.py
     - hil/robot/execute.py
+    - hil/robot/forecast.py
     - hil/robot/kinematics.py
     - hil/robot/object_path.py
     - hil/robot/planning.py
@@ -463,6 +464,7 @@ stages:
     - execute.clearance_m
     - execute.final_approach_m
     - execute.draws
+    - execute.forecast_samples
     - execute.robot.urdf
     - execute.robot.base
     - execute.robot.base_yaw_deg

@@ -109,6 +109,7 @@ execute:
   clearance_m: 0.003        # the tile's path is pushed this far clear of the T-bars in tilt/insert/level (0 = off)
   final_approach_m: 0.05    # the last this far of the descent onto the flanges is vertical, at the path's own end pose (0 = off)
   draws: 8                  # latent samples per policy trial: one the arm cannot plan, or whose tile still touches the grid, is replaced before anything moves (1 = never)
+  forecast_samples: 8       # policy samples put through the robot's checks before a task's trials: its predicted P(success) (0 = reach check only)
   robot:
     urdf: null             # null = the shipped KUKA KR120 R2500 PRO
     base: [3.6, -0.6, 0.0]  # 1.8-1.9 m from the cells: elbow low and forearm clear of the grid; at (3.2, 0.7) the wrist/forearm hit it
@@ -123,6 +124,10 @@ execute:
     ik_tolerance_m: 1.0e-5
     velocity_scale: 0.9    # share of the URDF joint velocity limits used by the time parameterisation
     joint_force_nm: 20000.0
+
+task:                      # what `hil task` asks of the learned skill before it moves
+  min_success_probability: 0.8  # below this predicted P(success) it abstains and requests demonstrations
+  abstain_request: 5            # demonstrations it then requests
 
 runtime:                   # where the independent work of the stages runs (results do not depend on it)
   task_runner: local       # local: `workers` processes here | dask: a Dask cluster (runtime.dask_address)

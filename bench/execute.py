@@ -21,6 +21,13 @@ from hil import paths  # noqa: E402
 from hil.config import load_params  # noqa: E402
 
 
+def _predicted(r: dict) -> str:
+    """The cell's forecast made before its trials: P(success) (P(first sample accepted))."""
+    if r.get("predicted_success") is None:
+        return "-"
+    return f"{100 * r['predicted_success']:.0f}% ({100 * r['predicted_first_sample']:.0f}%)"
+
+
 def main() -> None:
     trials = int(sys.argv[1]) if len(sys.argv) > 1 else 50
     params = load_params(ROOT / "params.yaml", [f"execute.trials={trials}"])
@@ -45,7 +52,7 @@ def main() -> None:
     )
     print(
         f"{'dataset':<8}{'location':<10}{'source':<8}{'success':>9}{'first sample':>13}{'ci95':>16}{'paper':>8}"
-        "  failures (non-zero)  median err mm  redrawn"
+        "  failures (non-zero)  median err mm  redrawn  predicted (first)"
     )
     for name, locs in table.items():
         for loc, r in locs.items():
@@ -57,7 +64,7 @@ def main() -> None:
             first_s = "-" if first is None else f"{100 * first:.0f}%"
             print(
                 f"{name:<8}{loc:<10}{r['source']:<8}{100 * r['success_rate']:>8.0f}%{first_s:>13}{ci:>16}{paper:>8}  {fails:<20} "
-                f"{'-' if med is None else f'{1000 * med:.2f}':>13}  {r.get('redrawn', '-')}"
+                f"{'-' if med is None else f'{1000 * med:.2f}':>13}  {r.get('redrawn', '-'):>7}  {_predicted(r)}"
             )
     print(
         f"wall time per trial (incl. process start-up, {params.runtime.workers} workers): {per_trial:.2f} s"

@@ -46,6 +46,26 @@ def trials_task(job: TrialChunk) -> list[Any]:
     return records
 
 
+@task(cache_policy=NONE)
+def checks_task(job: list[Any]) -> list[bool]:
+    """A chunk of the forecast's checks (:func:`hil.robot.trials.first_draw_accepted`)."""
+    from hil.robot.trials import first_draw_accepted
+
+    return [first_draw_accepted(spec) for spec in job]
+
+
+def _checker(runner: Any, runtime: RuntimeParams) -> Any:
+    """Run the forecast's checks as chunked tasks on ``runner``; the results in spec order."""
+    from hil.robot.trials import trial_chunks
+
+    def check(specs: Any) -> list[bool]:
+        chunks = trial_chunks(specs, runtime.workers)
+        names = [f"checks-{i}" for i in range(len(chunks))]
+        return [ok for part in iter_tasks(runner, checks_task, chunks, names) for ok in part]
+
+    return check
+
+
 def _runner(runner: Any, runtime: RuntimeParams, live: LiveRun | None = None) -> Any:
     """Run trial specs as chunked tasks on ``runner``; returns the records in spec order. ``live``:
     the run each trial's outcome is logged to as it finishes (from the process that ran it)."""
@@ -104,7 +124,8 @@ def execute_flow(
                     make = make_for(t)
                     source = {"kind": "policy", "model": str(models_dir / name), "strategy": make.strategy}
                     cell_dir = out_dir / name / where
-                    summary = execute_run(ep, tp, t, make, cell_dir, source=source, run=run)
+                    check = _checker(runner, params.runtime)
+                    summary = execute_run(ep, tp, t, make, cell_dir, source=source, run=run, check=check)
                     write_rollout(make.policy, t, int(make.strategy["strategy"]), cell_dir)
                     table[name][where] = table3_cell(name, where, summary, source)
                     log.info(
@@ -128,9 +149,11 @@ def execute_task_flow(
     render: bool = False,
     params: Params | None = None,
     overrides: list[str] | None = None,
+    min_success: float | None = None,
 ) -> dict[str, Any]:
     """One task's trials from the policy in ``model``, or from a demonstration replay when ``replay``
-    (a bag, ``sim`` or ``sim:SEED``) is given instead; writes ``<out>/execution.json``."""
+    (a bag, ``sim`` or ``sim:SEED``) is given instead; writes ``<out>/execution.json``. With
+    ``min_success``, no trial runs when the forecast's P(success) is below it (``abstained``)."""
     from hil.robot.execute import execute_run, write_rollout
     from hil.robot.sources import replay_source
     from hil.task import Task
@@ -148,8 +171,9 @@ def execute_task_flow(
         else:
             make, source = replay_source(ep, t, replay), {"kind": "replay", "demo": replay}  # type: ignore[arg-type]
         summary = execute_run(
-            ep, tp, t, make, Path(out), trials=trials, seed=seed, render=render, source=source, run=run
-        )
-    if model is not None:
+            ep, tp, t, make, Path(out), trials=trials, seed=seed, render=render, source=source, run=run,
+            check=_checker(runner, params.runtime), min_success=min_success,
+        )  # fmt: skip
+    if model is not None and summary.abstained is None:
         write_rollout(make.policy, t, int(make.strategy["strategy"]), Path(out))
     return summary.to_json()

@@ -213,8 +213,26 @@ def task_flow(
     result["knowledge"] = _learn(params, name, root, assembled[name]["content_hash"], lake_url)
     result["execute"] = execute_task_flow(
         location=list(loc), out=str(root / "eval" / name / "task"), tile=tile, model=str(root / "models" / name),
-        trials=trials, params=params,
+        trials=trials, params=params, min_success=params.task.min_success_probability,
     )  # fmt: skip
+    why = result["execute"].get("abstained")
+    if why:
+        # The skill does not expect to succeed here: ask for demonstrations of this task instead.
+        log.warning("task %s: abstained, %s", name, why)
+        req = request_demos(
+            params.demos, loc, tile, params.task.abstain_request, found["have"], str(root / "incoming")
+        )
+        created = push_request(params.lake, req, lake_url)
+        log.warning(
+            "requested %d demonstrations (request %s, %d new in the lake): run `hil task` again to learn from them",
+            req["count"],
+            req["request_id"],
+            created,
+        )
+        result["abstained"] = {
+            "reason": why,
+            "request": {k: req[k] for k in ("request_id", "count", "answered_by")},
+        }
     result["report"], result["uncertainty_m"] = _report(root, name, result["execute"])
     log.info(
         "task %s: success rate %s; report %s", name, result["execute"].get("success_rate"), result["report"]

@@ -347,6 +347,9 @@ class ExecuteParams(_Section):
     # Latent samples a policy trial may draw: a sample the arm cannot plan (IK) or whose tile path still
     # touches the grid after clear_grid is replaced by the next, before anything moves (1 = never).
     draws: int = Field(8, ge=1)
+    # Samples of the policy put through the robot's checks before a task's trials, for its predicted
+    # P(success) (hil/robot/forecast.py). 0 = no forecast.
+    forecast_samples: int = Field(8, ge=0)
     robot: RobotParams = RobotParams()
 
 
@@ -379,6 +382,15 @@ class AssembleConfig(_Section):
     demos: DemoSets = DemoSets()
 
 
+class TaskParams(_Section):
+    """What ``hil task`` asks of a learned skill before it executes a new task."""
+
+    # No trial runs when the forecast's P(success) (hil/robot/forecast.py) is below this: the task
+    # abstains and requests demonstrations instead.
+    min_success_probability: float = Field(0.8, ge=0, le=1)
+    abstain_request: int = Field(5, ge=1)  # demonstrations requested when it abstains
+
+
 class Params(_Section):
     """All of ``params.yaml``."""
 
@@ -390,6 +402,7 @@ class Params(_Section):
     assemble: AssembleParams = AssembleParams()
     train: TrainParams = TrainParams()
     execute: ExecuteParams = ExecuteParams()
+    task: TaskParams = TaskParams()
     runtime: RuntimeParams = RuntimeParams()
 
     @model_validator(mode="after")

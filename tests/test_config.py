@@ -22,6 +22,9 @@ NOT_OUTPUT_AFFECTING = {
     "runtime.dask_address",
     "lake.min_demos",
     "lake.near_radius_m",
+    # `hil task` only (no DVC stage runs a single task)
+    "task.min_success_probability",
+    "task.abstain_request",
 }
 # Values that are mappings but are one parameter each.
 MAPPING_LEAVES = {"assemble.datasets", "execute.locations", "demos.calibration.locations"}

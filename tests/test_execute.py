@@ -232,3 +232,49 @@ def test_execute_task_flow_replays_only_when_asked(tmp_path: Path, monkeypatch: 
     assert summary["trials"] == 1
     assert (out / EXECUTION_FILE).exists()
     assert os.path.getsize(out / EXECUTION_FILE) > 100
+
+
+def test_the_forecast_is_the_share_of_samples_the_checks_accept_compounded_over_the_draws() -> None:
+    from hil.robot.forecast import Forecast
+
+    f = Forecast(True, "", samples=8, accepted=6, draws=8)
+    assert f.p_first == 0.75 and f.p_success == pytest.approx(1 - 0.25**8)
+    assert Forecast(False, "far", 0, 0, 8).p_success == 0.0
+
+
+@pytest.mark.parametrize(
+    ("location", "why"),
+    [
+        ((5.0, 1.5, 2.0), "no arm configuration puts the tile at the cell"),  # beyond the arm
+        ((2.95, 1.5, 2.6), "a clean demonstration of the cell"),  # placement in reach, the motion not
+    ],
+)
+def test_a_cell_out_of_reach_runs_no_trial(tmp_path: Path, location: tuple[float, ...], why: str) -> None:
+    params = Params()
+    ep = params.execute.model_copy(update={"forecast_samples": 2})
+    task = Task(location=location, tile="2x2")  # type: ignore[arg-type]
+    summary = execute_run(ep, params.trajectory, task, replay_source(ep, task, "sim:2"), tmp_path, trials=3)
+    assert (
+        summary.trials == 0 and summary.abstained is not None and summary.abstained.startswith("out of reach")
+    )
+    assert why in summary.abstained
+    doc = json.loads((tmp_path / EXECUTION_FILE).read_text())
+    assert doc["forecast"]["reachable"] is False and doc["records"] == []
+
+
+def test_a_task_the_samples_fail_is_predicted_to_fail_and_abstains_when_asked(tmp_path: Path) -> None:
+    params = Params()
+    ep = params.execute.model_copy(update={"forecast_samples": 3})
+    high = Task(
+        location=(2.95, 1.5, 2.3), tile="2x2"
+    )  # reached by a clean demo; noisy replays fail the checks
+    make = replay_source(ep, high, "sim:2")
+    abstained = execute_run(ep, params.trajectory, high, make, tmp_path / "a", trials=2, min_success=0.5)
+    assert abstained.trials == 0 and abstained.forecast is not None
+    assert abstained.forecast["reachable"] is True and abstained.forecast["p_success"] == 0.0
+    assert abstained.abstained is not None and "P(success) 0.00 is below 0.50" in abstained.abstained
+    ran = execute_run(ep, params.trajectory, high, make, tmp_path / "b", trials=2)
+    assert ran.trials == 2 and ran.abstained is None and ran.successes == 0  # as predicted
+    home = Task(location=ORIGINAL_LOCATION, tile="2x2")
+    ok = execute_run(ep, params.trajectory, home, replay_source(ep, home, "sim:2"), tmp_path / "c", trials=2)
+    assert ok.forecast is not None and ok.forecast["p_first"] == 1.0 and ok.successes == 2

@@ -256,6 +256,8 @@ def test_task_workflow_requests_demos_then_reuses_the_lake(tmp_path: Path) -> No
         "train.folds=2",
         "--set",
         "train.gru_epochs=10",
+        "--set",
+        "task.min_success_probability=0",  # (what a 10-epoch model predicts is not what this checks)
     ]
     cmd = [
         str(BIN / "hil"),
@@ -286,6 +288,18 @@ def test_task_workflow_requests_demos_then_reuses_the_lake(tmp_path: Path) -> No
     unc = third["uncertainty_m"]
     assert {"transport", "insert", "lower"} <= set(unc) and all(v >= 0 for v in unc.values())
     assert "Rollout of the task-2x2-3500-1500-2000 policy at task" in report.read_text()
+    # A cell 30 cm higher: the arm reaches it, but the policy's samples fail the robot's checks, so
+    # the task abstains before anything moves, says why, and asks for demonstrations there.
+    high = [*cmd[: cmd.index("--location") + 1], "2.95", "1.5", "2.3", *cmd[cmd.index("--tile") :]]
+    high += ["--set", "task.min_success_probability=0.8"]
+    fourth = _last_json(run(high, tmp_path, env).stdout)
+    assert fourth["execute"]["trials"] == 0 and fourth["execute"]["forecast"]["reachable"] is True
+    assert "is below 0.80" in fourth["abstained"]["reason"]
+    asked = fourth["abstained"]["request"]
+    assert (
+        asked["count"] == 5
+        and (tmp_path / "data" / "lake" / "requests" / f"{asked['request_id']}.json").is_file()
+    )
 
 
 def _stale_stages(root: Path, env: dict[str, str]) -> set[str]:

@@ -111,3 +111,30 @@ def test_the_learning_section_shows_the_sampled_scores_of_every_model(tmp_path: 
     assert "no strategy given" in page
     for cell in ("157.9", "1862.6", "35.0", "50.0", "110.0", "63"):
         assert f"<td>{cell}" in page, cell
+
+
+def test_the_report_shows_a_coverage_map_when_there_is_one(tmp_path: Path) -> None:
+    from hil.report import ReportInputs, write_report
+
+    cells = [
+        {"tile": "2x2", "location": [x, y, 2.0], "reachable": x < 3.0, "success_rate": 1.0 if x < 3.0 else None,
+         "predicted_success": 0.99 if x < 3.0 else 0.0}
+        for x in (2.65, 2.95, 3.25) for y in (1.2, 1.5)
+    ]  # fmt: skip
+    doc = {"dataset": "D3", "trials_per_cell": 20, "cells": cells}
+    doc["summary"] = {"cells": 6, "reachable_cells": 4, "out_of_reach_cells": 2, "min_success_reachable": 1.0,
+                      "brier": 0.0001}  # fmt: skip
+    (tmp_path / "coverage.json").write_text(json.dumps(doc))
+    nowhere = tmp_path / "none"
+    inputs = ReportInputs(
+        calibration=nowhere, train_metrics=nowhere / "t.json", train_curve=nowhere / "c.csv",
+        execution_metrics=nowhere / "e.json", datasets=nowhere, models=nowhere, evals=nowhere,
+        coverage=tmp_path / "coverage.json",
+    )  # fmt: skip
+    page = write_report(tmp_path / "report", inputs).read_text()
+    assert "Coverage map of the D3 policy" in page and "4 of 6 cells reachable" in page and "0.0001" in page
+    assert _png_size(tmp_path / "report" / "img" / "coverage.png")[0] > 300
+    without = write_report(
+        tmp_path / "r2", ReportInputs(**{**inputs.__dict__, "coverage": nowhere / "c.json"})
+    )
+    assert "Coverage map" not in without.read_text()

@@ -25,6 +25,8 @@ class ReportInputs:
     datasets: Path = field(default_factory=paths.datasets_dir)
     models: Path = field(default_factory=paths.models_dir)
     evals: Path = field(default_factory=paths.eval_dir)
+    # The coverage map, when bench/coverage.py --into-project has written one (no stage makes it).
+    coverage: Path = field(default_factory=lambda: paths.metrics_dir() / "coverage.json")
 
 
 def read_json(path: Path) -> Any | None:

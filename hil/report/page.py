@@ -17,6 +17,7 @@ from hil.paper import PAPER_VAE_ERROR_M
 from hil.report.inputs import ReportInputs, read_calibrations, read_json
 from hil.report.plots import (
     plot_calibration,
+    plot_coverage,
     plot_demos_vs_learned,
     plot_error_curves,
     plot_rollout_timeline,
@@ -27,6 +28,7 @@ from hil.report.tables import (
     calibration_rows,
     comparison_header,
     comparison_rows,
+    fmt_pct,
     html_table,
     primitive_header,
     primitive_rows,
@@ -196,6 +198,26 @@ def _execution_section(inp: ReportInputs, img: Path) -> list[str]:
     return parts + failed_trials_html(failed_trials(inp.evals), img)
 
 
+def _coverage_section(inp: ReportInputs, img: Path) -> list[str]:
+    """The coverage map of ``bench/coverage.py`` with its forecast scores; nothing without one."""
+    doc = read_json(inp.coverage)
+    if not doc or not plot_coverage(doc, img / "coverage.png"):
+        return []
+    s = doc.get("summary", {})
+    worst = s.get("min_success_reachable")
+    brier = s.get("brier")
+    return [
+        f"<h2>Coverage map of the {html.escape(str(doc.get('dataset', '')))} policy</h2>",
+        "<img src='img/coverage.png' alt='coverage map'>",
+        _note(
+            f"{doc.get('trials_per_cell')} trials per reachable cell; {s.get('reachable_cells')} of "
+            f"{s.get('cells')} cells reachable ({s.get('out_of_reach_cells')} out of reach by the pre-check, "
+            f"no trial run); worst reachable cell {fmt_pct(worst)}; Brier score of the predicted "
+            f"P(success) over the trials {'-' if brier is None else f'{brier:.4f}'}. Made by bench/coverage.py."
+        ),
+    ]
+
+
 def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None) -> Path:
     """Write ``out_dir/index.html`` (default ``reports/``) with its PNGs; returns the HTML path."""
     inp = inputs or ReportInputs()
@@ -207,6 +229,7 @@ def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None
         *_calibration_section(inp, img),
         *_learning_section(inp, img),
         *_execution_section(inp, img),
+        *_coverage_section(inp, img),
         "</body></html>",
     ]
     return atomic_write_text(out / "index.html", "\n".join(parts))

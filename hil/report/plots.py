@@ -146,3 +146,44 @@ def plot_rollout_timeline(rollout: dict[str, Any], out_png: Path) -> dict[str, f
     _primitive_bands(plt, ax, ax2, rollout)
     _save(plt, fig, out_png)
     return {k: float(v) for k, v in (rollout.get("uncertainty_m") or {}).items()}
+
+
+def plot_coverage(doc: dict[str, Any], out_png: Path) -> bool:
+    """The coverage map (``bench/coverage.py``): success rate per target cell, one panel per tile
+    and ceiling height, each cell labelled with its success and predicted P(success) (grey: out of
+    reach by the pre-check). False when there are no cells."""
+    cells = doc.get("cells") or []
+    if not cells:
+        return False
+    plt = _plt()
+    xs = sorted({c["location"][0] for c in cells})
+    ys = sorted({c["location"][1] for c in cells})
+    dx = (xs[-1] - xs[0]) / max(len(xs) - 1, 1) or 0.3
+    dy = (ys[-1] - ys[0]) / max(len(ys) - 1, 1) or 0.3
+    extent = (xs[0] - dx / 2, xs[-1] + dx / 2, ys[0] - dy / 2, ys[-1] + dy / 2)
+    panels = sorted({(c["tile"], c["location"][2]) for c in cells})
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.2), squeeze=False)
+    im = None
+    for ax, (tile, z) in zip(axes[0], panels, strict=True):
+        mine = [c for c in cells if (c["tile"], c["location"][2]) == (tile, z)]
+        grid = np.full((len(ys), len(xs)), np.nan)
+        for c in mine:
+            if c["reachable"]:
+                grid[ys.index(c["location"][1]), xs.index(c["location"][0])] = c["success_rate"]
+        ax.set_facecolor("0.8")
+        im = ax.imshow(grid, origin="lower", vmin=0, vmax=1, cmap="RdYlGn", extent=extent, aspect="auto")
+        for c in mine:
+            x, y = c["location"][:2]
+            label = (
+                f"{100 * c['success_rate']:.0f}%\np {c['predicted_success']:.2f}"
+                if c["reachable"]
+                else "out of\nreach"
+            )
+            ax.text(x, y, label, ha="center", va="center", fontsize=7)
+        ax.set_title(f"{tile} tile, ceiling {z:.1f} m")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+    fig.colorbar(im, ax=axes[0].tolist(), label="success rate")
+    fig.savefig(out_png, dpi=110, bbox_inches="tight")  # (tight_layout does not place a shared colour bar)
+    plt.close(fig)
+    return True

@@ -231,6 +231,8 @@ def table3_header() -> list[str]:
         "paper",
         "strategy",
         "redrawn",
+        "first-sample success",
+        "predicted P(success) (first sample)",
     ]
 
 
@@ -269,6 +271,11 @@ def table3_rows(execution: dict[str, Any]) -> list[list[Any]]:
                     _strategy_cell(r),
                     # Trials whose first latent sample the robot rejected (kinematic checks) and redrew.
                     r.get("redrawn", "-"),
+                    fmt_pct(r.get("first_sample_success_rate")),
+                    # Before anything moved: the policy's samples through the robot's checks.
+                    "-"
+                    if r.get("predicted_success") is None
+                    else f"{fmt_pct(r['predicted_success'])} ({fmt_pct(r.get('predicted_first_sample'))})",
                 ]
             )
     return rows

@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -47,24 +48,43 @@ def execute_run(
     render: bool = False,
     source: dict[str, Any] | None = None,
     run: TrialRunner = run_trials,
+    check: Callable[[Sequence[Any]], list[bool]] | None = None,
+    min_success: float | None = None,
 ) -> ExecutionSummary:
     """Run ``trials`` trials of one task and write ``out/execution.json``; returns the summary.
 
     ``make_path(pickup_pose, seed) -> ObjectPath`` supplies each trial's object path; ``run`` runs
-    the trials (default: here, in order; a flow passes its task runner's). The file holds the summary
-    (success_rate, ci95, failures by reason, placement error), the task, the source and every
-    per-trial record. It is written atomically (a failed run leaves the previous file).
+    the trials (default: here, in order; a flow passes its task runner's). Before them, the task's
+    forecast (:func:`hil.robot.forecast.forecast`, its checks run by ``check``): a cell out of reach
+    runs no trial, nor does one whose predicted P(success) is below ``min_success`` (``abstained``
+    says why). The file holds the summary (success_rate, ci95, failures by reason, placement error,
+    the forecast), the task, the source and every per-trial record. It is written atomically (a
+    failed run leaves the previous file).
     """
+    from hil.robot.forecast import forecast
+
     n = trials if trials is not None else ep.trials
     s = seed if seed is not None else ep.seed
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    specs = trial_specs(ep, tp, task, make_path, n, s, out / "frames" if render else None)
-    records = run(specs)
+    fc = forecast(ep, tp, task, make_path, run_checks=check)
+    abstained = None
+    if not fc.reachable:
+        abstained = f"out of reach: {fc.detail}"
+    elif min_success is not None and fc.samples and fc.p_success < min_success:
+        abstained = (
+            f"predicted P(success) {fc.p_success:.2f} is below {min_success:.2f}: the robot's checks "
+            f"accepted {fc.accepted} of {fc.samples} samples of the policy"
+        )
+    specs = (
+        [] if abstained else trial_specs(ep, tp, task, make_path, n, s, out / "frames" if render else None)
+    )
+    records = run(specs) if specs else []
     if not render:  # (with render every trial has its frames already)
         key_frames(specs, records, out / "frames", ep.key_frames)
     summary = summarize(records, wall_s=time.perf_counter() - t0)
+    summary = replace(summary, forecast=fc.to_json(), abstained=abstained)
     # The file holds what happened, not how long it took: the same inputs give the same bytes.
     # Wall times are run facts, returned in the summary for the metrics file and MLflow.
     doc = {
@@ -130,6 +150,8 @@ def table3_cell(
         "placement_error_m": summary.placement_error_m,
         "redrawn": summary.redrawn,
         "first_sample_success_rate": summary.first_sample_success_rate,
+        "predicted_success": (summary.forecast or {}).get("p_success"),
+        "predicted_first_sample": (summary.forecast or {}).get("p_first"),
         "wall_s_per_trial": summary.wall_s_per_trial,
         "source": source["kind"],
         "strategy": chosen.get("strategy"),

@@ -332,15 +332,17 @@ class Kinematics:
             if step2 > 0.25:  # long steps far from the answer leave the branch: cap them at 0.5 rad
                 dq *= 0.5 / math.sqrt(step2)
             qn = q + dq
-            if respect_limits and float(np.max(np.abs(qn - mid) - half)) > 0.0:
+            if respect_limits and (np.abs(qn - mid) > half).any():
                 qn = q + self._limit_aware(q, dq, J, err, lam)
                 qn = np.clip(qn, self.lower, self.upper)
             q = qn
         return self._result(q, err, False, max_iter, restarts)
 
     def _result(self, q: Array, err: Array, ok: bool, it: int, restarts: int) -> IKResult:
-        pe, re = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
-        return IKResult(q, ok, float(np.linalg.norm(err)), pe, re, it, restarts, self._limit_set(q))
+        # (the norms as numpy's, sqrt of the dot: scalar maths for speed on this hot path)
+        ep, er = err[:3], err[3:]
+        pe, re = math.sqrt(float(ep @ ep)), math.sqrt(float(er @ er))
+        return IKResult(q, ok, math.sqrt(float(err @ err)), pe, re, it, restarts, self._limit_set(q))
 
     def _limit_aware(self, q: Array, dq: Array, J: Array, err: Array, lam: float) -> Array:
         """Pin joints that ``dq`` pushes past a limit and re-solve the step with the free joints."""
@@ -367,7 +369,8 @@ class Kinematics:
 
     def _limit_set(self, q: Array) -> tuple[int, ...]:
         m = self.limit_margin_rad
-        return tuple(int(i) for i in np.flatnonzero((q <= self.lower + m) | (q >= self.upper - m)))
+        near = (q <= self.lower + m) | (q >= self.upper - m)
+        return tuple(np.flatnonzero(near).tolist()) if near.any() else ()
 
     # ------------------------------------------------------------------ trajectories
     def ik_path(
@@ -423,7 +426,7 @@ class Kinematics:
                 )
                 q[i], success[i], residual[i] = r.q, r.success, r.residual
             n_failed += not success[i]
-            if i and success[i] and float(np.max(np.abs(q[i] - prev))) > max_jump_rad:
+            if i and success[i] and (np.abs(q[i] - prev) > max_jump_rad).any():
                 jumps.append(i)
             if success[i]:
                 prev = q[i]

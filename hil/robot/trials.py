@@ -161,27 +161,47 @@ def _first_executable(
     """The first sample of the trial the robot accepts, as it executes it (cleared of the grid,
     final approach aligned), its plan and :func:`clear_grid` info, and why each earlier sample was
     rejected. The last sample is taken whatever its checks say (its plan may be a failure)."""
-    ep = spec.execute
-    kin = cached_kinematics(ep.robot)
     n = spec.n_draws
     rejected: list[str] = []
     for draw in range(n):
-        path = spec.draw(task, draw)
-        path, clear = clear_grid(path, task, ep.robot, ep.clearance_m, scene=scene)
-        path = final_approach(path, ep.final_approach_m)
-        last = draw == n - 1
-        # What the robot checks before it moves: the tile's path clears the grid (kinematic,
-        # see clear_grid) and the arm can plan the path; otherwise the next sample, if any.
-        # A path that touches the grid is rejected before its IK is solved (the costly part).
-        if clear["after_m"] < 0 and not last:
-            rejected.append(f"tile_grid_clearance: {1000 * clear['after_m']:.1f} mm")
-            continue
-        rng = np.random.default_rng(spec.seed + draw)
-        plan = plan_path(kin, path, ep, rng, spec.q_start)
-        if plan.reason is None or last:
+        path, plan, clear, why = check_draw(spec, task, scene, draw, plan_anyway=draw == n - 1)
+        if why is None or draw == n - 1:
             break
-        rejected.append(f"{plan.reason}: {plan.detail}")
+        rejected.append(why)
+    assert plan is not None  # the last draw is always planned
     return path, plan, clear, rejected
+
+
+def check_draw(
+    spec: TrialSpec, task: Task, scene: CeilingScene, draw: int, plan_anyway: bool = False
+) -> tuple[ObjectPath, Plan | None, dict[str, float], str | None]:
+    """What the robot checks of sample ``draw`` before it moves: the tile's path clears the grid
+    (kinematic, see :func:`clear_grid`) and the arm can plan it. Returns the path as it would be
+    executed, its plan (``None`` when the path was rejected before its IK: a path that touches the
+    grid is not planned, the costly part, unless ``plan_anyway``), the clearance info, and why it
+    was rejected (``None``: accepted)."""
+    ep = spec.execute
+    path = spec.draw(task, draw)
+    path, clear = clear_grid(path, task, ep.robot, ep.clearance_m, scene=scene)
+    path = final_approach(path, ep.final_approach_m)
+    touches = clear["after_m"] < 0
+    if touches and not plan_anyway:
+        return path, None, clear, f"tile_grid_clearance: {1000 * clear['after_m']:.1f} mm"
+    rng = np.random.default_rng(spec.seed + draw)
+    plan = plan_path(cached_kinematics(ep.robot), path, ep, rng, spec.q_start)
+    if plan.reason is not None:
+        return path, plan, clear, f"{plan.reason}: {plan.detail}"
+    if touches:
+        return path, plan, clear, f"tile_grid_clearance: {1000 * clear['after_m']:.1f} mm"
+    return path, plan, clear, None
+
+
+def first_draw_accepted(spec: TrialSpec) -> bool:
+    """Whether the robot's checks accept the spec's first sample (:func:`check_draw`), nothing
+    simulated: one observation of the forecast (:func:`hil.robot.forecast.forecast`)."""
+    task = Task.from_dict(spec.task)
+    with CeilingScene(task, spec.execute.robot, spec.pickup_pose) as scene:
+        return check_draw(spec, task, scene, 0)[3] is None
 
 
 def _plan_record(spec: TrialSpec, plan: Plan, clear: dict[str, float], rejected: list[str]) -> TrialRecord:
@@ -405,6 +425,8 @@ class ExecutionSummary:
     wall_s_per_trial: float
     wall_s: float = 0.0
     first_sample_successes: int = 0  # successes on the first latent sample drawn (no redraw)
+    forecast: dict[str, Any] | None = None  # what was predicted before anything moved (hil.robot.forecast)
+    abstained: str | None = None  # why no trial ran (out of reach, P(success) too low), or None
 
     @property
     def first_sample_success_rate(self) -> float:

@@ -205,8 +205,9 @@ class ExecutionRun(OpenRun):
         metrics: dict[str, float] = {}
         for loc, r in by_loc.items():
             metrics[f"execute.{loc}.success_rate"] = float(r["success_rate"])
-            if r.get("first_sample_success_rate") is not None:
-                metrics[f"execute.{loc}.first_sample_success_rate"] = float(r["first_sample_success_rate"])
+            for key in ("first_sample_success_rate", "predicted_success"):
+                if r.get(key) is not None:
+                    metrics[f"execute.{loc}.{key}"] = float(r[key])
             metrics[f"execute.{loc}.trials"] = float(r["trials"])
             pe = r.get("placement_error_m") or {}
             if pe.get("median") is not None:
