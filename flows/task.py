@@ -217,22 +217,23 @@ def task_flow(
     )  # fmt: skip
     why = result["execute"].get("abstained")
     if why:
-        # The skill does not expect to succeed here: ask for demonstrations of this task instead.
-        log.warning("task %s: abstained, %s", name, why)
-        req = request_demos(
-            params.demos, loc, tile, params.task.abstain_request, found["have"], str(root / "incoming")
-        )
-        created = push_request(params.lake, req, lake_url)
-        log.warning(
-            "requested %d demonstrations (request %s, %d new in the lake): run `hil task` again to learn from them",
-            req["count"],
-            req["request_id"],
-            created,
-        )
-        result["abstained"] = {
-            "reason": why,
-            "request": {k: req[k] for k in ("request_id", "count", "answered_by")},
-        }
+        log.warning("task %s: abstained, nothing executed: %s", name, why)
+        result["abstained"] = {"reason": why}
+        if result["execute"]["forecast"]["reachable"]:
+            # The skill does not expect to succeed here: ask for more demonstrations of this task.
+            # (Out of reach, no demonstration would help: the cell needs another robot placement.)
+            req = request_demos(
+                params.demos, loc, tile, params.task.abstain_request, found["have"], str(root / "incoming")
+            )
+            created = push_request(params.lake, req, lake_url)
+            log.warning(
+                "requested %d demonstrations (request %s, %d new in the lake): "
+                "run `hil task` again to learn from them",
+                req["count"],
+                req["request_id"],
+                created,
+            )
+            result["abstained"]["request"] = {k: req[k] for k in ("request_id", "count", "answered_by")}
     result["report"], result["uncertainty_m"] = _report(root, name, result["execute"])
     log.info(
         "task %s: success rate %s; report %s", name, result["execute"].get("success_rate"), result["report"]

@@ -288,18 +288,16 @@ def test_task_workflow_requests_demos_then_reuses_the_lake(tmp_path: Path) -> No
     unc = third["uncertainty_m"]
     assert {"transport", "insert", "lower"} <= set(unc) and all(v >= 0 for v in unc.values())
     assert "Rollout of the task-2x2-3500-1500-2000 policy at task" in report.read_text()
-    # A cell 30 cm higher: the arm reaches it, but the policy's samples fail the robot's checks, so
-    # the task abstains before anything moves, says why, and asks for demonstrations there.
-    high = [*cmd[: cmd.index("--location") + 1], "2.95", "1.5", "2.3", *cmd[cmd.index("--tile") :]]
-    high += ["--set", "task.min_success_probability=0.8"]
-    fourth = _last_json(run(high, tmp_path, env).stdout)
-    assert fourth["execute"]["trials"] == 0 and fourth["execute"]["forecast"]["reachable"] is True
-    assert "is below 0.80" in fourth["abstained"]["reason"]
-    asked = fourth["abstained"]["request"]
-    assert (
-        asked["count"] == 5
-        and (tmp_path / "data" / "lake" / "requests" / f"{asked['request_id']}.json").is_file()
-    )
+    # A cell beyond the arm: the task is learned, then abstains before anything moves and says why
+    # (no demonstration would help there, so none is requested).
+    far = [*cmd[: cmd.index("--location") + 1], "5.0", "1.5", "2.0", *cmd[cmd.index("--tile") :]]
+    n_requests = len(list((tmp_path / "data" / "lake" / "requests").glob("*.json")))
+    fourth = _last_json(run(far, tmp_path, env).stdout)
+    assert fourth["execute"]["trials"] == 0 and fourth["execute"]["forecast"]["reachable"] is False
+    assert fourth["abstained"]["reason"].startswith("out of reach: no arm configuration puts the tile")
+    assert "request" not in fourth["abstained"]
+    after = len(list((tmp_path / "data" / "lake" / "requests").glob("*.json")))
+    assert after - n_requests == (0 if fourth["lookup"]["enough"] else 1)  # the lookup's, none for abstaining
 
 
 def _stale_stages(root: Path, env: dict[str, str]) -> set[str]:
