@@ -55,11 +55,12 @@ def checks_task(job: list[Any]) -> list[bool]:
 
 
 def _checker(runner: Any, runtime: RuntimeParams) -> Any:
-    """Run the forecast's checks as chunked tasks on ``runner``; the results in spec order."""
-    from hil.robot.trials import trial_chunks
+    """Run the forecast's checks on ``runner``, one task per worker (a few checks each, so a task's
+    start-up would weigh more than it does for trials); the results in spec order."""
 
     def check(specs: Any) -> list[bool]:
-        chunks = trial_chunks(specs, runtime.workers)
+        size = -(-len(specs) // max(1, runtime.workers))
+        chunks = [list(specs[i : i + size]) for i in range(0, len(specs), size)]
         names = [f"checks-{i}" for i in range(len(chunks))]
         return [ok for part in iter_tasks(runner, checks_task, chunks, names) for ok in part]
 

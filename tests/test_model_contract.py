@@ -244,3 +244,28 @@ def test_train_params_build_the_component_configs() -> None:
     assert TrainParams(gru_class_weight="none").gru().class_weight is None
     with pytest.raises(ValueError, match="no component 'gru'"):
         tp.reactive("gru")
+
+
+def test_gmr_samples_follow_the_gmr_librarys_conditional_distribution() -> None:
+    """The GMR baseline conditions its GMM itself when it samples; per step its samples must have
+    the mean and variance of ``gmr``'s own ``GMM.condition`` at that step."""
+    from gmr import GMM
+
+    trajs, ctx = tiny_demos()
+    model = model_class("gmr").fit(trajs, ctx, model_class("gmr").config_class(**TINY["gmr"]), codec=CODEC)
+    a = model.arrays
+    c = model.codec.encode_context(ctx[:1], 1)
+    draws = model._sample_y(c, 20000, np.random.default_rng(0)).reshape(20000, N_STEPS, -1)
+    base = GMM(len(a["priors"]), priors=a["priors"], means=a["means"], covariances=a["covariances"])
+    idx = np.arange(1 + c.shape[1])
+    for t, row in enumerate(model._inputs(c)):
+        cond = base.condition(idx, row)
+        mean = cond.priors @ cond.means
+        second = sum(
+            p * (cv + np.outer(m, m))
+            for p, m, cv in zip(cond.priors, cond.means, cond.covariances, strict=True)
+        )
+        var = np.diag(second) - mean**2
+        scale = np.sqrt(np.maximum(var, 1e-12))
+        assert np.all(np.abs(draws[:, t].mean(axis=0) - mean) <= 0.05 * scale + 1e-9), t
+        assert np.allclose(draws[:, t].var(axis=0), var, rtol=0.1, atol=1e-9), t

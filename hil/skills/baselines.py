@@ -277,22 +277,38 @@ class GMRTrajectory(_CodecModel):
         return np.stack([gmm.predict(idx, self._inputs(c[i : i + 1])).reshape(-1) for i in range(len(c))])
 
     def _sample_y(self, c: Array, n: int, rng: np.random.Generator) -> Array:
-        from gmr import GMM
+        """Per step, ``n`` draws of the GMM conditioned on (phase, context): a component by its
+        conditional weight, then its conditional Gaussian. The conditioning is GMR's (as ``gmr``'s
+        ``GMM.condition``), with each component's regression on the inputs computed once per call
+        instead of once per step (the samples are the same distribution; the draws are numpy's)."""
+        a = self.arrays
+        d_in = 1 + c.shape[1]
+        X = self._inputs(c)  # (n_steps, d_in)
+        mu, S, priors = a["means"], a["covariances"], a["priors"]
+        mi, mo = mu[:, :d_in], mu[:, d_in:]
+        from scipy.linalg import pinvh
 
-        idx = np.arange(1 + c.shape[1])
-        base = self._gmm()
-        out = []
-        for row in self._inputs(c):
-            cond = base.condition(idx, row)
-            g = GMM(
-                cond.n_components,
-                priors=cond.priors,
-                means=cond.means,
-                covariances=cond.covariances,
-                random_state=int(rng.integers(2**31 - 1)),
-            )
-            out.append(g.sample(n))
-        return np.stack(out, axis=1).reshape(n, -1)
+        inv = np.stack([pinvh(s) for s in S[:, :d_in, :d_in]])  # (k, d_in, d_in)
+        coef = S[:, d_in:, :d_in] @ inv  # (k, d_out, d_in)
+        cov = S[:, d_in:, d_in:] - coef @ S[:, :d_in, d_in:]  # (k, d_out, d_out)
+        diff = X[None] - mi[:, None]  # (k, n_steps, d_in)
+        maha = np.einsum("kti,kij,ktj->kt", diff, inv, diff)
+        logdet = np.array(
+            [np.sum(np.log(np.maximum(np.linalg.eigvalsh(s), 1e-300))) for s in S[:, :d_in, :d_in]]
+        )
+        logw = np.log(np.maximum(priors, 1e-300))[:, None] - 0.5 * (maha + logdet[:, None])
+        w = np.exp(logw - logw.max(axis=0))
+        w /= w.sum(axis=0)  # (k, n_steps): each component's weight at each step
+        means = mo[:, None] + np.einsum("koi,kti->kto", coef, diff)  # (k, n_steps, d_out)
+        vals, vecs = np.linalg.eigh(cov)
+        root = vecs * np.sqrt(np.maximum(vals, 0.0))[:, None, :]  # cov = root @ root.T
+        n_steps, d_out = X.shape[0], mo.shape[1]
+        u = rng.random((n, n_steps))
+        comp = np.minimum((u[..., None] > np.cumsum(w.T, axis=1)[None]).sum(axis=-1), len(priors) - 1)
+        z = rng.standard_normal((n, n_steps, d_out))
+        steps = np.arange(n_steps)[None]
+        out = means[comp, steps] + np.einsum("ntod,ntd->nto", root[comp], z)
+        return cast(Array, out.reshape(n, -1))
 
 
 def ppca_fit(y: Array, latent_dim: int) -> tuple[Array, Array, float, Array]:
