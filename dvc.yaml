@@ -463,6 +463,7 @@ stages:
     - execute.approach_s
     - execute.clearance_m
     - execute.final_approach_m
+    - execute.placement_check_m
     - execute.draws
     - execute.forecast_samples
     - execute.robot.urdf

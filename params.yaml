@@ -108,6 +108,7 @@ execute:
   approach_s: 1.0
   clearance_m: 0.003        # the tile's path is pushed this far clear of the T-bars in tilt/insert/level (0 = off)
   final_approach_m: 0.05    # the last this far of the descent onto the flanges is vertical, at the path's own end pose (0 = off)
+  placement_check_m: 0.02   # a sample whose tile path ends farther than this from the cell's target is rejected before anything moves
   draws: 8                  # latent samples per policy trial: one the arm cannot plan, or whose tile still touches the grid, is replaced before anything moves (1 = never)
   forecast_samples: 8       # policy samples put through the robot's checks before a task's trials: its predicted P(success) (0 = reach check only)
   robot:

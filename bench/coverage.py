@@ -35,6 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import flows  # noqa: E402,F401  (sets the process environment, telemetry off, before Prefect starts)
 from hil import paths  # noqa: E402
 from hil.config import load_params  # noqa: E402
 
@@ -45,7 +46,14 @@ BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 0.95, 1.0001)  # reliability table: predicted P
 
 
 def run_cells(trials: int, tiles: list[str], dataset: str = "D3") -> dict[str, Any]:
-    """Every cell of the map: its forecast and its trials' outcomes."""
+    """Every cell of the map: its forecast and its trials' outcomes (a Prefect flow, as the
+    execute stage is, so its tasks run and log within a flow run)."""
+    from prefect import flow
+
+    return dict(flow(name="coverage-map")(_cells)(trials, tiles, dataset))
+
+
+def _cells(trials: int, tiles: list[str], dataset: str) -> dict[str, Any]:
     from flows._common import task_runner
     from flows.execute import _checker, _runner, model_source
     from hil.robot.execute import execute_run

@@ -47,18 +47,18 @@ def trials_task(job: TrialChunk) -> list[Any]:
 
 
 @task(cache_policy=NONE)
-def checks_task(job: list[Any]) -> list[bool]:
-    """A chunk of the forecast's checks (:func:`hil.robot.trials.first_draw_accepted`)."""
-    from hil.robot.trials import first_draw_accepted
+def checks_task(job: list[Any]) -> list[tuple[bool, bool]]:
+    """A chunk of the forecast's checks (:func:`hil.robot.trials.draws_accepted`)."""
+    from hil.robot.trials import draws_accepted
 
-    return [first_draw_accepted(spec) for spec in job]
+    return [draws_accepted(spec) for spec in job]
 
 
 def _checker(runner: Any, runtime: RuntimeParams) -> Any:
     """Run the forecast's checks on ``runner``, one task per worker (a few checks each, so a task's
     start-up would weigh more than it does for trials); the results in spec order."""
 
-    def check(specs: Any) -> list[bool]:
+    def check(specs: Any) -> list[tuple[bool, bool]]:
         size = -(-len(specs) // max(1, runtime.workers))
         chunks = [list(specs[i : i + size]) for i in range(0, len(specs), size)]
         names = [f"checks-{i}" for i in range(len(chunks))]

@@ -344,6 +344,9 @@ class ExecuteParams(_Section):
     # The last this far (m) of the tile's descent onto the flanges is vertical, at the path's own final
     # pose (hil.robot.object_path.final_approach): above the 38 mm T-bar webs, with margin. 0 = off.
     final_approach_m: float = Field(0.05, ge=0)
+    # A sample whose tile path ends farther than this from the cell's target placement is rejected
+    # before anything moves (a model far outside its demonstrations can put the tile at another cell).
+    placement_check_m: float = Field(0.02, gt=0)
     # Latent samples a policy trial may draw: a sample the arm cannot plan (IK) or whose tile path still
     # touches the grid after clear_grid is replaced by the next, before anything moves (1 = never).
     draws: int = Field(8, ge=1)

@@ -234,11 +234,13 @@ def test_execute_task_flow_replays_only_when_asked(tmp_path: Path, monkeypatch: 
     assert os.path.getsize(out / EXECUTION_FILE) > 100
 
 
-def test_the_forecast_is_the_share_of_samples_the_checks_accept_compounded_over_the_draws() -> None:
+def test_the_forecast_is_the_posterior_mean_share_of_trials_the_checks_accept() -> None:
     from hil.robot.forecast import Forecast
 
-    f = Forecast(True, "", samples=8, accepted=6, draws=8)
-    assert f.p_first == 0.75 and f.p_success == pytest.approx(1 - 0.25**8)
+    f = Forecast(True, "", samples=8, accepted=6, draws=8, first=3)
+    assert f.p_success == pytest.approx(7 / 10) and f.p_first == pytest.approx(4 / 10)
+    assert Forecast(True, "", 8, 8, 8, 8).p_success == pytest.approx(0.9)  # never certain from 8
+    assert Forecast(True, "", 8, 0, 8).p_success == pytest.approx(0.1)
     assert Forecast(False, "far", 0, 0, 8).p_success == 0.0
 
 
@@ -271,10 +273,31 @@ def test_a_task_the_samples_fail_is_predicted_to_fail_and_abstains_when_asked(tm
     make = replay_source(ep, high, "sim:2")
     abstained = execute_run(ep, params.trajectory, high, make, tmp_path / "a", trials=2, min_success=0.5)
     assert abstained.trials == 0 and abstained.forecast is not None
-    assert abstained.forecast["reachable"] is True and abstained.forecast["p_success"] == 0.0
-    assert abstained.abstained is not None and "P(success) 0.00 is below 0.50" in abstained.abstained
+    assert abstained.forecast["reachable"] is True and abstained.forecast["accepted"] == 0
+    assert abstained.abstained is not None and "P(success) 0.20 is below 0.50" in abstained.abstained
     ran = execute_run(ep, params.trajectory, high, make, tmp_path / "b", trials=2)
     assert ran.trials == 2 and ran.abstained is None and ran.successes == 0  # as predicted
     home = Task(location=ORIGINAL_LOCATION, tile="2x2")
     ok = execute_run(ep, params.trajectory, home, replay_source(ep, home, "sim:2"), tmp_path / "c", trials=2)
-    assert ok.forecast is not None and ok.forecast["p_first"] == 1.0 and ok.successes == 2
+    assert (
+        ok.forecast is not None and ok.forecast["first"] == ok.forecast["accepted"] == 3 and ok.successes == 2
+    )
+
+
+def test_a_sample_whose_path_ends_away_from_the_cell_is_rejected_before_anything_moves() -> None:
+    from dataclasses import replace
+
+    from hil.robot.sim import CeilingScene
+    from hil.robot.trials import check_draw
+
+    params = Params()
+    ep = params.execute
+    task = Task(location=ORIGINAL_LOCATION, tile="2x2")
+    spec = trial_specs(ep, params.trajectory, task, replay_source(ep, task, "sim:2"), 1, 0)[0]
+    moved = np.asarray(spec.path_pose).copy()
+    moved[:, 0] += np.linspace(0.0, 0.1, len(moved))  # drifts 10 cm off by the end
+    with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
+        assert check_draw(spec, task, scene, 0)[3] is None
+        _, plan, _, why = check_draw(replace(spec, path_pose=moved), task, scene, 0)
+    assert plan is None and why is not None and why.startswith("placement: the tile path ends")
+    assert 90 <= float(why.split("ends ")[1].split(" mm")[0]) <= 110

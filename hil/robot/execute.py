@@ -48,7 +48,7 @@ def execute_run(
     render: bool = False,
     source: dict[str, Any] | None = None,
     run: TrialRunner = run_trials,
-    check: Callable[[Sequence[Any]], list[bool]] | None = None,
+    check: Callable[[Sequence[Any]], list[tuple[bool, bool]]] | None = None,
     min_success: float | None = None,
 ) -> ExecutionSummary:
     """Run ``trials`` trials of one task and write ``out/execution.json``; returns the summary.
@@ -75,7 +75,7 @@ def execute_run(
     elif min_success is not None and fc.samples and fc.p_success < min_success:
         abstained = (
             f"predicted P(success) {fc.p_success:.2f} is below {min_success:.2f}: the robot's checks "
-            f"accepted {fc.accepted} of {fc.samples} samples of the policy"
+            f"accepted a sample of the policy in {fc.accepted} of {fc.samples} trials"
         )
     specs = (
         [] if abstained else trial_specs(ep, tp, task, make_path, n, s, out / "frames" if render else None)

@@ -2,12 +2,15 @@
 
 A trial succeeds when one of its up to ``execute.draws`` latent samples passes what the robot checks
 before it moves (the tile's path clears the grid and the arm can plan it, :func:`check_draw`) and
-then places the tile. The forecast rolls out ``execute.forecast_samples`` samples of the policy at
-the task (each with its own pick-up offset, drawn as a trial's are but from a seed of its own, so
-no trial's draw is reused), and counts those the checks accept: ``p_first`` is that share,
-``p_success = 1 - (1 - p_first) ** draws`` the chance that a trial finds an accepted sample. What
-happens after the checks (the physics of the placement) is not in it; the coverage map
-(``bench/coverage.py``) measures how well it predicts the observed success (Brier score).
+then places the tile. The forecast runs ``execute.forecast_samples`` trials as far as those checks
+go, nothing simulated: each with its own pick-up offset and latent samples, drawn as a trial's are
+but from a seed of its own (no trial's draw is reused), its samples tried in order until one is
+accepted (:func:`draws_accepted`). Of ``n`` such trials, ``k`` found an accepted sample (``first``
+on their first). With a uniform prior on the share, ``p_success = (k + 1) / (n + 2)`` and
+``p_first = (first + 1) / (n + 2)`` (posterior means: 8 of 8 is 0.9, 0 of 8 is 0.1, never a
+certainty from eight observations). What happens after the checks (the physics of the placement)
+is not in it; the coverage map (``bench/coverage.py``) measures how well it predicts the observed
+success (Brier score).
 
 Before that, a reach check that asks nothing of the model (:func:`reach_check`): the arm must
 reach the cell's target placement (IK of the TCP that holds the tile there, from any seed), and it
@@ -38,19 +41,20 @@ class Forecast:
 
     reachable: bool
     detail: str  # why not, when out of reach
-    samples: int  # samples put through the checks (0 when out of reach)
-    accepted: int
+    samples: int  # trials put through the checks (0 when out of reach)
+    accepted: int  # of those, how many found an accepted sample within execute.draws
     draws: int  # samples a trial may try (execute.draws)
+    first: int = 0  # of those, how many on their first sample
 
     @property
     def p_first(self) -> float:
-        """Share of samples the checks accept: P(a trial's first sample is executed)."""
-        return self.accepted / self.samples if self.samples else 0.0
+        """P(a trial's first sample is accepted): posterior mean under a uniform prior."""
+        return (self.first + 1) / (self.samples + 2) if self.reachable else 0.0
 
     @property
     def p_success(self) -> float:
-        """P(a trial finds an accepted sample within its draws); 0 out of reach."""
-        return 1.0 - (1.0 - self.p_first) ** self.draws if self.reachable else 0.0
+        """P(a trial finds an accepted sample within its draws), as :attr:`p_first`; 0 out of reach."""
+        return (self.accepted + 1) / (self.samples + 2) if self.reachable else 0.0
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -58,6 +62,7 @@ class Forecast:
             "detail": self.detail,
             "samples": self.samples,
             "accepted": self.accepted,
+            "first": self.first,
             "draws": self.draws,
             "p_first": self.p_first,
             "p_success": self.p_success,
@@ -101,26 +106,26 @@ def forecast(
     task: Task,
     make_path: Any,
     samples: int | None = None,
-    run_checks: Callable[[Sequence[Any]], list[bool]] | None = None,
+    run_checks: Callable[[Sequence[Any]], list[tuple[bool, bool]]] | None = None,
 ) -> Forecast:
     """The task's :class:`Forecast` from ``samples`` (default ``execute.forecast_samples``) samples of
     ``make_path`` (as :func:`hil.robot.execute.execute_run` takes it). ``run_checks(specs)``: where the
     checks run (default: here, in order; a flow passes its task runner's). The clean demonstration of
     :func:`reach_check` is checked only when no sample was accepted (it tells a cell out of reach
     from one the model fails at; a sample the checks accept shows the cell is in reach)."""
-    from hil.robot.trials import first_draw_accepted, trial_specs
+    from hil.robot.trials import draws_accepted, trial_specs
 
     n = ep.forecast_samples if samples is None else samples
     ok, detail = reach_check(ep, tp, task, placement_only=True)
     if not ok:
         return Forecast(False, detail, 0, 0, ep.draws)
-    accepted = 0
+    found = np.zeros((0, 2), dtype=bool)
     if n > 0:
         specs = trial_specs(ep, tp, task, make_path, n, ep.seed + FORECAST_SEED)
-        checks = run_checks if run_checks is not None else (lambda s: [first_draw_accepted(x) for x in s])
-        accepted = int(np.sum(checks(specs)))
-    if accepted == 0:
+        checks = run_checks if run_checks is not None else (lambda s: [draws_accepted(x) for x in s])
+        found = np.asarray(checks(specs), dtype=bool).reshape(-1, 2)
+    if not found[:, 1].any():
         ok, detail = reach_check(ep, tp, task)
         if not ok:
             return Forecast(False, detail, 0, 0, ep.draws)
-    return Forecast(True, "", n, accepted, ep.draws)
+    return Forecast(True, "", n, int(found[:, 1].sum()), ep.draws, int(found[:, 0].sum()))

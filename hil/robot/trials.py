@@ -175,15 +175,19 @@ def _first_executable(
 def check_draw(
     spec: TrialSpec, task: Task, scene: CeilingScene, draw: int, plan_anyway: bool = False
 ) -> tuple[ObjectPath, Plan | None, dict[str, float], str | None]:
-    """What the robot checks of sample ``draw`` before it moves: the tile's path clears the grid
-    (kinematic, see :func:`clear_grid`) and the arm can plan it. Returns the path as it would be
-    executed, its plan (``None`` when the path was rejected before its IK: a path that touches the
-    grid is not planned, the costly part, unless ``plan_anyway``), the clearance info, and why it
-    was rejected (``None``: accepted)."""
+    """What the robot checks of sample ``draw`` before it moves: the tile's path ends at the cell
+    (within ``execute.placement_check_m`` of its target placement), clears the grid (kinematic, see
+    :func:`clear_grid`) and the arm can plan it. Returns the path as it would be executed, its plan
+    (``None`` when the path was rejected before its IK: a path that misses the cell or touches the
+    grid is not planned, the costly part, unless ``plan_anyway``), the clearance info, and why it was
+    rejected (``None``: accepted)."""
     ep = spec.execute
     path = spec.draw(task, draw)
     path, clear = clear_grid(path, task, ep.robot, ep.clearance_m, scene=scene)
     path = final_approach(path, ep.final_approach_m)
+    off = float(np.linalg.norm(path.pose_world[-1, :3] - task.target_pose(0)[:3]))
+    if off > ep.placement_check_m and not plan_anyway:
+        return path, None, clear, f"placement: the tile path ends {1000 * off:.0f} mm from the cell"
     touches = clear["after_m"] < 0
     if touches and not plan_anyway:
         return path, None, clear, f"tile_grid_clearance: {1000 * clear['after_m']:.1f} mm"
@@ -191,17 +195,32 @@ def check_draw(
     plan = plan_path(cached_kinematics(ep.robot), path, ep, rng, spec.q_start)
     if plan.reason is not None:
         return path, plan, clear, f"{plan.reason}: {plan.detail}"
+    if off > ep.placement_check_m:
+        return path, plan, clear, f"placement: the tile path ends {1000 * off:.0f} mm from the cell"
     if touches:
         return path, plan, clear, f"tile_grid_clearance: {1000 * clear['after_m']:.1f} mm"
     return path, plan, clear, None
 
 
-def first_draw_accepted(spec: TrialSpec) -> bool:
-    """Whether the robot's checks accept the spec's first sample (:func:`check_draw`), nothing
-    simulated: one observation of the forecast (:func:`hil.robot.forecast.forecast`)."""
+FORECAST_ARM_CONFIGS = 200  # joint configurations of a plan whose links' grid clearance the forecast checks
+
+
+def draws_accepted(spec: TrialSpec) -> tuple[bool, bool]:
+    """The spec's samples tried in order as a trial tries them, through the robot's checks
+    (:func:`check_draw`), nothing simulated: ``(its first sample was accepted and would succeed,
+    the sample it would execute would succeed)``. "Would succeed" adds what a trial only finds out
+    by moving: the arm's links clear the grid along the plan (kinematic, every few waypoints).
+    One observation of the forecast (:func:`hil.robot.forecast.forecast`)."""
     task = Task.from_dict(spec.task)
     with CeilingScene(task, spec.execute.robot, spec.pickup_pose) as scene:
-        return check_draw(spec, task, scene, 0)[3] is None
+        for draw in range(spec.n_draws):
+            _, plan, _, why = check_draw(spec, task, scene, draw)
+            if why is None:
+                assert plan is not None
+                q = plan.q[:: max(1, len(plan.q) // FORECAST_ARM_CONFIGS)]
+                clear = scene.robot_grid_clearance(q)[0] >= 0.0
+                return clear and draw == 0, clear
+    return False, False
 
 
 def _plan_record(spec: TrialSpec, plan: Plan, clear: dict[str, float], rejected: list[str]) -> TrialRecord:
