@@ -32,7 +32,6 @@ from hil.config import ExecuteParams, TrajectoryParams
 from hil.task import Task
 
 FORECAST_SEED = 7_919  # added to execute.seed: the forecast's draws are not the trials'
-OUT_OF_REACH = "out_of_reach"
 
 
 @dataclass(frozen=True)

@@ -190,8 +190,8 @@ class Kinematics:
         Converged means position error <= ``tol`` m and rotation error <= ``tol`` rad. Starts from
         ``q_seed`` (default: the nominal seed); when stuck, restarts from the seed perturbed by
         N(0, 0.3 rad) using ``rng`` (default: a fixed-seed generator, so results are reproducible).
-        With ``restarts`` and ``wide``, when those fail too, it starts once more from the seed with the base joint
-        turned to face the target (:meth:`_aimed_seeds`: a solve whose base joint ran into its limit
+        With ``restarts`` and ``wide``, when those fail too, it starts once more from the seed with
+        the base joint turned to face the target (:meth:`_aimed_seeds`: a solve whose base joint ran into its limit
         on the way round then gets there from the right side), then from ``restarts`` seeds drawn
         uniformly within the limits (fixed-seed, as TRAC-IK restarts): any branch that reaches the
         pose is better than none, and a path planner sees a branch change as a jump.
@@ -236,10 +236,9 @@ class Kinematics:
         """``q0`` with the base joint turned so the TCP faces the target's azimuth about the base
         axis, once per turn of the joint's range that holds that angle (nearest ``q0`` first)."""
         if self._azimuth is None:
-            here = self.fk_base(self.seed)
             turned = self.seed.copy()
             turned[0] += 0.1
-            there = self.fk_base(turned)
+            here, there = ((self.T_base_world @ self.fk(q))[:3, 3] for q in (self.seed, turned))
             az = math.atan2(here[1], here[0])
             sign = 1.0 if _wrap(math.atan2(there[1], there[0]) - az) > 0 else -1.0
             self._azimuth = (sign, az - sign * float(self.seed[0]))
@@ -254,14 +253,6 @@ class Kinematics:
             q[0] = a
             out.append(q)
         return out
-
-    def fk_base(self, q: Array) -> Array:
-        """TCP position ``(3,)`` in the arm's base frame at joints ``q``."""
-        pin = self._pin
-        pin.forwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
-        return np.asarray(
-            pin.updateFramePlacement(self.model, self.data, self.tcp_id).translation, dtype=float
-        )
 
     def ik_global(
         self,

@@ -186,20 +186,19 @@ def check_draw(
     path, clear = clear_grid(path, task, ep.robot, ep.clearance_m, scene=scene)
     path = final_approach(path, ep.final_approach_m)
     off = float(np.linalg.norm(path.pose_world[-1, :3] - task.target_pose(0)[:3]))
-    if off > ep.placement_check_m and not plan_anyway:
-        return path, None, clear, f"placement: the tile path ends {1000 * off:.0f} mm from the cell"
-    touches = clear["after_m"] < 0
-    if touches and not plan_anyway:
-        return path, None, clear, f"tile_grid_clearance: {1000 * clear['after_m']:.1f} mm"
+    # What rules the path out before its IK; the plan's own failure, when it is planned, comes first.
+    before = None
+    if off > ep.placement_check_m:
+        before = f"placement: the tile path ends {1000 * off:.0f} mm from the cell"
+    elif clear["after_m"] < 0:
+        before = f"tile_grid_clearance: {1000 * clear['after_m']:.1f} mm"
+    if before is not None and not plan_anyway:
+        return path, None, clear, before
     rng = np.random.default_rng(spec.seed + draw)
     plan = plan_path(cached_kinematics(ep.robot), path, ep, rng, spec.q_start)
     if plan.reason is not None:
         return path, plan, clear, f"{plan.reason}: {plan.detail}"
-    if off > ep.placement_check_m:
-        return path, plan, clear, f"placement: the tile path ends {1000 * off:.0f} mm from the cell"
-    if touches:
-        return path, plan, clear, f"tile_grid_clearance: {1000 * clear['after_m']:.1f} mm"
-    return path, plan, clear, None
+    return path, plan, clear, before
 
 
 FORECAST_ARM_CONFIGS = 200  # joint configurations of a plan whose links' grid clearance the forecast checks
