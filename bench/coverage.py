@@ -163,7 +163,7 @@ def main() -> None:
     for c in doc["cells"]:
         x, y, z = c["location"]
         if not c["reachable"]:
-            print(f"{c['tile']:5}{x:>6.2f}{y:>6.2f}{z:>6.2f}  out of reach: {c['out_of_reach']}")
+            print(f"{c['tile']:5}{x:>6.2f}{y:>6.2f}{z:>6.2f}  {c['out_of_reach']}")
             continue
         fails = ", ".join(f"{k}={v}" for k, v in c["failures"].items()) or "-"
         print(

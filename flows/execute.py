@@ -47,7 +47,7 @@ def trials_task(job: TrialChunk) -> list[Any]:
 
 
 @task(cache_policy=NONE)
-def checks_task(job: list[Any]) -> list[tuple[bool, bool]]:
+def checks_task(job: list[Any]) -> list[Any]:
     """A chunk of the forecast's checks (:func:`hil.robot.trials.draws_accepted`)."""
     from hil.robot.trials import draws_accepted
 
@@ -58,7 +58,7 @@ def _checker(runner: Any, runtime: RuntimeParams) -> Any:
     """Run the forecast's checks on ``runner``, one task per worker (a few checks each, so a task's
     start-up would weigh more than it does for trials); the results in spec order."""
 
-    def check(specs: Any) -> list[tuple[bool, bool]]:
+    def check(specs: Any) -> list[Any]:
         size = -(-len(specs) // max(1, runtime.workers))
         chunks = [list(specs[i : i + size]) for i in range(0, len(specs), size)]
         names = [f"checks-{i}" for i in range(len(chunks))]

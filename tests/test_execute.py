@@ -301,3 +301,45 @@ def test_a_sample_whose_path_ends_away_from_the_cell_is_rejected_before_anything
         _, plan, _, why = check_draw(replace(spec, path_pose=moved), task, scene, 0)
     assert plan is None and why is not None and why.startswith("placement: the tile path ends")
     assert 90 <= float(why.split("ends ")[1].split(" mm")[0]) <= 110
+
+
+def test_the_arm_sweeping_through_its_pick_up_stand_fails_the_trial_and_is_foreseen(tmp_path: Path) -> None:
+    # At x = 2.35 m the arm's way from the stand to the cell passes through the stand itself.
+    params = Params()
+    ep = params.execute.model_copy(update={"forecast_samples": 2})
+    task = Task(location=(2.35, 1.5, 2.0), tile="2x2")
+    s = execute_run(ep, params.trajectory, task, replay_source(ep, task, "sim:2"), tmp_path, trials=1)
+    assert s.forecast is not None and s.forecast["reachable"] and s.forecast["accepted"] == 0
+    assert s.forecast["failures"] == {"arm into the pick-up stand": 2}
+    rec = json.loads((tmp_path / EXECUTION_FILE).read_text())["records"][0]
+    assert rec["reason"] == "robot_collision" and rec["robot_grid_contacts"] == 0
+    assert rec["robot_stand_contacts"] > 0 and "pick-up stand" in rec["detail"]
+    # Asked for a least P(success), the task abstains and says what the checks found.
+    make = replay_source(ep, task, "sim:2")
+    asked = execute_run(ep, params.trajectory, task, make, tmp_path / "asked", trials=1, min_success=0.5)
+    assert asked.trials == 0 and asked.abstained is not None
+    assert asked.abstained.endswith("(against the others: arm into the pick-up stand: 2)")
+
+
+def test_a_last_sample_that_grazes_a_t_bar_is_still_executed_and_counted_by_the_forecast() -> None:
+    from dataclasses import replace
+
+    from hil.robot.sim import CeilingScene
+    from hil.robot.trials import TILE_GRID_REJECTION, check_draw, draws_accepted, run_trial
+
+    params = Params()
+    ep = params.execute.model_copy(update={"draws": 1})
+    task = Task(location=ORIGINAL_LOCATION, tile="2x2")
+    spec = trial_specs(ep, params.trajectory, task, replay_source(ep, task, "sim:2"), 1, 0)[0]
+    pose = np.asarray(spec.path_pose).copy()
+    insert = np.flatnonzero(np.asarray(spec.path_primitive) == "insert")
+    k = np.arange(len(pose))
+    pose[:, 2] += 0.06 * np.exp(-0.5 * ((k - insert[len(insert) // 2]) / (len(insert) / 4)) ** 2)
+    grazing = replace(spec, path_pose=pose)  # lifted 6 cm into the grid half-way through the insert
+    with CeilingScene(task, ep.robot, grazing.pickup_pose) as scene:
+        why = check_draw(grazing, task, scene, 0)[3]
+    assert why is not None and why.startswith(TILE_GRID_REJECTION)
+    # Not a first-sample success, but the forecast expects the executed sample to place the tile ...
+    assert draws_accepted(grazing)[:3] == (False, True, True)
+    # ... and the physics does (the tile is pushed along the T-bar, bench/forecast_proxies.py).
+    assert run_trial(grazing).success

@@ -213,7 +213,8 @@ def _coverage_section(inp: ReportInputs, img: Path) -> list[str]:
             f"{doc.get('trials_per_cell')} trials per reachable cell; {s.get('reachable_cells')} of "
             f"{s.get('cells')} cells reachable ({s.get('out_of_reach_cells')} out of reach by the pre-check, "
             f"no trial run); worst reachable cell {fmt_pct(worst)}; Brier score of the predicted "
-            f"P(success) over the trials {'-' if brier is None else f'{brier:.4f}'}. Made by bench/coverage.py."
+            f"P(success) over the trials {'-' if brier is None else f'{brier:.4f}'} (right: its reliability "
+            "diagram, the trials grouped by predicted P(success)). Made by bench/coverage.py."
         ),
     ]
 

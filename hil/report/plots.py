@@ -151,7 +151,9 @@ def plot_rollout_timeline(rollout: dict[str, Any], out_png: Path) -> dict[str, f
 def plot_coverage(doc: dict[str, Any], out_png: Path) -> bool:
     """The coverage map (``bench/coverage.py``): success rate per target cell, one panel per tile
     and ceiling height, each cell labelled with its success and predicted P(success) (grey: out of
-    reach by the pre-check). False when there are no cells."""
+    reach by the pre-check); then the reliability diagram (the trials grouped by predicted
+    P(success): mean predicted against the share that succeeded, with the Brier score) when the
+    document has its summary. False when there are no cells."""
     cells = doc.get("cells") or []
     if not cells:
         return False
@@ -162,9 +164,11 @@ def plot_coverage(doc: dict[str, Any], out_png: Path) -> bool:
     dy = (ys[-1] - ys[0]) / max(len(ys) - 1, 1) or 0.3
     extent = (xs[0] - dx / 2, xs[-1] + dx / 2, ys[0] - dy / 2, ys[-1] + dy / 2)
     panels = sorted({(c["tile"], c["location"][2]) for c in cells})
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.2), squeeze=False)
+    reliability = (doc.get("summary") or {}).get("reliability") or []
+    n_ax = len(panels) + (1 if reliability else 0)
+    fig, axes = plt.subplots(1, n_ax, figsize=(3.6 * n_ax, 3.2), squeeze=False)
     im = None
-    for ax, (tile, z) in zip(axes[0], panels, strict=True):
+    for ax, (tile, z) in zip(axes[0], panels, strict=False):
         mine = [c for c in cells if (c["tile"], c["location"][2]) == (tile, z)]
         grid = np.full((len(ys), len(xs)), np.nan)
         for c in mine:
@@ -182,8 +186,25 @@ def plot_coverage(doc: dict[str, Any], out_png: Path) -> bool:
             ax.text(x, y, label, ha="center", va="center", fontsize=7)
         ax.set_title(f"{tile} tile, ceiling {z:.1f} m")
         ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-    fig.colorbar(im, ax=axes[0].tolist(), label="success rate")
+        if ax is axes[0][0]:
+            ax.set_ylabel("y (m)")
+    fig.colorbar(im, ax=axes[0][: len(panels)].tolist(), label="success rate")
+    if reliability:
+        ax = axes[0][-1]
+        pred = [r["mean_predicted"] for r in reliability]
+        seen = [r["observed"] for r in reliability]
+        n = np.array([r["trials"] for r in reliability], dtype=float)
+        ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--")
+        ax.plot(pred, seen, color="tab:blue", lw=1)
+        ax.scatter(pred, seen, s=20 + 180 * n / n.max(), color="tab:blue", zorder=3)
+        for x, y, k in zip(pred, seen, n, strict=True):
+            ax.annotate(f"{k:.0f}", (x, y), textcoords="offset points", xytext=(6, -10), fontsize=7)
+        brier = (doc.get("summary") or {}).get("brier")
+        ax.set_title("reliability" + (f" (Brier {brier:.3f})" if brier is not None else ""))
+        ax.set_xlabel("predicted P(success)")
+        ax.set_ylabel("observed success (trials)")
+        ax.set_xlim(-0.02, 1.02)
+        ax.set_ylim(-0.02, 1.02)
     fig.savefig(out_png, dpi=110, bbox_inches="tight")  # (tight_layout does not place a shared colour bar)
     plt.close(fig)
     return True

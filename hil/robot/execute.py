@@ -29,7 +29,15 @@ from hil.paper import PAPER_TABLE3, PAPER_TRIALS
 from hil.robot.object_path import ObjectPath
 from hil.robot.planning import cached_kinematics, plan_path
 from hil.robot.sim import CeilingScene
-from hil.robot.trials import ExecutionSummary, TrialRunner, key_frames, run_trials, summarize, trial_specs
+from hil.robot.trials import (
+    ExecutionSummary,
+    Outlook,
+    TrialRunner,
+    key_frames,
+    run_trials,
+    summarize,
+    trial_specs,
+)
 from hil.task import Task
 
 EXECUTION_FILE = "execution.json"
@@ -48,7 +56,7 @@ def execute_run(
     render: bool = False,
     source: dict[str, Any] | None = None,
     run: TrialRunner = run_trials,
-    check: Callable[[Sequence[Any]], list[tuple[bool, bool]]] | None = None,
+    check: Callable[[Sequence[Any]], list[Outlook]] | None = None,
     min_success: float | None = None,
 ) -> ExecutionSummary:
     """Run ``trials`` trials of one task and write ``out/execution.json``; returns the summary.
@@ -75,7 +83,8 @@ def execute_run(
     elif min_success is not None and fc.samples and fc.p_success < min_success:
         abstained = (
             f"predicted P(success) {fc.p_success:.2f} is below {min_success:.2f}: the robot's checks "
-            f"accepted a sample of the policy in {fc.accepted} of {fc.samples} trials"
+            f"passed a sample of the policy in {fc.accepted} of {fc.samples} trials"
+            + (f" (against the others: {fc.why_not()})" if fc.failures else "")
         )
     specs = (
         [] if abstained else trial_specs(ep, tp, task, make_path, n, s, out / "frames" if render else None)

@@ -1,16 +1,20 @@
 """P(success) of a task before anything moves: the model's samples through the robot's own checks.
 
-A trial succeeds when one of its up to ``execute.draws`` latent samples passes what the robot checks
-before it moves (the tile's path clears the grid and the arm can plan it, :func:`check_draw`) and
-then places the tile. The forecast runs ``execute.forecast_samples`` trials as far as those checks
-go, nothing simulated: each with its own pick-up offset and latent samples, drawn as a trial's are
-but from a seed of its own (no trial's draw is reused), its samples tried in order until one is
-accepted (:func:`draws_accepted`). Of ``n`` such trials, ``k`` found an accepted sample (``first``
-on their first). With a uniform prior on the share, ``p_success = (k + 1) / (n + 2)`` and
-``p_first = (first + 1) / (n + 2)`` (posterior means: 8 of 8 is 0.9, 0 of 8 is 0.1, never a
-certainty from eight observations). What happens after the checks (the physics of the placement)
-is not in it; the coverage map (``bench/coverage.py``) measures how well it predicts the observed
-success (Brier score).
+A trial tries up to ``execute.draws`` latent samples in order and executes the first one that passes
+what the robot checks before it moves (the tile's path ends at the cell and clears the grid, and the
+arm can plan it, :func:`check_draw`), or the last one when none does. The forecast runs
+``execute.forecast_samples`` trials as far as those checks go, nothing simulated: each with its own
+pick-up offset and latent samples, drawn as a trial's are but from a seed of its own (no trial's
+draw is reused). The sample a trial would execute is then judged by what is known before moving
+(:func:`draws_accepted`): it has a plan, its path ends at the cell, and the arm's links keep off the
+grid and the pick-up stand along the plan. A tile path that grazes a T-bar by a few millimetres is
+not counted against it: the trials place such tiles (``bench/forecast_proxies.py`` measures each of
+these proxies against the physics, on cells the coverage map does not use). Of ``n`` such trials,
+``k`` would succeed (``first`` on their first sample). With a uniform prior on the share,
+``p_success = (k + 1) / (n + 2)`` and ``p_first = (first + 1) / (n + 2)`` (posterior means: 8 of 8
+is 0.9, 0 of 8 is 0.1, never a certainty from eight observations). The physics of the placement
+itself is not in it; the coverage map (``bench/coverage.py``) measures how well it predicts the
+observed success (Brier score).
 
 Before that, a reach check that asks nothing of the model (:func:`reach_check`): the arm must
 reach the cell's target placement (IK of the TCP that holds the tile there, from any seed), and it
@@ -22,13 +26,13 @@ trials.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from hil.config import ExecuteParams, TrajectoryParams
+from hil.robot.trials import Outlook
 from hil.task import Task
 
 FORECAST_SEED = 7_919  # added to execute.seed: the forecast's draws are not the trials'
@@ -44,6 +48,7 @@ class Forecast:
     accepted: int  # of those, how many found an accepted sample within execute.draws
     draws: int  # samples a trial may try (execute.draws)
     first: int = 0  # of those, how many on their first sample
+    failures: dict[str, int] = field(default_factory=dict)  # the others: why not (Outlook.why), counted
 
     @property
     def p_first(self) -> float:
@@ -65,7 +70,13 @@ class Forecast:
             "draws": self.draws,
             "p_first": self.p_first,
             "p_success": self.p_success,
+            "failures": dict(self.failures),
         }
+
+    def why_not(self) -> str:
+        """The checks' reasons against the trials that would not succeed, most common first
+        (``"arm into the pick-up stand: 8"``); empty when every trial would."""
+        return ", ".join(f"{k}: {v}" for k, v in sorted(self.failures.items(), key=lambda kv: -kv[1]))
 
 
 def reach_check(
@@ -105,26 +116,35 @@ def forecast(
     task: Task,
     make_path: Any,
     samples: int | None = None,
-    run_checks: Callable[[Sequence[Any]], list[tuple[bool, bool]]] | None = None,
+    run_checks: Callable[[Sequence[Any]], list[Outlook]] | None = None,
 ) -> Forecast:
     """The task's :class:`Forecast` from ``samples`` (default ``execute.forecast_samples``) samples of
     ``make_path`` (as :func:`hil.robot.execute.execute_run` takes it). ``run_checks(specs)``: where the
     checks run (default: here, in order; a flow passes its task runner's). The clean demonstration of
-    :func:`reach_check` is checked only when no sample was accepted (it tells a cell out of reach
-    from one the model fails at; a sample the checks accept shows the cell is in reach)."""
+    :func:`reach_check` is checked only when no trial's sample could be planned to the cell (it tells
+    a cell out of reach from one the model fails at; a planned sample shows the cell is in reach,
+    even if the arm would touch something on the way: that is a forecast failure, not out of reach)."""
     from hil.robot.trials import draws_accepted, trial_specs
 
     n = ep.forecast_samples if samples is None else samples
     ok, detail = reach_check(ep, tp, task, placement_only=True)
     if not ok:
         return Forecast(False, detail, 0, 0, ep.draws)
-    found = np.zeros((0, 2), dtype=bool)
+    found: list[Outlook] = []
     if n > 0:
         specs = trial_specs(ep, tp, task, make_path, n, ep.seed + FORECAST_SEED)
-        checks = run_checks if run_checks is not None else (lambda s: [draws_accepted(x) for x in s])
-        found = np.asarray(checks(specs), dtype=bool).reshape(-1, 2)
-    if not found[:, 1].any():
+        found = list(run_checks(specs) if run_checks is not None else [draws_accepted(x) for x in specs])
+    if not any(o.planned for o in found):
         ok, detail = reach_check(ep, tp, task)
         if not ok:
             return Forecast(False, detail, 0, 0, ep.draws)
-    return Forecast(True, "", n, int(found[:, 1].sum()), ep.draws, int(found[:, 0].sum()))
+    failures = Counter(o.why or "" for o in found if not o.succeeds)
+    return Forecast(
+        True,
+        "",
+        n,
+        sum(o.succeeds for o in found),
+        ep.draws,
+        sum(o.first_succeeds for o in found),
+        dict(failures),
+    )

@@ -139,8 +139,9 @@ def score_placement(
 
 
 def failure_reason(result: SimResult, placement: Placement) -> str | None:
-    """The failure reason of a simulated execution (None = success), in report order."""
-    if result.robot_grid_contacts:
+    """The failure reason of a simulated execution (None = success), in report order. The robot
+    touching the grid or its pick-up stand is a collision."""
+    if result.robot_grid_contacts or result.robot_stand_contacts:
         return ROBOT_COLLISION
     if not (placement.level and placement.seated):
         return TILE_JAMMED
@@ -450,10 +451,17 @@ class CeilingScene:
         Distances beyond ``probe_m`` are reported as ``probe_m``; a negative value is penetration.
         No physics is stepped (the robot is reset to each configuration).
         """
+        return self.robot_clearance(q, self.grid, probe_m)
+
+    def robot_clearance(self, q: Array, body: int, probe_m: float = 0.1) -> tuple[float, int]:
+        """As :meth:`robot_grid_clearance`, against ``body`` (``self.grid``, ``self.stand``); no
+        body (``-1``: a scene without a stand) is ``(probe_m, -1)``."""
         best, where = probe_m, -1
+        if body < 0:
+            return best, where
         for i, qi in enumerate(np.asarray(q, dtype=float)):
             self.set_robot(qi)
-            for cp in self.p.getClosestPoints(self.robot, self.grid, probe_m, physicsClientId=self.client):
+            for cp in self.p.getClosestPoints(self.robot, body, probe_m, physicsClientId=self.client):
                 if cp[8] < best:
                     best, where = float(cp[8]), i
         return best, where

@@ -22,7 +22,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -110,6 +110,7 @@ class TrialRecord:
     robot_grid_contacts: int = 0
     robot_contact_links: list[str] = field(default_factory=list)
     robot_stand_contacts: int = 0
+    robot_stand_links: list[str] = field(default_factory=list)
     tile_grid_transit_contacts: int = 0
     jerk_rms: float = 0.0
     jerk_max: float = 0.0
@@ -123,7 +124,7 @@ class TrialRecord:
     clearance_before_m: float | None = None  # tile-grid clearance of the path in tilt/insert/level
     clearance_after_m: float | None = None  # ... after clear_grid
     clearance_shift_m: float = 0.0  # the largest push clear_grid made
-    first_contact_t: float | None = None  # simulation time (s) of the first robot-grid contact
+    first_contact_t: float | None = None  # simulation time (s) of the first robot-grid or -stand contact
     draws: int = 1  # latent samples drawn: the last one was executed (or failed to plan)
     rejected: list[str] = field(default_factory=list)  # why each earlier sample was not executed
 
@@ -172,6 +173,11 @@ def _first_executable(
     return path, plan, clear, rejected
 
 
+# The rejection of check_draw that a trial's outcome does not follow: a learned path a few mm into a
+# T-bar in tilt/insert/level is pushed aside in the physics and still placed (bench/forecast_proxies.py).
+TILE_GRID_REJECTION = "tile_grid_clearance"
+
+
 def check_draw(
     spec: TrialSpec, task: Task, scene: CeilingScene, draw: int, plan_anyway: bool = False
 ) -> tuple[ObjectPath, Plan | None, dict[str, float], str | None]:
@@ -191,7 +197,7 @@ def check_draw(
     if off > ep.placement_check_m:
         before = f"placement: the tile path ends {1000 * off:.0f} mm from the cell"
     elif clear["after_m"] < 0:
-        before = f"tile_grid_clearance: {1000 * clear['after_m']:.1f} mm"
+        before = f"{TILE_GRID_REJECTION}: {1000 * clear['after_m']:.1f} mm"
     if before is not None and not plan_anyway:
         return path, None, clear, before
     rng = np.random.default_rng(spec.seed + draw)
@@ -201,25 +207,49 @@ def check_draw(
     return path, plan, clear, before
 
 
-FORECAST_ARM_CONFIGS = 200  # joint configurations of a plan whose links' grid clearance the forecast checks
+FORECAST_ARM_CONFIGS = 200  # joint configurations of a plan whose links' clearance the forecast checks
 
 
-def draws_accepted(spec: TrialSpec) -> tuple[bool, bool]:
+ARM_INTO_GRID = "arm into the grid"
+ARM_INTO_STAND = "arm into the pick-up stand"
+
+
+class Outlook(NamedTuple):
+    """What the robot's checks before it moves say of one trial (:func:`draws_accepted`)."""
+
+    first_succeeds: bool  # its first sample is accepted and would succeed
+    succeeds: bool  # the sample it would execute would succeed
+    planned: bool  # the sample it would execute has a plan that ends at the cell (the cell is in reach)
+    why: str | None = None  # why it would not succeed: the check's reason, or ARM_INTO_GRID/_STAND
+
+
+def draws_accepted(spec: TrialSpec) -> Outlook:
     """The spec's samples tried in order as a trial tries them, through the robot's checks
-    (:func:`check_draw`), nothing simulated: ``(its first sample was accepted and would succeed,
-    the sample it would execute would succeed)``. "Would succeed" adds what a trial only finds out
-    by moving: the arm's links clear the grid along the plan (kinematic, every few waypoints).
+    (:func:`check_draw`), nothing simulated. The sample executed is the first one accepted or, as in
+    a trial, the last one when none is. It "would succeed" when it has a plan, its tile path ends at
+    the cell (a last sample rejected only for its tile's grid clearance still can, see
+    ``TILE_GRID_REJECTION``), and what a trial only finds out by moving is kinematically clear: the
+    arm's links keep off the grid and the pick-up stand along the plan (every few waypoints).
     One observation of the forecast (:func:`hil.robot.forecast.forecast`)."""
     task = Task.from_dict(spec.task)
     with CeilingScene(task, spec.execute.robot, spec.pickup_pose) as scene:
         for draw in range(spec.n_draws):
-            _, plan, _, why = check_draw(spec, task, scene, draw)
-            if why is None:
-                assert plan is not None
-                q = plan.q[:: max(1, len(plan.q) // FORECAST_ARM_CONFIGS)]
-                clear = scene.robot_grid_clearance(q)[0] >= 0.0
-                return clear and draw == 0, clear
-    return False, False
+            last = draw == spec.n_draws - 1
+            _, plan, _, why = check_draw(spec, task, scene, draw, plan_anyway=last)
+            if why is not None and not last:
+                continue
+            if plan is None or plan.reason is not None or (why and not why.startswith(TILE_GRID_REJECTION)):
+                return Outlook(False, False, False, (why or "no plan").split(":")[0])
+            q = plan.q[:: max(1, len(plan.q) // FORECAST_ARM_CONFIGS)]
+            hit = [
+                name
+                for name, body in ((ARM_INTO_GRID, scene.grid), (ARM_INTO_STAND, scene.stand))
+                if scene.robot_clearance(q, body)[0] < 0.0
+            ]
+            if hit:
+                return Outlook(False, False, True, hit[0])
+            return Outlook(draw == 0 and why is None, True, True)
+    raise AssertionError("unreachable: the last draw always returns")  # pragma: no cover
 
 
 def _plan_record(spec: TrialSpec, plan: Plan, clear: dict[str, float], rejected: list[str]) -> TrialRecord:
@@ -282,10 +312,12 @@ def _score(rec: TrialRecord, res: SimResult, task: Task, ep: ExecuteParams) -> N
     rec.robot_grid_contacts = len(res.robot_grid_contacts)
     rec.robot_contact_links = sorted({c.link for c in res.robot_grid_contacts})
     rec.robot_stand_contacts = len(res.robot_stand_contacts)
+    rec.robot_stand_links = sorted({c.link for c in res.robot_stand_contacts})
     rec.tile_grid_transit_contacts = len(res.tile_grid_transit_contacts)
     rec.max_tracking_error_rad = res.max_tracking_error_rad
     rec.final_tile_pose = [float(v) for v in res.final_tile_pose]
-    rec.first_contact_t = res.robot_grid_contacts[0].t if res.robot_grid_contacts else None
+    touches = [c.t for c in (*res.robot_grid_contacts[:1], *res.robot_stand_contacts[:1])]
+    rec.first_contact_t = min(touches) if touches else None
     if rec.reason is not None and not rec.detail:
         rec.detail = _describe(rec)
 
@@ -293,6 +325,8 @@ def _score(rec: TrialRecord, res: SimResult, task: Task, ep: ExecuteParams) -> N
 def _describe(rec: TrialRecord) -> str:
     if rec.robot_grid_contacts:
         return f"robot touched the grid ({', '.join(rec.robot_contact_links)})"
+    if rec.robot_stand_contacts:
+        return f"robot touched its pick-up stand ({', '.join(rec.robot_stand_links)})"
     return (
         f"tile at {1000 * (rec.placement_error_m or 0):.1f} mm, tilt {rec.tilt_deg or 0:.2f} deg, "
         f"height {1000 * (rec.height_error_m or 0):+.1f} mm"
