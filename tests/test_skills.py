@@ -176,6 +176,7 @@ def test_vae_predictive_samples_cover_where_new_demos_land(tmp_path: Path) -> No
     rollout's uncertainty is the spread of) vary about as much as the new demos are off; plain samples
     much less. Over three draws of the demos, 300 new contexts each."""
     err, plain, pred = [], [], []
+    covered: dict[str, list[float]] = {"t": [], "gaussian": []}
     for seed in range(3):
         rng = np.random.default_rng(seed)
         x, c = linear_context_demos(6, rng)
@@ -186,9 +187,18 @@ def test_vae_predictive_samples_cover_where_new_demos_land(tmp_path: Path) -> No
         for out, predictive in ((plain, False), (pred, True)):
             smp = m.sample(new_c, n=8, seed=1, predictive=predictive)
             out.append(position_rmse(smp, np.broadcast_to(mean[:, None], smp.shape)) ** 2)
+        # The noise is estimated from 6 demos: Student-t draws (5 dof) cover the new demos' positions
+        # about as a 90 % interval should; Gaussian ones (the noise taken as known) too few.
+        tensors, config = m.state()
+        gaussian = ReactiveSkill.from_state({k: v for k, v in tensors.items() if k != "post.dof"}, config)
+        for kind, model in (("t", m), ("gaussian", gaussian)):
+            lo, hi = np.quantile(model.sample(new_c, n=64, seed=3, predictive=True), [0.05, 0.95], axis=1)
+            covered[kind].append(float(np.mean((new_x >= lo) & (new_x <= hi))))
     err_m, plain_m, pred_m = (float(np.sqrt(np.mean(v))) for v in (err, plain, pred))
     assert 0.75 * err_m < pred_m < 1.25 * err_m, (pred_m, err_m)
     assert plain_m < 0.65 * err_m, (plain_m, err_m)
+    cov_t, cov_gauss = np.mean(covered["t"]), np.mean(covered["gaussian"])
+    assert cov_t > 0.78 and cov_t > cov_gauss + 0.04, covered
     # Stored with the model; a model saved without the trend's posterior samples plainly.
     m.save(tmp_path / "vae")
     again = ReactiveSkill.load(tmp_path / "vae")

@@ -174,6 +174,9 @@ def trend_posterior(
       penalised coefficients over ``n - 1``. With few demos a trend may fit them all exactly,
       leaving no residual to tell the noise; then its slopes say how far it had to bend to do so.
     - ``h_bar``: the mean training leverage ``df / n`` (see :func:`trend_draws`).
+    - ``dof``: the noise estimate's degrees of freedom, ``n - 1``. The noise is estimated, not known:
+      under its conjugate posterior a new demonstration is Student-t with ``dof`` degrees of
+      freedom about the trend, not Gaussian (see :func:`noise_scales`).
 
     Why: with a handful of demos the trend itself is uncertain, the more so the further a context is
     from the demonstrated ones. The latent samples carry only the demos' spread about the trend; a
@@ -205,7 +208,21 @@ def trend_posterior(
         "Ainv": Ainv,
         "resid": np.concatenate(rows) / np.sqrt(dof),
         "h_bar": np.array([min(df / max(n, 1), 1.0)]),
+        "dof": np.array([float(dof)]),
     }
+
+
+def noise_scales(post: dict[str, Array], m: int, rng: np.random.Generator) -> Array:
+    """``m`` draws of ``sigma / sigma_hat`` under the noise's conjugate posterior
+    (``dof * sigma_hat^2 / sigma^2 ~ chi^2(dof)``): a sample's whole deviation from the trend
+    estimate, the demos' spread and the trend's own error together, times one of these is a draw
+    of the Student-t posterior predictive (few demos: heavier tails than a Gaussian, which with
+    ``dof`` = 4 puts a 90 % interval at 1.30x the Gaussian's width). Ones for a model saved without
+    ``dof``."""
+    if "dof" not in post:
+        return np.ones(m)
+    dof = float(post["dof"][0])
+    return np.sqrt(dof / rng.chisquare(dof, m))
 
 
 def trend_draws(
@@ -228,7 +245,7 @@ def trend_draws(
     return np.sqrt(h)[:, None] * (e @ post["resid"])
 
 
-POST_KEYS = ("Ainv", "resid", "h_bar")
+POST_KEYS = ("Ainv", "resid", "h_bar", "dof")  # dof: absent in models saved before it
 
 
 def trend_gate(c: Array, lam: float, free: Sequence[int] = ()) -> dict[str, Array]:

@@ -32,6 +32,7 @@ from hil.skills.trend import (
     aggregate_scale,
     gated_trend,
     group_scales,
+    noise_scales,
     pool_groups,
     ridge_fit,
     stored_gate,
@@ -321,7 +322,8 @@ class ReactiveSkill(Stored):
     # -- inference --------------------------------------------------------------------------
     def _decode(self, z: Array, context: Array | None, rng: np.random.Generator | None = None) -> Array:
         """Decode latents ``z (m, latent)``; with ``rng``, each row's trend is one draw of the trend's
-        posterior (:func:`trend_draws`), not its estimate."""
+        posterior (:func:`trend_draws`), not its estimate, and the row's deviation from the trend
+        estimate is scaled by one draw of the noise's (:func:`noise_scales`)."""
         import torch
 
         m = z.shape[0]
@@ -329,9 +331,9 @@ class ReactiveSkill(Stored):
         c = torch.as_tensor(c_std, dtype=torch.float32)
         with torch.no_grad():
             y = self.net.decode(torch.as_tensor(z, dtype=torch.float32), c).double().numpy()
-        y = y + self._trend(c_std)
         if rng is not None and self.post is not None:
-            y = y + trend_draws(c_std, self.post, rng, self.gate)
+            y = noise_scales(self.post, m, rng)[:, None] * (y + trend_draws(c_std, self.post, rng, self.gate))
+        y = y + self._trend(c_std)
         return self.codec.decode(y.reshape(m, self.codec.n_steps, self.codec.dim), context)
 
     def generate(self, context: ArrayLike | None = None) -> Array:
@@ -431,7 +433,8 @@ class ReactiveSkill(Stored):
         net.load_state_dict(weights, strict=True)
         net.eval()
         groups = (tensors["z_group_keys"], tensors["z_group_scales"]) if "z_group_scales" in tensors else None
-        post = stored_set(tensors, "post", POST_KEYS, "trend posterior")
+        keys = POST_KEYS if "post.dof" in tensors else tuple(k for k in POST_KEYS if k != "dof")
+        post = stored_set(tensors, "post", keys, "trend posterior")
         return cls(
             codec,
             net,
