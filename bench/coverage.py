@@ -88,6 +88,7 @@ def _cells(trials: int, tiles: list[str], dataset: str) -> dict[str, Any]:
                                 "out_of_reach": s.abstained if not fc.get("reachable") else None,
                                 "predicted_success": fc.get("p_success"),
                                 "predicted_first_sample": fc.get("p_first"),
+                                "forecast_failures": fc.get("failures", {}),
                                 "trials": s.trials,
                                 "success_rate": s.success_rate if s.trials else None,
                                 "first_sample_success_rate": s.first_sample_success_rate

@@ -45,19 +45,19 @@ class Forecast:
     reachable: bool
     detail: str  # why not, when out of reach
     samples: int  # trials put through the checks (0 when out of reach)
-    accepted: int  # of those, how many found an accepted sample within execute.draws
+    accepted: int  # of those, how many would succeed (Outlook.succeeds) within execute.draws
     draws: int  # samples a trial may try (execute.draws)
     first: int = 0  # of those, how many on their first sample
     failures: dict[str, int] = field(default_factory=dict)  # the others: why not (Outlook.why), counted
 
     @property
     def p_first(self) -> float:
-        """P(a trial's first sample is accepted): posterior mean under a uniform prior."""
+        """P(a trial's first sample is accepted and succeeds): posterior mean under a uniform prior."""
         return (self.first + 1) / (self.samples + 2) if self.reachable else 0.0
 
     @property
     def p_success(self) -> float:
-        """P(a trial finds an accepted sample within its draws), as :attr:`p_first`; 0 out of reach."""
+        """P(a trial succeeds, redraws included), as :attr:`p_first`; 0 out of reach."""
         return (self.accepted + 1) / (self.samples + 2) if self.reachable else 0.0
 
     def to_json(self) -> dict[str, Any]:

@@ -249,7 +249,7 @@ def draws_accepted(spec: TrialSpec) -> Outlook:
             if hit:
                 return Outlook(False, False, True, hit[0])
             return Outlook(draw == 0 and why is None, True, True)
-    raise AssertionError("unreachable: the last draw always returns")  # pragma: no cover
+    raise AssertionError("a spec has at least one draw, and its last one returns")  # pragma: no cover
 
 
 def _plan_record(spec: TrialSpec, plan: Plan, clear: dict[str, float], rejected: list[str]) -> TrialRecord:
