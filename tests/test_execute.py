@@ -314,7 +314,7 @@ def test_the_arm_sweeping_through_its_pick_up_stand_fails_the_trial_and_is_fores
     rec = json.loads((tmp_path / EXECUTION_FILE).read_text())["records"][0]
     assert rec["reason"] == "robot_collision" and rec["robot_grid_contacts"] == 0
     assert rec["robot_stand_contacts"] > 0 and "pick-up stand" in rec["detail"]
-    # Asked for a least P(success), the task abstains and says what the checks found.
+    # Asked for at least some P(success), the task abstains and says what the checks found.
     make = replay_source(ep, task, "sim:2")
     asked = execute_run(ep, params.trajectory, task, make, tmp_path / "asked", trials=1, min_success=0.5)
     assert asked.trials == 0 and asked.abstained is not None

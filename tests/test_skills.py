@@ -187,8 +187,9 @@ def test_vae_predictive_samples_cover_where_new_demos_land(tmp_path: Path) -> No
         for out, predictive in ((plain, False), (pred, True)):
             smp = m.sample(new_c, n=8, seed=1, predictive=predictive)
             out.append(position_rmse(smp, np.broadcast_to(mean[:, None], smp.shape)) ** 2)
-        # The noise is estimated from 6 demos: Student-t draws (5 dof) cover the new demos' positions
-        # about as a 90 % interval should; Gaussian ones (the noise taken as known) too few.
+        # The noise is estimated from 6 demos: the 90 % interval of Student-t draws (5 dof) covers
+        # more of the new demos' positions (about 0.81 here) than that of Gaussian ones, which take
+        # the noise as known (about 0.74).
         tensors, config = m.state()
         gaussian = ReactiveSkill.from_state({k: v for k, v in tensors.items() if k != "post.dof"}, config)
         for kind, model in (("t", m), ("gaussian", gaussian)):
