@@ -137,9 +137,7 @@ def test_an_unplannable_sample_is_replaced_by_the_next_before_anything_moves(par
     )[0]
     far = good.path_pose.copy()
     n = len(far)
-    far[n // 3 : 2 * n // 3, :2] += (
-        5.0  # the middle third of the path is 5 m out of reach; it ends at the cell
-    )
+    far[n // 3 : 2 * n // 3, :2] += 5.0  # the middle third 5 m out of reach; it ends at the cell
     bad = (good.path_t, far, good.path_primitive)
     spec = replace(good, path_pose=far, redraws=[(good.path_t, good.path_pose, good.path_primitive)])
     rec = run_trial(spec)

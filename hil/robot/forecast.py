@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hil.config import ExecuteParams, TrajectoryParams
-from hil.robot.trials import Outlook
+from hil.robot.trials import Outlook, draws_accepted, trial_specs
 from hil.task import Task
 
 FORECAST_SEED = 7_919  # added to execute.seed: the forecast's draws are not the trials'
@@ -90,7 +90,7 @@ def reach_check(
     from hil.robot.planning import cached_kinematics
     from hil.robot.sim import CeilingScene
     from hil.robot.sources import replay_source
-    from hil.robot.trials import check_draw, trial_specs
+    from hil.robot.trials import check_draw
 
     kin = cached_kinematics(ep.robot)
     where = ", ".join(f"{v:.2f}" for v in task.location)
@@ -124,8 +124,6 @@ def forecast(
     :func:`reach_check` is checked only when no trial's sample could be planned to the cell (it tells
     a cell out of reach from one the model fails at; a planned sample shows the cell is in reach,
     even if the arm would touch something on the way: that is a forecast failure, not out of reach)."""
-    from hil.robot.trials import draws_accepted, trial_specs
-
     n = ep.forecast_samples if samples is None else samples
     ok, detail = reach_check(ep, tp, task, placement_only=True)
     if not ok:

@@ -139,7 +139,7 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     task = Task.from_dict(spec.task)
     # One scene per trial: the grid-clearance checks of the path use it before it runs the plan.
     with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
-        path, plan, clear, rejected = _first_executable(spec, task, scene)
+        path, plan, clear, rejected, _ = _first_executable(spec, task, scene)
         scene.place_tile(np.asarray(spec.pickup_pose, dtype=float))  # the clearance checks moved it
         rec = _plan_record(spec, plan, clear, rejected)
         if plan.reason is not None:
@@ -158,10 +158,11 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
 
 def _first_executable(
     spec: TrialSpec, task: Task, scene: CeilingScene
-) -> tuple[ObjectPath, Plan, dict[str, float], list[str]]:
+) -> tuple[ObjectPath, Plan, dict[str, float], list[str], str | None]:
     """The first sample of the trial the robot accepts, as it executes it (cleared of the grid,
-    final approach aligned), its plan and :func:`clear_grid` info, and why each earlier sample was
-    rejected. The last sample is taken whatever its checks say (its plan may be a failure)."""
+    final approach aligned), its plan and :func:`clear_grid` info, why each earlier sample was
+    rejected, and why this one would have been (``None``: accepted). The last sample is taken
+    whatever its checks say (its plan may be a failure)."""
     n = spec.n_draws
     rejected: list[str] = []
     for draw in range(n):
@@ -170,7 +171,7 @@ def _first_executable(
             break
         rejected.append(why)
     assert plan is not None  # the last draw is always planned
-    return path, plan, clear, rejected
+    return path, plan, clear, rejected, why
 
 
 # The rejection of check_draw that a trial's outcome does not follow: a learned path a few mm into a
@@ -233,23 +234,18 @@ def draws_accepted(spec: TrialSpec) -> Outlook:
     One observation of the forecast (:func:`hil.robot.forecast.forecast`)."""
     task = Task.from_dict(spec.task)
     with CeilingScene(task, spec.execute.robot, spec.pickup_pose) as scene:
-        for draw in range(spec.n_draws):
-            last = draw == spec.n_draws - 1
-            _, plan, _, why = check_draw(spec, task, scene, draw, plan_anyway=last)
-            if why is not None and not last:
-                continue
-            if plan is None or plan.reason is not None or (why and not why.startswith(TILE_GRID_REJECTION)):
-                return Outlook(False, False, False, (why or "no plan").split(":")[0])
-            q = plan.q[:: max(1, len(plan.q) // FORECAST_ARM_CONFIGS)]
-            hit = [
-                name
-                for name, body in ((ARM_INTO_GRID, scene.grid), (ARM_INTO_STAND, scene.stand))
-                if scene.robot_clearance(q, body)[0] < 0.0
-            ]
-            if hit:
-                return Outlook(False, False, True, hit[0])
-            return Outlook(draw == 0 and why is None, True, True)
-    raise AssertionError("a spec has at least one draw, and its last one returns")  # pragma: no cover
+        _, plan, _, rejected, why = _first_executable(spec, task, scene)
+        if plan.reason is not None or (why is not None and not why.startswith(TILE_GRID_REJECTION)):
+            return Outlook(False, False, False, why.split(":")[0] if why else plan.reason)
+        q = plan.q[:: max(1, len(plan.q) // FORECAST_ARM_CONFIGS)]
+        hit = [
+            name
+            for name, body in ((ARM_INTO_GRID, scene.grid), (ARM_INTO_STAND, scene.stand))
+            if scene.robot_clearance(q, body)[0] < 0.0
+        ]
+    if hit:
+        return Outlook(False, False, True, hit[0])
+    return Outlook(not rejected and why is None, True, True)
 
 
 def _plan_record(spec: TrialSpec, plan: Plan, clear: dict[str, float], rejected: list[str]) -> TrialRecord:
