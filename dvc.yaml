@@ -464,8 +464,10 @@ stages:
     - execute.clearance_m
     - execute.final_approach_m
     - execute.placement_check_m
+    - execute.graze_tolerance_m
     - execute.draws
     - execute.forecast_samples
+    - execute.strategy_samples
     - execute.robot.urdf
     - execute.robot.base
     - execute.robot.base_yaw_deg

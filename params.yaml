@@ -109,8 +109,10 @@ execute:
   clearance_m: 0.003        # the tile's path is pushed this far clear of the T-bars in tilt/insert/level (0 = off)
   final_approach_m: 0.05    # the last this far of the descent onto the flanges is vertical, at the path's own end pose (0 = off)
   placement_check_m: 0.02   # a sample whose tile path ends farther than this from the cell's target is rejected before anything moves
-  draws: 8                  # latent samples per policy trial: one the arm cannot plan, or whose tile still touches the grid, is replaced before anything moves (1 = never)
+  graze_tolerance_m: 0.02   # a sample whose tile path (after clear_grid) passes deeper than this into a T-bar is replaced; shallower ones the physics places (bench/forecast_proxies.py)
+  draws: 8                  # latent samples per policy trial: one the robot's checks reject (no plan, tile deeper into a T-bar than graze_tolerance_m, arm into the grid or stand) is replaced before anything moves (1 = never)
   forecast_samples: 8       # policy samples put through the robot's checks before a task's trials: its predicted P(success) (0 = reach check only)
+  strategy_samples: 4       # sampled trials per demonstrated strategy the choice checks: the one accepted most often on its first sample runs (0 = the most demonstrated that passes)
   robot:
     urdf: null             # null = the shipped KUKA KR120 R2500 PRO
     base: [3.6, -0.6, 0.0]  # 1.8-1.9 m from the cells: elbow low and forearm clear of the grid; at (3.2, 0.7) the wrist/forearm hit it

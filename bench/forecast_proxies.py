@@ -27,6 +27,7 @@ import multiprocessing
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -38,21 +39,24 @@ import flows  # noqa: E402,F401  (sets the process environment, telemetry off, b
 XS = (2.2, 2.5, 2.8, 3.1, 3.4)  # between and beside the coverage map's columns (2.35-3.55 m)
 YS = (1.35, 1.65)
 HEIGHT = 2.1  # the coverage map uses 2.0 and 2.2 m
+GRAZE_BINS_MM = ((0, 5), (5, 10), (10, 20), (20, 40), (40, 1000))
 SEED_OFFSET = 31_337  # added to execute.seed: neither the trials' nor the forecast's draws
 
 
 def observe(spec: Any) -> dict[str, Any]:
     """One trial's proxies before it moves, then its simulated outcome."""
     from hil.robot.sim import CeilingScene
-    from hil.robot.trials import FORECAST_ARM_CONFIGS, check_draw, draws_accepted, run_trial
+    from hil.robot.trials import ARM_CHECK_CONFIGS, check_draw, draws_accepted, run_trial
     from hil.task import Task
 
     task = Task.from_dict(spec.task)
+    # The proxies as measured: any tile-grid touch flagged, the arm's clearance apart.
+    strict = replace(spec, execute=spec.execute.model_copy(update={"graze_tolerance_m": 0.0}))
     with CeilingScene(task, spec.execute.robot, spec.pickup_pose) as scene:
-        _, plan, _, why = check_draw(spec, task, scene, 0, plan_anyway=True)
+        _, plan, clear, why = check_draw(strict, task, scene, 0, plan_anyway=True, arm=False)
         arm_grid = arm_stand = None
         if plan is not None and plan.reason is None:
-            q = plan.q[:: max(1, len(plan.q) // FORECAST_ARM_CONFIGS)]
+            q = plan.q[:: max(1, len(plan.q) // ARM_CHECK_CONFIGS)]
             arm_grid = scene.robot_clearance(q, scene.grid)[0]
             arm_stand = scene.robot_clearance(q, scene.stand)[0]
     verdict = draws_accepted(spec)[1]
@@ -60,6 +64,7 @@ def observe(spec: Any) -> dict[str, Any]:
     return {
         "planned": plan is not None and plan.reason is None,
         "rejected": None if why is None else why.split(":")[0],
+        "tile_grid_m": clear["after_m"],  # the tile path's grid clearance after clear_grid
         "arm_grid_m": arm_grid,
         "arm_stand_m": arm_stand,
         "verdict": verdict,
@@ -101,16 +106,28 @@ def run(trials: int) -> list[dict[str, Any]]:
 def proxies(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per proxy: trials it flags, and the share of those the physics places."""
     tests = {
-        "accepted by check_draw": lambda r: r["rejected"] is None,
+        "accepted by check_draw (its arm check aside)": lambda r: r["rejected"] is None,
         "rejected: tile path grazes a T-bar": lambda r: r["rejected"] == "tile_grid_clearance",
         "rejected: tile path misses the cell": lambda r: r["rejected"] == "placement",
         "no plan (IK)": lambda r: not r["planned"],
         "planned, arm into the grid": lambda r: r["planned"] and r["arm_grid_m"] < 0,
+        "planned, arm into the grid by up to 1 cm": lambda r: r["planned"] and -0.01 <= r["arm_grid_m"] < 0,
+        "planned, arm into the grid by more than 1 cm": lambda r: r["planned"] and r["arm_grid_m"] < -0.01,
         "planned, arm into the stand": lambda r: r["planned"] and r["arm_stand_m"] < 0,
+        "planned, arm into the stand by up to 1 cm": lambda r: r["planned"] and -0.01 <= r["arm_stand_m"] < 0,
         "planned, arm clear of grid and stand": lambda r: (
             r["planned"] and r["arm_grid_m"] >= 0 and r["arm_stand_m"] >= 0
         ),
     }
+    # How deep a grazing tile path goes, against what the physics does with it (the arm clear).
+    for lo, hi in GRAZE_BINS_MM:
+        tests[f"arm clear, tile path {lo}-{hi} mm into a T-bar"] = lambda r, lo=lo, hi=hi: (
+            r["rejected"] == "tile_grid_clearance"
+            and r["planned"]
+            and r["arm_grid_m"] >= 0
+            and r["arm_stand_m"] >= 0
+            and lo <= -1000 * r["tile_grid_m"] < hi
+        )
     out = []
     for name, test in tests.items():
         hit = [r for r in rows if test(r)]
@@ -142,10 +159,10 @@ def main() -> None:
     accuracy = sum(r["verdict"] == r["success"] for r in rows) / len(rows)
     wall = time.perf_counter() - t0
     print(f"\nForecast proxies against the physics: {len(rows)} one-sample D3 trials, {wall:.0f} s")
-    print(f"{'proxy':40}{'trials':>8}{'placed':>8}{'share':>8}")
+    print(f"{'proxy':46}{'trials':>8}{'placed':>8}{'share':>8}")
     for t in table:
         share = "-" if t["placed_share"] is None else f"{100 * t['placed_share']:.0f}%"
-        print(f"{t['proxy']:40}{t['trials']:>8}{t['placed']:>8}{share:>8}")
+        print(f"{t['proxy']:46}{t['trials']:>8}{t['placed']:>8}{share:>8}")
     print("\nThe forecast's verdict on each trial's sample against its outcome:")
     for k, v in conf.items():
         print(f"  {k:28}{v:>5}")

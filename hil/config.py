@@ -347,12 +347,22 @@ class ExecuteParams(_Section):
     # A sample whose tile path ends farther than this from the cell's target placement is rejected
     # before anything moves (a model far outside its demonstrations can put the tile at another cell).
     placement_check_m: float = Field(0.02, gt=0)
-    # Latent samples a policy trial may draw: a sample the arm cannot plan (IK) or whose tile path still
-    # touches the grid after clear_grid is replaced by the next, before anything moves (1 = never).
+    # A sample whose tile path, after clear_grid, still passes up to this far into a T-bar (m) is
+    # executed: the physics pushes the tile along the bar and places it (bench/forecast_proxies.py, on
+    # cells neither Table 3 nor the coverage map uses: 26 of 26 placed up to 20 mm, 35 of 35 up to
+    # 40 mm). Deeper, the sample is replaced. 0 = any touch is replaced.
+    graze_tolerance_m: float = Field(0.02, ge=0)
+    # Latent samples a policy trial may draw: a sample the robot's checks reject (the arm cannot plan
+    # it, its tile path goes deeper into a T-bar than graze_tolerance_m after clear_grid, its arm
+    # would touch the grid or the stand) is replaced by the next, before anything moves (1 = never).
     draws: int = Field(8, ge=1)
     # Samples of the policy put through the robot's checks before a task's trials, for its predicted
     # P(success) (hil/robot/forecast.py). 0 = no forecast.
     forecast_samples: int = Field(8, ge=0)
+    # Sampled trials per demonstrated strategy that choosing the strategy puts through the robot's
+    # checks: of the strategies whose mean path passes, the one accepted most often on its first
+    # sample is executed (hil/robot/sources.py choose_strategy). 0 = the most demonstrated that passes.
+    strategy_samples: int = Field(4, ge=0)
     robot: RobotParams = RobotParams()
 
 

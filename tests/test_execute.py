@@ -249,6 +249,8 @@ def test_the_forecast_is_the_posterior_mean_share_of_trials_the_checks_accept() 
     [
         ((5.0, 1.5, 2.0), "no arm configuration puts the tile at the cell"),  # beyond the arm
         ((2.95, 1.5, 2.6), "a clean demonstration of the cell"),  # placement in reach, the motion not
+        # Right above the pick-up stand: the wrist under the tile would be in the stand.
+        ((2.35, 1.5, 2.0), "link_5 is 90 mm into the pick-up stand (execute.stand)"),
     ],
 )
 def test_a_cell_out_of_reach_runs_no_trial(tmp_path: Path, location: tuple[float, ...], why: str) -> None:
@@ -304,18 +306,28 @@ def test_a_sample_whose_path_ends_away_from_the_cell_is_rejected_before_anything
 
 
 def test_the_arm_sweeping_through_its_pick_up_stand_fails_the_trial_and_is_foreseen(tmp_path: Path) -> None:
-    # At x = 2.35 m the arm's way from the stand to the cell passes through the stand itself.
+    from hil.robot.sim import CeilingScene
+    from hil.robot.trials import ARM_INTO_STAND, check_draw
+
+    # At x = 2.65 m the placement is clear of the stand, but the demonstrated way through the
+    # opening, back over the stand above the ceiling, brings the wrist down into it.
     params = Params()
     ep = params.execute.model_copy(update={"forecast_samples": 2})
-    task = Task(location=(2.35, 1.5, 2.0), tile="2x2")
-    s = execute_run(ep, params.trajectory, task, replay_source(ep, task, "sim:2"), tmp_path, trials=1)
+    task = Task(location=(2.65, 1.5, 2.0), tile="2x2")
+    spec = trial_specs(ep, params.trajectory, task, replay_source(ep, task, "sim"), 1, 0)[0]
+    with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
+        _, plan, _, why = check_draw(spec, task, scene, 0)
+        assert plan is not None and plan.reason is None  # it can be planned ...
+        assert why is not None and why.startswith(ARM_INTO_STAND + ": ")  # ... but is not accepted
+        assert "mm (link_" in why and check_draw(spec, task, scene, 0, arm=False)[3] is None
+    s = execute_run(ep, params.trajectory, task, replay_source(ep, task, "sim"), tmp_path, trials=1)
     assert s.forecast is not None and s.forecast["reachable"] and s.forecast["accepted"] == 0
     assert s.forecast["failures"] == {"arm into the pick-up stand": 2}
     rec = json.loads((tmp_path / EXECUTION_FILE).read_text())["records"][0]
     assert rec["reason"] == "robot_collision" and rec["robot_grid_contacts"] == 0
     assert rec["robot_stand_contacts"] > 0 and "pick-up stand" in rec["detail"]
     # Asked for at least some P(success), the task abstains and says what the checks found.
-    make = replay_source(ep, task, "sim:2")
+    make = replay_source(ep, task, "sim")
     asked = execute_run(ep, params.trajectory, task, make, tmp_path / "asked", trials=1, min_success=0.5)
     assert asked.trials == 0 and asked.abstained is not None
     assert asked.abstained.endswith("(against the others: arm into the pick-up stand: 2)")
@@ -338,7 +350,11 @@ def test_a_last_sample_that_grazes_a_t_bar_is_still_executed_and_counted_by_the_
     grazing = replace(spec, path_pose=pose)  # lifted 6 cm into the grid half-way through the insert
     with CeilingScene(task, ep.robot, grazing.pickup_pose) as scene:
         why = check_draw(grazing, task, scene, 0)[3]
-    assert why is not None and why.startswith(TILE_GRID_REJECTION)
+        # 25 mm into the T-bar after clear_grid: deeper than execute.graze_tolerance_m (20 mm) ...
+        assert why == f"{TILE_GRID_REJECTION}: -25.5 mm"
+        # ... and accepted by a robot told to execute grazes up to 30 mm.
+        wider = replace(grazing, execute=ep.model_copy(update={"graze_tolerance_m": 0.03}))
+        assert check_draw(wider, task, scene, 0)[3] is None
     # Not a first-sample success, but the forecast expects the executed sample to place the tile ...
     assert draws_accepted(grazing)[:3] == (False, True, True)
     # ... and the physics does (the tile is pushed along the T-bar, bench/forecast_proxies.py).

@@ -7,8 +7,9 @@ arm can plan it, :func:`check_draw`), or the last one when none does. The foreca
 pick-up offset and latent samples, drawn as a trial's are but from a seed of its own (no trial's
 draw is reused). The sample a trial would execute is then judged by what is known before moving
 (:func:`draws_accepted`): it has a plan, its path ends at the cell, and the arm's links keep off the
-grid and the pick-up stand along the plan. A tile path that grazes a T-bar by a few millimetres is
-not counted against it: the trials place such tiles (``bench/forecast_proxies.py`` measures each of
+grid and the pick-up stand along the plan. A tile path that grazes a T-bar (deeper than
+``execute.graze_tolerance_m``, on a trial's last sample) is not counted against it: the trials place
+such tiles (``bench/forecast_proxies.py`` measures each of
 these proxies against the physics, on cells the coverage map does not use). Of ``n`` such trials,
 ``k`` would succeed (``first`` on their first sample). With a uniform prior on the share,
 ``p_success = (k + 1) / (n + 2)`` and ``p_first = (first + 1) / (n + 2)`` (posterior means: 8 of 8
@@ -17,8 +18,9 @@ itself is not in it; the coverage map (``bench/coverage.py``) measures how well 
 observed success (Brier score).
 
 Before that, a reach check that asks nothing of the model (:func:`reach_check`): the arm must
-reach the cell's target placement (IK of the TCP that holds the tile there, from any seed), and it
-must be able to plan a clean demonstration of the task (the simulated demonstrator's motion for this
+reach the cell's target placement (IK of the TCP that holds the tile there, from any seed) with its
+links off the grid and the pick-up stand (a cell right above the stand puts the wrist into it), and
+it must be able to plan a clean demonstration of the task (the simulated demonstrator's motion for this
 cell, replayed): the placement alone can be in reach where the tilted pass through the opening is
 not. A cell that fails either is reported as out of reach (``reachable: false``), not as failed
 trials.
@@ -83,9 +85,9 @@ def reach_check(
     ep: ExecuteParams, tp: TrajectoryParams, task: Task, placement_only: bool = False
 ) -> tuple[bool, str]:
     """Whether the arm reaches the cell: its target placement (the TCP holding the tile at
-    :meth:`Task.target_pose`, any joint branch within the limits) and, unless ``placement_only``, a
-    clean demonstration of the task, replayed, passes the robot's checks. Returns ``(reachable, why
-    not)``."""
+    :meth:`Task.target_pose`, any joint branch within the limits, with the arm's links off the grid
+    and the pick-up stand) and, unless ``placement_only``, a clean demonstration of the task,
+    replayed, passes the robot's checks (its arm's path aside). Returns ``(reachable, why not)``."""
     from hil.robot.kinematics import tcp_path_from_tile
     from hil.robot.planning import cached_kinematics
     from hil.robot.sim import CeilingScene
@@ -99,15 +101,44 @@ def reach_check(
     if not r.success:
         short = f"{1000 * r.pos_err:.0f} mm short"
         return False, f"no arm configuration puts the tile at the cell ({where}) m: {short}"
+    hit = _placement_hit(kin, ep, task, T, r.q)
+    if hit:
+        return False, f"with the tile in the cell ({where}) m {hit}"
     if placement_only:
         return True, ""
     clean = ep.model_copy(update={"pickup_noise_m": 0.0, "calibration_noise_m": 0.0})
     spec = trial_specs(clean, tp, task, replay_source(clean, task, "sim"), 1, ep.seed + FORECAST_SEED)[0]
     with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
-        why = check_draw(spec, task, scene, 0)[3]
+        # The demonstrator's own way through the opening may sweep the arm where a learned way
+        # would not: only the placement is checked against the grid and the stand (above).
+        why = check_draw(spec, task, scene, 0, arm=False)[3]
     if why is not None:
         return False, f"a clean demonstration of the cell ({where}) m cannot be executed: {why}"
     return True, ""
+
+
+def _placement_hit(kin: Any, ep: ExecuteParams, task: Task, T: Any, q: Any, starts: int = 16) -> str:
+    """Why no arm configuration that holds the tile at the cell (TCP ``T (4, 4)``; ``q`` the IK's
+    own) keeps off the grid and the pick-up stand, or "" when ``q`` or one of ``starts`` others from
+    random seeds does (kinematic, at the placement only)."""
+    import numpy as np
+
+    from hil.robot.object_path import stand_pose
+    from hil.robot.sim import CeilingScene
+
+    rng = np.random.default_rng(ep.seed)
+    with CeilingScene(task, ep.robot, stand_pose(ep, task)) as scene:
+        d, body, _, link = scene.arm_clearance(np.asarray(q)[None])
+        for _ in range(starts if d < 0.0 else 0):
+            r = kin.ik(
+                T, rng.uniform(kin.lower, kin.upper), tol=ep.robot.ik_tolerance_m, restarts=0, max_iter=80
+            )
+            if r.success and scene.arm_clearance(r.q[None])[0] >= 0.0:
+                return ""
+    if d >= 0.0:
+        return ""
+    what = "the grid" if body == "grid" else "the pick-up stand (execute.stand)"
+    return f"the arm's {link} is {-1000 * d:.0f} mm into {what} in every configuration tried"
 
 
 def forecast(

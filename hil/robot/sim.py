@@ -466,6 +466,20 @@ class CeilingScene:
                     best, where = float(cp[8]), i
         return best, where
 
+    def arm_clearance(self, q: Array, probe_m: float = 0.1) -> tuple[float, str, int, str]:
+        """Kinematic check of a joint path ``q (n, nq)`` against everything the arm must keep off:
+        the smallest distance (m, negative = penetration; ``probe_m`` when nothing is nearer), the
+        body (``"grid"`` / ``"stand"``), the index into ``q`` and the robot link ("" when clear)."""
+        best, body, where, link = probe_m, "", -1, ""
+        bodies = [(name, b) for name, b in (("grid", self.grid), ("stand", self.stand)) if b >= 0]
+        for i, qi in enumerate(np.asarray(q, dtype=float)):
+            self.set_robot(qi)
+            for name, b in bodies:
+                for cp in self.p.getClosestPoints(self.robot, b, probe_m, physicsClientId=self.client):
+                    if cp[8] < best:
+                        best, body, where, link = float(cp[8]), name, i, self.link_name.get(cp[3], "")
+        return best, body, where, link
+
     # ------------------------------------------------------------------ rendering
     def render(
         self, path: str | Path, *, width: int = 480, height: int = 360, target: Array | None = None

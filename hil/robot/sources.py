@@ -188,48 +188,80 @@ def draw_path(
 
 
 def choose_strategy(policy: Any, task: Task, ep: ExecuteParams, tp: TrajectoryParams) -> dict[str, Any]:
-    """Pick the demonstrated strategy to execute at ``task``: the most demonstrated one whose mean
-    rollout (from the nominal pick-up) the robot can plan (IK on one branch, within the limits),
-    whose tile clears the grid in transit and whose links stay 1 cm from it (kinematic checks);
-    if none passes all three, the one with the largest smallest margin.
+    """Pick the demonstrated strategy to execute at ``task``. A strategy passes when its mean rollout
+    (from the nominal pick-up) the robot can plan (IK on one branch, within the limits), its tile
+    clears the grid in transit and its links stay 1 cm from the grid and the pick-up stand
+    (kinematic checks). Of those that pass, the one whose sampled trials the robot's checks accept
+    most often on their first sample (``execute.strategy_samples`` of them, :func:`_first_accepted`;
+    ties to the more demonstrated, and one accepting all of them ends the search); with
+    ``strategy_samples`` 0, the most demonstrated that passes. If none passes, the one with the
+    largest smallest margin.
 
     Returns ``{strategy, strategies (demos per strategy), q_start, checks: [{strategy, plan,
-    clearance_m, robot_clearance_m, q_start}]}`` (``q_start``: the chosen plan's start joints, from
-    which every trial's IK starts).
+    clearance_m, robot_clearance_m, q_start[, samples_accepted]}]}`` (``q_start``: the chosen plan's
+    start joints, from which every trial's IK starts).
     """
     counts = policy.strategies
     checks: list[dict[str, Any]] = []
     pickup = stand_pose(ep, task)
     kin = cached_kinematics(ep.robot)
-    with CeilingScene(task, ep.robot, None) as scene:
+    best: dict[str, Any] | None = None
+    with CeilingScene(task, ep.robot, pickup) as scene:
         for way in range(len(counts)):
             path = control_path(_policy_path(policy, task, pickup, ep.seed, way, sample=False), ep, tp)
             plan = plan_path(kin, path, ep, np.random.default_rng(ep.seed))
             clearance = transit_clearance(path, task, ep.robot, scene=scene)
             robot_clear = math.nan
             if plan.reason is None:
-                robot_clear = scene.robot_grid_clearance(plan.q[:: max(1, len(plan.q) // 400)])[0]
-            checks.append(
-                {
-                    "strategy": way,
-                    "plan": plan.reason or "ok",
-                    "clearance_m": clearance,
-                    "robot_clearance_m": robot_clear,
-                    # The start joints of this plan: trials of this strategy (a few mm and a latent
-                    # sample away) start their IK from them, on the same branch and wrist turn.
-                    "q_start": plan.q[0].tolist() if plan.reason is None else None,
-                }
-            )
+                robot_clear = scene.arm_clearance(plan.q[:: max(1, len(plan.q) // 400)])[0]
+            check: dict[str, Any] = {
+                "strategy": way,
+                "plan": plan.reason or "ok",
+                "clearance_m": clearance,
+                "robot_clearance_m": robot_clear,
+                # The start joints of this plan: trials of this strategy (a few mm and a latent
+                # sample away) start their IK from them, on the same branch and wrist turn.
+                "q_start": plan.q[0].tolist() if plan.reason is None else None,
+            }
+            checks.append(check)
             ok = plan.reason is None and clearance >= 0.0 and robot_clear >= _ROBOT_MARGIN_M
-            if ok or len(counts) == 1:
-                return {
-                    "strategy": way,
-                    "strategies": counts,
-                    "checks": checks,
-                    "q_start": checks[-1]["q_start"],
-                }
-    best = max(checks, key=_strategy_margin)
+            if not ok and len(counts) > 1:
+                continue
+            if ep.strategy_samples == 0 or len(counts) == 1:
+                best = check
+                break
+            check["samples_accepted"] = _first_accepted(policy, task, ep, tp, way, check["q_start"])
+            if best is None or check["samples_accepted"] > best["samples_accepted"]:
+                best = check
+            if check["samples_accepted"] == ep.strategy_samples:
+                break
+    if best is None:
+        best = max(checks, key=_strategy_margin)
     return {"strategy": best["strategy"], "strategies": counts, "checks": checks, "q_start": best["q_start"]}
+
+
+STRATEGY_SEED = 104_729  # added to execute.seed: the choice's sampled trials are no trial's or forecast's
+
+
+def _first_accepted(
+    policy: Any, task: Task, ep: ExecuteParams, tp: TrajectoryParams, way: int, q_start: list[float] | None
+) -> int:
+    """Of ``execute.strategy_samples`` sampled trials of strategy ``way`` (each with its own pick-up
+    offset and latent sample, as a trial's, from seeds of their own), how many the robot's checks
+    before it moves accept on their first sample (:func:`hil.robot.trials.check_draw`)."""
+    from hil.robot.trials import check_draw, trial_specs
+
+    def make(pickup: Array, trial_seed: int) -> ObjectPath:
+        return _policy_path(policy, task, pickup, trial_seed, way, sample=True)
+
+    make.samples = True  # type: ignore[attr-defined]
+    make.strategy = {"q_start": q_start}  # type: ignore[attr-defined]
+    one = ep.model_copy(update={"draws": 1})
+    accepted = 0
+    for spec in trial_specs(one, tp, task, make, ep.strategy_samples, ep.seed + STRATEGY_SEED):
+        with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
+            accepted += check_draw(spec, task, scene, 0)[3] is None
+    return accepted
 
 
 def _strategy_margin(check: dict[str, Any]) -> tuple[bool, float, int]:

@@ -63,7 +63,7 @@ class TrialSpec:
     key_frame: str | None = None  # PNG of the moment of failure (see key_frames)
     key_frame_t: float | None = None  # its simulation time (s); None = the final pose
     # Further latent samples of the same trial (t, pose, primitive), tried in order when the path
-    # before them cannot be planned or still touches the grid (see execute.draws).
+    # before them is rejected by the robot's checks (check_draw; see execute.draws).
     redraws: list[tuple[Array, Array, list[str]]] = field(default_factory=list)
     # After those, with ``redraw``, the worker rolls out the trial's further samples (up to
     # execute.draws in all) only when needed, with the trial's calibration offset.
@@ -174,20 +174,28 @@ def _first_executable(
     return path, plan, clear, rejected, why
 
 
-# The rejection of check_draw that a trial's outcome does not follow: a learned path a few mm into a
+# The rejection of check_draw that a trial's outcome does not follow: a learned path a few cm into a
 # T-bar in tilt/insert/level is pushed aside in the physics and still placed (bench/forecast_proxies.py).
+# A path within execute.graze_tolerance_m is not rejected; a deeper one on a trial's last sample is
+# still executed and counted by the forecast.
 TILE_GRID_REJECTION = "tile_grid_clearance"
 
 
 def check_draw(
-    spec: TrialSpec, task: Task, scene: CeilingScene, draw: int, plan_anyway: bool = False
+    spec: TrialSpec,
+    task: Task,
+    scene: CeilingScene,
+    draw: int,
+    plan_anyway: bool = False,
+    arm: bool = True,
 ) -> tuple[ObjectPath, Plan | None, dict[str, float], str | None]:
     """What the robot checks of sample ``draw`` before it moves: the tile's path ends at the cell
     (within ``execute.placement_check_m`` of its target placement), clears the grid (kinematic, see
-    :func:`clear_grid`) and the arm can plan it. Returns the path as it would be executed, its plan
-    (``None`` when the path was rejected before its IK: a path that misses the cell or touches the
-    grid is not planned, the costly part, unless ``plan_anyway``), the clearance info, and why it was
-    rejected (``None``: accepted)."""
+    :func:`clear_grid`; or passes at most ``execute.graze_tolerance_m`` into a T-bar), the arm can plan it and (``arm``) the arm's links keep off the grid and the
+    pick-up stand along the plan (:func:`arm_check`). Returns the path as it would be executed, its
+    plan (``None`` when the path was rejected before its IK: a path that misses the cell or touches
+    the grid is not planned, the costly part, unless ``plan_anyway``), the clearance info, and why it
+    was rejected (``None``: accepted)."""
     ep = spec.execute
     path = spec.draw(task, draw)
     path, clear = clear_grid(path, task, ep.robot, ep.clearance_m, scene=scene)
@@ -197,7 +205,7 @@ def check_draw(
     before = None
     if off > ep.placement_check_m:
         before = f"placement: the tile path ends {1000 * off:.0f} mm from the cell"
-    elif clear["after_m"] < 0:
+    elif clear["after_m"] < -ep.graze_tolerance_m:
         before = f"{TILE_GRID_REJECTION}: {1000 * clear['after_m']:.1f} mm"
     if before is not None and not plan_anyway:
         return path, None, clear, before
@@ -205,14 +213,26 @@ def check_draw(
     plan = plan_path(cached_kinematics(ep.robot), path, ep, rng, spec.q_start)
     if plan.reason is not None:
         return path, plan, clear, f"{plan.reason}: {plan.detail}"
-    return path, plan, clear, before
+    hit = arm_check(scene, plan) if arm else None
+    return path, plan, clear, hit or before
 
 
-FORECAST_ARM_CONFIGS = 200  # joint configurations of a plan whose links' clearance the forecast checks
-
-
+ARM_CHECK_CONFIGS = 200  # joint configurations of a plan whose links' clearance the robot checks
 ARM_INTO_GRID = "arm into the grid"
 ARM_INTO_STAND = "arm into the pick-up stand"
+
+
+def arm_check(scene: CeilingScene, plan: Plan, configs: int = ARM_CHECK_CONFIGS) -> str | None:
+    """Why the arm cannot execute ``plan`` in ``scene``, or None: a link passes into the grid or the
+    pick-up stand (kinematic, about ``configs`` configurations evenly along the plan). The scoring
+    counts any such touch as a ``robot_collision``, so the robot does not execute a plan it can see
+    will touch (``"arm into the pick-up stand: 87 mm (link_5, t=9.2 s)"``)."""
+    step = max(1, len(plan.q) // configs)
+    d, body, i, link = scene.arm_clearance(plan.q[::step])
+    if d >= 0.0:
+        return None
+    what = ARM_INTO_GRID if body == "grid" else ARM_INTO_STAND
+    return f"{what}: {-1000 * d:.0f} mm ({link}, t={plan.t[i * step] - plan.t[0]:.1f} s)"
 
 
 class Outlook(NamedTuple):
@@ -220,7 +240,7 @@ class Outlook(NamedTuple):
 
     first_succeeds: bool  # its first sample is accepted and would succeed
     succeeds: bool  # the sample it would execute would succeed
-    planned: bool  # the sample it would execute has a plan that ends at the cell (the cell is in reach)
+    planned: bool  # one of its samples has a plan that ends at the cell (the cell is in reach)
     why: str | None = None  # why it would not succeed: the check's reason, or ARM_INTO_GRID/_STAND
 
 
@@ -229,22 +249,19 @@ def draws_accepted(spec: TrialSpec) -> Outlook:
     (:func:`check_draw`), nothing simulated. The sample executed is the first one accepted or, as in
     a trial, the last one when none is. It "would succeed" when it has a plan, its tile path ends at
     the cell (a last sample rejected only for its tile's grid clearance still can, see
-    ``TILE_GRID_REJECTION``), and what a trial only finds out by moving is kinematically clear: the
-    arm's links keep off the grid and the pick-up stand along the plan (every few waypoints).
-    One observation of the forecast (:func:`hil.robot.forecast.forecast`)."""
+    ``TILE_GRID_REJECTION``), and its arm keeps off the grid and the pick-up stand
+    (:func:`arm_check`, which a trial checks of every sample too). One observation of the forecast (:func:`hil.robot.forecast.forecast`)."""
     task = Task.from_dict(spec.task)
     with CeilingScene(task, spec.execute.robot, spec.pickup_pose) as scene:
         _, plan, _, rejected, why = _first_executable(spec, task, scene)
-        if plan.reason is not None or (why is not None and not why.startswith(TILE_GRID_REJECTION)):
-            return Outlook(False, False, False, why.split(":")[0] if why else plan.reason)
-        q = plan.q[:: max(1, len(plan.q) // FORECAST_ARM_CONFIGS)]
-        hit = [
-            name
-            for name, body in ((ARM_INTO_GRID, scene.grid), (ARM_INTO_STAND, scene.stand))
-            if scene.robot_clearance(q, body)[0] < 0.0
-        ]
-    if hit:
-        return Outlook(False, False, True, hit[0])
+    kind = why.split(":")[0] if why else None
+    arm = (ARM_INTO_GRID, ARM_INTO_STAND)
+    if plan.reason is not None or kind not in (None, TILE_GRID_REJECTION, *arm):
+        # An earlier sample rejected for its arm alone had a plan to the cell: the cell is in reach.
+        in_reach = any(r.split(":")[0] in arm for r in rejected)
+        return Outlook(False, False, in_reach, kind or plan.reason)
+    if kind in arm:
+        return Outlook(False, False, True, kind)
     return Outlook(not rejected and why is None, True, True)
 
 
