@@ -456,22 +456,24 @@ class CeilingScene:
     def robot_clearance(self, q: Array, body: int, probe_m: float = 0.1) -> tuple[float, int]:
         """As :meth:`robot_grid_clearance`, against ``body`` (``self.grid``, ``self.stand``); no
         body (``-1``: a scene without a stand) is ``(probe_m, -1)``."""
-        best, where = probe_m, -1
-        if body < 0:
-            return best, where
-        for i, qi in enumerate(np.asarray(q, dtype=float)):
-            self.set_robot(qi)
-            for cp in self.p.getClosestPoints(self.robot, body, probe_m, physicsClientId=self.client):
-                if cp[8] < best:
-                    best, where = float(cp[8]), i
+        best, _, where, _ = self._closest(q, [("", body)], probe_m)
         return best, where
 
     def arm_clearance(self, q: Array, probe_m: float = 0.1) -> tuple[float, str, int, str]:
         """Kinematic check of a joint path ``q (n, nq)`` against everything the arm must keep off:
         the smallest distance (m, negative = penetration; ``probe_m`` when nothing is nearer), the
         body (``"grid"`` / ``"stand"``), the index into ``q`` and the robot link ("" when clear)."""
+        return self._closest(q, [("grid", self.grid), ("stand", self.stand)], probe_m)
+
+    def _closest(
+        self, q: Array, bodies: list[tuple[str, int]], probe_m: float
+    ) -> tuple[float, str, int, str]:
+        """The robot's smallest distance to the named ``bodies`` (those ``>= 0``) over the joint
+        configurations ``q (n, nq)``: ``(distance or probe_m, body name, index into q, link)``."""
         best, body, where, link = probe_m, "", -1, ""
-        bodies = [(name, b) for name, b in (("grid", self.grid), ("stand", self.stand)) if b >= 0]
+        bodies = [(name, b) for name, b in bodies if b >= 0]
+        if not bodies:
+            return best, body, where, link
         for i, qi in enumerate(np.asarray(q, dtype=float)):
             self.set_robot(qi)
             for name, b in bodies:

@@ -191,11 +191,12 @@ def check_draw(
 ) -> tuple[ObjectPath, Plan | None, dict[str, float], str | None]:
     """What the robot checks of sample ``draw`` before it moves: the tile's path ends at the cell
     (within ``execute.placement_check_m`` of its target placement), clears the grid (kinematic, see
-    :func:`clear_grid`; or passes at most ``execute.graze_tolerance_m`` into a T-bar), the arm can plan it and (``arm``) the arm's links keep off the grid and the
-    pick-up stand along the plan (:func:`arm_check`). Returns the path as it would be executed, its
-    plan (``None`` when the path was rejected before its IK: a path that misses the cell or touches
-    the grid is not planned, the costly part, unless ``plan_anyway``), the clearance info, and why it
-    was rejected (``None``: accepted)."""
+    :func:`clear_grid`; or passes at most ``execute.graze_tolerance_m`` into a T-bar), the arm can
+    plan it and (``arm``) the arm's links keep off the grid and the pick-up stand along the plan
+    (:func:`arm_check`). Returns the path as it would be executed, its plan (``None`` when the path
+    was rejected before its IK: a path that misses the cell or goes deeper into the grid is not
+    planned, the costly part, unless ``plan_anyway``), the clearance info, and why it was rejected
+    (``None``: accepted)."""
     ep = spec.execute
     path = spec.draw(task, draw)
     path, clear = clear_grid(path, task, ep.robot, ep.clearance_m, scene=scene)
@@ -250,7 +251,8 @@ def draws_accepted(spec: TrialSpec) -> Outlook:
     a trial, the last one when none is. It "would succeed" when it has a plan, its tile path ends at
     the cell (a last sample rejected only for its tile's grid clearance still can, see
     ``TILE_GRID_REJECTION``), and its arm keeps off the grid and the pick-up stand
-    (:func:`arm_check`, which a trial checks of every sample too). One observation of the forecast (:func:`hil.robot.forecast.forecast`)."""
+    (:func:`arm_check`, which a trial checks of every sample too). One observation of the forecast
+    (:func:`hil.robot.forecast.forecast`)."""
     task = Task.from_dict(spec.task)
     with CeilingScene(task, spec.execute.robot, spec.pickup_pose) as scene:
         _, plan, _, rejected, why = _first_executable(spec, task, scene)
