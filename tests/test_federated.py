@@ -504,7 +504,8 @@ def test_demo_batches_hold_at_most_batch_demos(tmp_path: Path, monkeypatch: pyte
         {"demo_id": np.repeat(ids, rows), "t": np.tile(np.arange(rows, dtype=float), n_demos)}
     )
     traj.to_parquet(tmp_path / "t.parquet", row_group_size=60)
-    for read_rows in (50, 10_000):  # a read ending inside a demo, and one read holding them all
+    # a read ending inside a demo, and reads of whole row groups (60 rows) holding several batches
+    for read_rows in (50, 10_000):
         monkeypatch.setattr(stream, "READ_ROWS", read_rows)
         sizes = [
             b["demo_id"].nunique()

@@ -48,12 +48,10 @@ def scan(traj_path: Path, ids: Sequence[str]) -> Scan:
     """One pass over three columns of ``traj_path`` for the demos ``ids``."""
     import pyarrow as pa
     import pyarrow.compute as pc
-    import pyarrow.parquet as pq
 
     want = set(ids)
     out = Scan()
-    pf = pq.ParquetFile(traj_path)
-    for batch in pf.iter_batches(batch_size=READ_ROWS, columns=["demo_id", "primitive", "collision"]):
+    for batch in record_batches(traj_path, ["demo_id", "primitive", "collision"]):
         b = _wanted(batch, want)
         if b is None:
             continue
@@ -64,6 +62,18 @@ def scan(traj_path: Path, ids: Sequence[str]) -> Scan:
         prim = pc.fill_null(pc.cast(b.column("primitive"), pa.string()), "")
         out.labelled.update(pc.unique(d.filter(pc.not_equal(prim, ""))).to_pylist())
     return out
+
+
+def record_batches(path: Path, columns: Sequence[str]) -> Iterator[Any]:
+    """The record batches (up to ``READ_ROWS`` rows) of ``columns`` of a Parquet file, one row group
+    after another. A single ``iter_batches`` over every row group keeps about 1 MB per row group and
+    column alive until it ends (pyarrow 26: 0.5 GB of a 150,000-demo table); one call per row group
+    frees each group's buffers before the next is read."""
+    import pyarrow.parquet as pq
+
+    with pq.ParquetFile(path) as pf:
+        for g in range(pf.metadata.num_row_groups):
+            yield from pf.iter_batches(batch_size=READ_ROWS, row_groups=[g], columns=list(columns))
 
 
 def _wanted(batch: Any, want: set[str]) -> Any | None:
@@ -91,12 +101,9 @@ def demo_batches(
     traj_path: Path, ids: set[str], columns: Sequence[str], batch_demos: int
 ) -> Iterator[pd.DataFrame]:
     """Rows of the demos ``ids``, ``batch_demos`` whole demos per frame, in file order (module doc)."""
-    import pyarrow.parquet as pq
-
     done: set[str] = set()
     pending: list[pd.DataFrame] = []
-    pf = pq.ParquetFile(traj_path)
-    for batch in pf.iter_batches(batch_size=READ_ROWS, columns=list(columns)):
+    for batch in record_batches(traj_path, columns):
         b = _wanted(batch, ids)
         if b is None:
             continue
