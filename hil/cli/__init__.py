@@ -25,7 +25,7 @@ app = typer.Typer(
 )
 
 # Each module exposes ``register(app)``; the order is the order of ``hil --help``.
-_COMMAND_MODULES = ["demo", "ingest", "lake", "calibrate", "assemble", "train", "execute", "pipeline"]
+_COMMAND_MODULES = ["demo", "ingest", "lake", "calibrate", "assemble", "train", "execute", "pipeline", "bim"]
 
 for _name in _COMMAND_MODULES:
     try:

@@ -68,10 +68,18 @@ def report(
 
 
 def task(
-    location: tuple[float, float, float] = typer.Option(
-        ..., "--location", help="upper-left corner of the cell, world m"
+    location: tuple[float, float, float] | None = typer.Option(
+        None, "--location", help="upper-left corner of the cell, world m (or give --ifc and --cell/--tag)"
     ),
-    tile: str = typer.Option("2x2", "--tile", help="tile size: 2x2 or 1x1"),
+    tile: str | None = typer.Option(
+        None, "--tile", help="tile size: 2x2 or 1x1 (default 2x2, or the model's)"
+    ),
+    ifc: Path | None = typer.Option(None, "--ifc", help="building model (IFC4) to read the task from"),
+    cell: str | None = typer.Option(None, "--cell", help="the model's cell to fill, e.g. C-06"),
+    tag: int | None = typer.Option(None, "--tag", help="the model's cell beside this AprilTag id"),
+    tolerance: float = typer.Option(
+        0.005, "--tolerance", min=0.0, help="--location must agree with the model's cell this closely (m)"
+    ),
     min_demos: int | None = typer.Option(
         None, "--min-demos", min=1, help="related demos needed (default lake.min_demos)"
     ),
@@ -83,23 +91,73 @@ def task(
     overrides: list[str] | None = SetOpt,
 ) -> None:
     """The paper's Fig. 2 for one task: lake lookup -> request demos if too few -> assemble -> train
-    (or reuse the lake's knowledge) -> execute -> report -> knowledge back to the lake."""
+    (or reuse the lake's knowledge) -> execute -> report -> knowledge back to the lake.
+
+    The task is given by ``--location`` and ``--tile``, or read from a building model: ``--ifc
+    ceiling.ifc --cell C-06`` (or ``--tag 6``) takes the cell's location, tile size and material
+    from the model (``hil bim make`` writes one)."""
     from hil.task import tile_spec
 
     params = get_params(params_path, overrides)
     with user_errors():
-        tile_spec(tile)
+        loc, size, bim = _task_target(location, tile, ifc, cell, tag, tolerance)
+        tile_spec(size)
         from flows.task import task_flow
 
         result = task_flow(
-            location=list(location),
-            tile=tile,
+            location=list(loc),
+            tile=size,
             min_demos=min_demos,
             trials=trials,
             params=params,
             lake_url=lake,
         )
+        if bim is not None:
+            result = {"bim": bim, **result}
     typer.echo(json.dumps(result, indent=2, default=str))
+
+
+def _task_target(
+    location: tuple[float, float, float] | None,
+    tile: str | None,
+    ifc: Path | None,
+    cell: str | None,
+    tag: int | None,
+    tolerance: float,
+) -> tuple[tuple[float, float, float], str, dict[str, object] | None]:
+    """``(location, tile, what the model said)`` of ``hil task``'s options; a usage error when they
+    do not name one task, or when a given ``--location`` / ``--tile`` disagrees with the model."""
+    if ifc is None:
+        if cell is not None or tag is not None:
+            raise typer.BadParameter("--cell and --tag need --ifc (the building model to look them up in)")
+        if location is None:
+            raise typer.BadParameter("give --location X Y Z, or --ifc FILE with --cell ID or --tag N")
+        return location, tile or "2x2", None
+    import math
+
+    from hil.bim import BimError, read_ifc
+
+    if (cell is None) == (tag is None):
+        raise typer.BadParameter("with --ifc, give --cell ID or --tag N (one of them)")
+    c = read_ifc(ifc).open_cell(cell, tag)
+    if location is not None:
+        off = math.dist(location, c.location)
+        if off > tolerance:
+            raise BimError(
+                f"--location {tuple(location)} is {1e3 * off:.1f} mm from cell {c.grid_id} of {ifc} "
+                f"at {tuple(round(v, 4) for v in c.location)} (tolerance {1e3 * tolerance:.1f} mm)"
+            )
+    if tile is not None and tile != c.tile:
+        raise BimError(f"--tile {tile} differs from cell {c.grid_id}'s tile in {ifc} ({c.tile})")
+    bim = {
+        "ifc": str(ifc),
+        "cell": c.grid_id,
+        "tag": c.tag_id,
+        "tile": c.tile,
+        "material": c.material,
+        "location": list(c.location),
+    }
+    return c.location, c.tile, bim
 
 
 def compare(
