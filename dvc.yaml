@@ -465,6 +465,7 @@ stages:
     - execute.final_approach_m
     - execute.placement_check_m
     - execute.graze_tolerance_m
+    - execute.site_offset_m
     - execute.draws
     - execute.forecast_samples
     - execute.strategy_samples

@@ -110,6 +110,7 @@ execute:
   final_approach_m: 0.05    # the last this far of the descent onto the flanges is vertical, at the path's own end pose (0 = off)
   placement_check_m: 0.02   # a sample whose tile path ends farther than this from the cell's target is rejected before anything moves
   graze_tolerance_m: 0.02   # a sample whose tile path (after clear_grid) passes deeper than this into a T-bar is replaced; shallower ones the physics places (bench/forecast_proxies.py)
+  site_offset_m: [0.0, 0.0, 0.0]  # the grid as installed, off the task's (design) location: the physics has it there, the robot's model not (hil task --ifc measures it by AprilTag)
   draws: 8                  # latent samples per policy trial: one the robot's checks reject (no plan, tile deeper into a T-bar than graze_tolerance_m, arm into the grid or stand) is replaced before anything moves (1 = never)
   forecast_samples: 8       # policy samples put through the robot's checks before a task's trials: its predicted P(success) (0 = reach check only)
   strategy_samples: 4       # sampled trials per demonstrated strategy the choice checks: the one accepted most often on its first sample runs (0 = the most demonstrated that passes)

@@ -16,11 +16,18 @@ grid's offset is corrected by the tags.
    (:func:`hil.bim.tags.survey`). The error is the distance of the corrected location from the
    cell's true location. Target: at most 2 mm.
 
+3. **End to end** (``--e2e``): ``hil task --ifc <sample model> --cell C-07 --trials 20`` in a fresh
+   project directory (an empty lake: the task requests its demonstrations, trains and executes),
+   with the grid installed 3 cm off its model along x (``--set execute.site_offset_m=[0.03,0,0]``),
+   with the tag correction and without it (``--no-tags``). Target: at least 95 % of the 20 trials
+   with the correction.
+
 The camera's intrinsics are pybullet's TinyRenderer's (hil.bim.tags.Camera.K): its principal
 point was read off a render at zero offset of cell C-06 at 640 x 480, which is one of the images of
 part 2.
 
-Run: ``.venv/bin/python bench/tags.py``; prints two tables and writes ``bench/results/tags.json``.
+Run: ``.venv/bin/python bench/tags.py [--e2e]``; prints the tables and writes
+``bench/results/tags.json`` (``--e2e`` adds part 3, a few minutes).
 """
 
 from __future__ import annotations
@@ -52,7 +59,7 @@ def pose_part() -> list[dict[str, Any]]:
     cell = next(c for c in DEFAULT_DESIGN.cells() if c.grid_id == "C-06")
     truth = np.asarray(cell.tag_position, dtype=float)
     rows = []
-    with TagScene(DEFAULT_DESIGN) as scene:
+    with TagScene(DEFAULT_DESIGN.cells()) as scene:
         for w, h in RESOLUTIONS:
             cam = Camera(w, h)
             for dist in DISTANCES:
@@ -104,7 +111,7 @@ def correction_part() -> list[dict[str, Any]]:
             off = 0.01 * cm * u / np.linalg.norm(u)
             for gid in CELLS:
                 c = cells[gid]
-                loc = survey(DEFAULT_DESIGN, c, off)
+                loc = survey(DEFAULT_DESIGN.cells(), c, off)
                 true = np.asarray(c.location) + off
                 errs.append(1e3 * float(np.linalg.norm(np.asarray(loc.location) - true)))
                 before.append(1e3 * float(np.linalg.norm(off)))
@@ -123,8 +130,63 @@ def correction_part() -> list[dict[str, Any]]:
     return rows
 
 
+def e2e_part(offset: tuple[float, float, float] = (0.03, 0.0, 0.0), trials: int = 20) -> list[dict[str, Any]]:
+    import os
+    import shutil
+    import subprocess
+    import sys
+    import tempfile
+
+    from hil.bim import sample_model
+
+    exe = str(Path(sys.executable).with_name("hil"))
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="hil-bench-tags-") as tmp:
+        shutil.copy(HERE.parent / "params.yaml", Path(tmp) / "params.yaml")
+        env = {**os.environ, "AWS_EC2_METADATA_DISABLED": "true", "HIL_ROOT": tmp}
+        for mode in ("--tags", "--no-tags"):
+            t0 = time.perf_counter()
+            cmd = [exe, "task", "--ifc", str(sample_model()), "--cell", "C-07", "--trials", str(trials), mode]
+            cmd += ["--set", f"execute.site_offset_m=[{offset[0]},{offset[1]},{offset[2]}]"]
+            proc = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True, timeout=3600)
+            if proc.returncode != 0:
+                rows.append({"mode": mode, "error": (proc.stderr.strip().splitlines() or ["?"])[-1][:300]})
+                print(f"e2e: {rows[-1]}", flush=True)
+                continue
+            doc = json.loads(proc.stdout[proc.stdout.index("{") :])
+            ex = doc["execute"]
+            rows.append(
+                {
+                    "mode": mode,
+                    "site_offset_m": list(offset),
+                    "measured_offset_m": (doc["bim"]["tag_correction"] or {}).get("offset_m"),
+                    "task_location": doc["bim"]["location"],
+                    "trials": ex["trials"],
+                    "success_rate": ex["success_rate"],
+                    "first_sample_success_rate": ex["first_sample_successes"] / ex["trials"]
+                    if ex["trials"]
+                    else None,
+                    "failures": {k: v for k, v in ex["failures"].items() if v},
+                    "placement_error_mm_median": round(1e3 * ex["placement_error_m"]["median"], 2),
+                    "wall_s": round(time.perf_counter() - t0, 1),
+                }
+            )
+            print(f"e2e: {rows[-1]}", flush=True)
+    return rows
+
+
 def main() -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--e2e", action="store_true", help="also run hil task end to end (part 3)")
+    args = ap.parse_args()
+    previous = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
     out: dict[str, Any] = {"pose": pose_part(), "correction": correction_part()}
+    if args.e2e:
+        out["e2e"] = e2e_part()
+    elif "e2e" in previous:
+        out["e2e"] = previous["e2e"]
     worst = max(r["corrected_error_mm_max"] for r in out["correction"])
     out["target_mm"] = TARGET_MM
     out["corrected_error_mm_worst"] = worst

@@ -352,6 +352,11 @@ class ExecuteParams(_Section):
     # cells neither Table 3 nor the coverage map uses: 26 of 26 placed up to 20 mm, 35 of 35 up to
     # 40 mm). Deeper, the sample is replaced. 0 = any touch is replaced.
     graze_tolerance_m: float = Field(0.02, ge=0)
+    # The grid as installed, off its design position (the task's location, from the building model) by
+    # this much (world, m): the physics has the grid there, the robot's own model of the world does
+    # not. Zero on a grid installed as designed; ``hil task --ifc`` measures it by AprilTag and
+    # corrects the task's location (hil/bim/tags.py).
+    site_offset_m: Vec3 = (0.0, 0.0, 0.0)
     # Latent samples a policy trial may draw: a sample the robot's checks reject (the arm cannot plan
     # it, its tile path goes deeper into a T-bar than graze_tolerance_m after clear_grid, its arm
     # would touch the grid or the stand) is replaced by the next, before anything moves (1 = never).

@@ -359,3 +359,26 @@ def test_a_last_sample_that_grazes_a_t_bar_is_still_executed_and_counted_by_the_
     assert draws_accepted(grazing)[:3] == (False, True, True)
     # ... and the physics does (the tile is pushed along the T-bar, bench/forecast_proxies.py).
     assert run_trial(grazing).success
+
+
+def test_a_grid_installed_off_its_design_jams_the_tile_unless_the_task_is_corrected() -> None:
+    """execute.site_offset_m moves the grid in the physics only: the robot, planning for the design
+    location, jams the tile into a T-bar 3 cm away; planning for the corrected location (the
+    offset now in the task, none left in the site) places it in the real cell."""
+    from hil.robot.trials import run_trial, site_task
+
+    params = Params()
+    off = (0.03, 0.0, 0.0)
+    task = Task(location=ORIGINAL_LOCATION, tile="2x2")
+    ep = params.execute.model_copy(update={"site_offset_m": off})
+    spec = trial_specs(ep, params.trajectory, task, replay_source(ep, task, "sim:1"), 1, 0)[0]
+    missed = run_trial(spec)
+    assert not missed.success and missed.reason == "tile_jammed"
+    real = site_task(task, ep)
+    assert real.location == pytest.approx(np.asarray(ORIGINAL_LOCATION) + off)
+    assert missed.placement_error_m is not None and missed.placement_error_m > 0.02  # from the real cell
+    ep0 = params.execute  # the task now at the real cell: nothing left to correct
+    fixed = trial_specs(ep0, params.trajectory, real, replay_source(ep0, real, "sim:1"), 1, 0)[0]
+    placed = run_trial(fixed)
+    assert placed.success, placed.detail
+    assert site_task(task, ep0) is task

@@ -30,7 +30,7 @@ def test_a_rendered_tag_is_detected_with_its_pose() -> None:
     truth = np.asarray(cell.tag_position)
     cam = Camera(1280, 960)
     T = camera_below(truth + np.array([0.05, -0.03, 0.0]), 1.0)
-    with TagScene(DEFAULT_DESIGN) as scene:
+    with TagScene(DEFAULT_DESIGN.cells()) as scene:
         image = scene.image(cam, T)
     found = {d.tag_id: d for d in detect(image, cam)}
     assert cell.tag_id in found
@@ -45,8 +45,8 @@ def test_a_rendered_tag_is_detected_with_its_pose() -> None:
 def test_a_grid_off_its_model_is_located_within_2_mm() -> None:
     off = np.array([0.03, -0.02, 0.01])
     for gid in ("C-06", "C-12"):  # a cell with a neighbour to its right, and one at the row's end
-        loc = survey(DEFAULT_DESIGN, CELLS[gid], off)
-        assert len(loc.tags) == 2
+        loc = survey(DEFAULT_DESIGN.cells(), CELLS[gid], off)
+        assert len(loc.tags) >= 2  # its own and at least one more, a pitch away
         assert np.linalg.norm(np.asarray(loc.location) - (np.asarray(CELLS[gid].location) + off)) < 2e-3
 
 
@@ -54,7 +54,7 @@ def test_a_tag_not_in_view_or_seen_twice_is_an_error() -> None:
     cell = CELLS["C-06"]
     cam = Camera(640, 480)
     away = camera_below(np.asarray(cell.tag_position) + np.array([3.0, 3.0, 0.0]), 1.0)
-    with TagScene(DEFAULT_DESIGN) as scene:
+    with TagScene(DEFAULT_DESIGN.cells()) as scene:
         with pytest.raises(TagError, match=r"tag 6 is not visible in the camera image \(tags seen: none\)"):
             localise(cell, scene.image(cam, away), cam, away)
         # a second tag 6 hung beside the first: which one is the cell's cannot be told

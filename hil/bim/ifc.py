@@ -165,34 +165,27 @@ def _tees(design: CeilingDesign, element: Any, run: Any, model: Any, body: Any) 
     flange plane."""
     pitch = tile_spec(design.tile).pitch
     x0, y0, z = design.origin
-    width, length_x, length_y = FLANGE_WIDTH, design.cols * pitch, design.rows * pitch
-    for r in range(design.rows + 1):
-        m = element("IfcMember", name=f"main tee {r}", predefined_type="MEMBER")
+    # (name, start of the bar, its direction's yaw, length): main tees run along +x, cross tees
+    # along -y (the local x axis turned by -90 degrees)
+    bars = [
+        (f"main tee {r}", (x0, y0 - r * pitch, z), 0.0, design.cols * pitch) for r in range(design.rows + 1)
+    ]
+    bars += [
+        (f"cross tee {c}", (x0 + c * pitch, y0, z), -math.pi / 2, design.rows * pitch)
+        for c in range(design.cols + 1)
+    ]
+    for name, start, yaw, length in bars:
+        m = element("IfcMember", name=name, predefined_type="MEMBER")
+        run("geometry.edit_object_placement", model, product=m, matrix=_at(start, yaw=yaw))
         # a wall representation runs along its local x from the placement, width centred on it
-        run("geometry.edit_object_placement", model, product=m, matrix=_at((x0, y0 - r * pitch, z)))
         rep = run(
             "geometry.add_wall_representation",
             model,
             context=body,
-            length=length_x,
+            length=length,
             height=WEB_HEIGHT,
-            offset=-width / 2,
-            thickness=width,
-        )
-        run("geometry.assign_representation", model, product=m, representation=rep)
-    for c in range(design.cols + 1):
-        m = element("IfcMember", name=f"cross tee {c}", predefined_type="MEMBER")
-        # along -y: the local x axis turned by -90 degrees
-        place = _at((x0 + c * pitch, y0, z), yaw=-math.pi / 2)
-        run("geometry.edit_object_placement", model, product=m, matrix=place)
-        rep = run(
-            "geometry.add_wall_representation",
-            model,
-            context=body,
-            length=length_y,
-            height=WEB_HEIGHT,
-            offset=-width / 2,
-            thickness=width,
+            offset=-FLANGE_WIDTH / 2,
+            thickness=FLANGE_WIDTH,
         )
         run("geometry.assign_representation", model, product=m, representation=rep)
 
@@ -255,6 +248,12 @@ def read_ifc(path: Path) -> CeilingModel:
     path = Path(path)
     if not path.is_file():
         raise BimError(f"{path}: no such file")
+    with path.open("rb") as f:  # IfcOpenShell reads a cut-off file as far as it goes, without a word
+        f.seek(max(0, path.stat().st_size - 256))
+        if b"END-ISO-10303-21;" not in f.read():
+            raise BimError(
+                f"{path}: not a readable IFC file (truncated: it does not end with END-ISO-10303-21;)"
+            )
     try:
         model: Any = ifcopenshell.open(str(path))
     except Exception as e:  # ifcopenshell raises its own error types, and OSError, for unreadable files

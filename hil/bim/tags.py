@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.bim.design import TAG_SIZE_M, CeilingDesign, Cell
+from hil.bim.design import TAG_SIZE_M, Cell
 from hil.geometry import Array
 from hil.task import FLANGE_THICKNESS, FLANGE_WIDTH, WEB_HEIGHT, tile_spec
 
@@ -158,37 +159,40 @@ def find_tag(detections: list[Detection], tag_id: int) -> Detection:
 
 
 class TagScene:
-    """The grid of a :class:`CeilingDesign` and its tags in a pybullet world, installed
-    ``site_offset`` ``(3,)`` m off the design, rendered by :meth:`image`."""
+    """The grid of ``cells`` (a design's, or those read from a building model) and their tags in a
+    pybullet world, installed ``site_offset`` ``(3,)`` m off the model, rendered by :meth:`image`."""
 
-    def __init__(self, design: CeilingDesign, site_offset: Array | None = None) -> None:
+    def __init__(self, cells: Sequence[Cell], site_offset: Array | None = None) -> None:
         import pybullet as p
 
         self.p = p
-        self.design = design
+        self.cells = list(cells)
         self.offset = np.zeros(3) if site_offset is None else np.asarray(site_offset, dtype=float)
         self.client = p.connect(p.DIRECT)
         self._tmp = tempfile.TemporaryDirectory(prefix="hil-tags-")
         self._build_grid()
-        for cell in design.cells():
+        for cell in self.cells:
             self._build_tag(cell)
 
     def _build_grid(self) -> None:
+        """The T-bars on every cell edge (an edge two cells share is drawn once)."""
         p, c = self.p, self.client
-        pitch = tile_spec(self.design.tile).pitch
-        x0, y0, z = np.asarray(self.design.origin, dtype=float) + self.offset
-        rows, cols = self.design.rows, self.design.cols
         hz = (WEB_HEIGHT + FLANGE_THICKNESS) / 2
-        zc = z - FLANGE_THICKNESS + hz
-        bars = [
-            ((x0 + cols * pitch / 2, y0 - r * pitch, zc), (cols * pitch / 2, FLANGE_WIDTH / 2, hz))
-            for r in range(rows + 1)
-        ]
-        bars += [
-            ((x0 + k * pitch, y0 - rows * pitch / 2, zc), (FLANGE_WIDTH / 2, rows * pitch / 2, hz))
-            for k in range(cols + 1)
-        ]
-        for centre, half in bars:
+        bars: set[tuple[tuple[float, float, float], tuple[float, float, float]]] = set()
+        for cell in self.cells:
+            pitch = tile_spec(cell.tile).pitch
+            x0, y0, z = np.asarray(cell.location, dtype=float) + self.offset
+            zc = z - FLANGE_THICKNESS + hz
+            along_x = (pitch / 2 + FLANGE_WIDTH / 2, FLANGE_WIDTH / 2, hz)
+            along_y = (FLANGE_WIDTH / 2, pitch / 2 + FLANGE_WIDTH / 2, hz)
+            for centre, half in (
+                ((x0 + pitch / 2, y0, zc), along_x),
+                ((x0 + pitch / 2, y0 - pitch, zc), along_x),
+                ((x0, y0 - pitch / 2, zc), along_y),
+                ((x0 + pitch, y0 - pitch / 2, zc), along_y),
+            ):
+                bars.add(((round(centre[0], 6), round(centre[1], 6), round(centre[2], 6)), half))
+        for centre, half in sorted(bars):
             vis = p.createVisualShape(
                 p.GEOM_BOX, halfExtents=half, rgbaColor=[0.85, 0.85, 0.85, 1], physicsClientId=c
             )
@@ -329,32 +333,33 @@ def localise(
     return Localised(cell, _v(off), _v(loc), used, rms)
 
 
-def survey_target(design: CeilingDesign, cell: Cell) -> Array:
-    """Where the camera looks when it localises ``cell``: midway between the cell's tag and the tag
-    of its row neighbour (the next cell, or the previous one in the last column), so that two tags
-    a pitch apart are in view."""
-    pitch = tile_spec(design.tile).pitch
-    if design.cols == 1:
-        return np.asarray(cell.tag_position, dtype=float)
-    step = pitch / 2 if cell.col < design.cols - 1 else -pitch / 2
-    target: Array = np.asarray(cell.tag_position, dtype=float) + np.array([step, 0.0, 0.0])
+def survey_target(cells: Sequence[Cell], cell: Cell) -> Array:
+    """Where the camera looks when it localises ``cell``: midway between the cell's tag and the
+    nearest other tag of ``cells`` (its row neighbour's, in a grid), so that two tags a pitch apart
+    are in view; the cell's own tag when it has no other."""
+    own = np.asarray(cell.tag_position, dtype=float)
+    others = [np.asarray(c.tag_position, dtype=float) for c in cells if c.tag_id != cell.tag_id]
+    if not others:
+        return own
+    near = min(others, key=lambda t: float(np.linalg.norm(t - own)))
+    target: Array = (own + near) / 2
     return target
 
 
 def survey(
-    design: CeilingDesign,
+    cells: Sequence[Cell],
     cell: Cell,
     site_offset: Array | None,
     camera: Camera | None = None,
     distance: float = WORKING_DISTANCE_M,
 ) -> Localised:
-    """Render the camera's view from ``distance`` below :func:`survey_target` (the grid installed
-    ``site_offset`` off the model) and localise ``cell`` from it."""
+    """Render the camera's view from ``distance`` below :func:`survey_target` (the grid of ``cells``
+    installed ``site_offset`` off the model) and localise ``cell`` from it."""
     cam = camera or Camera()
-    T = camera_below(survey_target(design, cell), distance)
-    with TagScene(design, site_offset) as scene:
+    T = camera_below(survey_target(cells, cell), distance)
+    with TagScene(cells, site_offset) as scene:
         img = scene.image(cam, T)
-    return localise(cell, img, cam, T, {c.tag_id: np.asarray(c.tag_position) for c in design.cells()})
+    return localise(cell, img, cam, T, {c.tag_id: np.asarray(c.tag_position) for c in cells})
 
 
 def _v(a: Any) -> tuple[float, float, float]:

@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 
 from hil.cli._common import ParamsOpt, SetOpt, command, get_params, user_errors
+from hil.config import Params
 
 
 def demos(
@@ -80,6 +81,11 @@ def task(
     tolerance: float = typer.Option(
         0.005, "--tolerance", min=0.0, help="--location must agree with the model's cell this closely (m)"
     ),
+    tags: bool = typer.Option(
+        True,
+        "--tags/--no-tags",
+        help="with --ifc: correct the cell's location by its AprilTag as seen on site",
+    ),
     min_demos: int | None = typer.Option(
         None, "--min-demos", min=1, help="related demos needed (default lake.min_demos)"
     ),
@@ -95,12 +101,13 @@ def task(
 
     The task is given by ``--location`` and ``--tile``, or read from a building model: ``--ifc
     ceiling.ifc --cell C-06`` (or ``--tag 6``) takes the cell's location, tile size and material
-    from the model (``hil bim make`` writes one)."""
+    from the model (``hil bim make`` writes one), then corrects the location by the AprilTags the
+    robot's camera sees on site (``--no-tags``: the model's location as it is)."""
     from hil.task import tile_spec
 
     params = get_params(params_path, overrides)
     with user_errors():
-        loc, size, bim = _task_target(location, tile, ifc, cell, tag, tolerance)
+        loc, size, bim, params = _task_target(params, location, tile, ifc, cell, tag, tolerance, tags)
         tile_spec(size)
         from flows.task import task_flow
 
@@ -118,28 +125,39 @@ def task(
 
 
 def _task_target(
+    params: Params,
     location: tuple[float, float, float] | None,
     tile: str | None,
     ifc: Path | None,
     cell: str | None,
     tag: int | None,
     tolerance: float,
-) -> tuple[tuple[float, float, float], str, dict[str, object] | None]:
-    """``(location, tile, what the model said)`` of ``hil task``'s options; a usage error when they
-    do not name one task, or when a given ``--location`` / ``--tile`` disagrees with the model."""
+    tags: bool,
+) -> tuple[tuple[float, float, float], str, dict[str, object] | None, Params]:
+    """``(location, tile, what the model and the tags said, params)`` of ``hil task``'s options; a
+    usage error when they do not name one task, or when a given ``--location`` / ``--tile``
+    disagrees with the model.
+
+    With the tag correction, the location is the model's moved by the grid's offset that the tags
+    show (:func:`hil.bim.tags.survey`, the grid installed ``execute.site_offset_m`` off the model in
+    the simulated site), and ``execute.site_offset_m`` becomes what is left of the offset after it:
+    where the grid really is, from the corrected location."""
     if ifc is None:
         if cell is not None or tag is not None:
             raise typer.BadParameter("--cell and --tag need --ifc (the building model to look them up in)")
         if location is None:
             raise typer.BadParameter("give --location X Y Z, or --ifc FILE with --cell ID or --tag N")
-        return location, tile or "2x2", None
+        return location, tile or "2x2", None, params
     import math
+
+    import numpy as np
 
     from hil.bim import BimError, read_ifc
 
     if (cell is None) == (tag is None):
         raise typer.BadParameter("with --ifc, give --cell ID or --tag N (one of them)")
-    c = read_ifc(ifc).open_cell(cell, tag)
+    model = read_ifc(ifc)
+    c = model.open_cell(cell, tag)
     if location is not None:
         off = math.dist(location, c.location)
         if off > tolerance:
@@ -149,15 +167,33 @@ def _task_target(
             )
     if tile is not None and tile != c.tile:
         raise BimError(f"--tile {tile} differs from cell {c.grid_id}'s tile in {ifc} ({c.tile})")
-    bim = {
+    bim: dict[str, object] = {
         "ifc": str(ifc),
         "cell": c.grid_id,
         "tag": c.tag_id,
         "tile": c.tile,
         "material": c.material,
-        "location": list(c.location),
+        "model_location": list(c.location),
     }
-    return c.location, c.tile, bim
+    if not tags:
+        bim["tag_correction"] = None
+        bim["location"] = list(c.location)
+        return c.location, c.tile, bim, params
+    from hil.bim.tags import survey
+
+    site = np.asarray(params.execute.site_offset_m, dtype=float)
+    seen = survey(model.cells, c, site)
+    left = site - np.asarray(seen.offset)
+    bim["tag_correction"] = {
+        "offset_m": [round(v, 6) for v in seen.offset],
+        "tags_seen": list(seen.tags),
+        "rms_px": round(seen.rms_px, 3),
+    }
+    x, y, z = (round(v, 6) for v in seen.location)
+    bim["location"] = [x, y, z]
+    execute = params.execute.model_copy(update={"site_offset_m": tuple(float(v) for v in left)})
+    loc = (x, y, z)
+    return loc, c.tile, bim, params.model_copy(update={"execute": execute})
 
 
 def compare(

@@ -137,7 +137,10 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     wall0 = time.perf_counter()
     ep = spec.execute
     task = Task.from_dict(spec.task)
-    # One scene per trial: the grid-clearance checks of the path use it before it runs the plan.
+    site = site_task(task, ep)
+    # One scene per trial: the grid-clearance checks of the path use it before it runs the plan. A
+    # grid installed off the task's location (execute.site_offset_m) is where the physics has it,
+    # not where the robot's checks and plan think it is: the plan then runs in a scene of its own.
     with CeilingScene(task, ep.robot, spec.pickup_pose) as scene:
         path, plan, clear, rejected, _ = _first_executable(spec, task, scene)
         scene.place_tile(np.asarray(spec.pickup_pose, dtype=float))  # the clearance checks moved it
@@ -150,10 +153,24 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
         jerk = joint_jerk(plan.q, plan.t)
         rec.jerk_rms, rec.jerk_max, rec.stretched_segments = jerk["rms"], jerk["max"], plan.stretched
         rec.duration_s = float(plan.t[-1] - plan.t[0])
-        res = _simulate(scene, spec, path, plan)
-    _score(rec, res, task, ep)
+        if site is task:
+            res = _simulate(scene, spec, path, plan)
+    if site is not task:
+        with CeilingScene(site, ep.robot, spec.pickup_pose) as real:
+            res = _simulate(real, spec, path, plan)
+    _score(rec, res, site, ep)
     rec.wall_s = time.perf_counter() - wall0
     return rec
+
+
+def site_task(task: Task, ep: ExecuteParams) -> Task:
+    """The task as the grid is really installed: ``task`` moved by ``execute.site_offset_m``
+    (``task`` itself when the offset is zero)."""
+    off = np.asarray(ep.site_offset_m, dtype=float)
+    if not off.any():
+        return task
+    x, y, z = (float(v) for v in np.asarray(task.location, dtype=float) + off)
+    return replace(task, location=(x, y, z))
 
 
 def _first_executable(

@@ -1359,3 +1359,119 @@ case(
     check=all_of(pulled(4), lake_sound(s3=True)),
     s3=True,
 )
+
+
+# -- building model: a bad model, id or tag is one line naming the file or tag; nothing runs ---------
+def _sample_ifc(ws: Workspace) -> None:
+    from hil.bim import sample_model
+
+    shutil.copy(sample_model(), ws.root / "ceiling.ifc")
+
+
+def _truncated_ifc(ws: Workspace) -> None:
+    _sample_ifc(ws)
+    truncate("ceiling.ifc", "ceiling.ifc", 0.3)(ws)
+
+
+def _ifc_with_cell_twice(ws: Workspace) -> None:
+    _sample_ifc(ws)
+    p = ws.root / "ceiling.ifc"
+    p.write_text(p.read_text().replace("'C-07'", "'C-06'"))
+
+
+def _ifc_without_quantities(ws: Workspace) -> None:
+    _sample_ifc(ws)
+    p = ws.root / "ceiling.ifc"
+    p.write_text(p.read_text().replace("'Qto_CoveringBaseQuantities'", "'Qto_Other'"))
+
+
+T = ("task", "--ifc", "ceiling.ifc")
+case(
+    "bim-not-ifc",
+    "bim",
+    (*T, "--cell", "C-06"),
+    1,
+    r"ceiling\.ifc: not a readable IFC file",
+    write("ceiling.ifc", "not a building model"),
+    check=no_dir("data/tasks"),
+)
+case(
+    "bim-truncated",
+    "bim",
+    (*T, "--cell", "C-06"),
+    1,
+    r"ceiling\.ifc: not a readable IFC file",
+    _truncated_ifc,
+    check=no_dir("data/tasks"),
+)
+case(
+    "bim-missing-file",
+    "bim",
+    (*T, "--cell", "C-06"),
+    1,
+    r"ceiling\.ifc: no such file",
+    check=no_dir("data/tasks"),
+)
+case(
+    "bim-unknown-cell",
+    "bim",
+    (*T, "--cell", "C-99"),
+    1,
+    r"ceiling\.ifc: no cell 'C-99' \(cells C-01, C-02, C-03, \.\.\., C-12",
+    _sample_ifc,
+    check=no_dir("data/tasks"),
+)
+case(
+    "bim-unknown-tag",
+    "bim",
+    (*T, "--tag", "99"),
+    1,
+    r"ceiling\.ifc: no cell has tag 99",
+    _sample_ifc,
+    check=no_dir("data/tasks"),
+)
+case(
+    "bim-covered-cell",
+    "bim",
+    (*T, "--cell", "C-02"),
+    1,
+    r"cell C-02 is already covered .*open cells: C-05",
+    _sample_ifc,
+    check=no_dir("data/tasks"),
+)
+case(
+    "bim-cell-twice",
+    "bim",
+    (*T, "--cell", "C-06"),
+    1,
+    r"ceiling\.ifc: cell ids \['C-06'\] are given to more than one cell",
+    _ifc_with_cell_twice,
+    check=no_dir("data/tasks"),
+)
+case(
+    "bim-no-dimensions",
+    "bim",
+    (*T, "--cell", "C-06"),
+    1,
+    r"ceiling\.ifc: covering .*\(tile C-01\): missing or bad property 'Width'",
+    _ifc_without_quantities,
+    check=no_dir("data/tasks"),
+)
+case(
+    "bim-location-disagrees",
+    "bim",
+    (*T, "--cell", "C-06", "--location", "2.9", "1.5", "2.0"),
+    1,
+    r"--location .* is 50\.0 mm from cell C-06 of ceiling\.ifc",
+    _sample_ifc,
+    check=no_dir("data/tasks"),
+)
+case(
+    "bim-tag-out-of-view",
+    "bim",
+    (*T, "--cell", "C-06", "--set", "execute.site_offset_m=[1.0,0.0,0.0]"),
+    1,
+    r"tag 6 is not visible in the camera image",
+    _sample_ifc,
+    check=no_dir("data/tasks"),
+)
