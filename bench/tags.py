@@ -11,10 +11,10 @@ grid's offset is corrected by the tags.
    part 2 fits the corners of two tags a pitch apart with the camera's pose known instead.
 2. **Location after correction**: the grid installed 0-5 cm off the model in four directions
    (along x, along y, diagonal in plan, and diagonal with a height error), for the open cells
-   C-06, C-07, C-10 and C-11; the camera (default 1280 x 960, 50 deg vertical field of view)
-   1.0 m below the point midway between the cell's tag and its row neighbour's
-   (:func:`hil.bim.tags.survey`). The error is the distance of the corrected location from the
-   cell's true location. Target: at most 2 mm.
+   C-06, C-07, C-10 and C-11; the robot's camera (default 1280 x 960, 60 deg vertical field of
+   view) below a point midway between the cell's tag and a neighbour's, at the first of 1.0, 0.8
+   and 0.6 m below that the arm reaches (:func:`hil.bim.tags.survey`). The error is the distance
+   of the corrected location from the cell's true location. Target: at most 2 mm.
 
 3. **End to end** (``--e2e``): ``hil task --ifc <sample model> --cell C-07 --trials 20`` in a fresh
    project directory (an empty lake: the task requests its demonstrations, trains and executes),
@@ -23,8 +23,8 @@ grid's offset is corrected by the tags.
    with the correction.
 
 The camera's intrinsics are pybullet's TinyRenderer's (hil.bim.tags.Camera.K): its principal
-point was read off a render at zero offset of cell C-06 at 640 x 480, which is one of the images of
-part 2.
+point was read off a render at zero offset of cell C-06 at 640 x 480 (a camera 1 m below, 50 deg
+field of view), a view close to those of part 2.
 
 Run: ``.venv/bin/python bench/tags.py [--e2e]``; prints the tables and writes
 ``bench/results/tags.json`` (``--e2e`` adds part 3, a few minutes).
@@ -105,7 +105,7 @@ def correction_part() -> list[dict[str, Any]]:
     cells = {c.grid_id: c for c in DEFAULT_DESIGN.cells()}
     rows = []
     for cm in OFFSETS_CM:
-        errs, before, tags = [], [], set()
+        errs, before, tags, dist = [], [], set(), set()
         for d in DIRECTIONS.values():
             u = np.asarray(d, dtype=float)
             off = 0.01 * cm * u / np.linalg.norm(u)
@@ -116,6 +116,7 @@ def correction_part() -> list[dict[str, Any]]:
                 errs.append(1e3 * float(np.linalg.norm(np.asarray(loc.location) - true)))
                 before.append(1e3 * float(np.linalg.norm(off)))
                 tags.add(len(loc.tags))
+                dist.add(loc.camera_distance_m)
         rows.append(
             {
                 "site_offset_cm": cm,
@@ -124,6 +125,7 @@ def correction_part() -> list[dict[str, Any]]:
                 "corrected_error_mm_mean": round(float(np.mean(errs)), 3),
                 "corrected_error_mm_max": round(float(np.max(errs)), 3),
                 "tags_per_fit": sorted(tags),
+                "camera_distances_m": sorted(dist),
             }
         )
         print(f"correction: {rows[-1]}", flush=True)
@@ -205,13 +207,23 @@ def main() -> None:
             f"{f(r['normal_error_deg_mean']):>15} {f(r['normal_error_deg_max']):>5}"
         )
     print(
-        f"\n{'offset cm':>9} {'cases':>5} | {'uncorrected mm':>14} | {'corrected mm mean':>17} {'max':>6} | tags per fit"
+        f"\n{'offset cm':>9} {'cases':>5} | {'uncorrected mm':>14} | {'corrected mm mean':>17} {'max':>6} | tags per fit | camera m"
     )
     for r in out["correction"]:
         print(
             f"{r['site_offset_cm']:>9} {r['cases']:>5} | {r['uncorrected_error_mm']:>14.1f} | "
-            f"{r['corrected_error_mm_mean']:>17.3f} {r['corrected_error_mm_max']:>6.3f} | {r['tags_per_fit']}"
+            f"{r['corrected_error_mm_mean']:>17.3f} {r['corrected_error_mm_max']:>6.3f} | {r['tags_per_fit']} | {r['camera_distances_m']}"
         )
+    if "e2e" in out:
+        print(f"\n{'hil task':>9} | {'success':>7} {'first':>6} | {'placement mm':>12} | failures")
+        for r in out["e2e"]:
+            if "error" in r:
+                print(f"{r['mode']:>9} | failed: {r['error']}")
+                continue
+            print(
+                f"{r['mode']:>9} | {r['success_rate']:>7.0%} {r['first_sample_success_rate']:>6.0%} | "
+                f"{r['placement_error_mm_median']:>12.2f} | {r['failures'] or '-'}"
+            )
     print(
         f"\nworst corrected location error {worst:.3f} mm (target <= {TARGET_MM} mm): {'met' if out['target_met'] else 'MISSED'}"
     )

@@ -63,3 +63,21 @@ def test_a_tag_not_in_view_or_seen_twice_is_an_error() -> None:
         T = camera_below(np.asarray(cell.tag_position) + np.array([0.1, 0.0, 0.0]), 1.0)
         with pytest.raises(TagError, match="tag 6 is seen 2 times in the camera image"):
             localise(cell, scene.image(cam, T), cam, T)
+
+
+def test_the_camera_pose_is_the_robots_and_a_survey_out_of_its_reach_is_an_error() -> None:
+    from hil.bim.tags import camera_on_robot
+    from hil.config import RobotParams
+    from hil.robot.kinematics import Kinematics
+
+    robot = RobotParams()
+    target = np.asarray(CELLS["C-07"].tag_position)
+    kin = Kinematics.from_params(robot)
+    T, distance = camera_on_robot(kin, target)
+    assert distance in (1.0, 0.8, 0.6)
+    assert np.allclose(T[:3, 2], [0.0, 0.0, 1.0], atol=1e-4)  # looking up
+    assert np.linalg.norm(T[:3, 3] - (target - [0.0, 0.0, distance])) < 1e-4
+    q = kin.ik_global(T).q  # the pose is one the arm's joints give
+    assert np.allclose(kin.fk(q), T, atol=1e-4)
+    with pytest.raises(TagError, match=r"the robot cannot bring its camera below \(9\.0, 9\.0, 2\.0\)"):
+        camera_on_robot(kin, np.array([9.0, 9.0, 2.0]))

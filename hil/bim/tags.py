@@ -2,8 +2,9 @@
 
 A building model says where each cell should be (:mod:`hil.bim.ifc`); a real grid is installed a few
 centimetres off that. Beside every cell hangs a tag36h11 AprilTag (:mod:`hil.bim.design`), fixed
-to the grid, so it moves with it. The robot's camera, whose pose in the world it knows (from its
-own kinematics) and whose intrinsics are calibrated, looks up at the tag; a real detector (OpenCV's
+to the grid, so it moves with it. The robot's camera, on its tool, whose pose in the world it knows
+from its own kinematics and whose intrinsics are calibrated, looks up at the tag
+(:func:`camera_on_robot`); a real detector (OpenCV's
 AprilTag 36h11 dictionary, corners refined the AprilTag way) finds it in the image and a PnP solve
 (IPPE for squares) gives its pose. The tag's measured position less its position in the model is
 the grid's offset; the cell's location is corrected by it (:func:`localise`). With the camera's pose
@@ -24,7 +25,7 @@ from __future__ import annotations
 import math
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +38,10 @@ from hil.task import FLANGE_THICKNESS, FLANGE_WIDTH, WEB_HEIGHT, tile_spec
 
 TEXTURE_CELL_PX = 32  # texture pixels per tag bit cell
 MARGIN_CELLS = 1  # white border around the tag's black square, in bit cells (8 per black square)
-WORKING_DISTANCE_M = 1.0  # how far below the tag the camera looks from when the robot localises a cell
+# How far below the tags the robot's camera looks from when it localises a cell: the first of these
+# its arm reaches (the camera is on its tool, looking up along the tool's z).
+SURVEY_DISTANCES_M = (1.0, 0.8, 0.6)
+SURVEY_SHIFTS_M = (0.0, 0.2, -0.2)  # the camera's point moved across the row (y) when it cannot reach below
 AMBIGUOUS_RATIO = 0.9  # IPPE's two poses this close in reprojection error: the tag's pose is ambiguous
 
 
@@ -51,7 +55,7 @@ class Camera:
 
     width: int = 1280
     height: int = 960
-    fov_deg: float = 50.0
+    fov_deg: float = 60.0
 
     @property
     def K(self) -> Array:
@@ -265,6 +269,7 @@ class Localised:
     location: tuple[float, float, float]
     tags: tuple[int, ...]
     rms_px: float
+    camera_distance_m: float | None = None  # how far below the tags the camera was (survey)
 
 
 def _corners_world(tag_position: Array, tag_size: float = TAG_SIZE_M) -> Array:
@@ -333,33 +338,84 @@ def localise(
     return Localised(cell, _v(off), _v(loc), used, rms)
 
 
-def survey_target(cells: Sequence[Cell], cell: Cell) -> Array:
-    """Where the camera looks when it localises ``cell``: midway between the cell's tag and the
-    nearest other tag of ``cells`` (its row neighbour's, in a grid), so that two tags a pitch apart
-    are in view; the cell's own tag when it has no other."""
+def survey_targets(cells: Sequence[Cell], cell: Cell) -> list[Array]:
+    """Points the camera may look up at when it localises ``cell``, best first: midway between
+    the cell's tag and another tag of ``cells`` (its row neighbours' first, nearest first: two tags
+    a pitch apart along the image's long side), then the cell's own tag; each also moved
+    ``SURVEY_SHIFTS_M`` across the row (the tags stay in view while the arm stands where it can
+    reach)."""
     own = np.asarray(cell.tag_position, dtype=float)
     others = [np.asarray(c.tag_position, dtype=float) for c in cells if c.tag_id != cell.tag_id]
-    if not others:
-        return own
-    near = min(others, key=lambda t: float(np.linalg.norm(t - own)))
-    target: Array = (own + near) / 2
-    return target
+    others.sort(key=lambda t: (abs(float(t[1] - own[1])) > 0.01, float(np.linalg.norm(t - own))))
+    centres = [(own + t) / 2 for t in others[:4]] + [own]
+    return [c + np.array([0.0, dy, 0.0]) for dy in SURVEY_SHIFTS_M for c in centres]
+
+
+def camera_on_robot(
+    kin: Any, target: Array, distances: Sequence[float] = SURVEY_DISTANCES_M
+) -> tuple[Array, float]:
+    """``(T_world_camera, distance)``: the robot's camera, on its tool and looking up along the
+    tool's z (image x along the tool's x), brought the first of ``distances`` below ``target`` that
+    the arm reaches (``kin``: its :class:`hil.robot.kinematics.Kinematics`). The pose is the forward
+    kinematics of the joints the IK found, as the robot knows it; :class:`TagError` when it reaches
+    none."""
+    for d in distances:
+        r = kin.ik_global(camera_below(target, d))
+        if r.success:
+            return kin.fk(r.q), float(d)
+    where = tuple(round(float(v), 3) for v in target)
+    tried = ", ".join(f"{d:g}" for d in distances)
+    raise TagError(f"the robot cannot bring its camera below {where} (tried {tried} m below)")
 
 
 def survey(
     cells: Sequence[Cell],
     cell: Cell,
     site_offset: Array | None,
+    robot: Any | None = None,
     camera: Camera | None = None,
-    distance: float = WORKING_DISTANCE_M,
 ) -> Localised:
-    """Render the camera's view from ``distance`` below :func:`survey_target` (the grid of ``cells``
-    installed ``site_offset`` off the model) and localise ``cell`` from it."""
+    """Localise ``cell`` with the robot's camera: for each of :func:`survey_targets` in turn, bring
+    the camera below it (:func:`camera_on_robot`; ``robot`` default: the default
+    :class:`hil.config.RobotParams`), render its view of the grid of ``cells`` installed
+    ``site_offset`` off the model, and fit the grid's offset. The first view that shows the cell's
+    tag and another is taken, else the first that shows the cell's tag; :class:`TagError` (the
+    last reason) when none does."""
+    from hil.config import RobotParams
+    from hil.robot.kinematics import Kinematics
+
     cam = camera or Camera()
-    T = camera_below(survey_target(cells, cell), distance)
+    kin = Kinematics.from_params(robot if robot is not None else RobotParams())
+    known = {c.tag_id: np.asarray(c.tag_position) for c in cells}
+    alone: Localised | None = None
+    views, seen = 0, set[int]()
     with TagScene(cells, site_offset) as scene:
-        img = scene.image(cam, T)
-    return localise(cell, img, cam, T, {c.tag_id: np.asarray(c.tag_position) for c in cells})
+        for target in survey_targets(cells, cell):
+            try:
+                T, distance = camera_on_robot(kin, target)
+            except TagError:
+                continue  # out of the arm's reach: the next point
+            views += 1
+            image = scene.image(cam, T)
+            dets = detect(image, cam)
+            seen.update(d.tag_id for d in dets)
+            if not any(d.tag_id == cell.tag_id for d in dets):
+                continue
+            found = replace(localise(cell, image, cam, T, known), camera_distance_m=distance)
+            if len(found.tags) >= 2:
+                return found
+            alone = alone or found
+    if alone is not None:
+        return alone
+    if not views:
+        raise TagError(
+            f"cell {cell.grid_id}: the robot cannot bring its camera below its tag {cell.tag_id} "
+            f"(tried {len(survey_targets(cells, cell))} points, {', '.join(f'{d:g}' for d in SURVEY_DISTANCES_M)} m below)"
+        )
+    raise TagError(
+        f"cell {cell.grid_id}: tag {cell.tag_id} is not visible from any of the {views} camera positions "
+        f"the arm reaches (tags seen: {sorted(seen) or 'none'})"
+    )
 
 
 def _v(a: Any) -> tuple[float, float, float]:

@@ -182,12 +182,13 @@ def _task_target(
     from hil.bim.tags import survey
 
     site = np.asarray(params.execute.site_offset_m, dtype=float)
-    seen = survey(model.cells, c, site)
+    seen = survey(model.cells, c, site, robot=params.execute.robot)
     left = site - np.asarray(seen.offset)
     bim["tag_correction"] = {
         "offset_m": [round(v, 6) for v in seen.offset],
         "tags_seen": list(seen.tags),
         "rms_px": round(seen.rms_px, 3),
+        "camera_distance_m": seen.camera_distance_m,
     }
     x, y, z = (round(v, 6) for v in seen.location)
     bim["location"] = [x, y, z]

@@ -1469,9 +1469,9 @@ case(
 case(
     "bim-tag-out-of-view",
     "bim",
-    (*T, "--cell", "C-06", "--set", "execute.site_offset_m=[1.0,0.0,0.0]"),
+    (*T, "--cell", "C-06", "--set", "execute.site_offset_m=[3.0,3.0,0.0]"),
     1,
-    r"tag 6 is not visible in the camera image",
+    r"cell C-06: tag 6 is not visible from any of the \d+ camera positions the arm reaches",
     _sample_ifc,
     check=no_dir("data/tasks"),
 )
