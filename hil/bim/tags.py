@@ -2,14 +2,13 @@
 
 A building model says where each cell should be (:mod:`hil.bim.ifc`); a real grid is installed a few
 centimetres off that. Beside every cell hangs a tag36h11 AprilTag (:mod:`hil.bim.design`), fixed
-to the grid, so it moves with it. The robot's camera, on its tool, whose pose in the world it knows
-from its own kinematics and whose intrinsics are calibrated, looks up at the tag
-(:func:`camera_on_robot`); a real detector (OpenCV's
-AprilTag 36h11 dictionary, corners refined the AprilTag way) finds it in the image and a PnP solve
-(IPPE for squares) gives its pose. The tag's measured position less its position in the model is
-the grid's offset; the cell's location is corrected by it (:func:`localise`). With the camera's pose
-known, the offset is the translation of the model's tags that best explains the corners of every
-tag in view (:func:`grid_offset`).
+to the grid, so it moves with it. The robot's camera is on its tool; it knows the camera's pose in
+the world from its own kinematics (:func:`camera_on_robot`), and the camera's intrinsics are
+calibrated. A real detector (OpenCV's AprilTag 36h11 dictionary, corners refined to subpixels)
+finds the tags in its image (:func:`detect`, which also gives each tag's pose by a PnP solve, IPPE
+for squares). The grid's offset from the model is the translation of the model's tags that best
+explains the corners of every tag in view, the camera's pose known (:func:`grid_offset`); the
+cell's location is corrected by it (:func:`localise`, :func:`survey`).
 
 :class:`TagScene` renders what the camera sees: the grid's T-bars and its tags, textured onto the
 underside of the grid in a pybullet world, shifted by the site's offset from the model, with
@@ -42,7 +41,6 @@ MARGIN_CELLS = 1  # white border around the tag's black square, in bit cells (8 
 # its arm reaches (the camera is on its tool, looking up along the tool's z).
 SURVEY_DISTANCES_M = (1.0, 0.8, 0.6)
 SURVEY_SHIFTS_M = (0.0, 0.2, -0.2)  # the camera's point moved across the row (y) when it cannot reach below
-AMBIGUOUS_RATIO = 0.9  # IPPE's two poses this close in reprojection error: the tag's pose is ambiguous
 
 
 class TagError(ValueError):
@@ -144,7 +142,9 @@ def detect(image: NDArray[Any], camera: Camera, tag_size: float = TAG_SIZE_M) ->
 
 
 def find_tag(detections: list[Detection], tag_id: int) -> Detection:
-    """The one detection of ``tag_id``; :class:`TagError` if it is missing or ambiguous."""
+    """The one detection of ``tag_id``; :class:`TagError` if it is missing or seen more than once.
+    (A tag's own pose may be ambiguous, as IPPE's two solutions for a small tag seen face-on are:
+    :func:`grid_offset` does not use it, only the tag's corners.)"""
     hits = [d for d in detections if d.tag_id == tag_id]
     seen = sorted({d.tag_id for d in detections})
     if not hits:
@@ -153,13 +153,7 @@ def find_tag(detections: list[Detection], tag_id: int) -> Detection:
         raise TagError(
             f"tag {tag_id} is seen {len(hits)} times in the camera image: its position is ambiguous"
         )
-    d = hits[0]
-    if d.error_px > 0 and d.error_px / d.other_error_px > AMBIGUOUS_RATIO:
-        raise TagError(
-            f"tag {tag_id}: its two candidate poses fit the image equally well "
-            f"({d.error_px:.2f} vs {d.other_error_px:.2f} px reprojection error): the pose is ambiguous"
-        )
-    return d
+    return hits[0]
 
 
 class TagScene:
@@ -323,7 +317,7 @@ def localise(
 ) -> Localised:
     """Correct ``cell``'s model location by the grid's offset measured in ``image``: from the
     cell's own tag and every other tag of the model in view (``tags``: id -> model centre; default
-    the cell's alone). The cell's tag must be seen, once, with an unambiguous pose."""
+    the cell's alone). The cell's tag must be seen, and every tag at most once."""
     dets = detect(image, camera)
     find_tag(dets, cell.tag_id)
     twice = sorted({d.tag_id for d in dets if sum(e.tag_id == d.tag_id for e in dets) > 1})
