@@ -374,11 +374,11 @@ def test_a_grid_installed_off_its_design_jams_the_tile_unless_the_task_is_correc
     spec = trial_specs(ep, params.trajectory, task, replay_source(ep, task, "sim:1"), 1, 0)[0]
     missed = run_trial(spec)
     assert not missed.success and missed.reason == "tile_jammed"
-    real = site_task(task, ep)
+    real = site_task(task, ep.site_offset_m)
     assert real.location == pytest.approx(np.asarray(ORIGINAL_LOCATION) + off)
     assert missed.placement_error_m is not None and missed.placement_error_m > 0.02  # from the real cell
     ep0 = params.execute  # the task now at the real cell: nothing left to correct
     fixed = trial_specs(ep0, params.trajectory, real, replay_source(ep0, real, "sim:1"), 1, 0)[0]
     placed = run_trial(fixed)
     assert placed.success, placed.detail
-    assert site_task(task, ep0) is task
+    assert site_task(task, ep0.site_offset_m) is task

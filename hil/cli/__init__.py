@@ -25,7 +25,18 @@ app = typer.Typer(
 )
 
 # Each module exposes ``register(app)``; the order is the order of ``hil --help``.
-_COMMAND_MODULES = ["demo", "ingest", "lake", "calibrate", "assemble", "train", "execute", "pipeline", "bim"]
+_COMMAND_MODULES = [
+    "demo",
+    "ingest",
+    "lake",
+    "calibrate",
+    "assemble",
+    "train",
+    "execute",
+    "pipeline",
+    "bim",
+    "export",
+]
 
 for _name in _COMMAND_MODULES:
     try:

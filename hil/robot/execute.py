@@ -41,7 +41,9 @@ from hil.robot.trials import (
 from hil.task import Task
 
 EXECUTION_FILE = "execution.json"
+TRAJECTORIES_FILE = "trajectories.parquet"
 RUN_FACTS = frozenset({"wall_s", "wall_s_per_trial"})  # timings: in the metrics file, not execution.json
+NOT_IN_FILE = RUN_FACTS | {"motion"}  # the joint trajectories go to trajectories.parquet
 
 
 def execute_run(
@@ -101,10 +103,51 @@ def execute_run(
         "task": task.as_dict(),
         "seed": s,
         "source": source or {},
-        "records": [{k: v for k, v in asdict(r).items() if k not in RUN_FACTS} for r in records],
+        "site_offset_m": [float(v) for v in ep.site_offset_m],
+        "records": [{k: v for k, v in asdict(r).items() if k not in NOT_IN_FILE} for r in records],
     }
+    write_trajectories(records, out / TRAJECTORIES_FILE, cached_kinematics(ep.robot).joint_names)
     _write_json(out / EXECUTION_FILE, doc)
     return summary
+
+
+PHASES = ("approach", "transit", "lower", "retract")
+
+
+def write_trajectories(records: Sequence[Any], path: Path, joint_names: Sequence[str]) -> Path | None:
+    """Every planned trial's executed joint trajectory, one row per waypoint: ``trial``, ``k``,
+    ``t`` (s from the trial's start), one column per joint (rad, named as in the URDF) and ``phase``
+    (``approach`` up to the grasp, ``transit`` to the first ``lower`` waypoint, ``lower`` to the
+    release, ``retract`` after it). Written atomically; None (and no file) when no trial had a plan."""
+    import pandas as pd
+
+    parts = []
+    for r in records:
+        m = r.motion
+        if m is None:
+            continue
+        q = np.asarray(m["q"], dtype=float)
+        k = np.arange(len(q))
+        phase = np.select(
+            [k < m["grasp"], k < m["transit_end"], k <= m["release"]], PHASES[:3], default=PHASES[3]
+        )
+        df = pd.DataFrame(q, columns=list(joint_names))
+        df.insert(0, "t", np.asarray(m["t"], dtype=float) - float(m["t"][0]))
+        df.insert(0, "k", k)
+        df.insert(0, "trial", int(r.trial))
+        df["phase"] = phase
+        parts.append(df)
+    path = Path(path)
+    if not parts:
+        path.unlink(missing_ok=True)
+        return None
+    import io
+
+    buf = io.BytesIO()
+    pd.concat(parts, ignore_index=True).to_parquet(buf, index=False)
+    from hil.io import atomic_write_bytes
+
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 ROLLOUT_FILE = "rollout.json"

@@ -127,6 +127,10 @@ class TrialRecord:
     first_contact_t: float | None = None  # simulation time (s) of the first robot-grid or -stand contact
     draws: int = 1  # latent samples drawn: the last one was executed (or failed to plan)
     rejected: list[str] = field(default_factory=list)  # why each earlier sample was not executed
+    pickup_pose: list[float] | None = None  # the tile's pose on the stand (7,), where the trial began
+    # The executed joint trajectory (not in execution.json; hil.robot.execute writes it beside):
+    # ``t`` (m,) s, ``q`` (m, nq) rad, and the waypoint indices ``grasp``, ``transit_end``, ``release``.
+    motion: dict[str, Any] | None = None
 
 
 # ---------------------------------------------------------------------------------- one trial
@@ -137,7 +141,7 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     wall0 = time.perf_counter()
     ep = spec.execute
     task = Task.from_dict(spec.task)
-    site = site_task(task, ep)
+    site = site_task(task, ep.site_offset_m)
     # One scene per trial: the grid-clearance checks of the path use it before it runs the plan. A
     # grid installed off the task's location (execute.site_offset_m) is where the physics has it,
     # not where the robot's checks and plan think it is: the plan then runs in a scene of its own.
@@ -145,6 +149,7 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
         path, plan, clear, rejected, _ = _first_executable(spec, task, scene)
         scene.place_tile(np.asarray(spec.pickup_pose, dtype=float))  # the clearance checks moved it
         rec = _plan_record(spec, plan, clear, rejected)
+        rec.pickup_pose = [float(v) for v in spec.pickup_pose]
         if plan.reason is not None:
             if spec.key_frame:
                 _plan_failure_frame(spec, task, ep, plan)
@@ -152,6 +157,13 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
             return rec
         jerk = joint_jerk(plan.q, plan.t)
         rec.jerk_rms, rec.jerk_max, rec.stretched_segments = jerk["rms"], jerk["max"], plan.stretched
+        rec.motion = {
+            "t": np.asarray(plan.t, dtype=float).tolist(),
+            "q": np.asarray(plan.q, dtype=float).tolist(),
+            "grasp": int(plan.grasp),
+            "transit_end": int(plan.transit_end),
+            "release": int(plan.release),
+        }
         rec.duration_s = float(plan.t[-1] - plan.t[0])
         if site is task:
             res = _simulate(scene, spec, path, plan)
@@ -163,10 +175,10 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     return rec
 
 
-def site_task(task: Task, ep: ExecuteParams) -> Task:
-    """The task as the grid is really installed: ``task`` moved by ``execute.site_offset_m``
-    (``task`` itself when the offset is zero)."""
-    off = np.asarray(ep.site_offset_m, dtype=float)
+def site_task(task: Task, site_offset_m: Sequence[float]) -> Task:
+    """The task as the grid is really installed: ``task`` moved by ``site_offset_m``
+    (``execute.site_offset_m``; ``task`` itself when the offset is zero)."""
+    off = np.asarray(site_offset_m, dtype=float)
     if not off.any():
         return task
     x, y, z = (float(v) for v in np.asarray(task.location, dtype=float) + off)

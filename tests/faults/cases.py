@@ -1475,3 +1475,40 @@ case(
     _sample_ifc,
     check=no_dir("data/tasks"),
 )
+
+
+# -- export: what cannot be exported is named; nothing is written ---------------------------------
+E = ("export", "trajectory")
+case(
+    "export-no-run",
+    "export",
+    (*E, "nowhere", "--format", "csv", "--out", "t.csv"),
+    1,
+    r"nowhere/execution\.json: no such file \(give the --out directory of a `hil execute` run\)",
+    check=no_dir("t.csv"),
+)
+case(
+    "export-run-without-joints",
+    "export",
+    (*E, "run", "--format", "ros1", "--out", "t.bag"),
+    1,
+    r"run/trajectories\.parquet: no such file",
+    write("run/execution.json", json.dumps({"task": {}, "records": [{"trial": 0, "success": True}]})),
+    check=no_dir("t.bag"),
+)
+case(
+    "export-bad-execution-json",
+    "export",
+    (*E, "run", "--format", "csv", "--out", "t.csv"),
+    1,
+    r"run/execution\.json: not an execution record",
+    write("run/execution.json", "{not json"),
+    check=no_dir("t.csv"),
+)
+case(
+    "export-unknown-format",
+    "export",
+    (*E, "run", "--format", "xml", "--out", "t.xml"),
+    2,
+    r"--format must be one of \['ros1', 'ros2', 'csv'\], got 'xml'",
+)
