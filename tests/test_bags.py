@@ -192,7 +192,7 @@ def test_cli_simulate_and_calibration(tmp_path: Path) -> None:
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     lines = res.output.strip().splitlines()
-    assert len(lines) == 3 and "1 good, 1 poor" in lines[-1]
+    assert len(lines) == 3 and "1 good, 1 poor, asked for with --poor-share" in lines[-1]
     assert "collision=no" in lines[0] and "collision=yes" in lines[1]
     written = sorted(p for p in out.iterdir())
     assert len(written) == 2 and all(p.is_dir() for p in written)
@@ -207,6 +207,16 @@ def test_cli_simulate_and_calibration(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     (cal,) = [p for p in out.iterdir() if p.name.startswith("calibration_")]
     assert len(_read(cal)[TOPIC_POSE]) == 25
+    # --count N writes N bags; poor ones only when asked for
+    plain = tmp_path / "plain"
+    res = runner.invoke(app, [*args[:-8], "--out", str(plain), *args[-4:]])
+    assert res.exit_code == 0, res.output
+    assert len(list(plain.iterdir())) == 1 and "1 good, no poor ones: ask with --poor N" in res.output
+    res = runner.invoke(app, [*args[:-8], "--out", str(tmp_path / "two"), "--poor", "2", *args[-4:]])
+    assert res.exit_code == 0 and len(list((tmp_path / "two").iterdir())) == 3, res.output
+    assert "1 good, 2 poor, asked for with --poor" in res.output
+    both = runner.invoke(app, [*args, "--poor", "1"])
+    assert both.exit_code != 0 and "not both" in both.output
     bad = runner.invoke(app, ["demo", "simulate", "--location", "2.95", "1.5", "2.0", "--out", str(out),
                               "--format", "hdf5", "--params", str(_empty_params(tmp_path))])  # fmt: skip
     assert bad.exit_code == 1 and "--format must be one of" in bad.output

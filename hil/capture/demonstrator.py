@@ -455,8 +455,10 @@ def simulate_set(
     time_scale: float = 1.0,
     *,
     adjust_threshold_m: float | None = None,
+    poor: int | None = None,
 ) -> list[Demonstration]:
-    """``count`` good demonstrations plus ``round(poor_share * count)`` poor ones (good first).
+    """``count`` good demonstrations plus ``round(poor_share * count)`` poor ones (good first), or
+    plus exactly ``poor`` poor ones when it is given.
 
     Each demo gets its own seed from :func:`demo_seeds` (stored in ``meta["seed"]``, so any one can be
     re-simulated alone). ``room_seed`` defaults to
@@ -467,7 +469,9 @@ def simulate_set(
         raise ValueError(f"count must be >= 1, got {count}")
     if not 0.0 <= poor_share <= 1.0:
         raise ValueError(f"poor_share must be in [0, 1], got {poor_share}")
-    n_poor = round(poor_share * count)
+    if poor is not None and poor < 0:
+        raise ValueError(f"poor must be >= 0, got {poor}")
+    n_poor = round(poor_share * count) if poor is None else int(poor)
     room = room_seed_for(site) if room_seed is None else room_seed
     seeds = demo_seeds(seed, count + n_poor)
     out = []

@@ -49,13 +49,18 @@ def simulate(
         ..., "--location", help="upper-left corner X Y Z of the first cell, world frame (m)"
     ),
     tile: str = typer.Option("2x2", "--tile", help="tile size: 2x2 or 1x1"),
-    count: int = typer.Option(5, "--count", help="number of good demonstrations"),
+    count: int = typer.Option(
+        5, "--count", help="good demonstrations to write (the bags written, unless --poor)"
+    ),
     seed: int = typer.Option(0, "--seed", help="set seed (each demo derives its own)"),
     fmt: str | None = typer.Option(None, "--format", help=_FORMAT_HELP + " (default: demos.format)"),
     out: Path = typer.Option(..., "--out", help="directory to write the bags to"),
     cells: int = typer.Option(1, "--cells", help="cells in a row to fill (multi-tile task)"),
+    poor: int | None = typer.Option(
+        None, "--poor", min=0, help="poor demonstrations (touching the grid) to write as well (default none)"
+    ),
     poor_share: float | None = typer.Option(
-        None, "--poor-share", help="extra poor demos as a share of --count (default: demos.poor_share)"
+        None, "--poor-share", help="or: poor demonstrations as a share of --count, rounded"
     ),
     site: str = typer.Option(
         "site-a", "--site", help="site name (also selects the room's tracker distortion)"
@@ -75,10 +80,21 @@ def simulate(
         from hil.task import Task
 
         bag_fmt = _check_format(fmt or p.demos.format)
-        share = p.demos.poor_share if poor_share is None else poor_share
+        if poor is not None and poor_share is not None:
+            raise typer.BadParameter("give --poor N or --poor-share S, not both")
+        asked = "--poor" if poor is not None else "--poor-share" if poor_share is not None else None
+        n_poor = poor if poor is not None else round(poor_share * count) if poor_share is not None else 0
         task = Task(location=location, tile=tile, n_cells=cells)
         demos = simulate_set(
-            task, count, seed, share, p.demos.noise, p.demos.dtec, demonstrator=demonstrator, site=site
+            task,
+            count,
+            seed,
+            1.0 if poor_share is None else poor_share,  # checked in [0, 1]; the count is n_poor
+            p.demos.noise,
+            p.demos.dtec,
+            demonstrator=demonstrator,
+            site=site,
+            poor=n_poor,
         )
         n_samples = 0
         for d in demos:
@@ -93,8 +109,9 @@ def simulate(
                 f"collision={'yes' if d.collision.any() else 'no'}  [{seq}]{_state(existed, overwrite)}"
             )
         n_poor = sum(d.poor for d in demos)
+        poor_part = f"{n_poor} poor, asked for with {asked}" if asked else "no poor ones: ask with --poor N"
         typer.echo(
-            f"wrote {len(demos)} {bag_fmt} bags ({len(demos) - n_poor} good, {n_poor} poor, "
+            f"wrote {len(demos)} {bag_fmt} bags ({len(demos) - n_poor} good, {poor_part}; "
             f"{n_samples} pose samples) to {out}"
         )
 
