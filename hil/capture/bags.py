@@ -27,6 +27,7 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -107,39 +108,68 @@ class _BagSink:
         else:
             self.conns[topic] = self.writer.add_connection(topic, msgtype, typestore=self.ts)
 
+    def header(self, stamp_ns: int, seq: int = 0, frame_id: str = FRAME_ID) -> Any:
+        """A ``std_msgs/Header`` at ``stamp_ns`` (ns since the epoch); ``seq`` only in ROS1."""
+        T = self.ts.types
+        stamp = T["builtin_interfaces/msg/Time"](
+            sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000
+        )
+        if self.ros1:
+            return T["std_msgs/msg/Header"](seq=seq, stamp=stamp, frame_id=frame_id)
+        return T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
+
+    def pose(self, p: Any) -> Any:
+        """A ``geometry_msgs/Pose`` of a pose ``(7,)`` (position, quaternion scalar-last)."""
+        T = self.ts.types
+        return T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
+            orientation=T["geometry_msgs/msg/Quaternion"](
+                x=float(p[3]), y=float(p[4]), z=float(p[5]), w=float(p[6])
+            ),
+        )
+
     def _build(self, m: _Msg) -> tuple[object, str]:
         T = self.ts.types
         if m.kind == "string":
             return T[_STRING_T](data=str(m.value)), _STRING_T
         if m.kind == "bool":
             return T[_BOOL_T](data=bool(m.value)), _BOOL_T
-        p = m.value
-        stamp = T["builtin_interfaces/msg/Time"](
-            sec=m.stamp_ns // 1_000_000_000, nanosec=m.stamp_ns % 1_000_000_000
-        )
-        if self.ros1:
-            header = T["std_msgs/msg/Header"](seq=m.seq, stamp=stamp, frame_id=FRAME_ID)
-        else:
-            header = T["std_msgs/msg/Header"](stamp=stamp, frame_id=FRAME_ID)
-        pose = T["geometry_msgs/msg/Pose"](
-            position=T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
-            orientation=T["geometry_msgs/msg/Quaternion"](
-                x=float(p[3]), y=float(p[4]), z=float(p[5]), w=float(p[6])
-            ),
-        )
-        return T[_POSE_T](header=header, pose=pose), _POSE_T
+        return T[_POSE_T](header=self.header(m.stamp_ns, m.seq), pose=self.pose(m.value)), _POSE_T
+
+    def put(self, topic: str, stamp_ns: int, msg: object, typename: str) -> None:
+        """Serialise typed message ``msg`` and write it on ``topic`` (connected) at ``stamp_ns``."""
+        data = self.ts.serialize_ros1(msg, typename) if self.ros1 else self.ts.serialize_cdr(msg, typename)
+        self.writer.write(self.conns[topic], stamp_ns, data)
 
     def write(self, m: _Msg) -> None:
         msg, typename = self._build(m)
-        data = self.ts.serialize_ros1(msg, typename) if self.ros1 else self.ts.serialize_cdr(msg, typename)
-        self.writer.write(self.conns[m.topic], m.stamp_ns, data)
+        self.put(m.topic, m.stamp_ns, msg, typename)
 
 
 def _write_atomic(
     path: str | Path, fmt: BagFormat, topics: list[tuple[str, str, bool]], msgs: list[_Msg], overwrite: bool
 ) -> Path:
     """Write ``msgs`` (sorted by stamp) to a temporary sibling, then rename it to the final bag path."""
-    final = bag_path(path, fmt)
+
+    def fill(sink: _BagSink) -> None:
+        for m in sorted(msgs, key=lambda m: m.stamp_ns):  # stable: same-stamp order is kept
+            sink.write(m)
+
+    return write_staged(bag_path(path, fmt), fmt, topics, fill, overwrite)
+
+
+def write_staged(
+    final: Path,
+    fmt: BagFormat,
+    topics: list[tuple[str, str, bool]],
+    fill: Callable[[_BagSink], None],
+    overwrite: bool,
+) -> Path:
+    """Write a bag at ``final``: ``topics`` ``(topic, msgtype, latched)`` connected, then ``fill``
+    writes the messages (:meth:`_BagSink.put` / ``write``), into a temporary sibling renamed into place
+    once complete. An existing bag with the same bytes is left as it is; a different one is replaced
+    only with ``overwrite`` (FileExistsError otherwise)."""
+    final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
     try:
@@ -149,8 +179,7 @@ def _write_atomic(
         with _BagSink(inner, fmt) as sink:
             for topic, msgtype, latched in topics:
                 sink.connect(topic, msgtype, latched)
-            for m in sorted(msgs, key=lambda m: m.stamp_ns):  # stable: same-stamp order is kept
-                sink.write(m)
+            fill(sink)
         if final.exists():
             if _same_content(inner, final):  # a re-run of the same recording: nothing to do
                 return final

@@ -37,6 +37,9 @@ TOPIC_TRAJECTORY = "/hil/joint_trajectory"
 TOPIC_TOOL_PATH = "/hil/tool_path"
 TOPIC_TRIAL = "/hil/trial"
 FRAME_ID = "world"
+_STRING_T = "std_msgs/msg/String"
+_TRAJECTORY_T = "trajectory_msgs/msg/JointTrajectory"
+_PATH_T = "nav_msgs/msg/Path"
 START_NS = 1_000_000_000  # the bag's clock: the trial starts 1 s after the epoch (same bytes every export)
 
 
@@ -189,87 +192,50 @@ def write_csv(motion: ExecutedMotion, path: Path, tcp: Array) -> Path:
 
 def write_bag(motion: ExecutedMotion, path: Path, fmt: Literal["ros1", "ros2"], tcp: Array) -> Path:
     """``path`` (a ``.bag`` file for ros1, a directory for ros2): the three topics of the module
-    docstring, written to a temporary sibling and renamed into place (an existing one is replaced)."""
-    import os
-    import shutil
-    import tempfile
+    docstring, written to a temporary sibling and renamed into place (an existing one is replaced;
+    :func:`hil.capture.bags.write_staged`)."""
+    from hil.capture.bags import bag_path, write_staged
 
-    from rosbags.typesys import Stores, get_typestore
-
-    final = Path(path)
-    if fmt == "ros1" and final.suffix != ".bag":
-        final = final.with_name(final.name + ".bag")
-    final.parent.mkdir(parents=True, exist_ok=True)
     ros1 = fmt == "ros1"
-    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
-    T = ts.types
-
-    def stamp(ns: int) -> Any:
-        return T["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
-
-    def header(ns: int, seq: int = 0) -> Any:
-        if ros1:
-            return T["std_msgs/msg/Header"](seq=seq, stamp=stamp(ns), frame_id=FRAME_ID)
-        return T["std_msgs/msg/Header"](stamp=stamp(ns), frame_id=FRAME_ID)
-
+    final = bag_path(path, "ros1") if ros1 else Path(path)
     ns = [START_NS + round(float(v) * 1e9) for v in motion.t]
     vel = motion.velocities
-    points = [
-        T["trajectory_msgs/msg/JointTrajectoryPoint"](
-            positions=np.ascontiguousarray(motion.q[i], dtype=np.float64),
-            velocities=np.ascontiguousarray(vel[i], dtype=np.float64),
-            accelerations=np.zeros(0, dtype=np.float64),
-            effort=np.zeros(0, dtype=np.float64),
-            time_from_start=T["builtin_interfaces/msg/Duration"](
-                sec=(ns[i] - START_NS) // 1_000_000_000, nanosec=(ns[i] - START_NS) % 1_000_000_000
-            ),
-        )
-        for i in range(len(motion.t))
-    ]
-    traj = T["trajectory_msgs/msg/JointTrajectory"](
-        header=header(START_NS), joint_names=list(motion.joint_names), points=points
-    )
-    poses = [
-        T["geometry_msgs/msg/PoseStamped"](
-            header=header(ns[i], i),
-            pose=T["geometry_msgs/msg/Pose"](
-                position=T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                orientation=T["geometry_msgs/msg/Quaternion"](
-                    x=float(p[3]), y=float(p[4]), z=float(p[5]), w=float(p[6])
+    info = json.dumps(motion.trial_doc(), sort_keys=True)
+
+    def fill(sink: Any) -> None:
+        T = sink.ts.types
+        points = [
+            T["trajectory_msgs/msg/JointTrajectoryPoint"](
+                positions=np.ascontiguousarray(motion.q[i], dtype=np.float64),
+                velocities=np.ascontiguousarray(vel[i], dtype=np.float64),
+                accelerations=np.zeros(0, dtype=np.float64),
+                effort=np.zeros(0, dtype=np.float64),
+                time_from_start=T["builtin_interfaces/msg/Duration"](
+                    sec=(ns[i] - START_NS) // 1_000_000_000, nanosec=(ns[i] - START_NS) % 1_000_000_000
                 ),
-            ),
+            )
+            for i in range(len(motion.t))
+        ]
+        traj = T[_TRAJECTORY_T](
+            header=sink.header(START_NS, frame_id=FRAME_ID),
+            joint_names=list(motion.joint_names),
+            points=points,
         )
-        for i, p in enumerate(tcp)
-    ]
-    tool = T["nav_msgs/msg/Path"](header=header(START_NS), poses=poses)
-    info = T["std_msgs/msg/String"](data=json.dumps(motion.trial_doc(), sort_keys=True))
-    msgs = [
-        (TOPIC_TRIAL, "std_msgs/msg/String", info),
-        (TOPIC_TRAJECTORY, "trajectory_msgs/msg/JointTrajectory", traj),
-        (TOPIC_TOOL_PATH, "nav_msgs/msg/Path", tool),
-    ]
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
-    try:
-        inner = tmp / final.name
-        if ros1:
-            from rosbags.rosbag1 import Writer as Writer1
+        poses = [
+            T["geometry_msgs/msg/PoseStamped"](header=sink.header(ns[i], i, FRAME_ID), pose=sink.pose(p))
+            for i, p in enumerate(tcp)
+        ]
+        tool = T[_PATH_T](header=sink.header(START_NS, frame_id=FRAME_ID), poses=poses)
+        sink.put(TOPIC_TRIAL, START_NS, T[_STRING_T](data=info), _STRING_T)
+        sink.put(TOPIC_TRAJECTORY, START_NS, traj, _TRAJECTORY_T)
+        sink.put(TOPIC_TOOL_PATH, START_NS, tool, _PATH_T)
 
-            writer: Any = Writer1(inner)
-        else:
-            from rosbags.rosbag2 import Writer as Writer2
-
-            writer = Writer2(inner, version=8)
-        with writer:
-            for topic, msgtype, msg in msgs:
-                conn = writer.add_connection(topic, msgtype, typestore=ts)
-                data = ts.serialize_ros1(msg, msgtype) if ros1 else ts.serialize_cdr(msg, msgtype)
-                writer.write(conn, START_NS, data)
-        if final.exists():
-            os.replace(final, tmp / (final.name + ".old"))
-        os.replace(inner, final)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return final
+    topics = [
+        (TOPIC_TRIAL, _STRING_T, False),
+        (TOPIC_TRAJECTORY, _TRAJECTORY_T, False),
+        (TOPIC_TOOL_PATH, _PATH_T, False),
+    ]
+    return write_staged(final, fmt, topics, fill, overwrite=True)
 
 
 def read_bag(path: Path) -> ExecutedMotion:
