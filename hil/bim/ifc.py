@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from hil.bim.design import TAG_FAMILY, TAG_SIZE_M, CeilingDesign, Cell, _um
+from hil.geometry import make_transform, rot_z
 from hil.task import FLANGE_WIDTH, TILES, WEB_HEIGHT, tile_spec
 
 CELL_PSET = "HIL_CeilingCell"
@@ -89,7 +90,7 @@ def write_ifc(design: CeilingDesign, path: Path) -> Path:
     h = spec.side / 2
     for cell in design.cells():
         tile = element("IfcCovering", name=f"tile {cell.grid_id}", predefined_type="CEILING")
-        run("geometry.edit_object_placement", model, product=tile, matrix=_at(cell.center))
+        run("geometry.edit_object_placement", model, product=tile, matrix=make_transform(t=cell.center))
         rep = run(
             "geometry.add_slab_representation",
             model,
@@ -144,14 +145,6 @@ def write_ifc(design: CeilingDesign, path: Path) -> Path:
     return path
 
 
-def _at(position: tuple[float, float, float], yaw: float = 0.0) -> Any:
-    m = np.eye(4)
-    c, s = math.cos(yaw), math.sin(yaw)
-    m[:2, :2] = [[c, -s], [s, c]]
-    m[:3, 3] = position
-    return m
-
-
 def _pset(model: Any, product: Any, name: str, properties: dict[str, Any]) -> None:
     import ifcopenshell.api
 
@@ -176,7 +169,7 @@ def _tees(design: CeilingDesign, element: Any, run: Any, model: Any, body: Any) 
     ]
     for name, start, yaw, length in bars:
         m = element("IfcMember", name=name, predefined_type="MEMBER")
-        run("geometry.edit_object_placement", model, product=m, matrix=_at(start, yaw=yaw))
+        run("geometry.edit_object_placement", model, product=m, matrix=make_transform(rot_z(yaw), start))
         # a wall representation runs along its local x from the placement, width centred on it
         rep = run(
             "geometry.add_wall_representation",

@@ -376,10 +376,10 @@ def survey(
     tag and another is taken, else the first that shows the cell's tag; :class:`TagError` (the
     last reason) when none does."""
     from hil.config import RobotParams
-    from hil.robot.kinematics import Kinematics
+    from hil.robot.planning import cached_kinematics
 
     cam = camera or Camera()
-    kin = Kinematics.from_params(robot if robot is not None else RobotParams())
+    kin = cached_kinematics(robot if robot is not None else RobotParams())
     known = {c.tag_id: np.asarray(c.tag_position) for c in cells}
     alone: Localised | None = None
     views, seen = 0, set[int]()

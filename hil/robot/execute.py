@@ -114,6 +114,13 @@ def execute_run(
 PHASES = ("approach", "transit", "lower", "retract")
 
 
+def phase_labels(n: int, grasp: int, transit_end: int, release: int) -> Any:
+    """The phase of each of ``n`` waypoints (:data:`PHASES`): ``approach`` before ``grasp``,
+    ``transit`` before ``transit_end``, ``lower`` up to ``release``, ``retract`` after it."""
+    k = np.arange(n)
+    return np.select([k < grasp, k < transit_end, k <= release], PHASES[:3], default=PHASES[3])
+
+
 def write_trajectories(records: Sequence[Any], path: Path, joint_names: Sequence[str]) -> Path | None:
     """Every planned trial's executed joint trajectory, one row per waypoint: ``trial``, ``k``,
     ``t`` (s from the trial's start), one column per joint (rad, named as in the URDF) and ``phase``
@@ -127,15 +134,11 @@ def write_trajectories(records: Sequence[Any], path: Path, joint_names: Sequence
         if m is None:
             continue
         q = np.asarray(m["q"], dtype=float)
-        k = np.arange(len(q))
-        phase = np.select(
-            [k < m["grasp"], k < m["transit_end"], k <= m["release"]], PHASES[:3], default=PHASES[3]
-        )
         df = pd.DataFrame(q, columns=list(joint_names))
         df.insert(0, "t", np.asarray(m["t"], dtype=float) - float(m["t"][0]))
-        df.insert(0, "k", k)
+        df.insert(0, "k", np.arange(len(q)))
         df.insert(0, "trial", int(r.trial))
-        df["phase"] = phase
+        df["phase"] = phase_labels(len(q), m["grasp"], m["transit_end"], m["release"])
         parts.append(df)
     path = Path(path)
     if not parts:

@@ -70,15 +70,9 @@ class ExecutedMotion:
         return np.gradient(self.q, self.t, axis=0) if len(self.t) > 1 else np.zeros_like(self.q)
 
     def phases(self) -> list[str]:
-        from hil.robot.execute import PHASES
+        from hil.robot.execute import phase_labels
 
-        k = np.arange(len(self.t))
-        return [
-            str(v)
-            for v in np.select(
-                [k < self.grasp, k < self.transit_end, k <= self.release], PHASES[:3], default=PHASES[3]
-            )
-        ]
+        return [str(v) for v in phase_labels(len(self.t), self.grasp, self.transit_end, self.release)]
 
     def trial_doc(self) -> dict[str, Any]:
         """What ``/hil/trial`` says (JSON-ready)."""
