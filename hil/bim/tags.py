@@ -318,7 +318,17 @@ def localise(
     """Correct ``cell``'s model location by the grid's offset measured in ``image``: from the
     cell's own tag and every other tag of the model in view (``tags``: id -> model centre; default
     the cell's alone). The cell's tag must be seen, and every tag at most once."""
-    dets = detect(image, camera)
+    return localise_detections(cell, detect(image, camera), camera, T_world_camera, tags)
+
+
+def localise_detections(
+    cell: Cell,
+    dets: list[Detection],
+    camera: Camera,
+    T_world_camera: Array,
+    tags: dict[int, Array] | None = None,
+) -> Localised:
+    """:func:`localise` from the tags already detected in the image (:func:`detect`)."""
     find_tag(dets, cell.tag_id)
     twice = sorted({d.tag_id for d in dets if sum(e.tag_id == d.tag_id for e in dets) > 1})
     if twice:
@@ -373,8 +383,8 @@ def survey(
     the camera below it (:func:`camera_on_robot`; ``robot`` default: the default
     :class:`hil.config.RobotParams`), render its view of the grid of ``cells`` installed
     ``site_offset`` off the model, and fit the grid's offset. The first view that shows the cell's
-    tag and another is taken, else the first that shows the cell's tag; :class:`TagError` (the
-    last reason) when none does."""
+    tag and another is taken, else the first that shows the cell's tag; :class:`TagError` when
+    the arm reaches no view, or none shows the cell's tag."""
     from hil.config import RobotParams
     from hil.robot.planning import cached_kinematics
 
@@ -383,19 +393,19 @@ def survey(
     known = {c.tag_id: np.asarray(c.tag_position) for c in cells}
     alone: Localised | None = None
     views, seen = 0, set[int]()
+    targets = survey_targets(cells, cell)
     with TagScene(cells, site_offset) as scene:
-        for target in survey_targets(cells, cell):
+        for target in targets:
             try:
                 T, distance = camera_on_robot(kin, target)
             except TagError:
                 continue  # out of the arm's reach: the next point
             views += 1
-            image = scene.image(cam, T)
-            dets = detect(image, cam)
+            dets = detect(scene.image(cam, T), cam)
             seen.update(d.tag_id for d in dets)
             if not any(d.tag_id == cell.tag_id for d in dets):
                 continue
-            found = replace(localise(cell, image, cam, T, known), camera_distance_m=distance)
+            found = replace(localise_detections(cell, dets, cam, T, known), camera_distance_m=distance)
             if len(found.tags) >= 2:
                 return found
             alone = alone or found
@@ -404,7 +414,7 @@ def survey(
     if not views:
         raise TagError(
             f"cell {cell.grid_id}: the robot cannot bring its camera below its tag {cell.tag_id} "
-            f"(tried {len(survey_targets(cells, cell))} points, {', '.join(f'{d:g}' for d in SURVEY_DISTANCES_M)} m below)"
+            f"(tried {len(targets)} points, {', '.join(f'{d:g}' for d in SURVEY_DISTANCES_M)} m below)"
         )
     raise TagError(
         f"cell {cell.grid_id}: tag {cell.tag_id} is not visible from any of the {views} camera positions "
