@@ -83,18 +83,17 @@ def simulate(
         if poor is not None and poor_share is not None:
             raise typer.BadParameter("give --poor N or --poor-share S, not both")
         asked = "--poor" if poor is not None else "--poor-share" if poor_share is not None else None
-        n_poor = poor if poor is not None else round(poor_share * count) if poor_share is not None else 0
         task = Task(location=location, tile=tile, n_cells=cells)
         demos = simulate_set(
             task,
             count,
             seed,
-            1.0 if poor_share is None else poor_share,  # checked in [0, 1]; the count is n_poor
+            poor_share or 0.0,  # none unless asked for
             p.demos.noise,
             p.demos.dtec,
             demonstrator=demonstrator,
             site=site,
-            poor=n_poor,
+            poor=poor,
         )
         n_samples = 0
         for d in demos:
