@@ -33,7 +33,6 @@ from numpy.typing import NDArray
 
 from hil.bim.design import TAG_SIZE_M, Cell
 from hil.geometry import Array
-from hil.task import FLANGE_THICKNESS, FLANGE_WIDTH, WEB_HEIGHT, tile_spec
 
 TEXTURE_CELL_PX = 32  # texture pixels per tag bit cell
 MARGIN_CELLS = 1  # white border around the tag's black square, in bit cells (8 per black square)
@@ -173,23 +172,14 @@ class TagScene:
             self._build_tag(cell)
 
     def _build_grid(self) -> None:
-        """The T-bars on every cell edge (an edge two cells share is drawn once)."""
+        """The T-bars of every cell (:meth:`hil.task.Task.tbars`, flanges and webs, the grid where it
+        is installed); a bar two cells share is drawn once."""
         p, c = self.p, self.client
-        hz = (WEB_HEIGHT + FLANGE_THICKNESS) / 2
-        bars: set[tuple[tuple[float, float, float], tuple[float, float, float]]] = set()
+        bars = set()
         for cell in self.cells:
-            pitch = tile_spec(cell.tile).pitch
-            x0, y0, z = np.asarray(cell.location, dtype=float) + self.offset
-            zc = z - FLANGE_THICKNESS + hz
-            along_x = (pitch / 2 + FLANGE_WIDTH / 2, FLANGE_WIDTH / 2, hz)
-            along_y = (FLANGE_WIDTH / 2, pitch / 2 + FLANGE_WIDTH / 2, hz)
-            for centre, half in (
-                ((x0 + pitch / 2, y0, zc), along_x),
-                ((x0 + pitch / 2, y0 - pitch, zc), along_x),
-                ((x0, y0 - pitch / 2, zc), along_y),
-                ((x0 + pitch, y0 - pitch / 2, zc), along_y),
-            ):
-                bars.add(((round(centre[0], 6), round(centre[1], 6), round(centre[2], 6)), half))
+            x, y, z = (float(v) for v in np.asarray(cell.location, dtype=float) + self.offset)
+            for b in replace(cell.task, location=(x, y, z), margin_cells=0).tbars():
+                bars.add((tuple(round(v, 6) for v in b.center), b.half_extents))
         for centre, half in sorted(bars):
             vis = p.createVisualShape(
                 p.GEOM_BOX, halfExtents=half, rgbaColor=[0.85, 0.85, 0.85, 1], physicsClientId=c
