@@ -278,6 +278,11 @@ stages:
     - flows/_dask.py
     - flows/train.py
     - hil/__init__.py
+    - hil/capture/__init__.py
+    - hil/capture/collision.py
+    - hil/capture/demonstrator.py
+    - hil/capture/motion.py
+    - hil/capture/tracker.py
     - hil/components.py
     - hil/config.py
     - hil/env.py
@@ -303,6 +308,7 @@ stages:
     - hil/lake/s3.py
     - hil/lake/store.py
     - hil/paths.py
+    - hil/progress.py
     - hil/skills/__init__.py
     - hil/skills/base.py
     - hil/skills/baselines.py
@@ -320,6 +326,7 @@ stages:
     - hil/tracking/artifacts.py
     - hil/tracking/client.py
     - hil/tracking/live.py
+    - hil/tracking/pyfunc.py
     - hil/tracking/runs.py
     - hil/train/__init__.py
     - hil/train/data.py
@@ -406,11 +413,13 @@ stages:
     - hil/lake/store.py
     - hil/paper.py
     - hil/paths.py
+    - hil/progress.py
     - hil/robot/__init__.py
     - hil/robot/clearance.py
     - hil/robot/execute.py
     - hil/robot/forecast.py
     - hil/robot/kinematics.py
+    - hil/robot/motion.py
     - hil/robot/object_path.py
     - hil/robot/planning.py
     - hil/robot/sim.py
@@ -434,6 +443,7 @@ stages:
     - hil/tracking/artifacts.py
     - hil/tracking/client.py
     - hil/tracking/live.py
+    - hil/tracking/pyfunc.py
     - hil/tracking/runs.py
     - hil/trajectory/__init__.py
     - hil/trajectory/hmm.py
@@ -500,23 +510,46 @@ stages:
     - hil/components.py
     - hil/config.py
     - hil/env.py
+    - hil/geometry.py
     - hil/interrupt.py
     - hil/io.py
     - hil/paper.py
     - hil/paths.py
     - hil/report/__init__.py
     - hil/report/inputs.py
+    - hil/report/media.py
     - hil/report/page.py
     - hil/report/plots.py
+    - hil/report/replay.py
     - hil/report/rollout.py
     - hil/report/tables.py
     - hil/report/trials.py
+    - hil/report/video.py
+    - hil/robot/__init__.py
+    - hil/robot/kinematics.py
+    - hil/robot/motion.py
+    - hil/robot/object_path.py
+    - hil/robot/planning.py
+    - hil/robot/sim.py
+    - hil/robots/kuka_kr120
+    - hil/task.py
     - hil/threads.py
+    - hil/trajectory/__init__.py
+    - hil/trajectory/hmm.py
+    - hil/trajectory/segments.py
+    - hil/trajectory/smoothing.py
     - data/metrics/train.json
     - data/metrics/execution.json
     - data/calibration
     - data/datasets
     - data/models
     - data/eval
+    params:
+    - execute.robot.urdf
+    - execute.robot.base
+    - execute.robot.base_yaw_deg
+    - execute.robot.tool_frame
+    - execute.robot.tcp_offset_m
+    - execute.robot.joint_force_nm
     outs:
     - reports

@@ -67,16 +67,23 @@ def _checker(runner: Any, runtime: RuntimeParams) -> Any:
     return check
 
 
-def _runner(runner: Any, runtime: RuntimeParams, live: LiveRun | None = None) -> Any:
+def _runner(runner: Any, runtime: RuntimeParams, live: LiveRun | None = None, desc: str = "execute") -> Any:
     """Run trial specs as chunked tasks on ``runner``; returns the records in spec order. ``live``:
-    the run each trial's outcome is logged to as it finishes (from the process that ran it)."""
+    the run each trial's outcome is logged to as it finishes (from the process that ran it).
+    ``desc`` names the trials' progress (:class:`hil.progress.Progress`)."""
+    from hil.progress import Progress
     from hil.robot.trials import trial_chunks
 
     def run(specs: Any) -> list[Any]:
         chunks = trial_chunks(specs, runtime.workers)
         names = [f"trials-{c[0].trial}-{c[-1].trial}" for c in chunks]
         jobs = [TrialChunk(c, live) for c in chunks]
-        return [r for part in iter_tasks(runner, trials_task, jobs, names) for r in part]
+        records: list[Any] = []
+        with Progress(len(specs), desc, "trial") as bar:
+            for part in iter_tasks(runner, trials_task, jobs, names):
+                records.extend(part)
+                bar.advance(len(part), f"{sum(r.success for r in records)} succeeded")
+        return records
 
     return run
 
@@ -120,7 +127,7 @@ def execute_flow(
             # The dataset's run is open while its trials run; each trial is logged as it ends.
             with tracker.execution(name, ep, models_dir / name, paths.datasets_dir() / name) as xrun:
                 for where, loc in ep.locations.items():
-                    run = _runner(runner, params.runtime, xrun.live(where))
+                    run = _runner(runner, params.runtime, xrun.live(where), f"execute {name} at {where}")
                     t = Task(location=tuple(loc), tile=ep.tile)  # type: ignore[arg-type]
                     make = make_for(t)
                     source = {"kind": "policy", "model": str(models_dir / name), "strategy": make.strategy}

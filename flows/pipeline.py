@@ -44,7 +44,7 @@ def pipeline_flow(
     stage("assemble", assemble_flow, params=params, lake_url=lake_url)
     stage("train", train_flow, params=params, lake_url=lake_url)
     stage("execute", execute_flow, params=params)
-    stage("report", report_flow)
+    stage("report", report_flow, params=params)
     out["timings_s"] = timings
     log.info("pipeline done: report at %s", out["report"])
     return out

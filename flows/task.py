@@ -19,7 +19,7 @@ from flows.calibrate import calibrate_bags_flow
 from flows.execute import execute_task_flow
 from flows.ingest import ingest_flow
 from flows.train import train_flow
-from hil.config import AssembleConfig, DemoSets, DemosParams, LakeParams, Params, TrainParams
+from hil.config import AssembleConfig, DemoSets, DemosParams, LakeParams, Params, RobotParams, TrainParams
 
 Vec3 = tuple[float, float, float]
 
@@ -134,8 +134,11 @@ def _learn(params: Params, name: str, root: Path, content_hash: str, lake_url: s
     return {"model_id": trained[name]["model_id"], "reused": False}
 
 
-def _report(root: Path, name: str, executed: dict[str, Any]) -> tuple[str, dict[str, float]]:
-    """The task's metrics files and report; the rollout's per-primitive uncertainty (m)."""
+def _report(
+    root: Path, name: str, executed: dict[str, Any], robot: RobotParams
+) -> tuple[str, dict[str, float]]:
+    """The task's metrics files and report (``robot``: the arm its trials ran on); the rollout's
+    per-primitive uncertainty (m)."""
     from hil import paths
     from hil.io import atomic_write_text
     from hil.report import ReportInputs, write_report
@@ -158,6 +161,7 @@ def _report(root: Path, name: str, executed: dict[str, Any]) -> tuple[str, dict[
             models=root / "models",
             evals=root / "eval",
         ),
+        robot=robot,
     )
     return str(page), {k: round(float(v), 6) for k, v in uncertainty.items()}
 
@@ -234,7 +238,7 @@ def task_flow(
                 created,
             )
             result["abstained"]["request"] = {k: req[k] for k in ("request_id", "count", "answered_by")}
-    result["report"], result["uncertainty_m"] = _report(root, name, result["execute"])
+    result["report"], result["uncertainty_m"] = _report(root, name, result["execute"], params.execute.robot)
     log.info(
         "task %s: success rate %s; report %s", name, result["execute"].get("success_rate"), result["report"]
     )

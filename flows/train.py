@@ -17,7 +17,7 @@ from typing import Any
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NONE
 
-from flows._common import mlflow_params, resolve_params, run_tasks, task_runner
+from flows._common import iter_tasks, mlflow_params, resolve_params, task_runner
 from hil.config import LakeParams, Params, TrainParams
 from hil.train.results import TrainResult
 
@@ -70,13 +70,20 @@ def train_datasets(
     follows each (push, record) while the dataset's run is still open. With a ``tracker`` each
     dataset's MLflow run spans its training: opened before the first fit, its nested runs logging
     while the fits train (from the workers too), closed KILLED or FAILED if training stops."""
+    from hil.progress import Progress
     from hil.train import train_one
 
     done = []
     with task_runner(runtime) as runner:
+        name = ""
 
         def run(jobs: Any) -> list[Any]:
-            return run_tasks(runner, fit_task, jobs, [j.name for j in jobs])
+            out: list[Any] = []
+            with Progress(len(jobs), f"train {name}", "fit") as bar:
+                for r in iter_tasks(runner, fit_task, jobs, [j.name for j in jobs]):
+                    out.append(r)
+                    bar.advance()
+            return out
 
         for name in names:
             ddir = Path(datasets_dir) / name

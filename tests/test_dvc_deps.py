@@ -28,7 +28,7 @@ PACKAGES = ("hil", "flows")
 # Stages whose command is not a flow of the same name.
 ENTRY = {"report": "flows/report.py"}
 # Files a stage reads besides Python modules (the robot model is data to the execute stage).
-DATA_DEPS = {"execute": {"hil/robots/kuka_kr120"}}
+DATA_DEPS = {"execute": {"hil/robots/kuka_kr120"}, "report": {"hil/robots/kuka_kr120"}}
 # Keys that change how fast or where a stage runs, never what it writes.
 NOT_OUTPUT_AFFECTING = {
     "lake.retries",

@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
@@ -145,6 +146,29 @@ def test_hil_run_produces_the_report_with_measured_numbers(tmp_path: Path) -> No
         train["D3"]["reactive"]["heldout_rmse_m"]
     )
     assert by_dataset["D3"]["execute.original.success_rate"] == pytest.approx(rate)
+
+    # Each row names its registered version; the champion alias is on the best Table-3 policy.
+    def score(r: dict[str, Any]) -> tuple[float, float, int]:
+        cells = [k for k in r if k.startswith("execute.") and k.endswith(".success_rate")]
+        firsts = [r.get(k.replace(".success_rate", ".first_sample_success_rate")) or 0.0 for k in cells]
+        return (
+            sum(r[k] for k in cells) / len(cells),
+            sum(firsts) / len(firsts),
+            int(r["version"].split()[0]),
+        )
+
+    crowned = [r for r in rows if r["version"].endswith("(champion)")]
+    assert len(crowned) == 1 and crowned[0] == max(rows, key=score)
+    text = run([str(BIN / "hil"), "compare"], tmp_path, env).stdout
+    assert f"models:/hil-ceiling@champion = version {crowned[0]['version'].split()[0]} " in text
+    # The registered policy loads through MLflow as a pyfunc model and rolls out a task table.
+    probe = (
+        "import mlflow, pandas as pd; mlflow.set_tracking_uri('sqlite:///mlflow.db');"
+        "m = mlflow.pyfunc.load_model('models:/hil-ceiling@champion');"
+        "print(m.predict(pd.DataFrame({'location_x': [2.95], 'location_y': [1.5],"
+        " 'location_z': [2.0], 'tile': ['2x2']})).primitive.iloc[0])"
+    )
+    assert run([str(BIN / "python"), "-c", probe], tmp_path, env).stdout.split()[-1] == "approach"
 
 
 @pytest.mark.slow

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -24,8 +25,24 @@ def _png_size(path: Path) -> tuple[int, int]:
     return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
 
 
+def execution_only(tmp_path: Path, metrics: Path, evals: Path) -> Any:
+    """Report inputs with the execution metrics and runs only (no calibration, training, datasets)."""
+    from hil.report import ReportInputs
+
+    missing = tmp_path / "missing"
+    return ReportInputs(
+        calibration=missing,
+        train_metrics=missing / "train.json",
+        train_curve=missing / "curve.csv",
+        execution_metrics=metrics,
+        datasets=missing,
+        models=missing,
+        evals=evals,
+    )
+
+
 def test_a_failed_trial_is_in_the_report_with_its_reason_and_key_frame(tmp_path: Path) -> None:
-    from hil.report import ReportInputs, failed_trials, write_report
+    from hil.report import failed_trials, write_report
 
     params = load_params(None, ["runtime.workers=1", "execute.key_frames=1"])
     task = Task(location=ORIGINAL_LOCATION)
@@ -54,16 +71,7 @@ def test_a_failed_trial_is_in_the_report_with_its_reason_and_key_frame(tmp_path:
     metrics.write_text(
         json.dumps({"table3": {"D1": {"original": {**summary.to_json(), "source": "replay"}}}})
     )
-    missing = tmp_path / "missing"
-    inputs = ReportInputs(
-        calibration=missing,
-        train_metrics=missing / "train.json",
-        train_curve=missing / "curve.csv",
-        execution_metrics=metrics,
-        datasets=missing,
-        models=missing,
-        evals=tmp_path / "eval",
-    )
+    inputs = execution_only(tmp_path, metrics, tmp_path / "eval")
     fails = failed_trials(tmp_path / "eval")
     assert [(f["trial"], f["reason"], f["frame"] is not None) for f in fails] == [
         (0, "tile_jammed", True),
@@ -80,6 +88,12 @@ def test_a_failed_trial_is_in_the_report_with_its_reason_and_key_frame(tmp_path:
     assert "src='img/fail_D1_original_000.png'" in section and img.is_file()
     assert img.read_bytes() == (out / "frames" / "trial000_failure.png").read_bytes()
     assert "fail_D1_original_001.png" not in section
+    # No trial succeeded: the task's replay is of its first planned trial, and the trial with a key
+    # frame is on video (the one without a key frame is not).
+    media = text[text.index("See it") : text.index("<h3>Failed trials</h3>")]
+    assert "<iframe src='replay/D1_original_trial000.html'" in media and "no trial succeeded" in media
+    assert "Failed trial 0: tile_jammed tile at" in media and media.count("<video ") == 1
+    assert sorted(p.name for p in (page.parent / "video").iterdir()) == ["D1_original_trial000.mp4"]
     # The frame shows the scene, not a blank image: several distinct colours.
     import matplotlib.image as mpimg
 

@@ -29,26 +29,29 @@ def _free_port() -> int:
 
 
 @contextlib.contextmanager
-def serving(
-    args: list[str], log_path: Path, cwd: Path | None = None, env: dict[str, str] | None = None
+def server_process(
+    cmd: list[str],
+    url: str,
+    health: str,
+    log_path: Path,
+    cwd: Path | None = None,
+    env: dict[str, str] | None = None,
 ) -> Iterator[str]:
-    """Run ``mlflow server ARGS`` on a free 127.0.0.1 port until the block ends; yields its URL."""
-    port = _free_port()
-    exe = shutil.which("mlflow") or str(Path(sys.executable).with_name("mlflow"))
+    """Run ``cmd`` (a server on ``url``) until the block ends; yields ``url`` once ``url + health``
+    answers (within 120 s, or the test fails with the server's log)."""
     log = open(log_path, "w")  # noqa: SIM115  (closed below)
     proc = subprocess.Popen(
-        [exe, "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1", *args],
+        cmd,
         stdout=log,
         stderr=subprocess.STDOUT,
         cwd=cwd,
         env={**os.environ, "AWS_EC2_METADATA_DISABLED": "true", **(env or {})},
     )
-    url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 90
-        while True:  # bounded: the server is up within 90 s or the test fails
+        deadline = time.monotonic() + 120
+        while True:  # bounded: the server is up within 120 s or the test fails
             try:
-                urllib.request.urlopen(f"{url}/health", timeout=2)
+                urllib.request.urlopen(f"{url}{health}", timeout=2)
                 break
             except OSError:
                 if proc.poll() is not None or time.monotonic() > deadline:
@@ -63,6 +66,21 @@ def serving(
         except subprocess.TimeoutExpired:
             proc.kill()
         log.close()
+
+
+def mlflow_exe() -> str:
+    return shutil.which("mlflow") or str(Path(sys.executable).with_name("mlflow"))
+
+
+@contextlib.contextmanager
+def serving(
+    args: list[str], log_path: Path, cwd: Path | None = None, env: dict[str, str] | None = None
+) -> Iterator[str]:
+    """Run ``mlflow server ARGS`` on a free 127.0.0.1 port until the block ends; yields its URL."""
+    port = _free_port()
+    cmd = [mlflow_exe(), "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1", *args]
+    with server_process(cmd, f"http://127.0.0.1:{port}", "/health", log_path, cwd, env) as url:
+        yield url
 
 
 @pytest.fixture()
@@ -101,7 +119,9 @@ def test_training_runs_and_policies_reach_a_shared_server_with_s3_artifacts(
         for o in page.get("Contents", [])
     ]
     assert any(k.endswith("policy/MANIFEST.sha256") and mv.run_id in k for k in keys), keys[:10]
-    local = client.download_artifacts(mv.run_id, "policy/MANIFEST.sha256", str(tmp_path / "dl"))
+    local = client.download_artifacts(
+        mv.run_id, "model/artifacts/policy/MANIFEST.sha256", str(tmp_path / "dl")
+    )
     assert Path(local).read_bytes() == (tmp_path / "models" / "D1" / "MANIFEST.sha256").read_bytes()
 
 

@@ -463,8 +463,9 @@ def test_mlflow_run_nested_runs_and_registry(datasets_dir: Path, tmp_path: Path)
     assert top.data.metrics["reactive.heldout_rmse_m"] == pytest.approx(r.metrics.reactive.heldout_rmse_m)
     loss = client.get_metric_history(children[0].info.run_id, "train_loss")
     assert len(loss) == 10
-    arts = {a.path for a in client.list_artifacts(top.info.run_id, "policy")}
-    assert {"policy/policy.safetensors", "policy/MANIFEST.sha256"} <= arts
+    # The policy is the run's MLflow model (tests/test_pyfunc.py): its files are the model's artifact.
+    arts = {a.path for a in client.list_artifacts(top.info.run_id, "model/artifacts/policy")}
+    assert {"model/artifacts/policy/policy.safetensors", "model/artifacts/policy/MANIFEST.sha256"} <= arts
     assert not any(a.endswith((".pkl", ".pt")) for a in arts)
     assert client.get_model_version(REGISTERED_MODEL, "2").run_id in {p.info.run_id for p in parents}
 

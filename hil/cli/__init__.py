@@ -15,6 +15,7 @@ import typer
 from hil import interrupt
 from hil.cli._common import one_line
 from hil.env import setup_environment
+from hil.progress import claim_terminal
 
 app = typer.Typer(
     name="hil",
@@ -36,6 +37,7 @@ _COMMAND_MODULES = [
     "pipeline",
     "bim",
     "export",
+    "view",
 ]
 
 for _name in _COMMAND_MODULES:
@@ -64,6 +66,7 @@ def main() -> None:
 
     ``--debug`` may be given anywhere on the command line (it is taken out before parsing)."""
     setup_environment()
+    claim_terminal()  # progress bars are drawn from this process only (hil.progress)
     if "--debug" in sys.argv[1:]:
         os.environ["HIL_DEBUG"] = "1"
         sys.argv = [sys.argv[0], *(a for a in sys.argv[1:] if a != "--debug")]

@@ -1,4 +1,5 @@
-"""``hil export``: executed motions out of the simulator, for a robot controller or a ROS tool."""
+"""``hil export``: executed motions out of the simulator, for a robot controller or a ROS tool, and
+assembled datasets for robot-learning tools (LeRobot, robomimic)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,10 @@ import typer
 
 from hil.cli._common import ParamsOpt, SetOpt, command, get_params
 
-export_app = typer.Typer(help="Hand executed motions to a robot or a ROS tool.", no_args_is_help=True)
+export_app = typer.Typer(
+    help="Hand executed motions to a robot or a ROS tool, datasets to robot-learning tools.",
+    no_args_is_help=True,
+)
 
 
 def trajectory(
@@ -37,7 +41,35 @@ def trajectory(
     )
 
 
+def dataset(
+    name: str = typer.Argument(..., help="the dataset: a directory of --datasets, e.g. D3"),
+    fmt: str = typer.Option(
+        "lerobot", "--format", help="lerobot (a LeRobot v3.0 directory) or robomimic (one HDF5 file)"
+    ),
+    out: Path = typer.Option(
+        ...,
+        "--out",
+        help="directory (lerobot) or file (robomimic; .hdf5 added unless it ends in .hdf5 or .h5) "
+        "to write; must not exist or be empty",
+    ),
+    datasets: Path | None = typer.Option(
+        None, "--datasets", help="where the assembled datasets are (default: data/datasets)"
+    ),
+) -> None:
+    """Write an assembled dataset for robot-learning tools: one episode per demonstration, the tile's
+    pose as observation and action, the motion primitive as each frame's task (docs/usage.md,
+    Export datasets)."""
+    from hil import paths
+    from hil.federated.exports import DATASET_FORMATS, export_dataset
+
+    if fmt not in DATASET_FORMATS:
+        raise typer.BadParameter(f"--format must be one of {list(DATASET_FORMATS)}, got {fmt!r}")
+    summary = export_dataset(datasets if datasets is not None else paths.datasets_dir(), name, fmt, out)
+    typer.echo(summary.line())
+
+
 def register(app: typer.Typer) -> None:
     """Add ``hil export`` to the ``hil`` app."""
     command(export_app, "trajectory")(trajectory)
+    command(export_app, "dataset")(dataset)
     app.add_typer(export_app, name="export")

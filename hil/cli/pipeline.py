@@ -204,14 +204,21 @@ def compare(
     ),
     as_json: bool = typer.Option(False, "--json", help="print the rows as JSON"),
 ) -> None:
-    """Table of MLflow runs: dataset, DVC experiment, params that differ, held-out error, success rates."""
-    from hil.tracking import compare_runs
+    """Table of MLflow runs: dataset, DVC experiment, registered version (the champion marked),
+    params that differ, held-out error, success rates; first the registry's champion."""
+    from hil.tracking import champion, compare_runs
 
     with user_errors():
         columns, rows = compare_runs(experiment, dataset=dataset)
+        best = champion()
     if as_json:
         typer.echo(json.dumps(rows, indent=2, default=str))
         return
+    if best is not None:
+        score = ", ".join(f"{k} {v}" for k, v in sorted(best["table3"].items()))
+        typer.echo(
+            f"champion: models:/{best['name']}@champion = version {best['version']} ({best['dataset']}; {score})"
+        )
     if not rows:
         typer.echo("no finished runs")
         return

@@ -2,7 +2,8 @@
 
 :func:`write_report` reads only stage outputs (JSON, CSV, parquet, saved policies; where from:
 :class:`ReportInputs`), draws PNGs with matplotlib (and copies the pybullet key frames the execute
-stage rendered), and writes ``reports/index.html``, readable with no server.
+stage rendered), replays and films a trial of each task (``replay/``, ``video/``), and writes
+``reports/index.html``, readable with no server.
 
 - ``inputs.py``: :class:`ReportInputs` and the readers of the stage outputs.
 - ``tables.py``: the tables' headers and rows (Table 1 / 2 / 3, model comparison, per primitive)
@@ -10,6 +11,9 @@ stage rendered), and writes ``reports/index.html``, readable with no server.
 - ``plots.py``: the figures (error curves, calibration residuals, demos vs learned, rollout timeline).
 - ``rollout.py``: which evaluated task a policy's rollout is shown at, and that rollout.
 - ``trials.py``: failed trials and their key frames.
+- ``replay.py``: a trial in 3-D, one offline HTML page of meshcat's viewer (also ``hil view``).
+- ``video.py``: a trial on video, its joints replayed in the pybullet scene, H.264 MP4.
+- ``media.py``: which trials of each task the report replays and films.
 - ``page.py``: :func:`write_report`, one function per section of the page.
 """
 

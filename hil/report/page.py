@@ -12,9 +12,11 @@ from pathlib import Path
 from typing import Any
 
 from hil import paths
+from hil.config import RobotParams
 from hil.io import atomic_write_text
 from hil.paper import PAPER_VAE_ERROR_M
 from hil.report.inputs import ReportInputs, read_calibrations, read_json
+from hil.report.media import CellMedia, cell_media, clear_media
 from hil.report.plots import (
     plot_calibration,
     plot_coverage,
@@ -40,12 +42,14 @@ from hil.report.tables import (
     table3_rows,
 )
 from hil.report.trials import failed_trials, failed_trials_html
+from hil.report.video import VIDEO_FPS, VIDEO_SIZE, VIDEO_SPEEDUP, Video
 
 CSS = """
 body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
 table{border-collapse:collapse;margin:.6em 0 1.4em;font-size:.9em}
 td,th{border:1px solid #ccc;padding:.3em .6em;text-align:right}th{background:#f3f3f3}
 td:first-child,th:first-child{text-align:left}img{max-width:100%;border:1px solid #ddd}
+video{max-width:100%;border:1px solid #ddd;background:#fff}figure{display:inline-block;margin:.4em 1em .4em 0;vertical-align:top}
 .note{color:#666;font-size:.9em}
 """
 
@@ -185,13 +189,81 @@ def _rollout(inp: ReportInputs, name: str, by_location: dict[str, Any], img: Pat
     ]
 
 
-def _execution_section(inp: ReportInputs, img: Path) -> list[str]:
-    """Paper Table 3, each dataset's rollout and the failed trials with their key frames."""
+def _video_figure(out: Path, video: Video, caption: str) -> str:
+    src = html.escape(video.path.relative_to(out).as_posix())
+    return (
+        f"<figure><video src='{src}' controls muted playsinline preload='metadata' width='{video.width}'"
+        f" height='{video.height}'></video><figcaption>{html.escape(caption)}</figcaption></figure>"
+    )
+
+
+def _cell_media_html(cell: CellMedia, out: Path) -> list[str]:
+    """One task's replay (an iframe of its own page, and a link to open it whole) and videos."""
+    parts = [f"<h4>{html.escape(cell.dataset)} / {html.escape(cell.location)}</h4>"]
+    if cell.replay is None:
+        return [*parts, _note(html.escape(cell.note))]
+    rp, state = cell.replay, "succeeded" if cell.replay.success else "failed"
+    src = html.escape(rp.path.relative_to(out).as_posix())
+    parts += [
+        f"<iframe src='{src}' loading='lazy' title='3-D replay of trial {rp.trial}'"
+        " style='width:100%;height:460px;border:1px solid #ddd'></iframe>",
+        _note(
+            f"Trial {rp.trial} ({state}) in 3-D: drag to orbit, scroll to zoom; Open Controls &rarr; "
+            f"Animations &rarr; default to play, pause or scrub ({rp.keyframes} keyframes over "
+            f"{rp.duration_s:.1f} s). <a href='{src}'>Open it on its own</a> "
+            f"({rp.bytes / 1e6:.1f} MB, works offline)."
+            + (f" {html.escape(cell.note)}." if cell.note else "")
+        ),
+    ]
+    if cell.video is not None and all(v is not cell.video for _, v in cell.failures):
+        v = cell.video
+        parts.append(
+            _video_figure(out, v, f"Trial {v.trial} ({state}), the pybullet scene, {v.seconds:.1f} s")
+        )
+    for rec, v in cell.failures:
+        reason = f"{rec.get('reason')} {rec.get('detail', '')}".strip()
+        parts.append(_video_figure(out, v, f"Failed trial {v.trial}: {reason}"))
+    return parts
+
+
+def _media_section(inp: ReportInputs, execution: dict[str, Any], out: Path, robot: RobotParams) -> list[str]:
+    """Per executed task: a successful trial in 3-D (meshcat) and on video (pybullet), and a video
+    of every failed trial with a key frame (:mod:`hil.report.media`)."""
+    parts = ["<h3>See it: one trial of every task in 3-D and on video</h3>"]
+    cells = [
+        cell_media(inp.evals / name / where, out, robot, name, where)
+        for name in sorted(execution)
+        for where in execution[name]  # Table 3's order
+        if (inp.evals / name / where).is_dir()
+    ]
+    for cell in cells:
+        parts += _cell_media_html(cell, out)
+    if not cells:
+        parts.append(_note(f"No executed trials under {inp.evals}."))
+    made = [v for c in cells for v in (c.video, *(v for _, v in c.failures)) if v is not None]
+    videos = list({id(v): v for v in made}.values())  # a failed trial replayed is filmed once
+    if videos:
+        parts.append(
+            _note(
+                f"Made by the report from each task's trajectories.parquet in {sum(c.wall_s for c in cells):.1f} s "
+                f"({len(videos)} videos of {VIDEO_SIZE[0]}x{VIDEO_SIZE[1]} at {VIDEO_FPS} fps, the motion "
+                f"{VIDEO_SPEEDUP:g} times as fast, {sum(v.wall_s for v in videos):.1f} s of it). "
+                "Videos replay the recorded joints in the pybullet scene; the 3-D pages show the tile held "
+                "kinematically, then where the simulation left it."
+            )
+        )
+    return parts
+
+
+def _execution_section(inp: ReportInputs, img: Path, robot: RobotParams) -> list[str]:
+    """Paper Table 3, every task's trial in 3-D and on video, each dataset's rollout and the failed
+    trials with their key frames."""
     execution = (read_json(inp.execution_metrics) or {}).get("table3")
     parts = ["<h2>Execution on the KR120 in simulation (paper Table 3)</h2>"]
     if not execution:
         return [*parts, _note(f"No execution metrics yet ({inp.execution_metrics}).")]
     parts.append(html_table(table3_header(), table3_rows(execution)))
+    parts += _media_section(inp, execution, img.parent, robot)
     for name in sorted(execution):
         parts += _rollout(inp, name, execution[name], img)
     parts.append("<h3>Failed trials</h3>")
@@ -219,17 +291,23 @@ def _coverage_section(inp: ReportInputs, img: Path) -> list[str]:
     ]
 
 
-def write_report(out_dir: Path | None = None, inputs: ReportInputs | None = None) -> Path:
-    """Write ``out_dir/index.html`` (default ``reports/``) with its PNGs; returns the HTML path."""
+def write_report(
+    out_dir: Path | None = None, inputs: ReportInputs | None = None, robot: RobotParams | None = None
+) -> Path:
+    """Write ``out_dir/index.html`` (default ``reports/``) with its PNGs, replays and videos; returns
+    the HTML path. ``robot``: the ``execute.robot`` the trials ran on (default: the shipped KR120
+    where the defaults put it)."""
     inp = inputs or ReportInputs()
+    robot = robot if robot is not None else RobotParams()
     out = Path(out_dir) if out_dir is not None else paths.reports_dir()
     img = out / "img"
     img.mkdir(parents=True, exist_ok=True)
+    clear_media(out)  # the replays and videos of an earlier report: its trials may be gone
     parts = [
         *_head(),
         *_calibration_section(inp, img),
         *_learning_section(inp, img),
-        *_execution_section(inp, img),
+        *_execution_section(inp, img, robot),
         *_coverage_section(inp, img),
         "</body></html>",
     ]

@@ -26,6 +26,10 @@ from hil.config import ExecuteParams, TrajectoryParams
 from hil.geometry import Array
 from hil.io import atomic_write_text
 from hil.paper import PAPER_TABLE3, PAPER_TRIALS
+from hil.robot.motion import EXECUTION_FILE as EXECUTION_FILE
+from hil.robot.motion import PHASES as PHASES
+from hil.robot.motion import TRAJECTORIES_FILE as TRAJECTORIES_FILE
+from hil.robot.motion import phase_labels
 from hil.robot.object_path import ObjectPath
 from hil.robot.planning import cached_kinematics, plan_path
 from hil.robot.sim import CeilingScene
@@ -40,8 +44,6 @@ from hil.robot.trials import (
 )
 from hil.task import Task
 
-EXECUTION_FILE = "execution.json"
-TRAJECTORIES_FILE = "trajectories.parquet"
 RUN_FACTS = frozenset({"wall_s", "wall_s_per_trial"})  # timings: in the metrics file, not execution.json
 NOT_IN_FILE = RUN_FACTS | {"motion"}  # the joint trajectories go to trajectories.parquet
 
@@ -109,16 +111,6 @@ def execute_run(
     write_trajectories(records, out / TRAJECTORIES_FILE, cached_kinematics(ep.robot).joint_names)
     _write_json(out / EXECUTION_FILE, doc)
     return summary
-
-
-PHASES = ("approach", "transit", "lower", "retract")
-
-
-def phase_labels(n: int, grasp: int, transit_end: int, release: int) -> Any:
-    """The phase of each of ``n`` waypoints (:data:`PHASES`): ``approach`` before ``grasp``,
-    ``transit`` before ``transit_end``, ``lower`` up to ``release``, ``retract`` after it."""
-    k = np.arange(n)
-    return np.select([k < grasp, k < transit_end, k <= release], PHASES[:3], default=PHASES[3])
 
 
 def write_trajectories(records: Sequence[Any], path: Path, joint_names: Sequence[str]) -> Path | None:

@@ -23,13 +23,15 @@ scene (the grid where the run had it) and returns the tile's final pose.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
 from hil.geometry import Array, matrix_to_pose
+from hil.robot.motion import ExecutedMotion as ExecutedMotion
+from hil.robot.motion import ExportError as ExportError
+from hil.robot.motion import load_motion as load_motion
 
 ExportFormat = Literal["ros1", "ros2", "csv"]
 EXPORT_FORMATS: tuple[str, ...] = ("ros1", "ros2", "csv")
@@ -41,122 +43,6 @@ _STRING_T = "std_msgs/msg/String"
 _TRAJECTORY_T = "trajectory_msgs/msg/JointTrajectory"
 _PATH_T = "nav_msgs/msg/Path"
 START_NS = 1_000_000_000  # the bag's clock: the trial starts 1 s after the epoch (same bytes every export)
-
-
-class ExportError(ValueError):
-    """A run directory or trial that cannot be exported."""
-
-
-@dataclass(frozen=True)
-class ExecutedMotion:
-    """One trial's executed motion: joints ``q (m, nq)`` rad at ``t (m,)`` s from its start, the
-    waypoint indices of its events, and what the run says about it."""
-
-    trial: int
-    t: Array
-    q: Array
-    joint_names: tuple[str, ...]
-    grasp: int
-    transit_end: int
-    release: int
-    pickup_pose: Array
-    task: dict[str, Any]
-    site_offset_m: tuple[float, float, float]
-    final_tile_pose: Array | None
-    success: bool
-
-    @property
-    def velocities(self) -> Array:
-        return np.gradient(self.q, self.t, axis=0) if len(self.t) > 1 else np.zeros_like(self.q)
-
-    def phases(self) -> list[str]:
-        from hil.robot.execute import phase_labels
-
-        return [str(v) for v in phase_labels(len(self.t), self.grasp, self.transit_end, self.release)]
-
-    def trial_doc(self) -> dict[str, Any]:
-        """What ``/hil/trial`` says (JSON-ready)."""
-        return {
-            "trial": self.trial,
-            "task": self.task,
-            "site_offset_m": list(self.site_offset_m),
-            "pickup_pose": [float(v) for v in self.pickup_pose],
-            "grasp": self.grasp,
-            "transit_end": self.transit_end,
-            "release": self.release,
-            "final_tile_pose": None
-            if self.final_tile_pose is None
-            else [float(v) for v in self.final_tile_pose],
-            "success": self.success,
-            "joint_names": list(self.joint_names),
-        }
-
-
-def load_motion(run_dir: Path, trial: int | None = None) -> ExecutedMotion:
-    """Trial ``trial`` of the ``hil execute --out`` run in ``run_dir`` (default: its first successful
-    trial); :class:`ExportError` names the file and what is missing."""
-    import pandas as pd
-
-    from hil.robot.execute import EXECUTION_FILE, PHASES, TRAJECTORIES_FILE
-
-    run_dir = Path(run_dir)
-    doc_p, traj_p = run_dir / EXECUTION_FILE, run_dir / TRAJECTORIES_FILE
-    if not doc_p.is_file():
-        raise ExportError(f"{doc_p}: no such file (give the --out directory of a `hil execute` run)")
-    try:
-        doc = json.loads(doc_p.read_text())
-        records = {int(r["trial"]): r for r in doc["records"]}
-    except (ValueError, KeyError, TypeError) as e:
-        raise ExportError(f"{doc_p}: not an execution record ({type(e).__name__}: {e})") from None
-    if trial is None:
-        ok = sorted(k for k, r in records.items() if r.get("success"))
-        if not ok:
-            raise ExportError(f"{doc_p}: no trial succeeded (give --trial K to export a failed one)")
-        trial = ok[0]
-    if trial not in records:
-        raise ExportError(
-            f"{doc_p}: no trial {trial} (trials {min(records, default=0)}..{max(records, default=-1)})"
-        )
-    if not traj_p.is_file():
-        raise ExportError(
-            f"{traj_p}: no such file (runs before joint trajectories were kept cannot be exported)"
-        )
-    rows = pd.read_parquet(traj_p, filters=[("trial", "==", trial)]).sort_values("k")
-    if rows.empty:
-        raise ExportError(
-            f"{traj_p}: trial {trial} has no joint trajectory (it had no plan: {records[trial].get('reason')})"
-        )
-    names = tuple(c for c in rows.columns if c not in ("trial", "k", "t", "phase"))
-    phase = rows["phase"].to_numpy()
-    n = len(phase)
-    rec = records[trial]
-
-    def first(where: Any, default: int) -> int:
-        hits = np.flatnonzero(where)
-        return int(hits[0]) if len(hits) else default
-
-    if rec.get("pickup_pose") is None:
-        raise ExportError(f"{doc_p}: trial {trial} has no pickup_pose (the tile's start pose)")
-    grasp = first(phase != PHASES[0], n - 1)
-    transit_end = first(np.isin(phase, PHASES[2:]), n - 1)
-    lowered = np.flatnonzero(phase == PHASES[2])
-    release = int(lowered[-1]) if len(lowered) else transit_end
-    return ExecutedMotion(
-        trial=trial,
-        t=rows["t"].to_numpy(dtype=float),
-        q=rows[list(names)].to_numpy(dtype=float),
-        joint_names=names,
-        grasp=grasp,
-        transit_end=transit_end,
-        release=release,
-        pickup_pose=np.asarray(rec["pickup_pose"], dtype=float),
-        task=dict(doc["task"]),
-        site_offset_m=tuple(float(v) for v in doc.get("site_offset_m", (0.0, 0.0, 0.0))),  # type: ignore[arg-type]
-        final_tile_pose=None
-        if rec.get("final_tile_pose") is None
-        else np.asarray(rec["final_tile_pose"], dtype=float),
-        success=bool(rec.get("success")),
-    )
 
 
 def tool_path(motion: ExecutedMotion, robot: Any) -> Array:
@@ -270,16 +156,7 @@ def replay(motion: ExecutedMotion, robot: Any) -> Array:
     """Run ``motion`` in the pybullet scene (the grid where its run had it, the tile on the stand at
     its start pose) and return the tile's final pose ``(7,)``."""
     from hil.robot.sim import CeilingScene
-    from hil.robot.trials import site_task
-    from hil.task import Task
 
-    site = site_task(Task.from_dict(motion.task), motion.site_offset_m)
-    with CeilingScene(site, robot, motion.pickup_pose) as scene:
-        res = scene.execute(
-            motion.q,
-            motion.t,
-            grasp_index=motion.grasp,
-            transit_end=motion.transit_end,
-            release_index=motion.release,
-        )
+    with CeilingScene(motion.site(), robot, motion.pickup_pose) as scene:
+        res = motion.execute_in(scene)
     return np.asarray(res.final_tile_pose, dtype=float)

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from hil.geometry import Array, quat_to_matrix, tilt_angle
 from hil.task import Task
@@ -150,6 +151,35 @@ def failure_reason(result: SimResult, placement: Placement) -> str | None:
     return None
 
 
+GRID_RGBA = (0.85, 0.85, 0.85, 1.0)
+STAND_RGBA = (0.3, 0.3, 0.6, 1.0)
+TILE_RGBA = (0.95, 0.93, 0.85, 1.0)
+# The renders' camera (:meth:`CeilingScene.image`): pybullet's yaw / pitch about its target, from below.
+CAMERA_DISTANCE_M = 3.2
+CAMERA_YAW_DEG = -60.0
+CAMERA_PITCH_DEG = 12.0
+CAMERA_FOV_DEG = 55.0
+
+
+def stand_boxes(
+    spec: Any, stand_pose: Array
+) -> list[tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]]:
+    """The pick-up stand under a tile at ``stand_pose (7,)`` (``spec``: its TileSpec): two rails under
+    opposite tile edges, leaving the centre free for the tool from below; per rail its centre, half
+    extents and quaternion (world frame, m, scalar-last)."""
+    stand_pose = np.asarray(stand_pose, dtype=float)
+    R = quat_to_matrix(stand_pose[3:7])
+    top = float(stand_pose[2]) - spec.thickness / 2
+    rail_h = 0.04
+    half = (0.03, spec.side / 2 - 0.02, rail_h / 2)
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    q = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+    offs = [R[:, 0] * s * (spec.side / 2 - 0.04) for s in (-1.0, 1.0)]
+    return [
+        ((float(stand_pose[0] + o[0]), float(stand_pose[1] + o[1]), top - rail_h / 2), half, q) for o in offs
+    ]
+
+
 @dataclass
 class _Events:
     """What :meth:`CeilingScene.execute` does on reaching waypoints: snapshots (``{index: png}``),
@@ -260,7 +290,7 @@ class CeilingScene:
             halfExtents=[list(b.half_extents) for b in boxes],
             visualFramePositions=[list(b.center) for b in boxes],
             visualFrameOrientations=[[0.0, 0.0, math.sin(b.yaw / 2), math.cos(b.yaw / 2)] for b in boxes],
-            rgbaColors=[[0.85, 0.85, 0.85, 1.0]] * len(boxes),
+            rgbaColors=[list(GRID_RGBA)] * len(boxes),
             physicsClientId=c,
         )
         body = p.createMultiBody(0.0, shape, visual, physicsClientId=c)
@@ -270,28 +300,23 @@ class CeilingScene:
     def _build_stand(self, stand_pose: Array) -> int:
         """Two rails under opposite tile edges, leaving the centre free for the tool from below."""
         p, c = self.p, self.client
-        spec = self.task.spec
-        R = quat_to_matrix(stand_pose[3:7])
-        top = float(stand_pose[2]) - spec.thickness / 2
-        rail_h = 0.04
-        half = [0.03, spec.side / 2 - 0.02, rail_h / 2]
-        yaw = math.atan2(R[1, 0], R[0, 0])
-        q = [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
-        offs = [R[:, 0] * s * (spec.side / 2 - 0.04) for s in (-1.0, 1.0)]
-        pos = [[float(stand_pose[0] + o[0]), float(stand_pose[1] + o[1]), top - rail_h / 2] for o in offs]
+        rails = stand_boxes(self.task.spec, stand_pose)
+        half = [list(r[1]) for r in rails]
+        pos = [list(r[0]) for r in rails]
+        q = [list(r[2]) for r in rails]
         shape = p.createCollisionShapeArray(
-            shapeTypes=[p.GEOM_BOX] * 2,
-            halfExtents=[half, half],
+            shapeTypes=[p.GEOM_BOX] * len(rails),
+            halfExtents=half,
             collisionFramePositions=pos,
-            collisionFrameOrientations=[q, q],
+            collisionFrameOrientations=q,
             physicsClientId=c,
         )
         visual = p.createVisualShapeArray(
-            shapeTypes=[p.GEOM_BOX] * 2,
-            halfExtents=[half, half],
+            shapeTypes=[p.GEOM_BOX] * len(rails),
+            halfExtents=half,
             visualFramePositions=pos,
-            visualFrameOrientations=[q, q],
-            rgbaColors=[[0.3, 0.3, 0.6, 1.0]] * 2,
+            visualFrameOrientations=q,
+            rgbaColors=[list(STAND_RGBA)] * len(rails),
             physicsClientId=c,
         )
         body = p.createMultiBody(0.0, shape, visual, physicsClientId=c)
@@ -304,7 +329,7 @@ class CeilingScene:
         half = [spec.side / 2, spec.side / 2, spec.thickness / 2]
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
         visual = p.createVisualShape(
-            p.GEOM_BOX, halfExtents=half, rgbaColor=[0.95, 0.93, 0.85, 1.0], physicsClientId=c
+            p.GEOM_BOX, halfExtents=half, rgbaColor=list(TILE_RGBA), physicsClientId=c
         )
         body = p.createMultiBody(spec.mass, shape, visual, physicsClientId=c)
         p.changeDynamics(body, -1, lateralFriction=self.cfg.tile_friction, physicsClientId=c)
@@ -483,25 +508,38 @@ class CeilingScene:
         return best, body, where, link
 
     # ------------------------------------------------------------------ rendering
-    def render(
-        self, path: str | Path, *, width: int = 480, height: int = 360, target: Array | None = None
-    ) -> Path:
-        """Render the scene with pybullet's TinyRenderer to a PNG, looking up at the cell from below."""
-        import matplotlib.image as mpimg
-
+    def image(
+        self,
+        *,
+        width: int = 480,
+        height: int = 360,
+        target: Array | None = None,
+        yaw_deg: float = CAMERA_YAW_DEG,
+        distance_m: float = CAMERA_DISTANCE_M,
+    ) -> NDArray[np.uint8]:
+        """The scene through pybullet's TinyRenderer, looking up at the cell (or ``target (3,)``) from
+        below, from ``yaw_deg`` about it, ``distance_m`` away: ``(height, width, 4)`` uint8 RGBA."""
         p, c = self.p, self.client
         look = np.asarray(target if target is not None else self.task.cell_center(0), dtype=float)
         view = p.computeViewMatrixFromYawPitchRoll(
-            cameraTargetPosition=look.tolist(), distance=3.2, yaw=-60.0, pitch=12.0, roll=0.0, upAxisIndex=2,
-            physicsClientId=c,
+            cameraTargetPosition=look.tolist(), distance=distance_m, yaw=yaw_deg,
+            pitch=CAMERA_PITCH_DEG, roll=0.0, upAxisIndex=2, physicsClientId=c,
         )  # fmt: skip
         proj = p.computeProjectionMatrixFOV(
-            fov=55.0, aspect=width / height, nearVal=0.05, farVal=20.0, physicsClientId=c
+            fov=CAMERA_FOV_DEG, aspect=width / height, nearVal=0.05, farVal=20.0, physicsClientId=c
         )
         _, _, rgba, _, _ = p.getCameraImage(
             width, height, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=c
         )
-        img = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)
+        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)
+
+    def render(
+        self, path: str | Path, *, width: int = 480, height: int = 360, target: Array | None = None
+    ) -> Path:
+        """Render the scene (:meth:`image`) to a PNG."""
+        import matplotlib.image as mpimg
+
+        img = self.image(width=width, height=height, target=target)
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         mpimg.imsave(path, img)

@@ -29,6 +29,7 @@ import numpy as np
 from hil.config import ExecuteParams, TrajectoryParams
 from hil.geometry import Array, matrix_to_pose, pose_to_matrix
 from hil.robot.clearance import clear_grid
+from hil.robot.motion import site_task as site_task
 from hil.robot.object_path import ObjectPath, final_approach, stand_pose
 from hil.robot.planning import Plan, cached_kinematics, plan_path
 from hil.robot.sim import (
@@ -173,16 +174,6 @@ def run_trial(spec: TrialSpec) -> TrialRecord:
     _score(rec, res, site, ep)
     rec.wall_s = time.perf_counter() - wall0
     return rec
-
-
-def site_task(task: Task, site_offset_m: Sequence[float]) -> Task:
-    """The task as the grid is really installed: ``task`` moved by ``site_offset_m``
-    (``execute.site_offset_m``; ``task`` itself when the offset is zero)."""
-    off = np.asarray(site_offset_m, dtype=float)
-    if not off.any():
-        return task
-    x, y, z = (float(v) for v in np.asarray(task.location, dtype=float) + off)
-    return replace(task, location=(x, y, z))
 
 
 def _first_executable(

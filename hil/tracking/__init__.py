@@ -10,13 +10,16 @@ MLflow is imported lazily (never at ``hil`` import time). Tracking URI: ``$MLFLO
 ``sqlite:///<project root>/mlflow.db`` (:func:`hil.paths.mlflow_uri`; MLflow 3.18 refuses a plain file
 store). With the embedded sqlite store, artifacts go to ``mlartifacts/`` beside the database, at
 ``hil-project:`` URIs that resolve relative to the project (:mod:`hil.tracking.artifacts`), so a moved
-or copied project keeps them. Models are logged
-as plain files (safetensors + JSON), never through ``mlflow.pytorch`` (which pickles).
+or copied project keeps them. Policies are logged as pyfunc models from code
+(:mod:`hil.tracking.pyfunc`: a Python file plus the policy's safetensors + JSON), never through
+``mlflow.pytorch`` or a pickled Python object; the registry's ``champion`` alias follows the best
+Table-3 policy (:func:`hil.tracking.runs.crown_champion`).
 
 Modules: :mod:`hil.tracking.client` (the :class:`Tracker`, the run table of ``hil compare``),
 :mod:`hil.tracking.runs` (runs open for the length of the work: training and execution),
 :mod:`hil.tracking.live` (what a fit in any process logs through, the tags that tie a run to its
-code, DVC experiment and dataset), :mod:`hil.tracking.artifacts` (the ``hil-project:`` artifact store).
+code, DVC experiment and dataset), :mod:`hil.tracking.artifacts` (the ``hil-project:`` artifact store),
+:mod:`hil.tracking.pyfunc` / :mod:`hil.tracking.policy_model` (the MLflow model of a policy).
 """
 
 from hil.tracking.client import (
@@ -26,6 +29,7 @@ from hil.tracking.client import (
     EXPERIMENT_KIND_TAG,
     REGISTERED_MODEL,
     Tracker,
+    champion,
     compare_runs,
     git_commit,
 )
@@ -45,6 +49,7 @@ __all__ = [
     "OpenRun",
     "Tracker",
     "TrainingRun",
+    "champion",
     "compare_runs",
     "dvc_tags",
     "git_commit",

@@ -147,10 +147,11 @@ class Tracker:
             self._setup().log_artifact(run_id, str(local_file), artifact_path)
 
     def register(self, run_id: str | None, artifact_path: str, name: str = REGISTERED_MODEL) -> int | None:
-        """Register the run's ``artifact_path`` (plain files) as a new version of ``name``; returns it.
+        """Register the run's ``artifact_path`` as a new version of ``name``; returns it.
 
-        Through the client API (``create_model_version`` with the artifact URI as source): MLflow 3's
-        ``register_model("runs:/...")`` wants a logged-model flavour, which would pickle.
+        Through the client API (``create_model_version`` with the artifact URI as source), so it
+        needs no active run: the version's source is the directory, and an MLflow model there (an
+        ``MLmodel`` file, as :meth:`register_policy` logs) is what ``models:/`` URIs load.
         """
         if run_id is None:
             return None
@@ -160,10 +161,25 @@ class Tracker:
         try:
             client.get_registered_model(name)
         except MlflowException:
-            client.create_registered_model(name, description="HIL ceiling-tile policies (safetensors + JSON)")
+            client.create_registered_model(
+                name, description="HIL ceiling-tile policies: pyfunc models from code over safetensors + JSON"
+            )
         source = f"{client.get_run(run_id).info.artifact_uri.rstrip('/')}/{artifact_path}"
         mv = client.create_model_version(name, source, run_id=run_id)
         return int(mv.version)
+
+    def register_policy(
+        self, run_id: str | None, policy_dir: Path, name: str = REGISTERED_MODEL
+    ) -> int | None:
+        """Log the policy saved at ``policy_dir`` as the run's pyfunc model (artifact ``model``,
+        :mod:`hil.tracking.pyfunc`) and register it as a new version of ``name``; returns it.
+        ``mlflow.pyfunc.load_model("models:/<name>/<version>")`` then loads the policy."""
+        if run_id is None:
+            return None
+        from hil.tracking.pyfunc import MODEL_PATH, log_policy_model
+
+        log_policy_model(self._setup(), run_id, policy_dir)
+        return self.register(run_id, MODEL_PATH, name)
 
     def log_training(self, result: TrainResult, run_params: dict[str, Any]) -> int | None:
         """The ``train`` stage's MLflow record for one dataset trained without a live run (the
@@ -224,8 +240,9 @@ def compare_runs(
     """Top-level runs of ``experiment`` (default the training experiment) via MLflow's search API;
     ``dataset``: only those with that dataset as an input.
 
-    Returns ``(columns, rows)``: run, dataset, DVC experiment, the params that differ between the
-    runs, the held-out and training errors and the execution success rates.
+    Returns ``(columns, rows)``: run, dataset, DVC experiment, the registered version of the run's
+    policy (``3 (champion)`` for the registry's champion, see :func:`champion`), the params that
+    differ between the runs, the held-out and training errors and the execution success rates.
     """
     import mlflow
 
@@ -254,11 +271,13 @@ def compare_runs(
         *sorted(c for c in df.columns if c.startswith("metrics.execute.") and c.endswith("success_rate")),
     ]
     mcols = [c for c in wanted if c in df.columns]
+    crowned = champion(uri)
     columns = [
         "run",
         "started",
         "dataset",
         "dvc_exp",
+        "version",
         *[c[len("params.") :] for c in differing],
         *[c[len("metrics.") :] for c in mcols],
     ]
@@ -269,6 +288,7 @@ def compare_runs(
             "started": str(r["start_time"])[:19],
             "dataset": r.get("tags.dataset", ""),
             "dvc_exp": r.get("tags.dvc.exp_name") or "",
+            "version": _registry_version(r, crowned),
         }
         for c in differing:
             row[c[len("params.") :]] = r[c]
@@ -276,3 +296,37 @@ def compare_runs(
             row[c[len("metrics.") :]] = r[c]
         rows.append(row)
     return columns, rows
+
+
+def _registry_version(r: Any, crowned: dict[str, Any] | None) -> str:
+    version = r.get("tags.registry_version")
+    if not isinstance(version, str) or not version.isdigit():
+        return ""
+    return f"{version} (champion)" if crowned and crowned["version"] == int(version) else version
+
+
+def champion(uri: str | None = None, name: str = REGISTERED_MODEL) -> dict[str, Any] | None:
+    """The registry's ``champion`` (the best Table-3 policy, :func:`hil.tracking.runs.crown_champion`):
+    ``{"name", "version", "run_id", "dataset", "table3"}``, or None while no policy was executed."""
+    from mlflow.exceptions import MlflowException
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(uri or paths.mlflow_uri())
+    try:
+        mv = client.get_model_version_by_alias(name, "champion")
+    except MlflowException:
+        return None
+    table3 = {k[len("table3.") :]: v for k, v in mv.tags.items() if k.startswith("table3.")}
+    dataset = ""
+    if mv.run_id:
+        try:
+            dataset = client.get_run(mv.run_id).data.tags.get("dataset", "")
+        except MlflowException:
+            dataset = ""
+    return {
+        "name": name,
+        "version": int(mv.version),
+        "run_id": mv.run_id,
+        "dataset": dataset,
+        "table3": table3,
+    }

@@ -79,7 +79,7 @@ class TrainingRun(OpenRun):
 
     def finish(self, result: TrainResult) -> int | None:
         """Log what training measured (per-epoch curves the fits did not log live included), the
-        policy and params as artifacts, register the policy; returns its version."""
+        params as artifacts and the policy as an MLflow model, registered; returns its version."""
         t = self.tracker
         if self.run_id is None:
             return None
@@ -118,11 +118,10 @@ class TrainingRun(OpenRun):
                 },
                 step=_after(c.loss),
             )
-        t.log_artifacts(self.run_id, Path(result.policy_dir), "policy")
         for pfile in (paths.params_file(), paths.root() / "dvc.lock"):
             if pfile.is_file():
                 t.log_artifact(self.run_id, pfile)
-        version = t.register(self.run_id, "policy")
+        version = t.register_policy(self.run_id, Path(result.policy_dir))
         t._setup().set_tag(self.run_id, "registry_version", str(version))
         self.finished = True
         return version
@@ -224,4 +223,44 @@ class ExecutionRun(OpenRun):
             )
             for tr in found:
                 self.tracker.log_metrics(tr.info.run_id, metrics)
+                version = tr.data.tags.get("registry_version", "")
+                if version.isdigit():
+                    crown_champion(client, int(version), by_loc)
         self.finished = True
+
+
+CHAMPION = "champion"  # the registry alias of the best Table-3 policy
+_SCORE_TAGS = ("table3.success_rate", "table3.first_sample_success_rate")
+
+
+def table3_score(by_loc: Mapping[str, Any]) -> tuple[float, float]:
+    """A policy's Table-3 score: mean success rate over the cells it was executed at, then the mean
+    first-sample success rate (the tie-break: the same success with fewer redraws is better)."""
+    rates = [float(r["success_rate"]) for r in by_loc.values()]
+    first = [float(r.get("first_sample_success_rate") or 0.0) for r in by_loc.values()]
+    return (sum(rates) / len(rates), sum(first) / len(first)) if rates else (0.0, 0.0)
+
+
+def crown_champion(client: Any, version: int, by_loc: Mapping[str, Any], name: str | None = None) -> int:
+    """Record ``version``'s Table-3 score on it (model version tags ``table3.*``) and point the
+    registry's ``champion`` alias at the best-scored version of ``name`` (newest on a tie); returns
+    the champion's version."""
+    from hil.tracking.client import REGISTERED_MODEL
+
+    name = name or REGISTERED_MODEL
+    score = table3_score(by_loc)
+    for tag, value in zip(_SCORE_TAGS, score, strict=True):
+        client.set_model_version_tag(name, str(version), tag, f"{value:.6g}")
+    client.set_model_version_tag(name, str(version), "table3.cells", ",".join(sorted(by_loc)))
+    best: tuple[tuple[float, ...], int] | None = None
+    for mv in client.search_model_versions(f"name = '{name}'"):
+        try:
+            key = tuple(float(mv.tags[t]) for t in _SCORE_TAGS)
+        except (KeyError, ValueError):
+            continue  # never executed: no Table-3 score
+        cand = (key, int(mv.version))
+        if best is None or cand > best:
+            best = cand
+    champion = version if best is None else best[1]
+    client.set_registered_model_alias(name, CHAMPION, str(champion))
+    return champion

@@ -264,11 +264,21 @@ def run_job(job: Job) -> Output:
 
 
 def _final_fit(job: FinalFit) -> FinalOutput:
+    from hil.progress import Progress
+
     data, tp = job.data, job.tp
     hook = job.live.logger() if job.live is not None else None
-    model = fit_model(
-        "vae", data, np.arange(len(data.trajs)), tp, eval_epochs=job.eval_epochs, **_hooked(hook)
-    )
+    # An epoch bar where the fit runs in the command's own process on a terminal (hil.progress).
+    with Progress(tp.vae().epochs, f"fit {data.name}", "epoch", lines=False) as bar:
+
+        def on_epoch(epoch: int, logs: dict[str, float]) -> None:
+            bar.advance(note=f"loss {logs['loss']:.4g}")
+            if hook is not None:
+                hook(epoch, logs)
+
+        model = fit_model(
+            "vae", data, np.arange(len(data.trajs)), tp, eval_epochs=job.eval_epochs, on_epoch=on_epoch
+        )
     if hook is not None:
         hook.flush()
     sq, spread, demo_spread = SqErr(), SqErr(), SqErr()

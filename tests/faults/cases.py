@@ -1512,3 +1512,39 @@ case(
     2,
     r"--format must be one of \['ros1', 'ros2', 'csv'\], got 'xml'",
 )
+
+
+# -- export dataset: an unknown dataset, a damaged one, an --out in use: named; nothing is written --
+D = ("export", "dataset")
+
+
+def _drop_segments(ws: Workspace) -> None:
+    (ws.root / "data" / "datasets" / "D1" / "segments.parquet").unlink()
+
+
+case(
+    "export-dataset-unknown",
+    "export",
+    (*D, "D9", "--format", "lerobot", "--out", "d9"),
+    1,
+    r"data/datasets/D9: no such dataset \(datasets in \S*data/datasets: D1\)",
+    check=no_dir("d9"),
+)
+case(
+    "export-dataset-out-not-empty",
+    "export",
+    (*D, "D1", "--format", "lerobot", "--out", "mine"),
+    1,
+    r"mine: exists and is not empty \(give a new --out, or remove it first\)",
+    write("mine/notes.txt", "not an export: keep me"),
+    protect=(*PROTECT, "mine"),
+)
+case(
+    "export-dataset-damaged",
+    "export",
+    (*D, "D1", "--format", "robomimic", "--out", "d1.hdf5"),
+    1,
+    r"data/datasets/D1/segments\.parquet: missing dataset file \(run `hil assemble` first\)",
+    _drop_segments,
+    check=no_dir("d1.hdf5"),
+)
