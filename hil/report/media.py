@@ -41,12 +41,16 @@ class CellMedia:
 def _trials_with_motion(task_dir: Path) -> set[int]:
     import pyarrow.parquet as pq
 
-    from hil.robot.motion import TRAJECTORIES_FILE
+    from hil.robot.motion import TRAJECTORIES_FILE, ExportError
 
     path = task_dir / TRAJECTORIES_FILE
     if not path.is_file():
         return set()
-    return {int(v) for v in pq.read_table(path, columns=["trial"]).column("trial").unique().to_pylist()}
+    try:
+        trials = pq.read_table(path, columns=["trial"]).column("trial").unique().to_pylist()
+    except (OSError, ValueError, KeyError) as e:  # pyarrow's errors are OSError / ValueError kinds
+        raise ExportError(f"{path}: not a trajectories table ({type(e).__name__}: {e})") from None
+    return {int(v) for v in trials}
 
 
 def cell_media(task_dir: Path, out: Path, robot: RobotParams, dataset: str, location: str) -> CellMedia:

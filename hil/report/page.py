@@ -226,12 +226,23 @@ def _cell_media_html(cell: CellMedia, out: Path) -> list[str]:
     return parts
 
 
+def _cell_media_or_note(task_dir: Path, out: Path, robot: RobotParams, name: str, where: str) -> CellMedia:
+    """The task's replay and videos; a run whose files cannot be read back (a damaged
+    trajectories.parquet, say) is a note in its place, and the rest of the report is still made."""
+    from hil.robot.motion import ExportError
+
+    try:
+        return cell_media(task_dir, out, robot, name, where)
+    except (ExportError, OSError, ValueError) as e:  # pyarrow's read errors are ValueError kinds
+        return CellMedia(name, where, note=f"no replay or video: {e}")
+
+
 def _media_section(inp: ReportInputs, execution: dict[str, Any], out: Path, robot: RobotParams) -> list[str]:
     """Per executed task: a successful trial in 3-D (meshcat) and on video (pybullet), and a video
     of every failed trial with a key frame (:mod:`hil.report.media`)."""
     parts = ["<h3>See it: one trial of every task in 3-D and on video</h3>"]
     cells = [
-        cell_media(inp.evals / name / where, out, robot, name, where)
+        _cell_media_or_note(inp.evals / name / where, out, robot, name, where)
         for name in sorted(execution)
         for where in execution[name]  # Table 3's order
         if (inp.evals / name / where).is_dir()

@@ -137,7 +137,10 @@ def load_motion(run_dir: Path, trial: int | None = None) -> ExecutedMotion:
         raise ExportError(
             f"{traj_p}: no such file (runs before joint trajectories were kept cannot be exported)"
         )
-    rows = pd.read_parquet(traj_p, filters=[("trial", "==", trial)]).sort_values("k")
+    try:
+        rows = pd.read_parquet(traj_p, filters=[("trial", "==", trial)]).sort_values("k")
+    except (OSError, ValueError, KeyError) as e:  # pyarrow's errors are OSError / ValueError kinds
+        raise ExportError(f"{traj_p}: not a trajectories table ({type(e).__name__}: {e})") from None
     if rows.empty:
         raise ExportError(
             f"{traj_p}: trial {trial} has no joint trajectory (it had no plan: {records[trial].get('reason')})"
