@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -81,3 +83,81 @@ def test_skill_conditioned_on_the_strategy_generates_that_way_not_the_average() 
             c = np.concatenate([np.zeros(3), one_hot(way, 2)])
             end = skill.generate(c)[-1]
             assert np.linalg.norm(end - ends[way]) < 0.05, (ridge, way, end)
+
+
+class _TwoWays:
+    """A policy with two demonstrated strategies (3 and 2 demos): strategy 1 rolls out the clean
+    simulated demonstration, strategy 0 the same moved ``offset`` after the pick-up (0: the same)."""
+
+    def __init__(self, offset: tuple[float, float, float]) -> None:
+        from hil.capture.demonstrator import simulate_demo
+        from hil.robot.object_path import demo_path
+        from hil.task import ORIGINAL_LOCATION, Task
+
+        self.base = demo_path(simulate_demo(Task(location=ORIGINAL_LOCATION), 1))
+        self.offset = np.asarray(offset, dtype=float)
+        self.asked: list[tuple[int, bool]] = []
+
+    @property
+    def strategies(self) -> list[int]:
+        return [3, 2]
+
+    def rollout(
+        self, task: object, start: object, seed: int | None = None, sample: bool = False, strategy: int = 0
+    ):
+        from hil.robot.object_path import offset_after_pickup
+        from hil.skills.policy import Rollout
+
+        self.asked.append((strategy, sample))
+        p = self.base if strategy == 1 else offset_after_pickup(self.base, self.offset)
+        n = len(p.t)
+        return Rollout(p.t, p.pose_world, p.pose_world, p.primitive, np.zeros(n, dtype=np.int64))
+
+
+@pytest.fixture
+def execution() -> tuple[Any, Any, Any]:
+    from hil.config import load_params
+    from hil.task import ORIGINAL_LOCATION, Task
+
+    params = load_params(None, ["runtime.workers=1"])
+    return Task(location=ORIGINAL_LOCATION), params.execute, params.trajectory
+
+
+def test_the_robot_executes_the_strategy_it_can_not_the_most_demonstrated(
+    execution: tuple[Any, Any, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from hil.robot import sources
+    from hil.robot.sources import choose_strategy
+
+    task, ep, tp = execution
+    # The simulated demonstration passes the link check at this margin (its links come 7.9 mm from the stand).
+    monkeypatch.setattr(sources, "_ROBOT_MARGIN_M", 0.005)
+    # Strategy 0, the most demonstrated, aims 30 cm off the cell: its tile hits the grid in transit.
+    off = _TwoWays((0.3, 0.0, 0.0))
+    got = choose_strategy(off, task, ep.model_copy(update={"strategy_samples": 0}), tp)
+    assert got["strategy"] == 1 and got["strategies"] == [3, 2]
+    first, second = got["checks"]
+    assert first["plan"] == "ok" and first["clearance_m"] < -0.1  # planned, but through the T-bars
+    assert second["clearance_m"] > 0 and second["robot_clearance_m"] >= 0.005
+    assert got["q_start"] == second["q_start"] is not None
+    # Both executable: the more demonstrated, and the search stops there.
+    same = choose_strategy(_TwoWays((0.0, 0.0, 0.0)), task, ep.model_copy(update={"strategy_samples": 0}), tp)
+    assert same["strategy"] == 0 and len(same["checks"]) == 1
+    # With sampled trials scored, the strategy whose first samples the checks accept wins; one that
+    # accepts all of them ends the search.
+    scored = _TwoWays((0.0, 0.0, 0.0))
+    best = choose_strategy(scored, task, ep.model_copy(update={"strategy_samples": 2}), tp)
+    assert best["strategy"] == 0 and best["checks"][0]["samples_accepted"] == 2 and len(best["checks"]) == 1
+    assert (0, True) in scored.asked  # the samples were drawn from the policy
+
+
+def test_with_no_executable_strategy_the_one_with_the_largest_margin_is_chosen(
+    execution: tuple[Any, Any, Any],
+) -> None:
+    from hil.robot.sources import choose_strategy
+
+    task, ep, tp = execution
+    # At the default 1 cm link margin neither passes; strategy 1 misses it by 2 mm, strategy 0 hits the grid.
+    got = choose_strategy(_TwoWays((0.3, 0.0, 0.0)), task, ep, tp)
+    assert got["strategy"] == 1 and len(got["checks"]) == 2
+    assert all("samples_accepted" not in c for c in got["checks"])
