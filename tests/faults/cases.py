@@ -1479,6 +1479,13 @@ case(
 
 # -- export: what cannot be exported is named; nothing is written ---------------------------------
 E = ("export", "trajectory")
+
+
+def _run_with_damaged_trajectories(ws: Workspace) -> None:
+    write("run/execution.json", json.dumps({"task": {}, "records": [{"trial": 0, "success": True}]}))(ws)
+    write("run/trajectories.parquet", b"PAR1 cut short")(ws)
+
+
 case(
     "export-no-run",
     "export",
@@ -1504,6 +1511,22 @@ case(
     r"run/execution\.json: not an execution record",
     write("run/execution.json", "{not json"),
     check=no_dir("t.csv"),
+)
+case(
+    "export-damaged-trajectories",
+    "export",
+    (*E, "run", "--format", "csv", "--out", "t.csv"),
+    1,
+    r"run/trajectories\.parquet: not a trajectories table",
+    _run_with_damaged_trajectories,
+    check=no_dir("t.csv"),
+)
+case(
+    "view-no-run",
+    "export",
+    ("view", "nowhere", "--no-open"),
+    1,
+    r"nowhere/execution\.json: no such file \(give the --out directory of a `hil execute` run\)",
 )
 case(
     "export-unknown-format",
