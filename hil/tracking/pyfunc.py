@@ -127,8 +127,13 @@ def rollout_table(policy: HILPolicy, tasks: pd.DataFrame) -> pd.DataFrame:
 
 def requirements() -> list[str]:
     """The pinned distributions loading the model needs (as installed here), and this project."""
-    pins = [f"{d}=={importlib.metadata.version(d)}" for d in REQUIREMENTS]
-    return [*pins, f"hil-cloud=={importlib.metadata.version('hil-cloud')}"]
+    pins = []
+    for dist in (*REQUIREMENTS, "hil-cloud"):
+        try:
+            pins.append(f"{dist}=={importlib.metadata.version(dist)}")
+        except importlib.metadata.PackageNotFoundError:  # e.g. the project run from a checkout
+            pins.append(dist)
+    return pins
 
 
 def save_policy_model(policy_dir: Path, out: Path) -> Path:
