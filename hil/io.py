@@ -34,8 +34,8 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}{_TMP_TAG}{os.getpid()}-{uuid.uuid4().hex[:8]}")
+def _tmp_name(path: Path, suffix: str = "") -> Path:
+    return path.with_name(f".{path.name}{_TMP_TAG}{os.getpid()}-{uuid.uuid4().hex[:8]}{suffix}")
 
 
 def _pid_alive(pid: int) -> bool:
@@ -68,18 +68,26 @@ def remove_stale_temporaries(path: str | Path) -> list[Path]:
     return removed
 
 
+@contextlib.contextmanager
+def staged_file(dest: str | Path, suffix: str = "") -> Iterator[Path]:
+    """A temporary sibling of the file ``dest`` to write into (``suffix`` ends its name, for writers
+    that go by the extension); renamed to ``dest`` when the block ends, removed on any exception
+    (also Ctrl-C) with ``dest`` untouched. Stale temporaries of killed runs are removed first."""
+    dest = Path(dest)
+    remove_stale_temporaries(dest)
+    tmp = _tmp_name(dest, suffix)
+    try:
+        yield tmp
+        os.replace(tmp, dest)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` via a temporary sibling and a rename (see the module docstring)."""
     path = Path(path)
-    remove_stale_temporaries(path)
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with staged_file(path) as tmp:
+        tmp.write_bytes(data)
     return path
 
 

@@ -54,11 +54,7 @@ exists and is not empty is a :class:`DatasetExportError`, never replaced.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import uuid
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -191,10 +187,10 @@ def load_episodes(directory: Path, name: str | None = None) -> Episodes:
     """
     import pandas as pd
 
-    from hil.train.data import POSE_COLS, _read_tables, read_json
+    from hil.train.data import POSE_COLS, read_json, read_tables
 
     d = Path(directory)
-    seg, demos, steps = _read_tables(d)
+    seg, demos, steps = read_tables(d)
     manifest = read_json(d / "manifest.json")
     ids = seg["demo_id"].astype(str)
     present = set(ids.unique())
@@ -278,23 +274,6 @@ def check_out(out: Path, fmt: str) -> Path:
     if (path.is_dir() and any(path.iterdir())) or (path.is_file() and path.stat().st_size > 0):
         raise DatasetExportError(f"{path}: exists and is not empty (give a new --out, or remove it first)")
     return path
-
-
-@contextlib.contextmanager
-def staged_file(dest: Path) -> Iterator[Path]:
-    """A temporary sibling of ``dest`` to write into, renamed to ``dest`` on success and removed on
-    any exception (also Ctrl-C). Named as :mod:`hil.io` names its temporaries, so a killed run's is
-    removed by the next write."""
-    from hil.io import remove_stale_temporaries
-
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(dest)
-    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    try:
-        yield tmp
-        os.replace(tmp, dest)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------------------------------ export
@@ -575,10 +554,13 @@ def _robomimic_obs(ep: Episodes, idx: NDArray[Any]) -> dict[str, NDArray[Any]]:
 
 def write_robomimic(ep: Episodes, out: Path) -> Path:
     """Write ``ep`` as one robomimic HDF5 file ``out`` (module docstring), staged
-    (:func:`staged_file`). Returns ``out``."""
+    (:func:`hil.io.staged_file`). Returns ``out``."""
     import h5py
 
+    from hil.io import staged_file
+
     out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     actions = delta_actions(ep.pose, ep.action)
     bounds = ep.bounds
     with staged_file(out) as tmp, h5py.File(tmp, "w") as f:

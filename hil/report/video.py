@@ -14,7 +14,6 @@ ffmpeg: H.264, yuv420p, even frame sizes, ``+faststart`` (plays in a browser as 
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,9 +127,10 @@ def _encode(frames: list[NDArray[np.uint8]], out: Path, size: tuple[int, int], f
     """H.264 (yuv420p) MP4 of RGB ``frames`` at ``fps``, through a temporary sibling."""
     import imageio_ffmpeg
 
+    from hil.io import staged_file
+
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp-{os.getpid()}.mp4")
-    try:
+    with staged_file(out, suffix=out.suffix) as tmp:  # ffmpeg picks the container by the extension
         writer = imageio_ffmpeg.write_frames(
             str(tmp), size, fps=fps, codec="libx264", pix_fmt_in="rgb24", pix_fmt_out="yuv420p",
             quality=5, macro_block_size=2, ffmpeg_log_level="error",
@@ -142,6 +142,3 @@ def _encode(frames: list[NDArray[np.uint8]], out: Path, size: tuple[int, int], f
                 writer.send(f)
         finally:
             writer.close()  # waits for ffmpeg to finish the file
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)

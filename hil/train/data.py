@@ -78,7 +78,7 @@ def load_dataset(
     ``strategy_threshold_m``); each context ends with the one-hot of its demo's strategy.
     """
     d = Path(directory)
-    seg, demos, n_steps = _read_tables(d)
+    seg, demos, n_steps = read_tables(d)
     manifest = read_json(d / "manifest.json")
     stats = read_json(d / "stats.json") if (d / "stats.json").is_file() else {}
     demo_ids, sequences, features, rows, segments = _demos(d, seg, demos, n_steps)
@@ -90,7 +90,7 @@ def load_dataset(
     )
 
 
-def _read_tables(d: Path) -> tuple[Any, Any, int]:
+def read_tables(d: Path) -> tuple[Any, Any, int]:
     """The dataset's segments (sorted) and demos tables, checked, and the steps per segment."""
     import pandas as pd
 
