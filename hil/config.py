@@ -317,6 +317,11 @@ class RobotParams(_Section):
     velocity_scale: float = Field(0.9, gt=0, le=1)  # share of the URDF joint velocity limits used
     joint_force_nm: float = Field(20000.0, gt=0)  # motor force for position control (URDF effort is 0)
 
+    @property
+    def urdf_path(self) -> Path:
+        """The arm's URDF file: ``urdf``, or the shipped KR120 when it is not set."""
+        return Path(self.urdf) if self.urdf else paths.kr120_urdf()
+
 
 class ExecuteParams(_Section):
     datasets: list[str] = ["D1", "D3"]

@@ -94,10 +94,10 @@ class RobotVisuals:
     def __init__(self, robot: RobotParams) -> None:
         import pinocchio as pin
 
-        from hil import paths
+        from hil.robot.kinematics import base_transform
 
         self._pin = pin
-        urdf = Path(robot.urdf) if robot.urdf else paths.kr120_urdf()
+        urdf = robot.urdf_path
         if not urdf.is_file():
             raise FileNotFoundError(f"robot URDF not found: {urdf}")
         self.model, self.geometry = pin.buildModelsFromUrdf(
@@ -105,7 +105,7 @@ class RobotVisuals:
         )
         self.data = self.model.createData()
         self.geometry_data = pin.GeometryData(self.geometry)
-        self.T_world_base = make_transform(rot_z(math.radians(robot.base_yaw_deg)), robot.base)
+        self.T_world_base = base_transform(robot)
         self.names = [str(g.name) for g in self.geometry.geometryObjects]
         # Geometry on the root (a fixed base) never moves: one transform, no animation track.
         self.fixed = {str(g.name) for g in self.geometry.geometryObjects if int(g.parentJoint) == 0}

@@ -80,6 +80,11 @@ class JointTrajectory:
         return bool(self.success.all()) and not self.jumps
 
 
+def base_transform(robot: RobotParams) -> Array:
+    """World transform ``(4, 4)`` of the arm's base: ``robot.base``, turned ``robot.base_yaw_deg``."""
+    return make_transform(rot_z(math.radians(robot.base_yaw_deg)), robot.base)
+
+
 class Kinematics:
     """A Pinocchio model of the arm placed in the world, with a TCP frame; FK and IK.
 
@@ -142,13 +147,9 @@ class Kinematics:
     @classmethod
     def from_params(cls, robot: RobotParams) -> Kinematics:
         """The arm described by ``robot`` (URDF default: the shipped KR120)."""
-        from hil import paths
-
-        urdf = Path(robot.urdf) if robot.urdf else paths.kr120_urdf()
-        T = make_transform(rot_z(math.radians(robot.base_yaw_deg)), robot.base)
         return cls(
-            urdf,
-            T,
+            robot.urdf_path,
+            base_transform(robot),
             tool_frame=robot.tool_frame,
             tcp_offset_m=robot.tcp_offset_m,
             seed=np.radians(np.asarray(robot.seed_deg, dtype=float)),

@@ -231,8 +231,6 @@ class CeilingScene:
     ) -> None:
         import pybullet as p
 
-        from hil import paths
-
         self.p = p
         self.task = task
         self.cfg = config or SceneConfig(joint_force_nm=float(robot.joint_force_nm))
@@ -242,7 +240,7 @@ class CeilingScene:
         c = self.client
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setTimeStep(self.cfg.timestep, physicsClientId=c)
-        urdf = Path(robot.urdf) if robot.urdf else paths.kr120_urdf()
+        urdf = robot.urdf_path
         yaw = math.radians(robot.base_yaw_deg)
         with _quiet_stdout():
             self.robot = p.loadURDF(
