@@ -75,15 +75,19 @@ def train_datasets(
 
     done = []
     with task_runner(runtime) as runner:
-        name = ""
 
-        def run(jobs: Any) -> list[Any]:
-            out: list[Any] = []
-            with Progress(len(jobs), f"train {name}", "fit") as bar:
-                for r in iter_tasks(runner, fit_task, jobs, [j.name for j in jobs]):
-                    out.append(r)
-                    bar.advance()
-            return out
+        def fits(desc: str) -> Callable[[Any], list[Any]]:
+            """Run a batch of fit jobs on the runner, counted on ``desc``'s progress."""
+
+            def run(jobs: Any) -> list[Any]:
+                outputs: list[Any] = []
+                with Progress(len(jobs), desc, "fit") as bar:
+                    for r in iter_tasks(runner, fit_task, jobs, [j.name for j in jobs]):
+                        outputs.append(r)
+                        bar.advance()
+                return outputs
+
+            return run
 
         for name in names:
             ddir = Path(datasets_dir) / name
@@ -94,7 +98,7 @@ def train_datasets(
             )
             with ctx as live_run:
                 live = live_run.live if live_run is not None else None
-                result = train_one(tp, name, datasets_dir, out, run=run, live=live)
+                result = train_one(tp, name, datasets_dir, out, run=fits(f"train {name}"), live=live)
                 done.append((result, finish(result, live_run) if finish is not None else None))
     return done
 

@@ -140,9 +140,9 @@ def save_policy_model(policy_dir: Path, out: Path) -> Path:
     """Write the pyfunc model of the policy saved at ``policy_dir`` to the new directory ``out``."""
     import mlflow
 
-    staged = Path(tempfile.mkdtemp(prefix="hil-policy-")) / ARTIFACT  # named as the model holds it
-    shutil.copytree(policy_dir, staged)
-    try:
+    with tempfile.TemporaryDirectory(prefix="hil-policy-") as tmp:
+        staged = Path(tmp) / ARTIFACT  # named as the model holds it
+        shutil.copytree(policy_dir, staged)
         mlflow.pyfunc.save_model(
             str(out),
             python_model=str(MODEL_CODE),
@@ -150,15 +150,11 @@ def save_policy_model(policy_dir: Path, out: Path) -> Path:
             signature=signature(),
             pip_requirements=requirements(),
         )
-    finally:
-        shutil.rmtree(staged.parent, ignore_errors=True)
     return out
 
 
-def log_policy_model(client: Any, run_id: str, policy_dir: Path) -> str:
-    """Log the pyfunc model of ``policy_dir`` among ``run_id``'s artifacts (at :data:`MODEL_PATH`);
-    returns its artifact URI (a model version's source)."""
+def log_policy_model(client: Any, run_id: str, policy_dir: Path) -> None:
+    """Log the pyfunc model of ``policy_dir`` among ``run_id``'s artifacts, at :data:`MODEL_PATH`."""
     with tempfile.TemporaryDirectory(prefix="hil-pyfunc-") as tmp:
         save_policy_model(Path(policy_dir), Path(tmp) / MODEL_PATH)
         client.log_artifacts(run_id, str(Path(tmp) / MODEL_PATH), MODEL_PATH)
-    return f"{client.get_run(run_id).info.artifact_uri.rstrip('/')}/{MODEL_PATH}"
