@@ -211,6 +211,10 @@ class Tracker:
 
         base = {**(tags or {}), "dataset": dataset, "stage": "train", **run_facts()}
         run = TrainingRun(self, dataset, self.start(f"train-{dataset}", base), dict(base))
+        if run.run_id is not None:
+            # MLflow's model code takes seconds to import the first time: done while the run opens,
+            # not in the record at its end (the policy is logged as a pyfunc model there).
+            import mlflow.pyfunc  # noqa: F401
         self.log_params(run.run_id, run_params)
         if dataset_dir is not None and run.run_id is not None:
             log_dataset_input(self._setup(), run.run_id, dataset, Path(dataset_dir), source, "training")
