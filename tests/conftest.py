@@ -94,6 +94,36 @@ def datasets_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def replay_evals(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The eval tree of a tiny real `hil execute` run, made once per session: ``D1/original`` with
+    two trials of a simulated demonstration's replay (execution.json, trajectories.parquet), and
+    ``table3.json`` with its Table-3 cell. Tests that change it work on a copy."""
+    import json
+
+    from hil.config import load_params
+    from hil.robot.execute import execute_run
+    from hil.robot.sources import replay_source
+    from hil.task import ORIGINAL_LOCATION, Task
+
+    params = load_params(None, ["runtime.workers=1"])
+    task = Task(location=ORIGINAL_LOCATION)
+    root = tmp_path_factory.mktemp("eval")
+    summary = execute_run(
+        params.execute,
+        params.trajectory,
+        task,
+        replay_source(params.execute, task, "sim:1"),
+        root / "D1" / "original",
+        trials=2,
+        seed=3,
+    )
+    (root / "table3.json").write_text(
+        json.dumps({"table3": {"D1": {"original": {**summary.to_json(), "source": "replay"}}}})
+    )
+    return root
+
+
+@pytest.fixture(scope="session")
 def shared_dir() -> Path:
     if not SHARED.is_dir():
         pytest.skip(f"no shared material at {SHARED}")

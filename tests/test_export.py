@@ -12,27 +12,13 @@ import pandas as pd
 import pytest
 
 from hil.config import load_params
-from hil.robot.execute import EXECUTION_FILE, TRAJECTORIES_FILE, execute_run
+from hil.robot.execute import EXECUTION_FILE, TRAJECTORIES_FILE
 from hil.robot.export import ExportError, load_motion, read_bag, replay, tool_path, write_bag, write_csv
-from hil.robot.sources import replay_source
-from hil.task import ORIGINAL_LOCATION, Task
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    params = load_params(None, ["runtime.workers=1"])
-    task = Task(location=ORIGINAL_LOCATION)
-    out = tmp_path_factory.mktemp("run")
-    execute_run(
-        params.execute,
-        params.trajectory,
-        task,
-        replay_source(params.execute, task, "sim:1"),
-        out,
-        trials=2,
-        seed=3,
-    )
-    return out
+def run_dir(replay_evals: Path) -> Path:
+    return replay_evals / "D1" / "original"
 
 
 def test_an_exported_bag_replays_to_the_same_tile_pose(run_dir: Path, tmp_path: Path) -> None:

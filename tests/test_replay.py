@@ -5,7 +5,6 @@ offline meshcat page, filmed in the pybullet scene as an H.264 MP4, both in the 
 from __future__ import annotations
 
 import base64
-import json
 import math
 import re
 import subprocess
@@ -16,36 +15,19 @@ from typing import Any
 import numpy as np
 import pytest
 
-from hil.config import RobotParams, load_params
+from hil.config import RobotParams
 from hil.geometry import make_transform, matrix_to_quat, rot_z
-from hil.robot.execute import execute_run
 from hil.robot.export import ExecutedMotion, load_motion
-from hil.robot.sources import replay_source
-from hil.task import ORIGINAL_LOCATION, Task
+from hil.task import Task
 
 pytest.importorskip("pybullet")
 umsgpack = pytest.importorskip("umsgpack")
 
 
 @pytest.fixture(scope="module")
-def evals(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def evals(replay_evals: Path) -> Path:
     """The eval tree of a tiny real run: ``D1/original`` with two trials of a demonstration replay."""
-    params = load_params(None, ["runtime.workers=1"])
-    task = Task(location=ORIGINAL_LOCATION)
-    root = tmp_path_factory.mktemp("eval")
-    summary = execute_run(
-        params.execute,
-        params.trajectory,
-        task,
-        replay_source(params.execute, task, "sim:1"),
-        root / "D1" / "original",
-        trials=2,
-        seed=3,
-    )
-    (root / "table3.json").write_text(
-        json.dumps({"table3": {"D1": {"original": {**summary.to_json(), "source": "replay"}}}})
-    )
-    return root
+    return replay_evals
 
 
 @pytest.fixture(scope="module")
@@ -249,18 +231,10 @@ def test_a_trial_on_video_is_an_h264_mp4_of_the_same_physics(run_dir: Path, tmp_
 
 
 def test_the_report_shows_each_task_in_3d_and_on_video(evals: Path, tmp_path: Path) -> None:
-    from hil.report import ReportInputs, write_report
+    from hil.report import write_report
+    from tests.test_report import execution_only
 
-    missing = tmp_path / "missing"
-    inputs = ReportInputs(
-        calibration=missing,
-        train_metrics=missing / "train.json",
-        train_curve=missing / "curve.csv",
-        execution_metrics=evals / "table3.json",
-        datasets=missing,
-        models=missing,
-        evals=evals,
-    )
+    inputs = execution_only(tmp_path, evals / "table3.json", evals)
     out = tmp_path / "report"
     (out / "video").mkdir(parents=True)
     (out / "video" / "D9_old_trial001.mp4").write_bytes(b"stale")

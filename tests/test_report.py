@@ -154,27 +154,21 @@ def test_the_report_shows_a_coverage_map_when_there_is_one(tmp_path: Path) -> No
     assert "Coverage map" not in without.read_text()
 
 
-def test_a_damaged_trajectories_file_is_a_note_and_the_report_is_still_made(tmp_path: Path) -> None:
-    from hil.report import write_report
-    from hil.robot.execute import TRAJECTORIES_FILE, table3_cell
+def test_a_damaged_trajectories_file_is_a_note_and_the_report_is_still_made(
+    replay_evals: Path, tmp_path: Path
+) -> None:
+    import shutil
 
-    params = load_params(None, ["runtime.workers=1"])
-    task = Task(location=ORIGINAL_LOCATION)
-    out = tmp_path / "eval" / "D1" / "original"
-    src = {"kind": "replay", "demo": "sim:1"}
-    s = execute_run(
-        params.execute,
-        params.trajectory,
-        task,
-        replay_source(params.execute, task, "sim:1"),
-        out,
-        trials=1,
-        source=src,
-    )
+    from hil.report import write_report
+    from hil.robot.execute import TRAJECTORIES_FILE
+
+    evals = tmp_path / "eval"
+    shutil.copytree(replay_evals, evals)
+    out = evals / "D1" / "original"
     (out / TRAJECTORIES_FILE).write_bytes(b"PAR1 not really a parquet file")
-    metrics = tmp_path / "execution.json"
-    metrics.write_text(json.dumps({"table3": {"D1": {"original": table3_cell("D1", "original", s, src)}}}))
-    text = write_report(tmp_path / "report", execution_only(tmp_path, metrics, tmp_path / "eval")).read_text()
+    text = write_report(
+        tmp_path / "report", execution_only(tmp_path, evals / "table3.json", evals)
+    ).read_text()
     media = text[text.index("See it") : text.index("<h3>Failed trials</h3>")]
     assert f"no replay or video: {out / TRAJECTORIES_FILE}: not a trajectories table" in media
     assert "<iframe" not in media and "<video" not in media
