@@ -126,15 +126,17 @@ def _demos(
     rows: dict[str, list[_Row]] = {}
     segments: dict[str, dict[str, Array]] = {}
     sequences, features, demo_ids = [], [], []
-    order = [i for i in demos["demo_id"].astype(str) if i in set(seg["demo_id"].astype(str))]
     by_demo = {str(k): g for k, g in seg.groupby("demo_id", sort=False)}
+    ids = demos["demo_id"].astype(str).tolist()
+    first_row = {i: k for k, i in reversed(list(enumerate(ids)))}  # a demo's first row in the table
+    order = [i for i in ids if i in by_demo]
     for demo_id in order:
         g = by_demo[demo_id]
         poses = g[POSE_COLS].to_numpy(float).reshape(-1, n_steps, 7)
         names = g["primitive"].to_numpy()[::n_steps].astype(str).tolist()
         side = float(g["tile_side"].iloc[0])
         durs = g["duration_s"].to_numpy(float)[::n_steps]
-        row = demos.loc[demos["demo_id"].astype(str) == demo_id].iloc[0]
+        row = demos.iloc[first_row[demo_id]]
         _check_sequence(d, demos, row, demo_id, names)
         n_cells = int(row["n_cells"]) if "n_cells" in demos.columns else int(g["cell"].max()) + 1
         obs = [observation(n_cells, poses[0, 0])] + [observation(n_cells, p[-1]) for p in poses]
