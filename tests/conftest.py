@@ -35,13 +35,15 @@ PROJECT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HIL_SHARED_DIR", PROJECT.parent / "shared"))
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (for a server a test starts)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
 
-def _wait_http(url: str, timeout: float = 20.0) -> None:
+def wait_http(url: str, timeout: float = 20.0) -> None:
+    """Return once ``url`` answers an HTTP request; raise if it does not within ``timeout`` s."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
@@ -60,13 +62,13 @@ def s3_endpoint() -> Iterator[str]:
         yield given
         return
     exe = shutil.which("moto_server") or str(Path(sys.executable).with_name("moto_server"))
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        _wait_http(url)
+        wait_http(url)
         yield url
     finally:
         proc.terminate()

@@ -14,7 +14,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tests.test_tracking_server import _free_port, mlflow_exe, server_process
+from tests.conftest import free_port
+from tests.test_tracking_server import mlflow_exe, server_process
 from tests.test_train import fast_params
 
 TASKS = pd.DataFrame(
@@ -123,7 +124,7 @@ def test_mlflow_models_serve_answers_a_rest_request(
     from hil.tracking import REGISTERED_MODEL
 
     uri, version, policy_dir = registered
-    port = _free_port()
+    port = free_port()
     cmd = [mlflow_exe(), "models", "serve", "-m", f"models:/{REGISTERED_MODEL}/{version}"]
     cmd += ["--env-manager", "local", "--host", "127.0.0.1", "--port", str(port), "--workers", "1"]
     env = {

@@ -6,25 +6,12 @@ import os
 import signal
 import subprocess
 import sys
-import time
-import urllib.request
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import _free_port
+from tests.conftest import free_port, wait_http
 from tests.test_pipeline import BIN, make_project
-
-
-def _wait(url: str, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            urllib.request.urlopen(url, timeout=2)
-            return
-        except Exception:
-            time.sleep(0.5)
-    raise TimeoutError(f"{url} did not answer within {timeout} s")
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> None:
@@ -40,7 +27,7 @@ def _stop(proc: subprocess.Popen[bytes]) -> None:
 @pytest.mark.slow
 def test_served_deployment_run_started_through_the_api_completes(tmp_path: Path) -> None:
     env = make_project(tmp_path)
-    port = _free_port()
+    port = free_port()
     api = f"http://127.0.0.1:{port}/api"
     env.update({"PREFECT_API_URL": api, "PREFECT_RUNNER_POLL_FREQUENCY": "1"})
     logs = tmp_path / "logs"
@@ -55,7 +42,7 @@ def test_served_deployment_run_started_through_the_api_completes(tmp_path: Path)
     )
     served = None
     try:
-        _wait(f"{api}/health", 90)
+        wait_http(f"{api}/health", 90)
         served = subprocess.Popen(
             [str(BIN / "hil"), "serve"],
             cwd=tmp_path,

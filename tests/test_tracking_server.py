@@ -17,15 +17,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import free_port
 from tests.test_train import fast_params
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextlib.contextmanager
@@ -77,7 +70,7 @@ def serving(
     args: list[str], log_path: Path, cwd: Path | None = None, env: dict[str, str] | None = None
 ) -> Iterator[str]:
     """Run ``mlflow server ARGS`` on a free 127.0.0.1 port until the block ends; yields its URL."""
-    port = _free_port()
+    port = free_port()
     cmd = [mlflow_exe(), "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1", *args]
     with server_process(cmd, f"http://127.0.0.1:{port}", "/health", log_path, cwd, env) as url:
         yield url

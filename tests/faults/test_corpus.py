@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import _free_port, _wait_http
+from tests.conftest import free_port, wait_http
 from tests.faults.cases import CASES, SECRET, Case
 from tests.faults.proxy import FaultProxy
 from tests.faults.workspace import BIN, Servers, Workspace, build_golden, copy_golden, tree_hashes
@@ -38,7 +38,7 @@ def golden(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def prefect_api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """A real Prefect API server shared by the corpus's flow cases (a temporary one costs seconds)."""
     home = tmp_path_factory.mktemp("prefect")
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
     env.pop("PREFECT_API_URL", None)
     log = (home / "server.log").open("wb")
@@ -60,7 +60,7 @@ def prefect_api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     )
     api = f"http://127.0.0.1:{port}/api"
     try:
-        _wait_http(f"{api}/health", timeout=120)
+        wait_http(f"{api}/health", timeout=120)
         yield api
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
