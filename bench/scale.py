@@ -17,7 +17,9 @@ part and writes the same figures to ``bench/results/scale.json``.
   of the same bytes, one at a time and from 8 threads, in the same run; and against boto3 putting
   the objects a push writes (each bag and its metadata JSON: two requests per bag).
 - **assembly**: dataset D3 assembled from a lake of N demos (``bench/assembly.py``'s synthetic lake),
-  each size in a fresh process so its peak RSS is its own.
+  each size in a fresh process so its peak RSS is its own; up to ``--load-max`` (15,000) the
+  assembled dataset is then read as training reads it (``hil.train.data.load_dataset``, in a fresh
+  process too: time per admitted demo and peak RSS).
 - **train**: D1-D3 (built by the pipeline's stages, ``bench/train.py``) trained with
   ``runtime.task_runner=dask`` on a local Dask cluster of 1 and 2 single-threaded workers; wall
   time, ratio, and the share of training that runs in parallel tasks (from the ratio, by Amdahl).
@@ -257,6 +259,17 @@ def assembly_point(n: int, phase: str, where: Path) -> dict[str, Any]:
         build_lake(where, n, tables, records)
         calibration(where)
         return {"build_s": round(time.perf_counter() - t, 1)}
+    if phase == "load":
+        from hil.train.data import load_dataset
+
+        t = time.perf_counter()
+        ds = load_dataset(where / "D3")
+        wall = time.perf_counter() - t
+        return {
+            "train_load_s": round(wall, 2),
+            "train_load_ms_per_demo": round(1e3 * wall / max(1, len(ds.demo_ids)), 3),
+            "train_load_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
+        }
     t = time.perf_counter()
     recs = all_demos(LocalStore(where / "lake"))
     s = run_assemble(Params(), "D3", where / "D3", where / "ingested", where / "calibration", records=recs)
@@ -270,13 +283,13 @@ def assembly_point(n: int, phase: str, where: Path) -> dict[str, Any]:
     }
 
 
-def assembly_part(sizes: list[int], work: Path) -> dict[str, Any]:
+def assembly_part(sizes: list[int], work: Path, load_max: int) -> dict[str, Any]:
     rows = []
     for n in sizes:
         where = work / f"asm-{n}"
         where.mkdir()
         row: dict[str, Any] = {"demos": n}
-        for phase in ("build", "assemble"):
+        for phase in ("build", "assemble", "load")[: 3 if n <= load_max else 2]:
             proc = subprocess.run(
                 [sys.executable, __file__, "--assembly-point", str(n), phase, str(where)],
                 capture_output=True,
@@ -344,6 +357,9 @@ def main() -> None:
     ap.add_argument("--real-max", type=int, default=15000, help="largest catalog size pushed for real")
     ap.add_argument("--push-n", type=int, default=1000)
     ap.add_argument("--assembly-sizes", type=int, nargs="+", default=[1500, 15000, 150000])
+    ap.add_argument(
+        "--load-max", type=int, default=15000, help="largest assembled dataset read back for training"
+    )
     ap.add_argument("--datasets", type=Path, default=None, help="D1-D3 to train (default: built here)")
     ap.add_argument("--assembly-point", nargs=3, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -361,7 +377,7 @@ def main() -> None:
             if "push" in args.parts:
                 out["push"] = push_part(endpoint, args.push_n, work)
             if "assembly" in args.parts:
-                out["assembly"] = assembly_part(args.assembly_sizes, work)
+                out["assembly"] = assembly_part(args.assembly_sizes, work, args.load_max)
             if "train" in args.parts:
                 out["train"] = train_part(args.datasets, work)
     finally:
@@ -398,14 +414,22 @@ def _print(out: dict[str, Any]) -> None:
             f"8 threads {p['boto3_same_objects_8_threads_s']} s -> {p['vs_boto3_same_objects_8_threads']}x"
         )
     if "assembly" in out:
-        print(f"\n{'demos':>7} | {'assemble s':>10} {'ms/demo':>8} {'peak RSS MB':>11}")
+        print(
+            f"\n{'demos':>7} | {'assemble s':>10} {'ms/demo':>8} {'peak RSS MB':>11} | "
+            f"{'train load s':>12} {'ms/demo':>8} {'peak RSS MB':>11}"
+        )
         for r in out["assembly"]["rows"]:
             if "error" in r:
                 print(f"{r['demos']:>7} | failed: {r['error']}")
-            else:
-                print(
-                    f"{r['demos']:>7} | {r['assemble_s']:>10.2f} {r['ms_per_demo']:>8.2f} {r['peak_rss_mb']:>11}"
-                )
+                continue
+            load = (
+                f"{r['train_load_s']:>12.2f} {r['train_load_ms_per_demo']:>8.2f} {r['train_load_peak_rss_mb']:>11}"
+                if "train_load_s" in r
+                else f"{'-':>12} {'-':>8} {'-':>11}"
+            )
+            print(
+                f"{r['demos']:>7} | {r['assemble_s']:>10.2f} {r['ms_per_demo']:>8.2f} {r['peak_rss_mb']:>11} | {load}"
+            )
     if "train" in out:
         t = out["train"]
         print(

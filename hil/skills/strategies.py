@@ -28,9 +28,19 @@ DEFAULT_PRIMITIVES = ("tilt", "insert")
 
 def pairwise_rms(features: Array) -> Array:
     """RMS position distance ``(n, n)`` between demos; ``features (n, steps, 3)``."""
+    from scipy.spatial.distance import squareform
+
+    return cast(Array, squareform(condensed_rms(features)))
+
+
+def condensed_rms(features: Array) -> Array:
+    """:func:`pairwise_rms` in scipy's condensed form ``(n (n - 1) / 2,)``, what linkage takes: one
+    distance per pair, in memory of that size (the pairs' differences are never all held at once)."""
+    from scipy.spatial.distance import pdist
+
     f = np.asarray(features, dtype=float)
-    diff = f[:, None] - f[None, :]
-    return cast(Array, np.sqrt(np.mean(np.sum(diff**2, axis=-1), axis=-1)))
+    n, steps = f.shape[:2]
+    return cast(Array, np.sqrt(pdist(f.reshape(n, -1), "sqeuclidean") / steps))
 
 
 def find_strategies(
@@ -55,10 +65,8 @@ def find_strategies(
         [np.concatenate([np.asarray(segments[d][p], dtype=float)[:, :3] for p in common]) for d in ids]
     )
     from scipy.cluster.hierarchy import fcluster, linkage
-    from scipy.spatial.distance import squareform
 
-    dist = pairwise_rms(feats)
-    z = linkage(squareform(dist, checks=False), method="complete")
+    z = linkage(condensed_rms(feats), method="complete")
     raw = fcluster(z, t=threshold_m, criterion="distance")
     first: dict[int, int] = {}
     for i, r in enumerate(raw):
