@@ -80,11 +80,6 @@ def resample(traj: Array, steps: int) -> Array:
     return np.stack([np.interp(dst, src, traj[:, k]) for k in range(traj.shape[1])], axis=1)
 
 
-def rmse(pred: Array, truth: Array) -> float:
-    """Position RMSE over the steps of ``(S, d)`` trajectories."""
-    return float(np.sqrt(np.mean(np.sum((pred - truth) ** 2, axis=1))))
-
-
 # ----------------------------------------------------------------------------------------- models
 
 
@@ -159,6 +154,8 @@ def dmp_predict(trajs: Array, start: Array) -> Array:
 def evaluate(shapes: dict[str, list[Array]], models: dict[str, Predict], steps: int) -> dict[str, Any]:
     """Leave-one-demonstration-out RMSE of every model on every shape: per model, per shape, the
     held-out demos' errors, and the wall time the model took."""
+    from hil.skills.codec import position_rmse
+
     errors: dict[str, dict[str, list[float]]] = {m: {} for m in models}
     wall = dict.fromkeys(models, 0.0)
     for s, (name, demos) in enumerate(shapes.items()):
@@ -169,7 +166,7 @@ def evaluate(shapes: dict[str, list[Array]], models: dict[str, Predict], steps: 
                 t0 = time.perf_counter()
                 pred = predict(train, trajs[k, 0])
                 wall[m] += time.perf_counter() - t0
-                errors[m].setdefault(name, []).append(rmse(pred, trajs[k]))
+                errors[m].setdefault(name, []).append(position_rmse(pred, trajs[k], dims=2))
         done = ", ".join(f"{m} {np.mean(errors[m][name]):.2f}" for m in models)
         print(f"  [{s + 1}/{len(shapes)}] {name}: {done}", flush=True)
     return {"errors": errors, "wall_s": wall}

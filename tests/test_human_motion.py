@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.human_motion import evaluate, resample, ridge_abs_predict, ridge_predict, rmse, summarise
+from bench.human_motion import evaluate, resample, ridge_abs_predict, ridge_predict, summarise
+from hil.skills.codec import position_rmse
 
 
 def _shapes(seed: int = 0) -> dict[str, list[np.ndarray]]:
@@ -67,7 +68,7 @@ def test_ridge_recovers_paths_linear_in_their_start_and_is_the_reference() -> No
 def test_resample_and_rmse() -> None:
     line = np.stack([np.linspace(0, 9, 10), np.zeros(10)], axis=1)
     assert np.allclose(resample(line, 4)[:, 0], [0, 3, 6, 9])
-    assert rmse(line, line + np.array([3.0, 4.0])) == pytest.approx(5.0)
+    assert position_rmse(line, line + np.array([3.0, 4.0]), dims=2) == pytest.approx(5.0)
 
 
 def test_the_human_demonstrations_ship_with_the_package() -> None:

@@ -212,7 +212,9 @@ class Tracker:
         base = {**(tags or {}), "dataset": dataset, "stage": "train", **run_facts()}
         run = TrainingRun(self, dataset, self.start(f"train-{dataset}", base), dict(base))
         if run.run_id is not None:
-            _prepare_model_logging()
+            from hil.tracking.pyfunc import prepare_model_logging
+
+            prepare_model_logging()
         self.log_params(run.run_id, run_params)
         if dataset_dir is not None and run.run_id is not None:
             log_dataset_input(self._setup(), run.run_id, dataset, Path(dataset_dir), source, "training")
@@ -234,21 +236,6 @@ class Tracker:
         if dataset_dir is not None and run.run_id is not None:
             log_dataset_input(self._setup(), run.run_id, dataset, Path(dataset_dir), None, "evaluation")
         return run
-
-
-def _prepare_model_logging() -> None:
-    """Pay, while a training run opens, the one-time costs of logging its policy as a pyfunc model
-    at the end: MLflow's model code takes 1-2 s to import, and checking the model's requirements
-    against this environment first maps every installed file to its distribution (about 2 s on a
-    full environment, cached for the process). Left to the record, both made the run outlast the
-    training it holds by seconds. The map is MLflow's own cache; an MLflow without it is skipped."""
-    import mlflow.pyfunc  # noqa: F401
-
-    try:
-        from mlflow.utils.requirements_utils import _init_modules_to_packages_map
-    except ImportError:  # another MLflow: its save_model pays the cost, nothing breaks
-        return
-    _init_modules_to_packages_map()  # type: ignore[no-untyped-call]
 
 
 def compare_runs(

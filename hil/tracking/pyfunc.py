@@ -136,6 +136,22 @@ def requirements() -> list[str]:
     return pins
 
 
+def prepare_model_logging() -> None:
+    """Pay, while a training run opens (:meth:`hil.tracking.Tracker.training`), the one-time costs
+    of logging its policy as a pyfunc model at its end (:func:`save_policy_model`): MLflow's model
+    code takes 1-2 s to import, and checking the model's requirements against this environment
+    first maps every installed file to its distribution (about 2 s on a full environment, cached
+    for the process). Left to the record, both made the run outlast the training it holds by
+    seconds. The map is MLflow's own cache; an MLflow without it is skipped."""
+    import mlflow.pyfunc  # noqa: F401
+
+    try:
+        from mlflow.utils.requirements_utils import _init_modules_to_packages_map
+    except ImportError:  # another MLflow: its save_model pays the cost, nothing breaks
+        return
+    _init_modules_to_packages_map()  # type: ignore[no-untyped-call]
+
+
 def save_policy_model(policy_dir: Path, out: Path) -> Path:
     """Write the pyfunc model of the policy saved at ``policy_dir`` to the new directory ``out``."""
     import mlflow
