@@ -313,6 +313,7 @@ stages:
     - hil/skills/base.py
     - hil/skills/baselines.py
     - hil/skills/codec.py
+    - hil/skills/feasibility.py
     - hil/skills/nets.py
     - hil/skills/policy.py
     - hil/skills/sequential.py
@@ -359,6 +360,8 @@ stages:
     - train.ridge
     - train.strategy_primitives
     - train.strategy_threshold_m
+    - train.max_grid_penetration_m
+    - train.feasible_candidates
     outs:
     - data/models
     - data/lake/knowledge:
@@ -430,6 +433,7 @@ stages:
     - hil/skills/base.py
     - hil/skills/baselines.py
     - hil/skills/codec.py
+    - hil/skills/feasibility.py
     - hil/skills/nets.py
     - hil/skills/policy.py
     - hil/skills/sequential.py

@@ -88,6 +88,8 @@ train:
   ridge: auto              # ridge on the linear context trend (VAE prior mean, PPCA latent): auto = leave-one-out
   strategy_primitives: [tilt, insert]  # demos grouped by how they pass the grid (hil/skills/strategies.py)
   strategy_threshold_m: 0.15           # RMS distance within one demonstrated strategy (0 = one for all)
+  max_grid_penetration_m: 0.02  # the policy's samples keep their tile at most this deep in a T-bar of their cell in tilt/insert/level, redrawn inside the model (null = off)
+  feasible_candidates: 16       # samples the policy draws at most for that; none passing: the shallowest
 
 execute:
   datasets: [D1, D3]

@@ -69,10 +69,56 @@ def main() -> None:
     print(
         f"wall time per trial (incl. process start-up, {params.runtime.workers} workers): {per_trial:.2f} s"
     )
+    in_model = {
+        f"{name}/{loc}": _policy_draws(params, runs / name / loc, name)
+        for name, locs in table.items()
+        for loc, r in locs.items()
+        if r["source"] == "policy"
+    }
+    print(
+        "the policy's own redraws of the trials' first samples (its grid limit, train.max_grid_penetration_m):"
+    )
+    for cell, d in in_model.items():
+        print(
+            f"  {cell:<14} first rollout within the limit in {d['first_within']} of {d['trials']} trials, "
+            f"{d['rollouts']} rollouts drawn for them"
+        )
     out = ROOT / "bench" / "results" / "execute.json"
     out.write_text(
-        json.dumps({"trials": trials, "wall_s": wall, "s_per_trial": per_trial, "table3": table}, indent=2)
+        json.dumps(
+            {
+                "trials": trials,
+                "wall_s": wall,
+                "s_per_trial": per_trial,
+                "table3": table,
+                "policy_draws": in_model,
+            },
+            indent=2,
+        )
     )
+
+
+def _policy_draws(params: object, run_dir: Path, name: str) -> dict[str, int]:
+    """For a cell's trials, how many rollouts the policy drew for each one's first sample: the
+    rollout of draw 0 repeated from each record's seed and pick-up (as hil.robot.sources rolls it)."""
+    import numpy as np
+
+    from hil.capture.demonstrator import STAND_POSITION
+    from hil.robot.sources import cached_policy
+    from hil.task import Task
+
+    doc = json.loads((run_dir / "execution.json").read_text())
+    task = Task.from_dict(doc["task"])
+    policy = cached_policy(paths.models_dir() / name)
+    strategy = int(doc["source"]["strategy"]["strategy"])
+    attempts = []
+    for rec in doc["records"]:
+        worker = np.asarray(rec["pickup_pose"], dtype=float)
+        worker[:3] = STAND_POSITION
+        attempts.append(
+            policy.rollout(task, worker, seed=rec["seed"], sample=True, strategy=strategy).attempts
+        )
+    return {"trials": len(attempts), "first_within": sum(a == 1 for a in attempts), "rollouts": sum(attempts)}
 
 
 if __name__ == "__main__":

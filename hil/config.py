@@ -236,6 +236,11 @@ class TrainParams(_Section):
     # distance of each other are one way of doing the task; 0 = one strategy for all.
     strategy_primitives: list[str] = ["tilt", "insert"]
     strategy_threshold_m: float = Field(0.15, ge=0)
+    # The policy's samples are truncated to what the grid lets through: in tilt/insert/level a sample
+    # whose tile passes deeper than this into a T-bar of its cell is redrawn inside the model, up to
+    # feasible_candidates samples (hil.skills.feasibility); null = the model's samples as drawn.
+    max_grid_penetration_m: Annotated[float, Field(ge=0)] | None = 0.02
+    feasible_candidates: int = Field(16, ge=1)
 
     # The component configs (hil.components imported lazily: reading params imports no skills).
     def vae(self) -> cc.VAEConfig:

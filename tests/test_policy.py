@@ -95,6 +95,38 @@ def test_sampled_rollouts_are_seeded(policy: HILPolicy) -> None:
     assert not np.array_equal(a.pose_world, c.pose_world)
 
 
+def test_sampled_rollouts_are_truncated_to_what_the_grid_lets_through(
+    policy: HILPolicy, tmp_path: Path
+) -> None:
+    """With a limit, a sampled rollout is the first of the policy's draws whose tile stays within it of
+    the cell's T-bars: a first draw that passes is the plain sample, one that does not is replaced.
+    The mean rollout is never changed."""
+    from hil.skills.policy import grid_depth
+
+    assert policy.config["feasibility"] == {"max_penetration_m": TP.max_grid_penetration_m, "candidates": 16}
+    policy.save(tmp_path / "pol")
+    plain, truncated = HILPolicy.load(tmp_path / "pol"), HILPolicy.load(tmp_path / "pol")
+    plain.config["feasibility"] = {"max_penetration_m": None, "candidates": 16}
+    task = Task(NEW, "2x2")
+    seeds = range(10)
+    drawn = [plain.rollout(task, stand_pose(), seed=s, sample=True) for s in seeds]
+    depth = np.array([grid_depth(r, task.spec) for r in drawn])
+    limit = float(np.median(depth))  # about half the plain draws pass
+    truncated.config["feasibility"] = {"max_penetration_m": limit, "candidates": 16}
+    for s, first, d in zip(seeds, drawn, depth, strict=True):
+        ro = truncated.rollout(task, stand_pose(), seed=s, sample=True)
+        assert ro.grid_penetration_m is not None and ro.grid_penetration_m <= limit
+        if d <= limit:
+            assert ro.attempts == 1
+            np.testing.assert_array_equal(ro.pose_world, first.pose_world)
+        else:
+            assert ro.attempts > 1 and not np.array_equal(ro.pose_world, first.pose_world)
+    np.testing.assert_array_equal(
+        truncated.rollout(task, stand_pose(), seed=0).pose_world,
+        plain.rollout(task, stand_pose(), seed=0).pose_world,
+    )
+
+
 def test_rollout_uncertainty_includes_the_trends_own_error(policy: HILPolicy, tmp_path: Path) -> None:
     """The reported per-primitive uncertainty is the spread of predictive samples: wider than the
     plain samples' (what the same policy reports once its models lose the trend posterior), while the

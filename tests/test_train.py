@@ -374,6 +374,10 @@ def test_train_one_writes_policy_metrics_plot_and_lake(datasets_dir: Path, tmp_p
     # rollout's uncertainty; tests/test_skills.py checks that they agree on a fully trained model).
     assert r["sample_spread_m"] > 0 and r["demo_spread_m"] > 0
     assert r["per_primitive"]["transport"]["demo_spread_m"] > 0
+    # How much of the raw samples the policy's grid limit keeps, for the primitives that pass the grid.
+    per = r["per_primitive"]
+    assert per["transport"]["feasible_fraction"] is None
+    assert all(0.0 <= per[n]["feasible_fraction"] <= 1.0 for n in ("tilt", "insert", "level") if n in per)
     assert set(m["baselines"]) == {"mean", "ppca", "gmr"}
     assert all(v["heldout_rmse_m"] > 0 for v in m["baselines"].values())
     # Every model is also scored on its own samples, no strategy given, over the same segments.

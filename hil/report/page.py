@@ -138,7 +138,10 @@ def _per_primitive(train: dict[str, Any]) -> list[str]:
         _note(
             "Spreads are RMS about the prior mean over the training contexts: the "
             "samples (each execution trial's path is one) beside the demonstrations themselves. "
-            "Held-out is where a new demonstration lands from the prior mean."
+            "Held-out is where a new demonstration lands from the prior mean. Within the grid "
+            "limit: the share of the model's raw samples at the training contexts whose tile stays "
+            "within train.max_grid_penetration_m of the cell's T-bars; the policy redraws the others "
+            "(tilt, insert and level only)."
         ),
     ]
 

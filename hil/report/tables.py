@@ -193,6 +193,7 @@ def primitive_header() -> list[str]:
         "nearest-demo RMSE",
         "sample spread",
         "demos' spread",
+        "samples within the grid limit",
     ]
 
 
@@ -213,6 +214,7 @@ def primitive_rows(train: dict[str, Any]) -> list[list[Any]]:
                     fmt_mm(r.get("nearest_demo_rmse_m")),
                     fmt_mm(r.get("sample_spread_m")),
                     fmt_mm(r.get("demo_spread_m")),
+                    fmt_pct(r.get("feasible_fraction")),
                 ]
             )
     return rows

@@ -17,10 +17,11 @@ other file, ``sha256sum`` format). :meth:`HILPolicy.load` verifies the manifest 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -139,6 +140,8 @@ class Rollout:
     cell: NDArray[np.int64]
     uncertainty: dict[str, float] = field(default_factory=dict)
     segments: list[tuple[str, int, int]] = field(default_factory=list)
+    attempts: int = 1  # rollouts the policy drew for this one (its feasibility truncation)
+    grid_penetration_m: float | None = None  # its tile's deepest into a T-bar of its cells (checked)
 
     @property
     def sequence(self) -> list[str]:
@@ -190,9 +193,39 @@ class HILPolicy:
         ``sample``); the start mismatch is faded out over the segment so the chain is continuous and
         the segment's end is kept. After a ``release`` an ``approach`` starts the next tile (next
         cell) from ``start_pose_world`` again.
+
+        A sampled rollout is feasible by construction where the policy has a limit
+        (``config["feasibility"]``, from ``train.max_grid_penetration_m``): it is the first of up to
+        ``candidates`` rollouts (for ``seed``, then ``[seed, k]``) whose tile passes no deeper than
+        the limit into a T-bar of its cells in ``tilt``/``insert``/``level`` (:func:`grid_depth`),
+        or, if none does, the shallowest. A first rollout that passes is the plain sample for
+        ``seed``. ``Rollout.attempts`` says how many were drawn.
         """
         way = self._strategy_vector(strategy)
-        rng = np.random.default_rng(seed)
+        feas = self.config.get("feasibility") or {}
+        limit = feas.get("max_penetration_m")
+        if not sample or limit is None:
+            return self._rollout(task, start_pose_world, np.random.default_rng(seed), sample, way)
+        # The model's samples truncated to what the grid lets through: the first of its rollouts
+        # (seed, then [seed, k]) whose tile stays within the limit of its cells' T-bars.
+        best: Rollout | None = None
+        n = int(feas.get("candidates", 1))
+        for k in range(n):
+            rng = np.random.default_rng(seed if k == 0 or seed is None else [seed, k])
+            ro = self._rollout(task, start_pose_world, rng, sample, way)
+            ro.attempts, ro.grid_penetration_m = k + 1, grid_depth(ro, task.spec)
+            if ro.grid_penetration_m <= limit:
+                return ro
+            if best is None or ro.grid_penetration_m < cast(float, best.grid_penetration_m):
+                best = ro
+        assert best is not None
+        best.attempts = n
+        return best
+
+    def _rollout(
+        self, task: Task, start_pose_world: ArrayLike, rng: np.random.Generator, sample: bool, way: Array
+    ) -> Rollout:
+        """One rollout of :meth:`rollout` drawing from ``rng`` (see there)."""
         start = np.asarray(start_pose_world, dtype=float).reshape(7)
         start = np.concatenate([start[:3], normalize_quat(start[3:])])
         side = task.spec.side
@@ -232,7 +265,7 @@ class HILPolicy:
         one for the spread samples."""
         model = self.primitives[name]
         traj = model.sample(ctx, n=1, seed=int(rng.integers(2**31 - 1)))[0] if sample else model.generate(ctx)
-        traj = _join(traj, pose)
+        traj = join_start(traj, pose)
         # Predictive where the model has it: a new demonstration here could vary as much (the
         # demos' spread and the trend's own error), not only as the training demos did.
         kw = {"predictive": True} if getattr(model, "predictive", False) else {}
@@ -359,7 +392,21 @@ class HILPolicy:
         return cls.load(pull_knowledge(store, model_id, dest))
 
 
-def _join(traj: Array, start: Array) -> Array:
+def grid_depth(ro: Rollout, spec: Any) -> float:
+    """Deepest penetration (m) of the rollout's tile into the T-bars of its cells over its ``tilt``,
+    ``insert`` and ``level`` segments (:func:`hil.skills.feasibility.grid_penetration`, each segment
+    in its own cell's frame); -inf without such a segment."""
+    from hil.skills.feasibility import GRID_PRIMITIVES, grid_penetration
+
+    depths = [
+        float(grid_penetration(ro.pose_cell[i:j], spec))
+        for name, i, j in ro.segments
+        if name in GRID_PRIMITIVES and j > i
+    ]
+    return max(depths, default=-math.inf)
+
+
+def join_start(traj: Array, start: Array) -> Array:
     """Shift ``traj (n, 7)`` so it starts exactly at ``start (7,)``; the shift fades linearly to zero
     at the last step (the segment's learned end is kept). Quaternions renormalised."""
     out = np.array(traj, dtype=float)

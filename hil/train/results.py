@@ -33,6 +33,10 @@ class PrimitiveMetrics:
     nearest_demo_rmse_m: float | None
     sample_spread_m: float
     demo_spread_m: float
+    # Of the model's raw samples at the training contexts, the fraction whose tile stays within
+    # train.max_grid_penetration_m of the cell's T-bars: what the policy's truncation keeps
+    # (hil.skills.feasibility). None: a primitive outside the grid, or no limit.
+    feasible_fraction: float | None = None
 
 
 @dataclass(frozen=True)

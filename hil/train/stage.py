@@ -21,9 +21,9 @@ from hil import paths
 from hil.config import LakeParams, TrainParams
 from hil.headline import headline_path, train_headline, write_headline
 from hil.io import atomic_write_text
-from hil.skills.policy import HILPolicy
+from hil.skills.policy import HILPolicy, join_start
 from hil.skills.policy import model_id as policy_model_id
-from hil.train.data import Dataset, SequencePool, load_dataset, load_sequence_pool, read_json
+from hil.train.data import Dataset, PrimitiveData, SequencePool, load_dataset, load_sequence_pool, read_json
 from hil.train.fits import (
     EPOCH_GRID,
     FinalOutput,
@@ -197,6 +197,7 @@ def build_policy(
         "dataset": ds.name,
         "strategies": counts,
         "sequencer_pool": pool.sources,
+        "feasibility": {"max_penetration_m": tp.max_grid_penetration_m, "candidates": tp.feasible_candidates},
     }
     return HILPolicy(gru, models, durations, config)
 
@@ -223,6 +224,7 @@ def assemble_metrics(
             nearest_demo_rmse_m=ho.per_primitive_m["nearest_demo"].get(o.primitive),
             sample_spread_m=_pooled([o.spread]),
             demo_spread_m=_pooled([o.demo_spread]),
+            feasible_fraction=feasible_fraction(policy, ds.primitives[o.primitive], tp),
         )
         for o in finals
     }
@@ -258,6 +260,27 @@ def assemble_metrics(
         folds=ho.folds,
         sampled=ho.sampled,
     )
+
+
+FEASIBLE_SAMPLES = 64  # raw samples per training context that feasible_fraction checks
+
+
+def feasible_fraction(policy: HILPolicy, data: PrimitiveData, tp: TrainParams) -> float | None:
+    """Of ``FEASIBLE_SAMPLES`` raw samples of the policy's model of ``data``'s primitive at each of its
+    training contexts (joined to the demo's start, as a rollout joins them), the fraction within
+    ``train.max_grid_penetration_m`` of the cell's T-bars; ``None`` outside the grid or without a
+    limit. Seeded: the same policy gives the same figure."""
+    from hil.skills.feasibility import GRID_PRIMITIVES, grid_penetration, spec_for_side
+
+    limit = tp.max_grid_penetration_m
+    if limit is None or data.name not in GRID_PRIMITIVES:
+        return None
+    samples = policy.primitives[data.name].sample(data.context, n=FEASIBLE_SAMPLES, seed=tp.seed)
+    depth = [
+        grid_penetration(np.stack([join_start(t, traj[0]) for t in s]), spec_for_side(c[0]))
+        for s, traj, c in zip(samples, data.trajs, data.context, strict=True)
+    ]
+    return float(np.mean(np.concatenate(depth) <= limit))
 
 
 def heldout_reactive(
@@ -345,6 +368,7 @@ MODEL_SOURCES = (
     "hil.skills.baselines",
     "hil.skills.policy",
     "hil.skills.strategies",
+    "hil.skills.feasibility",
 )
 
 
