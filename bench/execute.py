@@ -100,24 +100,18 @@ def main() -> None:
 
 def _policy_draws(params: object, run_dir: Path, name: str) -> dict[str, int]:
     """For a cell's trials, how many rollouts the policy drew for each one's first sample: the
-    rollout of draw 0 repeated from each record's seed and pick-up (as hil.robot.sources rolls it)."""
-    import numpy as np
-
-    from hil.capture.demonstrator import STAND_POSITION
-    from hil.robot.sources import cached_policy
+    rollout of draw 0 repeated from each record's seed and pick-up, as the stage rolls it out."""
+    from hil.robot.sources import cached_policy, policy_rollout
     from hil.task import Task
 
     doc = json.loads((run_dir / "execution.json").read_text())
     task = Task.from_dict(doc["task"])
     policy = cached_policy(paths.models_dir() / name)
     strategy = int(doc["source"]["strategy"]["strategy"])
-    attempts = []
-    for rec in doc["records"]:
-        worker = np.asarray(rec["pickup_pose"], dtype=float)
-        worker[:3] = STAND_POSITION
-        attempts.append(
-            policy.rollout(task, worker, seed=rec["seed"], sample=True, strategy=strategy).attempts
-        )
+    attempts = [
+        policy_rollout(policy, task, rec["pickup_pose"], rec["seed"], strategy, sample=True).attempts
+        for rec in doc["records"]
+    ]
     return {"trials": len(attempts), "first_within": sum(a == 1 for a in attempts), "rollouts": sum(attempts)}
 
 

@@ -18,11 +18,9 @@ from hil.config import RobotParams
 from hil.geometry import Array
 from hil.robot.object_path import ObjectPath
 from hil.robot.sim import CeilingScene
+from hil.skills.feasibility import GRID_PRIMITIVES
 from hil.task import Task
 
-# Primitives where the tile passes through the grid and must keep the margin (clear_grid); in
-# lower/release the tile rests on the flanges by design.
-_CLEAR_PRIMITIVES = ("tilt", "insert", "level")
 _SMOOTH_S = 0.15  # standard deviation (s) of the Gaussian that spreads a push along the path
 
 
@@ -69,7 +67,7 @@ def clear_grid(
     clearance, largest push). The checks move the tile of ``scene`` if given (else of a scene of
     their own, for ``robot``): put it back before simulating.
     """
-    idx = np.flatnonzero(np.isin(path.primitive, _CLEAR_PRIMITIVES))
+    idx = np.flatnonzero(np.isin(path.primitive, GRID_PRIMITIVES))
     if margin_m <= 0 or len(idx) == 0:
         return path, {"before_m": math.nan, "after_m": math.nan, "max_shift_m": 0.0}
     if scene is None:

@@ -124,18 +124,25 @@ def policy_source(
     return make_for
 
 
+def policy_rollout(policy: Any, task: Task, pickup: Array, seed: int, strategy: int, sample: bool) -> Any:
+    """The policy's :class:`hil.skills.policy.Rollout` behind a trial picked up at ``pickup (7,)``.
+
+    The skills were learned from demonstrations picked up at the worker's stand; a start state far
+    from it is outside what they know. So the rollout starts there, with this trial's pick-up
+    orientation (:func:`_policy_path` then moves the pick-up to the robot's stand)."""
+    from hil.capture.demonstrator import STAND_POSITION
+
+    worker = np.asarray(pickup, dtype=float).copy()
+    worker[:3] = STAND_POSITION
+    return policy.rollout(task, worker, seed=seed, sample=sample, strategy=strategy)
+
+
 def _policy_path(
     policy: Any, task: Task, pickup: Array, seed: int, strategy: int, sample: bool
 ) -> ObjectPath:
-    from hil.capture.demonstrator import STAND_POSITION
-
-    # The skills were learned from demonstrations picked up at the worker's stand; a start state far
-    # from it is outside what they know. Roll out from there (with this trial's pick-up orientation),
-    # then move the pick-up to the robot's stand exactly as a replay does: the installation part of
-    # the learned path is untouched.
-    worker = np.asarray(pickup, dtype=float).copy()
-    worker[:3] = STAND_POSITION
-    learned = rollout_path(policy.rollout(task, worker, seed=seed, sample=sample, strategy=strategy))
+    # The rollout from the worker's stand (policy_rollout), its pick-up moved to the robot's stand
+    # exactly as a replay does: the installation part of the learned path is untouched.
+    learned = rollout_path(policy_rollout(policy, task, pickup, seed, strategy, sample))
     return retarget_start(learned.held(), pickup)
 
 

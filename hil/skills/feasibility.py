@@ -22,8 +22,9 @@ from hil.task import FLANGE_THICKNESS, FLANGE_WIDTH, TILES, WEB_HEIGHT, WEB_THIC
 
 Array = NDArray[np.float64]
 
-# Primitives in which the tile passes through the grid (as hil.robot.clearance checks them); in
-# lower/release the tile rests on the flanges by design.
+# Primitives in which the tile passes through the grid: the policy's check here, and the robot's
+# clear_grid (hil.robot.clearance), keep it off the T-bars; in lower/release the tile rests on the
+# flanges by design.
 GRID_PRIMITIVES = ("tilt", "insert", "level")
 
 

@@ -33,7 +33,7 @@ from hil.skills.base import SEQUENCERS, model_class, sequencer_class
 from hil.skills.sequential import END
 from hil.skills.storage import prefixed, unprefixed
 from hil.skills.strategies import one_hot
-from hil.task import Task
+from hil.task import Task, TileSpec
 
 Array = NDArray[np.float64]
 
@@ -392,7 +392,7 @@ class HILPolicy:
         return cls.load(pull_knowledge(store, model_id, dest))
 
 
-def grid_depth(ro: Rollout, spec: Any) -> float:
+def grid_depth(ro: Rollout, spec: TileSpec) -> float:
     """Deepest penetration (m) of the rollout's tile into the T-bars of its cells over its ``tilt``,
     ``insert`` and ``level`` segments (:func:`hil.skills.feasibility.grid_penetration`, each segment
     in its own cell's frame); -inf without such a segment."""
