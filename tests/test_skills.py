@@ -368,6 +368,46 @@ def test_gru_decides_a_rare_adjust_by_its_observation() -> None:
         SequentialSkill.fit([s for s, _ in tasks], None, GRUConfig(epochs=1, class_weight="inverse"))
 
 
+def test_stacked_members_train_as_if_each_were_trained_alone() -> None:
+    """The ensemble trains its GRUs side by side as one block-diagonal GRU: each member ends where
+    training it alone (its own inputs, its own Adam) takes it, and no member's weights reach another's."""
+    from copy import deepcopy
+
+    from hil.skills.nets import GRUSeq, StackedGRUs
+
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(6, 5, 4, generator=gen)
+    y = torch.randint(0, 3, (6, 5), generator=gen)
+    mask = torch.rand(6, 5, generator=gen) > 0.2
+    members = []
+    for m in range(3):
+        torch.manual_seed(m)
+        members.append(GRUSeq(4, 8, 3))
+    alone = deepcopy(members)
+    for m, net in enumerate(alone):
+        opt = torch.optim.Adam(net.parameters(), lr=1e-2, foreach=True)
+        for _ in range(100):
+            loss = torch.nn.functional.cross_entropy(net(x + 0.1 * m)[mask], y[mask])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    stacked = StackedGRUs(members)
+    opt = torch.optim.Adam(stacked.parameters(), lr=1e-2, foreach=True)
+    for _ in range(100):
+        out = stacked([x + 0.1 * m for m in range(3)])
+        loss = torch.stack([torch.nn.functional.cross_entropy(o[mask], y[mask]) for o in out]).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    for name, p in stacked.named_parameters():
+        assert torch.all(p[stacked.masks[name] == 0] == 0), name  # off the members' blocks: zero
+    stacked.unstack(members)
+    for a, b in zip(alone, members, strict=True):
+        for pa, pb in zip(a.parameters(), b.parameters(), strict=True):
+            assert torch.allclose(pa, pb, atol=1e-4)
+        assert torch.equal(a(x).argmax(-1), b(x).argmax(-1))
+
+
 def test_gru_is_seeded_and_checks_features() -> None:
     rng = np.random.default_rng(2)
     s, f = sequence_set(rng, 6, (1, 2))

@@ -256,7 +256,7 @@ def _in_spawned_workers(jobs: list) -> list:
 
 
 def test_metrics_do_not_depend_on_where_the_fits_run(datasets_dir: Path) -> None:
-    from hil.train import load_dataset, train_dataset
+    from hil.train import heldout_sequential, load_dataset, train_dataset
 
     ds = load_dataset(datasets_dir / "D1")
     tp = fast_params(epochs=30, gru_epochs=30).train
@@ -266,6 +266,8 @@ def test_metrics_do_not_depend_on_where_the_fits_run(datasets_dir: Path) -> None
         doc = metrics.to_json(run_facts=False)  # wall clock aside
         runs[where] = (doc, curves["heldout"], policy.mean_trajectories()["transport"].tobytes())
     assert runs["here"] == runs["workers"]  # bit for bit: same fits, combined in the same order
+    # The sequencer's folds run as separate jobs; added up they are the k-fold accuracies.
+    assert runs["here"][0]["sequential"]["accuracy"] == heldout_sequential(ds, tp)["accuracy"]
     ho = runs["workers"][1]
     assert ho.folds == 2 and set(ho.val_loss) == set(ds.primitives)
     assert all(len(v) == 30 for v in ho.val_loss.values())  # one validation curve per primitive

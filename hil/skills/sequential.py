@@ -196,36 +196,48 @@ class SequentialSkill(Stored):
         model = cls(nets, vocab, mean, std, cfg, {"seed": int(seed), "n_feat": int(allf.shape[1])})
         x, y, mask = model._batch(sequences, feats)
         weight = _class_weights(y, mask, len(vocab)) if cfg.class_weight == "balanced" else None
-        losses = np.zeros(cfg.epochs)
-        for m, net in enumerate(nets):
-            losses += model._train_member(net, (x, y, mask), weight, seed + 7919 * m + 1)
-        model.history = {"loss": losses.tolist()}  # mean over members, per epoch
+        seeds = [seed + 7919 * m + 1 for m in range(cfg.members)]
+        model.history = {"loss": model._train_members((x, y, mask), weight, seeds).tolist()}
         return model
 
-    def _train_member(self, net: Any, batch: tuple[Any, Any, Any], weight: Any, seed: int) -> Array:
-        """Train one member on ``batch`` (inputs, targets, mask of :meth:`_batch`); its per-epoch loss
-        divided by the member count. Feature noise drawn from a generator seeded with ``seed``."""
+    def _train_members(self, batch: tuple[Any, Any, Any], weight: Any, seeds: list[int]) -> Array:
+        """Train every member on ``batch`` (inputs, targets, mask of :meth:`_batch`), side by side as
+        one :class:`hil.skills.nets.StackedGRUs` (each member moves as if trained alone); the
+        per-epoch loss, mean over members. Member ``m``'s feature noise is drawn from a generator
+        seeded with ``seeds[m]``."""
         import torch
+
+        from hil.skills.nets import StackedGRUs
 
         x, y, mask = batch
         cfg = self.config
-        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-        gen = torch.Generator().manual_seed(seed)
+        stacked = StackedGRUs(self.nets)
+        opt = torch.optim.Adam(stacked.parameters(), lr=cfg.lr, foreach=True)
+        gens = [torch.Generator().manual_seed(s) for s in seeds]
         n_tok = self.n_in_tokens
+        noisy = cfg.feature_noise > 0 and x.shape[2] > n_tok
         losses = np.zeros(cfg.epochs)
         for e in range(cfg.epochs):
-            xi = x
-            if cfg.feature_noise > 0 and x.shape[2] > n_tok:
-                noise = torch.zeros_like(x)
-                noise[..., n_tok:] = cfg.feature_noise * torch.randn(x[..., n_tok:].shape, generator=gen)
-                xi = x + noise * mask[..., None]
-            logits = net(xi)
-            loss = torch.nn.functional.cross_entropy(logits[mask], y[mask], weight=weight)
+            xs = []
+            for gen in gens:
+                xi = x
+                if noisy:
+                    noise = torch.zeros_like(x)
+                    noise[..., n_tok:] = cfg.feature_noise * torch.randn(x[..., n_tok:].shape, generator=gen)
+                    xi = x + noise * mask[..., None]
+                xs.append(xi)
+            member_losses = [
+                torch.nn.functional.cross_entropy(logits[mask], y[mask], weight=weight)
+                for logits in stacked(xs)
+            ]
             opt.zero_grad()
-            loss.backward()  # type: ignore[no-untyped-call]  # torch leaves Tensor.backward unannotated
+            torch.stack(member_losses).sum().backward()  # type: ignore[no-untyped-call]
             opt.step()
-            losses[e] = float(loss.detach()) / cfg.members
-        net.eval()
+            for loss in member_losses:
+                losses[e] += float(loss.detach()) / cfg.members
+        stacked.unstack(self.nets)
+        for net in self.nets:
+            net.eval()
         return losses
 
     def _batch(self, sequences: Sequence[Sequence[str]], feats: list[Array]) -> tuple[Any, Any, Any]:

@@ -292,7 +292,7 @@ class ReactiveSkill(Stored):
         y, c = self._targets(x, context)
         gen = torch.Generator().manual_seed(seed + 1)
         val_t = self._targets(check_trajs(val[0], *x.shape[1:]), val[1]) if val is not None else None
-        opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        opt = torch.optim.AdamW(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(
             opt, T_max=max(cfg.epochs, 1), eta_min=0.05 * cfg.lr
         )

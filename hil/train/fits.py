@@ -181,15 +181,18 @@ class SequencerFit:
 
 @dataclass(frozen=True)
 class SequencerHeldout:
-    """The k-fold held-out next-primitive accuracies of the GRU and the HMM (:func:`heldout_sequential`)."""
+    """One fold of the k-fold held-out next-primitive accuracies of the GRU and the HMM
+    (:func:`sequencer_fold`; :func:`combine_sequential` adds the folds up)."""
 
+    fold: int
+    held: tuple[str, ...]
     ds: Dataset
     pool: SequencePool
     tp: TrainParams
 
     @property
     def name(self) -> str:
-        return "sequencer/heldout"
+        return f"sequencer/heldout/fold{self.fold}"
 
 
 Job = FinalFit | HeldoutFit | SequencerFit | SequencerHeldout
@@ -236,9 +239,9 @@ class SequencerOutput:
 
 @dataclass(frozen=True)
 class SequencerHeldoutOutput:
-    """The sequencers' held-out accuracies (:func:`heldout_sequential`)."""
+    """One fold's counts of right next-primitive predictions (:class:`FoldTally`)."""
 
-    accuracy: dict[str, float]
+    tally: FoldTally
 
 
 Output = FinalOutput | HeldoutOutput | SequencerOutput | SequencerHeldoutOutput
@@ -260,7 +263,7 @@ def run_job(job: Job) -> Output:
         if isinstance(job, SequencerFit):
             arrays, config = fit_sequencer("gru", job.pool.sequences, job.pool.features, job.tp).state()
             return SequencerOutput(arrays, config)
-        return SequencerHeldoutOutput(heldout_sequential(job.ds, job.tp, job.pool))
+        return SequencerHeldoutOutput(sequencer_fold(job.ds, job.tp, job.pool, job.held))
 
 
 def _final_fit(job: FinalFit) -> FinalOutput:
@@ -367,7 +370,7 @@ def plan_jobs(
     live: Callable[[str], LiveRun | None] | None = None,
 ) -> list[Job]:
     """Every fit of one dataset, in the order their outputs are combined: the final sequencer, its
-    held-out accuracies, the final model per primitive, then the held-out fits fold by fold (the
+    held-out accuracies fold by fold, the final model per primitive, then the held-out fits fold by fold (the
     validation curve is kept for each primitive's first fold only, so only that fit records it; the
     first ``train.sampled_folds`` folds of each primitive are scored on samples too).
 
@@ -380,10 +383,12 @@ def plan_jobs(
         run = live(name) if live is not None else None
         return None if run is None else dataclasses.replace(run, names=names)
 
-    jobs: list[Job] = [SequencerFit(pool, tp), SequencerHeldout(ds, pool, tp)]
+    folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
+    jobs: list[Job] = [SequencerFit(pool, tp)]
+    jobs += [SequencerHeldout(fi, tuple(held), ds, pool, tp) for fi, held in enumerate(folds)]
     jobs += [FinalFit(data, tp, grid, logged(n, FINAL_METRICS)) for n, data in ds.primitives.items()]
     done: dict[str, int] = {}  # held-out fits planned per primitive so far
-    for fi, held in enumerate(demo_folds(ds.demo_ids, tp.folds, tp.seed)):
+    for fi, held in enumerate(folds):
         for name, data in ds.primitives.items():
             if fold_mask(data, held) is None:
                 continue
@@ -395,6 +400,83 @@ def plan_jobs(
     return jobs
 
 
+@dataclass(frozen=True)
+class FoldTally:
+    """One fold's next-token positions and how many each sequencer predicted right (``hmm``: its
+    accuracy times the positions; ``own``: the GRU of the dataset's own demos, when asked for)."""
+
+    gru: float
+    hmm: float
+    own: float | None
+    total: int
+    seen_hits: int
+    unseen: int
+
+
+def sequencer_fold(
+    ds: Dataset, tp: TrainParams, pool: SequencePool, held: Sequence[str], own: bool = False
+) -> FoldTally:
+    """One fold of :func:`heldout_sequential`: the GRU and the HMM learn from ``pool`` without the
+    ``held`` demos (left out wherever the pool holds them) and predict the held demos' next tokens."""
+    mine = SequencePool.of(ds)
+    pooled = len(pool.demo_ids) > len(mine.demo_ids)
+    idx = {d: i for i, d in enumerate(ds.demo_ids)}
+    te = [idx[d] for d in held]
+    seq_tr, feat_tr = pool.without(held)
+    seq_te = [ds.sequences[i] for i in te]
+    feat_te = [ds.features[i] for i in te]
+    n_pos = sum(len(s) + 1 for s in seq_te)
+    gru = fit_sequencer("gru", seq_tr, feat_tr, tp)
+    hmm = fit_sequencer("hmm", seq_tr, None, tp)
+    own_hits = None
+    if own and pooled:
+        own_hits = fit_sequencer("gru", *mine.without(held), tp).accuracy(seq_te, feat_te) * n_pos
+    # A step no training demo took (e.g. the only `adjust` of a dataset is held out) cannot be
+    # predicted by any sequencer, nor can what follows it (a history never seen): those positions
+    # are counted apart, beside the accuracy over the others.
+    known = {pair for s in seq_tr for pair in _transitions(s)}
+    hits = 0.0
+    seen_hits = unseen = 0
+    for s, pred in zip(seq_te, gru.predictions(seq_te, feat_te), strict=True):
+        off = False
+        for pair, p in zip(_transitions(s), pred, strict=True):
+            hits += p == pair[1]
+            off = off or pair not in known
+            if off:
+                unseen += 1
+            else:
+                seen_hits += p == pair[1]
+    if own and not pooled:
+        own_hits = hits
+    return FoldTally(hits, hmm.accuracy(seq_te) * n_pos, own_hits, n_pos, seen_hits, unseen)
+
+
+def combine_sequential(ds: Dataset, pool: SequencePool, tallies: Sequence[FoldTally]) -> dict[str, float]:
+    """The held-out accuracies of :func:`heldout_sequential` from its folds' tallies, in fold order
+    (``accuracy_own`` when the tallies have it)."""
+    mine = SequencePool.of(ds)
+    hits = {"gru": 0.0, "hmm": 0.0, "own": 0.0}
+    total = seen_hits = unseen = 0
+    for t in tallies:
+        hits["gru"] += t.gru
+        hits["hmm"] += t.hmm
+        hits["own"] += t.own or 0.0
+        total += t.total
+        seen_hits += t.seen_hits
+        unseen += t.unseen
+    out = {
+        "accuracy": hits["gru"] / total,
+        "hmm_accuracy": hits["hmm"] / total,
+        "accuracy_seen": seen_hits / max(total - unseen, 1),
+        "unseen_positions": float(unseen),
+        "pool_demos": float(len(pool.demo_ids) - len(mine.demo_ids)),
+        "folds": float(len(tallies)),
+    }
+    if tallies and tallies[0].own is not None:
+        out["accuracy_own"] = hits["own"] / total
+    return out
+
+
 def heldout_sequential(
     ds: Dataset, tp: TrainParams, pool: SequencePool | None = None, own: bool = False
 ) -> dict[str, float]:
@@ -402,50 +484,11 @@ def heldout_sequential(
 
     Both learn from ``pool`` (default: ``ds``'s own demos) without the fold's held-out demos, which
     are left out wherever the pool holds them. With ``own``, also ``accuracy_own``: the GRU's from the
-    dataset's own training demos alone (a second GRU per fold when the pool adds demos)."""
-    mine = SequencePool.of(ds)
-    pool = pool or mine
-    pooled = len(pool.demo_ids) > len(mine.demo_ids)
+    dataset's own training demos alone (a second GRU per fold when the pool adds demos). Training
+    runs each fold as its own job (:class:`SequencerHeldout`); the sums are the same."""
+    pool = pool or SequencePool.of(ds)
     folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
-    idx = {d: i for i, d in enumerate(ds.demo_ids)}
-    hits = {"gru": 0.0, "hmm": 0.0, "own": 0.0}
-    total = seen_hits = unseen = 0
-    for held in folds:
-        te = [idx[d] for d in held]
-        seq_tr, feat_tr = pool.without(held)
-        seq_te = [ds.sequences[i] for i in te]
-        feat_te = [ds.features[i] for i in te]
-        n_pos = sum(len(s) + 1 for s in seq_te)
-        gru = fit_sequencer("gru", seq_tr, feat_tr, tp)
-        hmm = fit_sequencer("hmm", seq_tr, None, tp)
-        hits["hmm"] += hmm.accuracy(seq_te) * n_pos
-        if own and pooled:
-            hits["own"] += fit_sequencer("gru", *mine.without(held), tp).accuracy(seq_te, feat_te) * n_pos
-        total += n_pos
-        # A step no training demo took (e.g. the only `adjust` of a dataset is held out) cannot be
-        # predicted by any sequencer, nor can what follows it (a history never seen): those
-        # positions are counted apart, beside the accuracy over the others.
-        known = {pair for s in seq_tr for pair in _transitions(s)}
-        for s, pred in zip(seq_te, gru.predictions(seq_te, feat_te), strict=True):
-            off = False
-            for pair, p in zip(_transitions(s), pred, strict=True):
-                hits["gru"] += p == pair[1]
-                off = off or pair not in known
-                if off:
-                    unseen += 1
-                else:
-                    seen_hits += p == pair[1]
-    out = {
-        "accuracy": hits["gru"] / total,
-        "hmm_accuracy": hits["hmm"] / total,
-        "accuracy_seen": seen_hits / max(total - unseen, 1),
-        "unseen_positions": float(unseen),
-        "pool_demos": float(len(pool.demo_ids) - len(mine.demo_ids)),
-        "folds": float(len(folds)),
-    }
-    if own:
-        out["accuracy_own"] = (hits["own"] if pooled else hits["gru"]) / total
-    return out
+    return combine_sequential(ds, pool, [sequencer_fold(ds, tp, pool, held, own) for held in folds])
 
 
 def _transitions(seq: Sequence[str]) -> list[tuple[str, str]]:

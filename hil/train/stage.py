@@ -33,6 +33,7 @@ from hil.train.fits import (
     SequencerHeldoutOutput,
     SequencerOutput,
     SqErr,
+    combine_sequential,
     plan_jobs,
     run_job,
 )
@@ -79,10 +80,13 @@ def train_dataset(
     pool = pool or SequencePool.of(ds)
     jobs = plan_jobs(ds, tp, kinds, pool, eval_epochs, live)
     outputs = run(jobs)
-    seq, seq_heldout = outputs[0], outputs[1]
+    seq = outputs[0]
+    seq_heldout = combine_sequential(
+        ds, pool, [o.tally for o in outputs if isinstance(o, SequencerHeldoutOutput)]
+    )
     finals = [o for o in outputs if isinstance(o, FinalOutput)]
     held = [(j, o) for j, o in zip(jobs, outputs, strict=True) if isinstance(o, HeldoutOutput)]
-    assert isinstance(seq, SequencerOutput) and isinstance(seq_heldout, SequencerHeldoutOutput)
+    assert isinstance(seq, SequencerOutput)
     ho = combine_heldout(ds, kinds, len({j.fold for j, _ in held if isinstance(j, HeldoutFit)}), held)
     policy = build_policy(ds, tp, pool, finals, seq)
     metrics = assemble_metrics(ds, tp, kinds, finals, seq_heldout, ho, policy)
@@ -211,11 +215,12 @@ def assemble_metrics(
     tp: TrainParams,
     kinds: Sequence[str],
     finals: Sequence[FinalOutput],
-    seq: SequencerHeldoutOutput,
+    seq_heldout: dict[str, float],
     ho: HeldoutErrors,
     policy: HILPolicy,
 ) -> TrainMetrics:
-    """The dataset's :class:`TrainMetrics` from the combined fits."""
+    """The dataset's :class:`TrainMetrics` from the combined fits (``seq_heldout``: the sequencers'
+    held-out accuracies, :func:`combine_sequential`)."""
     curve = np.asarray(_pooled_curve(finals))
     per = {
         o.primitive: PrimitiveMetrics(
@@ -239,7 +244,7 @@ def assemble_metrics(
         train_rmse_epoch_var_m2=float(curve.var()),
         per_primitive=per,
     )
-    s = seq.accuracy
+    s = seq_heldout
     sequential = SequentialMetrics(
         accuracy=s["accuracy"],
         hmm_accuracy=s["hmm_accuracy"],
