@@ -3,7 +3,9 @@
 
 Runs in a temporary copy of the project (its own hil/ and flows/ on PYTHONPATH, fresh data/, the
 default local lake, MLflow in a local sqlite file, Prefect without a server), so the working tree's
-data/ is untouched. The load average before and after is recorded: the machine may be shared.
+data/ is untouched. The load average before and after is recorded: the machine may be shared. So is
+the CPU time of `hil run` (user + system, over every process of the run): on a machine whose speed
+drifts, it tells a slower machine (more CPU seconds for the same work) from idle waits.
 Target: `hil run` <= 5 minutes on this 2-core machine; the second `dvc repro` < 10 s.
 
 Run: ``.venv/bin/python bench/pipeline.py [--keep]``; prints a table, writes ``bench/results/pipeline.json``
@@ -15,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import resource
 import shutil
 import subprocess
 import sys
@@ -59,7 +62,10 @@ def main() -> None:
         load_before = os.getloadavg()
         sh(["git", "init", "-q"])
         sh([str(BIN / "dvc"), "init", "-q"])
+        cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         total, out = sh([str(BIN / "hil"), "run"])
+        cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
         load_after = os.getloadavg()
         stages = {m.group(1): float(m.group(2)) for m in re.finditer(r"^(\w+)\s+([\d.]+) s$", out, re.M)}
         sh([str(BIN / "dvc"), "commit", "-f", "-q"])
@@ -88,6 +94,7 @@ def main() -> None:
     for name, secs in stages.items():
         print(f"{name:<12}{secs:>10.1f}")
     print(f"{'hil run':<12}{total:>10.1f}   (target <= 300 s: {'met' if total <= 300 else 'NOT met'})")
+    print(f"{'  CPU s':<12}{cpu:>10.1f}   (user + system, every process of the run)")
     print(
         f"{'dvc repro #2':<12}{second:>10.1f}   stages re-run: {ran or 'none'} (target < 10 s: {'met' if second < 10 and not ran else 'NOT met'})"
     )
@@ -115,6 +122,7 @@ def main() -> None:
         json.dumps(
             {
                 "hil_run_s": total,
+                "hil_run_cpu_s": cpu,
                 "stages_s": stages,
                 "second_dvc_repro_s": second,
                 "second_repro_stages_run": ran,
