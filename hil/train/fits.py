@@ -186,7 +186,7 @@ class SequencerHeldout:
 
     fold: int
     held: tuple[str, ...]
-    ds: Dataset
+    mine: SequencePool  # the dataset's own demos (its sequences only: no trajectories to ship)
     pool: SequencePool
     tp: TrainParams
 
@@ -263,7 +263,7 @@ def run_job(job: Job) -> Output:
         if isinstance(job, SequencerFit):
             arrays, config = fit_sequencer("gru", job.pool.sequences, job.pool.features, job.tp).state()
             return SequencerOutput(arrays, config)
-        return SequencerHeldoutOutput(sequencer_fold(job.ds, job.tp, job.pool, job.held))
+        return SequencerHeldoutOutput(sequencer_fold(job.mine, job.tp, job.pool, job.held))
 
 
 def _final_fit(job: FinalFit) -> FinalOutput:
@@ -384,8 +384,9 @@ def plan_jobs(
         return None if run is None else dataclasses.replace(run, names=names)
 
     folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
+    mine = SequencePool.of(ds)
     jobs: list[Job] = [SequencerFit(pool, tp)]
-    jobs += [SequencerHeldout(fi, tuple(held), ds, pool, tp) for fi, held in enumerate(folds)]
+    jobs += [SequencerHeldout(fi, tuple(held), mine, pool, tp) for fi, held in enumerate(folds)]
     jobs += [FinalFit(data, tp, grid, logged(n, FINAL_METRICS)) for n, data in ds.primitives.items()]
     done: dict[str, int] = {}  # held-out fits planned per primitive so far
     for fi, held in enumerate(folds):
@@ -414,17 +415,17 @@ class FoldTally:
 
 
 def sequencer_fold(
-    ds: Dataset, tp: TrainParams, pool: SequencePool, held: Sequence[str], own: bool = False
+    mine: SequencePool, tp: TrainParams, pool: SequencePool, held: Sequence[str], own: bool = False
 ) -> FoldTally:
     """One fold of :func:`heldout_sequential`: the GRU and the HMM learn from ``pool`` without the
-    ``held`` demos (left out wherever the pool holds them) and predict the held demos' next tokens."""
-    mine = SequencePool.of(ds)
+    ``held`` demos (left out wherever the pool holds them) and predict the held demos' next tokens;
+    ``mine``: the dataset's own demos (``SequencePool.of(ds)``), the held ones among them."""
     pooled = len(pool.demo_ids) > len(mine.demo_ids)
-    idx = {d: i for i, d in enumerate(ds.demo_ids)}
+    idx = {d: i for i, d in enumerate(mine.demo_ids)}
     te = [idx[d] for d in held]
     seq_tr, feat_tr = pool.without(held)
-    seq_te = [ds.sequences[i] for i in te]
-    feat_te = [ds.features[i] for i in te]
+    seq_te = [mine.sequences[i] for i in te]
+    feat_te = [mine.features[i] for i in te]
     n_pos = sum(len(s) + 1 for s in seq_te)
     gru = fit_sequencer("gru", seq_tr, feat_tr, tp)
     hmm = fit_sequencer("hmm", seq_tr, None, tp)
@@ -451,10 +452,11 @@ def sequencer_fold(
     return FoldTally(hits, hmm.accuracy(seq_te) * n_pos, own_hits, n_pos, seen_hits, unseen)
 
 
-def combine_sequential(ds: Dataset, pool: SequencePool, tallies: Sequence[FoldTally]) -> dict[str, float]:
+def combine_sequential(
+    mine: SequencePool, pool: SequencePool, tallies: Sequence[FoldTally]
+) -> dict[str, float]:
     """The held-out accuracies of :func:`heldout_sequential` from its folds' tallies, in fold order
-    (``accuracy_own`` when the tallies have it)."""
-    mine = SequencePool.of(ds)
+    (``accuracy_own`` when the tallies have it); ``mine``: the dataset's own demos."""
     hits = {"gru": 0.0, "hmm": 0.0, "own": 0.0}
     total = seen_hits = unseen = 0
     for t in tallies:
@@ -486,9 +488,10 @@ def heldout_sequential(
     are left out wherever the pool holds them. With ``own``, also ``accuracy_own``: the GRU's from the
     dataset's own training demos alone (a second GRU per fold when the pool adds demos). Training
     runs each fold as its own job (:class:`SequencerHeldout`); the sums are the same."""
-    pool = pool or SequencePool.of(ds)
+    mine = SequencePool.of(ds)
+    pool = pool or mine
     folds = demo_folds(ds.demo_ids, tp.folds, tp.seed)
-    return combine_sequential(ds, pool, [sequencer_fold(ds, tp, pool, held, own) for held in folds])
+    return combine_sequential(mine, pool, [sequencer_fold(mine, tp, pool, held, own) for held in folds])
 
 
 def _transitions(seq: Sequence[str]) -> list[tuple[str, str]]:

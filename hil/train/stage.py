@@ -82,7 +82,7 @@ def train_dataset(
     outputs = run(jobs)
     seq = outputs[0]
     seq_heldout = combine_sequential(
-        ds, pool, [o.tally for o in outputs if isinstance(o, SequencerHeldoutOutput)]
+        SequencePool.of(ds), pool, [o.tally for o in outputs if isinstance(o, SequencerHeldoutOutput)]
     )
     finals = [o for o in outputs if isinstance(o, FinalOutput)]
     held = [(j, o) for j, o in zip(jobs, outputs, strict=True) if isinstance(o, HeldoutOutput)]
