@@ -109,7 +109,7 @@ class StackedGRUs(nn.Module):
             for dst, _ in self._blocks(m, net, self.masks):
                 dst.fill_(1.0)
         for name, p in self.named_parameters():
-            if name.endswith("weight_ih_l0") or name.endswith("weight_hh_l0") or name == "head.weight":
+            if not bool(self.masks[name].all()):  # the weights (each bias entry is one member's)
                 p.register_hook(lambda g, mask=self.masks[name]: g * mask)  # type: ignore[no-untyped-call]
 
     def _blocks(
