@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hil.config import Params, load_params
-from hil.geometry import quat_to_matrix
+from hil.geometry import pose_to_matrix, quat_to_matrix
 from hil.robot.clearance import clear_grid, transit_clearance
 from hil.robot.execute import EXECUTION_FILE, execute_run, replay_admissible
 from hil.robot.object_path import ObjectPath, final_approach, offset_after_pickup, retarget_start
@@ -207,6 +207,78 @@ def test_clear_grid_pushes_a_touching_path_clear_and_leaves_the_rest() -> None:
     assert np.array_equal(same.pose_world, far.pose_world) and info["max_shift_m"] == 0.0
     off, _ = clear_grid(path, task, params.execute.robot, margin_m=0.0)
     assert np.array_equal(off.pose_world, path.pose_world)
+
+
+def test_clear_grid_keeps_the_links_that_move_with_the_tool_off_the_grid() -> None:
+    """A level tile 20 cm above the flanges is clear of the grid, but link_6 under it, at the
+    tool, reaches into a flange: clear_grid pushes the path until that link is clear as well. The
+    robot's own links, posed by IK along the path, confirm both (the probe is link_6 where the
+    tile's pose puts it), and the probe is gone from the scene afterwards."""
+    from hil.geometry import pose_to_matrix
+    from hil.robot.sim import CeilingScene
+
+    params = Params()
+    ep = params.execute
+    task = Task(location=ORIGINAL_LOCATION)
+    kin = cached_kinematics(ep.robot)
+    c = task.cell_center(0)
+    n = 55
+    pose = np.zeros((n, 7))
+    pose[:, :3] = [c[0] + 0.24, c[1], c[2] + 0.2]  # the tile level, its tool under a flange's edge
+    pose[:, 6] = 1.0
+    prim = np.array(["transport"] * 5 + ["level"] * 30 + ["lower"] * 20)
+    path = ObjectPath(np.arange(n) * 0.05, pose, prim)
+
+    def arm_clearance(p: ObjectPath) -> tuple[float, str]:
+        traj = kin.ik_path(pose_to_matrix(p.pose_world[5:35]), None, tol=ep.robot.ik_tolerance_m)
+        assert not traj.failed
+        with CeilingScene(task, ep.robot, None) as scene:
+            d, _, _, link = scene.arm_clearance(traj.q)
+        return d, link
+
+    d, link = arm_clearance(path)
+    assert d < -0.001 and link == "link_6"
+    assert transit_clearance(path, task, ep.robot, every=1) > 0.02  # the tile itself is clear
+    with CeilingScene(task, ep.robot, None) as scene:
+        bodies = scene.p.getNumBodies(physicsClientId=scene.client)
+        q = kin.ik(pose_to_matrix(pose[10]), tol=ep.robot.ik_tolerance_m).q
+        scene.set_robot(q)
+        link_box = scene.p.getAABB(scene.robot, scene.link_index["link_6"], physicsClientId=scene.client)
+        with scene.held_links() as held:
+            held.place(pose[10])
+            probe_box = scene.p.getAABB(held.body, physicsClientId=scene.client)
+        np.testing.assert_allclose(probe_box, link_box, atol=1e-6)
+        assert scene.p.getNumBodies(physicsClientId=scene.client) == bodies
+    out, info = clear_grid(path, task, ep.robot, margin_m=0.003)
+    assert 0.003 < info["max_shift_m"] < 0.02
+    assert np.array_equal(out.pose_world[:, 3:], path.pose_world[:, 3:])  # translation only
+    d, _ = arm_clearance(out)
+    assert d >= 0.003 - 5e-4
+
+
+def test_a_path_through_the_wrist_singularity_is_planned_from_the_flipped_wrist() -> None:
+    """At A5 = 0 the IK may split the turn between A4 and A6 anyhow and jump between branches at
+    waypoints no refinement makes continuous. This 'level' part of a sampled D3 policy path did so
+    (the robot rejected the sample): from the flipped wrist the same start pose plans without a jump."""
+    ep = Params().execute
+    doc = json.loads((Path(__file__).parent / "data" / "wrist_singularity_path.json").read_text())
+    pose = np.asarray(doc["pose"], dtype=float)
+    n = len(pose)
+    path = ObjectPath(np.arange(n) / ep.control_rate_hz, pose, np.array(["level"] * n))
+    kin = cached_kinematics(ep.robot)
+    raw = kin.ik_path(
+        pose_to_matrix(pose),
+        None,
+        tol=ep.robot.ik_tolerance_m,
+        max_jump_rad=math.radians(ep.robot.max_jump_deg),
+    )
+    assert raw.jumps and not raw.failed, "the path should jump between branches from the nominal wrist"
+    plan = plan_path(kin, path, ep, np.random.default_rng(0))
+    assert plan.reason is None, plan.detail
+    assert plan.jumps == 0
+    assert np.abs(np.diff(plan.q, axis=0)).max() <= math.radians(ep.robot.max_jump_deg)
+    T_end = kin.fk(plan.q[plan.release])
+    assert np.linalg.norm(T_end[:3, 3] - pose[-1, :3]) < 1e-4
 
 
 @pytest.mark.flow

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from hil.config import RobotParams
 from hil.geometry import Array
 from hil.robot.object_path import ObjectPath
-from hil.robot.sim import CeilingScene
+from hil.robot.sim import CeilingScene, HeldLinks
 from hil.skills.feasibility import GRID_PRIMITIVES
 from hil.task import Task
 
@@ -57,14 +57,16 @@ def clear_grid(
 
     A learned path is a few millimetres off a demonstrated one; where the grid leaves 1-3 cm of
     room that can be a touch that jams the tile or pulls the wrist into a bar. The robot knows the
-    grid of its task, so during ``tilt``/``insert``/``level`` each waypoint closer than the margin is
-    pushed along the contact normals by the missing distance (translation only), the push is
+    grid of its task, so during ``tilt``/``insert``/``level`` each waypoint where the tile, or the
+    links that move rigidly with the tool under it (:meth:`CeilingScene.held_links`: the tile's pose
+    fixes theirs, no IK needed), pass closer than the margin is pushed along the contact normals by
+    the missing distance (translation only; a tile and a link push add up), the push is
     smoothed along the path (Gaussian, 0.15 s) so the motion stays smooth, and that is repeated
     ``rounds`` times. ``lower``/``release`` (resting on the flanges is intended) are not checked;
     a push next to them fades out within 0.45 s into them.
-    A path that would need a push of more than ``max_shift_m``, or that ends no clearer, is
-    returned unchanged. Returns the path and ``{before_m, after_m, max_shift_m}`` (smallest
-    clearance, largest push). The checks move the tile of ``scene`` if given (else of a scene of
+    A path that would need a push of more than ``max_shift_m``, or whose tile ends no clearer, is
+    returned unchanged. Returns the path and ``{before_m, after_m, max_shift_m}`` (the tile's
+    smallest clearance, the largest push). The checks move the tile of ``scene`` if given (else of a scene of
     their own, for ``robot``): put it back before simulating.
     """
     idx = np.flatnonzero(np.isin(path.primitive, GRID_PRIMITIVES))
@@ -76,16 +78,17 @@ def clear_grid(
     offsets, kernel = _push_kernel(path.t)
     shift = np.zeros((len(path.t), 3))
     before = after = math.inf
-    for r in range(rounds + 1):
-        need, worst = _grid_pushes(scene, path.pose_world, shift, idx, margin_m)
-        if r == 0:
-            before = worst
-        after = worst
-        if r == rounds or not np.any(need):
-            break
-        shift += _spread(need, offsets, kernel)
-        if np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
-            break  # wedged: more than a small correction would be a different path
+    with scene.held_links() as held:
+        for r in range(rounds + 1):
+            need, worst = _grid_pushes(scene, path.pose_world, shift, idx, margin_m, held)
+            if r == 0:
+                before = worst
+            after = worst
+            if r == rounds or not np.any(need):
+                break
+            shift += _spread(need, offsets, kernel)
+            if np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
+                break  # wedged: more than a small correction would be a different path
     if not after >= min(before, 0.0) or np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
         # Never hand on a path made worse, or moved further than a small correction.
         return path, {"before_m": before, "after_m": before, "max_shift_m": 0.0}
@@ -111,24 +114,37 @@ def _push_kernel(t: Array) -> tuple[NDArray[np.intp], Array]:
 
 
 def _grid_pushes(
-    scene: CeilingScene, pose: Array, shift: Array, idx: NDArray[np.intp], margin_m: float
+    scene: CeilingScene,
+    pose: Array,
+    shift: Array,
+    idx: NDArray[np.intp],
+    margin_m: float,
+    held: HeldLinks | None = None,
 ) -> tuple[Array, float]:
     """Per waypoint ``i`` in ``idx``, with the tile at ``pose[i] (7,)`` moved by ``shift[i] (3,)``: the
-    push ``(n, 3)`` m along the contact normal that would restore ``margin_m``, and the smallest
-    clearance found (m; inf when nothing is within the margin)."""
+    push ``(n, 3)`` m along the contact normals that would restore ``margin_m`` to the tile and to
+    the tool's rigid links (``held``), and the tile's smallest clearance found (m; inf when nothing
+    is within the margin)."""
     p, c = scene.p, scene.client
     need = np.zeros((len(pose), 3))
     worst = math.inf
+    links = held if held is not None and held.body >= 0 else None
+    bodies = [scene.tile] + ([links.body] if links is not None else [])
     for i in idx:
-        scene.place_tile(pose[i] + np.r_[shift[i], 0, 0, 0, 0])
-        cps = p.getClosestPoints(scene.tile, scene.grid, margin_m, physicsClientId=c)
-        if not cps:
-            continue
-        # The deepest point only (box-box pairs report several points of one touch).
-        cp = min(cps, key=lambda q: q[8])
-        worst = min(worst, float(cp[8]))
-        n = np.asarray(cp[7], dtype=float)  # on the grid (B), pointing to the tile (A)
-        need[i] = (margin_m - float(cp[8])) * n
+        at = pose[i] + np.r_[shift[i], 0, 0, 0, 0]
+        scene.place_tile(at)
+        if links is not None:
+            links.place(at)
+        for body in bodies:
+            cps = p.getClosestPoints(body, scene.grid, margin_m, physicsClientId=c)
+            if not cps:
+                continue
+            # The deepest point only (box-box pairs report several points of one touch).
+            cp = min(cps, key=lambda q: q[8])
+            if body == scene.tile:
+                worst = min(worst, float(cp[8]))
+            n = np.asarray(cp[7], dtype=float)  # on the grid (B), pointing to the tile or link (A)
+            need[i] += (margin_m - float(cp[8])) * n
     return need, worst
 
 

@@ -8,7 +8,9 @@ in ``execute.approach_s``), follows the object path and retracts down the same w
 IK is solved by :class:`hil.robot.kinematics.Kinematics` (one per robot description and process,
 :func:`cached_kinematics`), warm started along the path. Large joint steps are refined with
 interpolated TCP poses (a fast wrist swing becomes a continuous motion, a branch switch stays a
-jump); a path a joint limit blocks is retried from the other joint solutions of its start pose.
+jump); a path a joint limit blocks, or one that still jumps between branches (through the wrist
+singularity A4 and A6 may swing any way), is retried from the other joint solutions of its start
+pose.
 Failure reasons are the exact strings of :mod:`hil.robot.sim`.
 """
 
@@ -105,6 +107,7 @@ def plan_path(
     if sol.traj.failed and q_start is not None:
         sol = _solve(kin, sol.T, sol.t, None, robot, rng)  # the hint did not carry over: start afresh
     sol, blocked = _around_limits(kin, sol, robot, rng)
+    sol = _around_jumps(kin, sol, robot, rng)
     traj, key = sol.traj, sol.key
     grasp, transit_end, release = (int(np.flatnonzero(key == k)[0]) for k in (grasp, transit_end, release))
     plan = Plan(
@@ -204,7 +207,7 @@ def _around_limits(
         return sol, blocked
     first = sol
     for q0 in _turned_starts(kin, sol.traj.q[0], robot.wrist_joint)[:_MAX_STARTS]:
-        alt = _solve(kin, sol.T, sol.t, q0, robot, rng)
+        alt = _solve_again(kin, sol, q0, robot, rng)
         if len(alt.traj.failed) < len(sol.traj.failed):
             sol = alt
         if not sol.traj.failed:
@@ -212,6 +215,33 @@ def _around_limits(
     if sol.traj.failed and sol is not first:
         blocked = _limit_blocks(kin, sol.T, sol.traj, robot, rng)
     return sol, blocked
+
+
+def _around_jumps(kin: Any, sol: _Solved, robot: RobotParams, rng: np.random.Generator | None) -> _Solved:
+    """``sol``, or a solution without its branch jumps from another start configuration.
+
+    A path through the wrist singularity (A5 = 0) leaves A4 and A6 free to share the turn in any
+    way, so the IK may swing them by more than ``robot.max_jump_deg`` in one step, which no
+    refinement turns into a continuous motion. With the wrist flipped (or a joint turned by 360 deg)
+    the same start pose may keep clear of it: try those, keep the first without a jump (or a failed
+    waypoint)."""
+    if sol.traj.failed or not sol.traj.jumps:
+        return sol
+    for q0 in _turned_starts(kin, sol.traj.q[0], robot.wrist_joint)[:_MAX_STARTS]:
+        alt = _solve_again(kin, sol, q0, robot, rng)
+        if not alt.traj.failed and not alt.traj.jumps:
+            return alt
+    return sol
+
+
+def _solve_again(
+    kin: Any, sol: _Solved, q0: Array, robot: RobotParams, rng: np.random.Generator | None
+) -> _Solved:
+    """IK along ``sol``'s waypoints from ``q0``: its ``key`` still maps to the original TCP path
+    (waypoints the refinement inserts, here or in ``sol``, are -1)."""
+    alt = _solve(kin, sol.T, sol.t, q0, robot, rng)
+    key = np.where(alt.key >= 0, sol.key[np.maximum(alt.key, 0)], -1)
+    return alt._replace(key=key)
 
 
 def _mark_failed(plan: Plan, sol: _Solved, path: ObjectPath, n_app: int, blocked: bool) -> Plan:

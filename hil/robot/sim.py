@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from hil.geometry import Array, quat_to_matrix, tilt_angle
+from hil.geometry import Array, matrix_to_pose, pose_to_matrix, quat_to_matrix, tilt_angle
 from hil.task import Task
 
 # Failure reasons: exact strings, used in reports and metrics.
@@ -210,6 +210,22 @@ def _setpoint(q: Array, qd: Array, t: Array, k: int, now: float) -> tuple[Array,
         a = (now - t[k]) / max(t[k + 1] - t[k], 1e-12)
         return q[k] + a * (q[k + 1] - q[k]), qd[k] + a * (qd[k + 1] - qd[k])
     return q[-1], np.zeros(q.shape[1])
+
+
+class HeldLinks:
+    """The tool's rigid links as one probe body of a scene (:meth:`CeilingScene.held_links`):
+    :meth:`place` poses it for the tile at a world pose, ``body`` is its pybullet id (-1: none)."""
+
+    def __init__(self, scene: CeilingScene, body: int) -> None:
+        self.scene, self.body = scene, body
+
+    def place(self, tile_pose: Array) -> None:
+        """Pose the links as they are when the tool holds the tile at world ``tile_pose (7,)``."""
+        if self.body >= 0:
+            pose = np.asarray(tile_pose, dtype=float)
+            self.scene.p.resetBasePositionAndOrientation(
+                self.body, pose[:3].tolist(), pose[3:7].tolist(), physicsClientId=self.scene.client
+            )
 
 
 class CeilingScene:
@@ -504,6 +520,66 @@ class CeilingScene:
                     if cp[8] < best:
                         best, body, where, link = float(cp[8]), name, i, self.link_name.get(cp[3], "")
         return best, body, where, link
+
+    @contextlib.contextmanager
+    def held_links(self) -> Iterator[HeldLinks]:
+        """A probe of the robot links that move rigidly with the tool (the last moving link and what
+        is fixed to it: link_6 of the KR120), posed by the tile they hold, for checks of an object
+        path before its IK (:func:`hil.robot.clearance.clear_grid`). It is a body of the scene only
+        inside the ``with``: the physics never sees it."""
+        p, c = self.p, self.client
+        shapes: dict[str, list[Any]] = {"types": [], "files": [], "scales": [], "pos": [], "orn": []}
+        T_tcp = pose_to_matrix(self.link_pose(self.link_name[self.tool]))
+        T_tcp[:3, 3] += T_tcp[:3, 2] * self.tcp_offset
+        inv_tcp = np.linalg.inv(T_tcp)
+        for link in self._tool_links():
+            st = p.getLinkState(self.robot, link, computeForwardKinematics=True, physicsClientId=c)
+            T_com = pose_to_matrix(np.array([*st[0], *st[1]], dtype=float))
+            for shape in p.getCollisionShapeData(self.robot, link, physicsClientId=c):
+                if shape[2] != p.GEOM_MESH:
+                    raise ValueError(
+                        f"held_links: link {self.link_name[link]} has a non-mesh collision shape"
+                    )
+                local = pose_to_matrix(np.array([*shape[5], *shape[6]], dtype=float))
+                rel = matrix_to_pose(inv_tcp @ T_com @ local)
+                shapes["types"].append(p.GEOM_MESH)
+                shapes["files"].append(shape[4].decode())
+                shapes["scales"].append(list(shape[3]))
+                shapes["pos"].append(rel[:3].tolist())
+                shapes["orn"].append(rel[3:].tolist())
+        body = -1
+        if shapes["types"]:
+            shape_id = p.createCollisionShapeArray(
+                shapeTypes=shapes["types"],
+                fileNames=shapes["files"],
+                meshScales=shapes["scales"],
+                collisionFramePositions=shapes["pos"],
+                collisionFrameOrientations=shapes["orn"],
+                physicsClientId=c,
+            )
+            body = int(p.createMultiBody(0.0, shape_id, -1, physicsClientId=c))
+        try:
+            yield HeldLinks(self, body)
+        finally:
+            if body >= 0:
+                p.removeBody(body, physicsClientId=c)
+
+    def _tool_links(self) -> list[int]:
+        """The links rigidly attached to the tool: up from the tool frame through fixed joints to
+        the last moving joint's child, and that link's fixed descendants."""
+        p, c = self.p, self.client
+        parent = {i: p.getJointInfo(self.robot, i, physicsClientId=c)[16] for i in self.link_name if i >= 0}
+        fixed = {i for i in parent if p.getJointInfo(self.robot, i, physicsClientId=c)[2] == p.JOINT_FIXED}
+        root = self.tool
+        while root in fixed and parent[root] >= 0:
+            root = parent[root]
+        links, todo = [root], [root]
+        while todo:
+            up = todo.pop()
+            kids = [i for i in fixed if parent[i] == up]
+            links += kids
+            todo += kids
+        return links
 
     # ------------------------------------------------------------------ rendering
     def image(
