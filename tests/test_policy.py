@@ -227,11 +227,12 @@ def test_push_pull_through_s3(policy: HILPolicy, tmp_path: Path, s3_endpoint: st
         HILPolicy.push(d, store, "d1-test")
 
 
-def test_a_trials_further_draws_are_rolled_out_where_needed_and_as_up_front(
+def test_a_trials_draws_are_rolled_out_by_its_worker_and_as_up_front(
     policy: HILPolicy, tmp_path: Path
 ) -> None:
-    """A policy trial carries only its first sample; draw k, rolled out by the worker when the ones
-    before it are rejected, is the path drawing every sample up front gives."""
+    """A policy trial carries no sample: draw k, rolled out by the worker (the first always, a
+    further one when the ones before it are rejected), is the path drawing every sample up front
+    gives."""
     from hil.config import load_params
     from hil.robot.object_path import ObjectPath
     from hil.robot.sources import policy_source
@@ -248,13 +249,12 @@ def test_a_trials_further_draws_are_rolled_out_where_needed_and_as_up_front(
 
     eager.samples = True  # type: ignore[attr-defined]
     a, b = trial_specs(ep, tp, task, lazy, 2, 4)[1], trial_specs(ep, tp, task, eager, 2, 4)[1]
-    assert a.redraws == [] and a.more_draws == 2 and a.redraw is not None
-    assert b.more_draws == 0 and len(b.redraws) == 2
-    np.testing.assert_array_equal(a.path_pose, b.path_pose)
-    calib = np.asarray(a.calibration_offset)
-    for k, (t, pose, prim) in enumerate(b.redraws, start=1):
-        path = a.redraw.path(task, a.pickup_pose, a.seed, k, calib, ep, tp)
-        np.testing.assert_array_equal(path.pose_world, pose)
-        np.testing.assert_array_equal(path.t, t)
-        assert list(path.primitive) == prim
+    assert a.path_pose is None and a.redraws == [] and a.redraw is not None
+    assert a.more_draws == 3 and a.n_draws == 3
+    assert b.more_draws == 0 and len(b.redraws) == 2 and b.n_draws == 3
+    for k in range(3):
+        mine, up_front = a.draw(task, k), b.draw(task, k)
+        np.testing.assert_array_equal(mine.pose_world, up_front.pose_world)
+        np.testing.assert_array_equal(mine.t, up_front.t)
+        assert list(mine.primitive) == list(up_front.primitive)
     assert not np.array_equal(b.redraws[0][1], b.path_pose)  # a new latent sample, another path

@@ -148,10 +148,10 @@ def _policy_path(
 
 @dataclass(frozen=True)
 class PolicyDraws:
-    """Draw ``k`` of a policy trial, rolled out where it is needed (plain data: it crosses process
-    boundaries; each worker loads the policy once). Why: most trials execute their first sample, so
-    rolling every further one out up front (``execute.draws`` of them per trial, in the parent
-    process) costs more than the trials that use them."""
+    """Draw ``k`` of a policy trial, rolled out by the worker that runs the trial (plain data: it
+    crosses process boundaries; each worker loads the policy once). Why: the rollouts then run in
+    parallel with the trials' other work, not one after another in the parent process; and most
+    trials execute their first sample, so a further one is rolled out only when it is needed."""
 
     model_dir: str
     strategy: int
@@ -166,8 +166,8 @@ class PolicyDraws:
         ep: ExecuteParams,
         tp: TrajectoryParams,
     ) -> ObjectPath:
-        """The control path of draw ``k`` (the same as :func:`hil.robot.trials.trial_specs` builds
-        for draw 0)."""
+        """The control path of draw ``k`` (the same as :func:`draw_path` of the source's
+        ``make_path`` gives in any process)."""
         from hil.threads import single_threaded
 
         policy = cached_policy(self.model_dir)

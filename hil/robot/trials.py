@@ -48,17 +48,18 @@ from hil.task import Task
 class TrialSpec:
     """Everything a worker needs for one trial (plain data and frozen params sections, so it crosses
     process boundaries): the first sample's control path ``path_t (n,)`` s, ``path_pose (n, 7)``,
-    ``path_primitive (n,)``, the pick-up pose ``(7,)`` and the ``execute`` / ``trajectory`` params."""
+    ``path_primitive (n,)`` (``None`` when the worker rolls it out itself, ``redraw``), the pick-up
+    pose ``(7,)`` and the ``execute`` / ``trajectory`` params."""
 
     trial: int
     seed: int
     task: dict[str, Any]
-    path_t: Array
-    path_pose: Array
-    path_primitive: list[str]
+    path_t: Array | None
+    path_pose: Array | None
+    path_primitive: list[str] | None
     pickup_pose: Array
     execute: ExecuteParams
-    trajectory: TrajectoryParams  # how the worker smooths the further samples it rolls out (redraw)
+    trajectory: TrajectoryParams  # how the worker smooths the samples it rolls out (redraw)
     render_dir: str | None = None
     q_start: list[float] | None = None  # IK start joints (from the strategy check's plan), or None
     key_frame: str | None = None  # PNG of the moment of failure (see key_frames)
@@ -66,26 +67,32 @@ class TrialSpec:
     # Further latent samples of the same trial (t, pose, primitive), tried in order when the path
     # before them is rejected by the robot's checks (check_draw; see execute.draws).
     redraws: list[tuple[Array, Array, list[str]]] = field(default_factory=list)
-    # After those, with ``redraw``, the worker rolls out the trial's further samples (up to
-    # execute.draws in all) only when needed, with the trial's calibration offset.
+    # With ``redraw``, the worker rolls out the trial's samples after those it carries (up to
+    # execute.draws in all; a policy trial carries none) only when needed, with the trial's
+    # calibration offset.
     redraw: PolicyDraws | None = None
     calibration_offset: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
+    def _given(self) -> list[tuple[Array, Array, list[str]]]:
+        """The samples the spec carries: the first (unless the worker rolls it out), then ``redraws``."""
+        first = [] if self.path_t is None else [(self.path_t, self.path_pose, self.path_primitive)]
+        return [*first, *self.redraws]  # type: ignore[list-item]
+
     @property
     def more_draws(self) -> int:
-        """Samples the worker may still roll out after the first one and ``redraws``."""
+        """Samples the worker may still roll out after those the spec carries."""
         if self.redraw is None:
             return 0
-        return max(0, int(self.execute.draws) - 1 - len(self.redraws))
+        return max(0, int(self.execute.draws) - len(self._given()))
 
     @property
     def n_draws(self) -> int:
-        """Samples the trial may try in all: the first, ``redraws``, then ``more_draws``."""
-        return 1 + len(self.redraws) + self.more_draws
+        """Samples the trial may try in all: those it carries, then ``more_draws``."""
+        return len(self._given()) + self.more_draws
 
     def draw(self, task: Task, k: int) -> ObjectPath:
         """The control path of sample ``k``: carried in the spec, or rolled out here (``redraw``)."""
-        given = [(self.path_t, self.path_pose, self.path_primitive), *self.redraws]
+        given = self._given()
         if k < len(given):
             t, pose, prim = given[k]
             return ObjectPath(np.asarray(t), np.asarray(pose), np.asarray(prim))
@@ -426,7 +433,9 @@ def trial_specs(
     """Draw the per-trial variations and build the object path of each trial.
 
     ``make_path(pickup_pose (7,), trial_seed) -> ObjectPath`` gives the tile path for a pick-up pose
-    (a policy rollout with ``sample=True``, or a retargeted replay). Per trial, from
+    (a policy rollout with ``sample=True``, or a retargeted replay); one that carries a ``redraw``
+    (:class:`PolicyDraws`) leaves every sample to the trial's worker, which rolls it out there (the
+    same path: :func:`draw_path`), so the trials' rollouts run in parallel. Per trial, from
     ``numpy.random.default_rng([seed, trial])``: the pick-up offset (``pickup_noise_m``, horizontal,
     plus up to 2 deg of yaw) and a calibration offset (``calibration_noise_m`` per axis).
     """
@@ -439,23 +448,24 @@ def trial_specs(
         calib = rng.normal(0.0, ep.calibration_noise_m, 3)
 
         # Draw k of this trial: its own latent sample, the same pick-up and calibration error.
-        # Draw 0 here; the others, when the make_path says how (``redraw``), by the worker only
-        # if the draws before them are rejected, else here.
+        # When the make_path says how (``redraw``), every draw is the worker's: the first always,
+        # the others only if the draws before them are rejected. Else all of them here.
         n_draws = ep.draws if getattr(make_path, "samples", False) else 1
         redraw = getattr(make_path, "redraw", None)
-        paths = [
-            draw_path(make_path, pickup, trial_seed, k, calib, ep, tp)
-            for k in range(1 if redraw is not None else n_draws)
-        ]
-        path, extra = paths[0], paths[1:]
+        paths = (
+            []
+            if redraw is not None
+            else [draw_path(make_path, pickup, trial_seed, k, calib, ep, tp) for k in range(n_draws)]
+        )
+        path, extra = (paths[0], paths[1:]) if paths else (None, [])
         specs.append(
             TrialSpec(
                 trial=i,
                 seed=trial_seed,
                 task=task.as_dict(),
-                path_t=path.t,
-                path_pose=path.pose_world,
-                path_primitive=[str(s) for s in path.primitive],
+                path_t=path.t if path is not None else None,
+                path_pose=path.pose_world if path is not None else None,
+                path_primitive=[str(s) for s in path.primitive] if path is not None else None,
                 pickup_pose=pickup,
                 execute=ep,
                 trajectory=tp,
