@@ -256,6 +256,50 @@ def test_clear_grid_keeps_the_links_that_move_with_the_tool_off_the_grid() -> No
     assert d >= 0.003 - 5e-4
 
 
+def test_clear_grid_keeps_the_tools_links_off_the_pick_up_stand_in_transport() -> None:
+    """A tile carried off the stand 17 cm up and sideways sweeps link_6, hanging under the tool,
+    19 mm through a rail of the stand: the push in transport moves the path until that link is
+    clear, as the robot's own link_6, posed by IK along the path, confirms (links that do not move
+    rigidly with the tool are the plan's arm check's). Without a stand in the scene nothing moves."""
+    from hil.geometry import pose_to_matrix
+    from hil.robot.object_path import stand_pose
+    from hil.robot.sim import CeilingScene
+
+    ep = Params().execute
+    task = Task(location=ORIGINAL_LOCATION)
+    kin = cached_kinematics(ep.robot)
+    pickup = stand_pose(ep, task)
+    n = 60
+    pose = np.repeat(pickup[None], n, axis=0)
+    pose[:, 0] += np.linspace(0.0, 0.5, n)
+    pose[:, 2] += 0.17
+    path = ObjectPath(np.arange(n) * 0.05, pose, np.array(["transport"] * n))
+
+    def link6_clearance(p: ObjectPath) -> float:
+        """link_6's smallest distance to the stand along ``p``, the arm posed by IK."""
+        traj = kin.ik_path(pose_to_matrix(p.pose_world), None, tol=ep.robot.ik_tolerance_m)
+        assert not traj.failed
+        best = 0.1
+        with CeilingScene(task, ep.robot, pickup) as scene:
+            six = scene.link_index["link_6"]
+            for q in traj.q:
+                scene.set_robot(q)
+                for cp in scene.p.getClosestPoints(
+                    scene.robot, scene.stand, 0.1, linkIndexA=six, physicsClientId=scene.client
+                ):
+                    best = min(best, float(cp[8]))
+        return best
+
+    assert link6_clearance(path) < -0.015
+    with CeilingScene(task, ep.robot, pickup) as scene:
+        out, info = clear_grid(path, task, ep.robot, margin_m=0.003, scene=scene)
+    assert 0.005 < info["max_shift_m"] < 0.06
+    assert np.array_equal(out.pose_world[:, 3:], path.pose_world[:, 3:])  # translation only
+    assert link6_clearance(out) >= 0.003 - 5e-4
+    same, info = clear_grid(path, task, ep.robot, margin_m=0.003)  # a scene of its own: no stand
+    assert np.array_equal(same.pose_world, path.pose_world) and info["max_shift_m"] == 0.0
+
+
 def test_a_path_through_the_wrist_singularity_is_planned_from_the_flipped_wrist() -> None:
     """At A5 = 0 the IK may split the turn between A4 and A6 anyhow and jump between branches at
     waypoints no refinement makes continuous. This 'level' part of a sampled D3 policy path did so

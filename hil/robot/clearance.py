@@ -1,4 +1,5 @@
-"""The tile's clearance to the T-bar grid along an object path, and the push that restores it.
+"""The tile's clearance to the T-bar grid along an object path, and the push that restores it (and
+keeps the tool's links off the pick-up stand).
 
 Frames and units: world frame (z up), metres, seconds; poses ``(n, 7)`` scalar-last. Kinematic
 checks only (no physics): the tile box is placed at each waypoint in a
@@ -21,6 +22,7 @@ from hil.robot.sim import CeilingScene, HeldLinks
 from hil.skills.feasibility import GRID_PRIMITIVES
 from hil.task import Task
 
+STAND_PRIMITIVE = "transport"  # where the tool passes over the pick-up stand (clear_grid)
 _SMOOTH_S = 0.15  # standard deviation (s) of the Gaussian that spreads a push along the path
 
 
@@ -52,8 +54,10 @@ def clear_grid(
     rounds: int = 6,
     max_shift_m: float = 0.03,
     scene: CeilingScene | None = None,
+    stand_max_shift_m: float = 0.06,
 ) -> tuple[ObjectPath, dict[str, float]]:
-    """Move the tile's path out of the T-bars where it passes closer than ``margin_m`` (m).
+    """Move the tile's path out of the T-bars where it passes closer than ``margin_m`` (m), and out
+    of the pick-up stand where the tool passes over it.
 
     A learned path is a few millimetres off a demonstrated one; where the grid leaves 1-3 cm of
     room that can be a touch that jams the tile or pulls the wrist into a bar. The robot knows the
@@ -63,33 +67,47 @@ def clear_grid(
     the missing distance (translation only; a tile and a link push add up), the push is
     smoothed along the path (Gaussian, 0.15 s) so the motion stays smooth, and that is repeated
     ``rounds`` times. ``lower``/``release`` (resting on the flanges is intended) are not checked;
-    a push next to them fades out within 0.45 s into them.
-    A path that would need a push of more than ``max_shift_m``, or whose tile ends no clearer, is
-    returned unchanged. Returns the path and ``{before_m, after_m, max_shift_m}`` (the tile's
-    smallest clearance, the largest push). The checks move the tile of ``scene`` if given (else of a scene of
-    their own, for ``robot``): put it back before simulating.
+    a push next to them fades out within 0.45 s into them. In ``transport`` the same links are
+    pushed off the pick-up stand (of ``scene``; a scene of its own has none): the tool hangs 20 cm
+    under the tile, so a tile carried off the stand low and sideways sweeps link_6 through a rail.
+    A path that would need a push of more than ``max_shift_m`` near the grid or
+    ``stand_max_shift_m`` over the stand (where the transport has room), or whose tile ends no
+    clearer of the grid, is returned unchanged. Returns the path and ``{before_m, after_m,
+    max_shift_m}`` (the tile's smallest clearance to the grid, the largest push). The checks move
+    the tile of ``scene`` if given (else of a scene of their own, for ``robot``): put it back
+    before simulating.
     """
     idx = np.flatnonzero(np.isin(path.primitive, GRID_PRIMITIVES))
-    if margin_m <= 0 or len(idx) == 0:
-        return path, {"before_m": math.nan, "after_m": math.nan, "max_shift_m": 0.0}
-    if scene is None:
+    if scene is None and margin_m > 0 and len(idx):
         with CeilingScene(task, robot, None) as own:
-            return clear_grid(path, task, robot, margin_m, rounds, max_shift_m, own)
+            return clear_grid(path, task, robot, margin_m, rounds, max_shift_m, own, stand_max_shift_m)
+    over_stand = scene is not None and scene.stand >= 0
+    stand_idx = np.flatnonzero(path.primitive == STAND_PRIMITIVE) if over_stand else np.zeros(0, np.intp)
+    if margin_m <= 0 or scene is None or (len(idx) == 0 and len(stand_idx) == 0):
+        return path, {"before_m": math.nan, "after_m": math.nan, "max_shift_m": 0.0}
     offsets, kernel = _push_kernel(path.t)
-    shift = np.zeros((len(path.t), 3))
+    grid_shift = np.zeros((len(path.t), 3))
+    stand_shift = np.zeros((len(path.t), 3))
     before = after = math.inf
+    wedged = False
     with scene.held_links() as held:
         for r in range(rounds + 1):
+            shift = grid_shift + stand_shift
             need, worst = _grid_pushes(scene, path.pose_world, shift, idx, margin_m, held)
+            need_stand = _stand_pushes(scene, path.pose_world, shift, stand_idx, margin_m, held)
             if r == 0:
                 before = worst
             after = worst
-            if r == rounds or not np.any(need):
+            if r == rounds or not (np.any(need) or np.any(need_stand)):
                 break
-            shift += _spread(need, offsets, kernel)
-            if np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
-                break  # wedged: more than a small correction would be a different path
-    if not after >= min(before, 0.0) or np.max(np.linalg.norm(shift, axis=1)) > max_shift_m:
+            grid_shift += _spread(need, offsets, kernel)
+            stand_shift += _spread(need_stand, offsets, kernel)
+            # Wedged: more than a small correction would be a different path.
+            wedged = _largest(grid_shift) > max_shift_m or _largest(stand_shift) > stand_max_shift_m
+            if wedged:
+                break
+    shift = grid_shift + stand_shift
+    if wedged or not after >= min(before, 0.0):
         # Never hand on a path made worse, or moved further than a small correction.
         return path, {"before_m": before, "after_m": before, "max_shift_m": 0.0}
     out = path.pose_world.copy()
@@ -97,9 +115,14 @@ def clear_grid(
     info = {
         "before_m": before if math.isfinite(before) else margin_m,
         "after_m": after if math.isfinite(after) else margin_m,
-        "max_shift_m": float(np.max(np.linalg.norm(shift, axis=1))),
+        "max_shift_m": _largest(shift),
     }
     return ObjectPath(path.t, out, path.primitive), info
+
+
+def _largest(shift: Array) -> float:
+    """The largest push (m) of a shift ``(n, 3)``."""
+    return float(np.max(np.linalg.norm(shift, axis=1))) if len(shift) else 0.0
 
 
 def _push_kernel(t: Array) -> tuple[NDArray[np.intp], Array]:
@@ -146,6 +169,25 @@ def _grid_pushes(
             n = np.asarray(cp[7], dtype=float)  # on the grid (B), pointing to the tile or link (A)
             need[i] += (margin_m - float(cp[8])) * n
     return need, worst
+
+
+def _stand_pushes(
+    scene: CeilingScene, pose: Array, shift: Array, idx: NDArray[np.intp], margin_m: float, held: HeldLinks
+) -> Array:
+    """Per waypoint ``i`` in ``idx``: the push ``(n, 3)`` m along the contact normal that would
+    restore ``margin_m`` between the pick-up stand and the tool's rigid links (``held``) as the tile
+    at ``pose[i] (7,)`` moved by ``shift[i] (3,)`` puts them."""
+    p, c = scene.p, scene.client
+    need = np.zeros((len(pose), 3))
+    if held.body < 0 or scene.stand < 0:
+        return need
+    for i in idx:
+        held.place(pose[i] + np.r_[shift[i], 0, 0, 0, 0])
+        cps = p.getClosestPoints(held.body, scene.stand, margin_m, physicsClientId=c)
+        if cps:
+            cp = min(cps, key=lambda q: q[8])
+            need[i] = (margin_m - float(cp[8])) * np.asarray(cp[7], dtype=float)  # from the stand to the link
+    return need
 
 
 def _spread(need: Array, offsets: NDArray[np.intp], kernel: Array) -> Array:
