@@ -77,14 +77,20 @@ def clear_grid(
     the tile of ``scene`` if given (else of a scene of their own, for ``robot``): put it back
     before simulating.
     """
+    unchanged = {"before_m": math.nan, "after_m": math.nan, "max_shift_m": 0.0}
     idx = np.flatnonzero(np.isin(path.primitive, GRID_PRIMITIVES))
-    if scene is None and margin_m > 0 and len(idx):
+    if margin_m <= 0:
+        return path, unchanged
+    if scene is None:  # a scene of its own has no stand: only the grid part can need a push
+        if len(idx) == 0:
+            return path, unchanged
         with CeilingScene(task, robot, None) as own:
             return clear_grid(path, task, robot, margin_m, rounds, max_shift_m, own, stand_max_shift_m)
-    over_stand = scene is not None and scene.stand >= 0
-    stand_idx = np.flatnonzero(path.primitive == STAND_PRIMITIVE) if over_stand else np.zeros(0, np.intp)
-    if margin_m <= 0 or scene is None or (len(idx) == 0 and len(stand_idx) == 0):
-        return path, {"before_m": math.nan, "after_m": math.nan, "max_shift_m": 0.0}
+    stand_idx = (
+        np.flatnonzero(path.primitive == STAND_PRIMITIVE) if scene.stand >= 0 else np.zeros(0, np.intp)
+    )
+    if len(idx) == 0 and len(stand_idx) == 0:
+        return path, unchanged
     offsets, kernel = _push_kernel(path.t)
     grid_shift = np.zeros((len(path.t), 3))
     stand_shift = np.zeros((len(path.t), 3))
@@ -148,7 +154,6 @@ def _grid_pushes(
     push ``(n, 3)`` m along the contact normals that would restore ``margin_m`` to the tile and to
     the tool's rigid links (``held``), and the tile's smallest clearance found (m; inf when nothing
     is within the margin)."""
-    p, c = scene.p, scene.client
     need = np.zeros((len(pose), 3))
     worst = math.inf
     links = held if held is not None and held.body >= 0 else None
@@ -159,15 +164,12 @@ def _grid_pushes(
         if links is not None:
             links.place(at)
         for body in bodies:
-            cps = p.getClosestPoints(body, scene.grid, margin_m, physicsClientId=c)
-            if not cps:
+            hit = _deepest(scene, body, scene.grid, margin_m)
+            if hit is None:
                 continue
-            # The deepest point only (box-box pairs report several points of one touch).
-            cp = min(cps, key=lambda q: q[8])
             if body == scene.tile:
-                worst = min(worst, float(cp[8]))
-            n = np.asarray(cp[7], dtype=float)  # on the grid (B), pointing to the tile or link (A)
-            need[i] += (margin_m - float(cp[8])) * n
+                worst = min(worst, hit[0])
+            need[i] += hit[1]
     return need, worst
 
 
@@ -177,17 +179,26 @@ def _stand_pushes(
     """Per waypoint ``i`` in ``idx``: the push ``(n, 3)`` m along the contact normal that would
     restore ``margin_m`` between the pick-up stand and the tool's rigid links (``held``) as the tile
     at ``pose[i] (7,)`` moved by ``shift[i] (3,)`` puts them."""
-    p, c = scene.p, scene.client
     need = np.zeros((len(pose), 3))
     if held.body < 0 or scene.stand < 0:
         return need
     for i in idx:
         held.place(pose[i] + np.r_[shift[i], 0, 0, 0, 0])
-        cps = p.getClosestPoints(held.body, scene.stand, margin_m, physicsClientId=c)
-        if cps:
-            cp = min(cps, key=lambda q: q[8])
-            need[i] = (margin_m - float(cp[8])) * np.asarray(cp[7], dtype=float)  # from the stand to the link
+        hit = _deepest(scene, held.body, scene.stand, margin_m)
+        if hit is not None:
+            need[i] = hit[1]
     return need
+
+
+def _deepest(scene: CeilingScene, body: int, other: int, margin_m: float) -> tuple[float, Array] | None:
+    """Where ``body`` comes closer than ``margin_m`` to ``other`` in ``scene``: the distance (m) of its
+    deepest point (box-box pairs report several points of one touch) and the push ``(3,)`` m along
+    that point's contact normal (from ``other`` to ``body``) that restores the margin; else None."""
+    cps = scene.p.getClosestPoints(body, other, margin_m, physicsClientId=scene.client)
+    if not cps:
+        return None
+    cp = min(cps, key=lambda q: q[8])
+    return float(cp[8]), (margin_m - float(cp[8])) * np.asarray(cp[7], dtype=float)
 
 
 def _spread(need: Array, offsets: NDArray[np.intp], kernel: Array) -> Array:

@@ -77,12 +77,13 @@ def train_dataset(
     from hil.skills.base import model_kinds
 
     kinds = list(kinds or model_kinds())
-    pool = pool or SequencePool.of(ds)
+    mine = SequencePool.of(ds)
+    pool = pool or mine
     jobs = plan_jobs(ds, tp, kinds, pool, eval_epochs, live)
     outputs = run(jobs)
     seq = outputs[0]
     seq_heldout = combine_sequential(
-        SequencePool.of(ds), pool, [o.tally for o in outputs if isinstance(o, SequencerHeldoutOutput)]
+        mine, pool, [o.tally for o in outputs if isinstance(o, SequencerHeldoutOutput)]
     )
     finals = [o for o in outputs if isinstance(o, FinalOutput)]
     held = [(j, o) for j, o in zip(jobs, outputs, strict=True) if isinstance(o, HeldoutOutput)]
