@@ -16,8 +16,9 @@ minFDE@6, the most likely strategy's RMSE, 90 % interval coverage), here on ever
 (``train.sampled_folds`` = ``train.folds``; the pipeline scores the first fold of each primitive). A
 second experiment runs the sequencers on simulated multi-tile tasks (1-3 cells).
 
-Run: ``.venv/bin/python bench/train.py [--datasets DIR] [--folds K] [--sampled-folds K]``; prints a
-table and writes ``bench/results/train.json``.
+Run: ``.venv/bin/python bench/train.py [--datasets DIR] [--folds K] [--sampled-folds K] [--name N]``;
+prints a table and writes ``bench/results/train.json`` (``bench/results/N.json``: e.g. an
+independent build of ``bench/robustness.py --keep DIR``, ``--datasets DIR/build1/data/datasets``).
 """
 
 from __future__ import annotations
@@ -217,6 +218,9 @@ def main() -> None:
     ap.add_argument(
         "--sampled-folds", type=int, default=None, help="folds scored on samples (default: every fold)"
     )
+    ap.add_argument(
+        "--name", default="train", help="results name: bench/results/NAME.json (e.g. for another build)"
+    )
     args = ap.parse_args()
 
     import torch
@@ -403,6 +407,7 @@ def main() -> None:
         "GRU 100% on held-out (D1-D3, multi-tile)": all(r["gru_accuracy"] == 1.0 for r in per.values())
         and seq["gru_accuracy"] == 1.0,
         "D3 all primitives 500 epochs <= 60 s": d3["train_time_s"] <= 60.0,
+        "D3 held-out 90% interval covers 85-95%": 0.85 <= d3["sampled"]["vae"]["coverage90"] <= 0.95,
         "training error falls D1 > D2 > D3": per["D1"]["train_rmse_m"]
         > per["D2"]["train_rmse_m"]
         > d3["train_rmse_m"],
@@ -419,7 +424,7 @@ def main() -> None:
         "checks": checks,
         "dataset_build_s": build_s,
     }
-    write_results("train", out)
+    write_results(args.name, out)
 
 
 if __name__ == "__main__":

@@ -84,13 +84,16 @@ def test_mixture_logpdf_is_the_gaussian_density_for_one_mode() -> None:
         assert got[0, t] == pytest.approx(want, rel=1e-9)
 
 
-def test_coverage_is_about_ninety_percent_when_calibrated_and_low_when_overconfident() -> None:
-    modes = strategy_modes(np.zeros((40, 2)), np.zeros((3, 2)), ())
+def test_coverage_is_ninety_percent_when_calibrated_and_low_when_overconfident() -> None:
+    """Held-out positions drawn from the model's own distribution: 90 % inside its 90 % interval
+    (12,000 coordinates, a standard error of 0.3 points; interval ends at numpy's default ranks
+    would cover 87.6 % of them with 64 samples)."""
+    modes = strategy_modes(np.zeros((400, 2)), np.zeros((3, 2)), ())
     rng = np.random.default_rng(3)
-    truth = 0.05 * rng.standard_normal((40, STEPS, 3)) - 1.0  # the model's own distribution
+    truth = 0.05 * rng.standard_normal((400, STEPS, 3)) - 1.0  # the model's own distribution
     calibrated = score(Model(centre=1.0, sigma=0.05), truth, modes, seed=4).means()["coverage90"]
     overconfident = score(Model(centre=1.0, sigma=0.015), truth, modes, seed=4).means()["coverage90"]
-    assert 0.85 <= calibrated <= 0.95
+    assert calibrated == pytest.approx(0.90, abs=0.01)
     assert overconfident < 0.5
 
 

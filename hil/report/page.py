@@ -120,7 +120,7 @@ def _comparison(train: dict[str, Any]) -> list[str]:
                 "Each model mixes the strategies it was trained on, weighted by how often they were "
                 "demonstrated. NLL: per step, a Gaussian per strategy from its samples (+1 mm); minADE/minFDE: "
                 "best of 6 samples; coverage: share of held-out coordinates inside the central 90% "
-                "interval of the samples (calibrated: about 90%). Scored on the first "
+                "interval of the samples (calibrated: 90%). Scored on the first "
                 "train.sampled_folds folds of each primitive (bench/train.py: every fold)."
             ),
         ]

@@ -14,7 +14,8 @@ forecasting. Per held-out segment:
   (average) and final position error (each minimised on its own, as the convention has it).
 - ``mode_rmse_m``: position RMSE of the mean of the most likely strategy (the model's best guess).
 - ``coverage90``: share of the demonstration's position coordinates (step x axis) inside the central
-  90 % interval of the mixture's samples; a calibrated model covers about 90 %.
+  90 % interval of the mixture's samples (its ends at the unbiased ranks, :data:`QUANTILE_METHOD`);
+  a calibrated model covers 90 %.
 
 Every model kind is scored through the same calls (:meth:`ReactiveModel.sample` with
 ``predictive=True``, :meth:`ReactiveModel.generate`); the scores are sums (:class:`ScoreSums`) so
@@ -25,7 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,6 +36,11 @@ Array = NDArray[np.float64]
 K_BEST = 6  # samples of minADE@K / minFDE@K
 N_SAMPLES = 64  # samples of the mixture per held-out segment (the first K_BEST are the best-of-K ones)
 INTERVAL = 0.90  # the predictive interval whose coverage is reported
+# The interval's ends are the samples' order statistics at ranks p (n + 1) (Hyndman and Fan's type 6):
+# a new draw of the same distribution falls between them with probability INTERVAL, whatever the
+# distribution. numpy's default (ranks 1 + p (n - 1)) gives a narrower interval, which with 64 samples
+# covers 87.6 % of such draws: a calibrated model would score 2.4 points short.
+QUANTILE_METHOD: Final = "weibull"
 VAR_FLOOR_M2 = 1e-3**2  # 1 mm, added to every per-step variance of the NLL
 METRICS = ("nll", "min_ade_m", "min_fde_m", "mode_rmse_m", "coverage90")
 
@@ -114,7 +120,7 @@ def score(model: Any, truth: Array, modes: Modes, seed: int, n_samples: int = N_
     pick = rng.choice(k, size=n_samples, p=modes.weights)
     mix = per_mode[:, pick, np.arange(n_samples)]  # (m, n_samples, n_steps, 3)
     dist = np.linalg.norm(mix[:, :K_BEST] - truth[:, None], axis=-1)  # (m, K, n_steps)
-    lo, hi = np.quantile(mix, [(1 - INTERVAL) / 2, (1 + INTERVAL) / 2], axis=1)
+    lo, hi = np.quantile(mix, [(1 - INTERVAL) / 2, (1 + INTERVAL) / 2], axis=1, method=QUANTILE_METHOD)
     best = int(np.argmax(modes.weights))
     return ScoreSums(
         nll=float(nll.sum()),
