@@ -37,9 +37,10 @@ K_BEST = 6  # samples of minADE@K / minFDE@K
 N_SAMPLES = 64  # samples of the mixture per held-out segment (the first K_BEST are the best-of-K ones)
 INTERVAL = 0.90  # the predictive interval whose coverage is reported
 # The interval's ends are the samples' order statistics at ranks p (n + 1) (Hyndman and Fan's type 6):
-# a new draw of the same distribution falls between them with probability INTERVAL, whatever the
-# distribution. numpy's default (ranks 1 + p (n - 1)) gives a narrower interval, which with 64 samples
-# covers 87.6 % of such draws: a calibrated model would score 2.4 points short.
+# a new draw of the same continuous distribution falls between them with probability INTERVAL (exactly
+# at whole ranks; with 64 samples, interpolated between ranks, 90.2 % of Gaussian draws). numpy's
+# default (ranks 1 + p (n - 1)) gives a narrower interval, which with 64 samples covers 87.6 % of such
+# draws: a calibrated model would score 2.4 points short.
 QUANTILE_METHOD: Final = "weibull"
 VAR_FLOOR_M2 = 1e-3**2  # 1 mm, added to every per-step variance of the NLL
 METRICS = ("nll", "min_ade_m", "min_fde_m", "mode_rmse_m", "coverage90")
