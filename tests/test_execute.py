@@ -325,6 +325,33 @@ def test_a_path_through_the_wrist_singularity_is_planned_from_the_flipped_wrist(
     assert np.linalg.norm(T_end[:3, 3] - pose[-1, :3]) < 1e-4
 
 
+def test_a_plan_whose_start_hint_fails_is_planned_afresh_with_its_events_where_the_path_has_them() -> None:
+    """A trial starts its IK from its strategy's start joints. When that start cannot follow the
+    path, the plan is made afresh; its grasp, lower and release waypoints must still be the path's.
+    They were read off the failed attempt's refined waypoints: the tile was let go up to 0.39 m
+    early (D3 at (3.55, 1.20, 2.20): 9 cm above the flanges, then it fell back through the cell)."""
+    ep = Params().execute
+    doc = json.loads((Path(__file__).parent / "data" / "wrist_singularity_path.json").read_text())
+    pose = np.asarray(doc["pose"], dtype=float)
+    n = len(pose)
+    prim = np.array(["level"] * (n - 8) + ["lower"] * 8)
+    path = ObjectPath(np.arange(n) / ep.control_rate_hz, pose, prim)
+    kin = cached_kinematics(ep.robot)
+    nominal = plan_path(kin, path, ep, np.random.default_rng(0))
+    # The same start pose with A4 near 0 and A6 a full turn down: the wrist swing runs it into its
+    # limit after the first jump is refined.
+    hint = next(
+        q
+        for q in [nominal.q[0], *_turned_starts(kin, nominal.q[0], ep.robot.wrist_joint)]
+        if abs(q[3]) < math.pi / 2 and q[5] < -math.pi
+    )
+    plan = plan_path(kin, path, ep, np.random.default_rng(0), hint)
+    assert plan.reason is None, plan.detail
+    T_obj = pose_to_matrix(pose)
+    for index, k in ((plan.grasp, 0), (plan.transit_end, n - 8), (plan.release, n - 1)):
+        assert np.linalg.norm(kin.fk(plan.q[index])[:3, 3] - T_obj[k][:3, 3]) < 1e-4
+
+
 @pytest.mark.flow
 def test_execute_task_flow_replays_only_when_asked(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))

@@ -105,7 +105,7 @@ def plan_path(
 
     sol = _solve(kin, T_all, t_all, None if q_start is None else np.asarray(q_start, dtype=float), robot, rng)
     if sol.traj.failed and q_start is not None:
-        sol = _solve(kin, sol.T, sol.t, None, robot, rng)  # the hint did not carry over: start afresh
+        sol = _solve(kin, T_all, t_all, None, robot, rng)  # the hint did not carry over: start afresh
     sol, blocked = _around_limits(kin, sol, robot, rng)
     sol = _around_jumps(kin, sol, robot, rng)
     traj, key = sol.traj, sol.key
