@@ -159,5 +159,59 @@ def test_with_no_executable_strategy_the_one_with_the_largest_margin_is_chosen(
     task, ep, tp = execution
     # At the default 1 cm link margin neither passes; strategy 1 misses it by 2 mm, strategy 0 hits the grid.
     got = choose_strategy(_TwoWays((0.3, 0.0, 0.0)), task, ep, tp)
-    assert got["strategy"] == 1 and len(got["checks"]) == 2
+    nominal = [c for c in got["checks"] if c["branch"] == 0]
+    assert got["strategy"] == 1 and got["branch"] == 0 and len(nominal) == 2
     assert all("samples_accepted" not in c for c in got["checks"])
+
+
+class _OneWay(_TwoWays):
+    """A policy with one demonstrated strategy: the clean simulated demonstration of ``task``."""
+
+    def __init__(self, task: Any) -> None:
+        from hil.capture.demonstrator import simulate_demo
+        from hil.robot.object_path import demo_path
+
+        self.base = demo_path(simulate_demo(task, 1))
+        self.offset = np.zeros(3)
+        self.asked = []
+
+    @property
+    def strategies(self) -> list[int]:
+        return [5]
+
+
+def test_where_the_nominal_elbow_takes_the_arm_into_the_stand_the_trials_run_on_another_branch(
+    execution: tuple[Any, Any, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from hil.robot import sources
+    from hil.robot.sources import choose_strategy
+    from hil.robot.trials import run_trial, trial_specs
+    from hil.task import Task
+
+    _, ep, tp = execution
+    monkeypatch.setattr(sources, "_ROBOT_MARGIN_M", 0.005)
+    # A cell near the pick-up stand: on the branch nearest the nominal seed (elbow down) the
+    # forearm passes 75 mm into the stand as the tile leaves it.
+    task = Task(location=(2.65, 1.2, 2.2), tile="2x2")
+    policy = _OneWay(task)
+    got = choose_strategy(policy, task, ep.model_copy(update={"strategy_samples": 0}), tp)
+    nominal = got["checks"][0]
+    assert nominal["branch"] == 0 and nominal["plan"] == "ok" and nominal["robot_clearance_m"] < -0.05
+    chosen = next(c for c in got["checks"] if c["branch"] == got["branch"])
+    assert got["branch"] >= 1 and chosen["robot_clearance_m"] >= 0.005
+    assert got["q_start"] == chosen["q_start"]
+    assert np.sign(got["q_start"][2]) != np.sign(nominal["q_start"][2])  # the other elbow (A3)
+
+    # A trial of that strategy starts its IK there, stays on the branch and places the tile.
+    def make(pickup: Any, seed: int) -> Any:
+        return sources._policy_path(policy, task, pickup, seed, 0, sample=True)
+
+    make.strategy = got  # type: ignore[attr-defined]
+    spec = trial_specs(ep.model_copy(update={"draws": 1}), tp, task, make, 1, ep.seed)[0]
+    rec = run_trial(spec)
+    assert rec.success, (rec.reason, rec.detail)
+    assert np.sign(rec.motion["q"][0][2]) == np.sign(got["q_start"][2])
+    # Without the start, the same trial runs on the nominal elbow into the stand.
+    make.strategy = {}  # type: ignore[attr-defined]
+    spec = trial_specs(ep.model_copy(update={"draws": 1}), tp, task, make, 1, ep.seed)[0]
+    assert run_trial(spec).reason == "robot_collision"

@@ -271,16 +271,18 @@ class Kinematics:
         """
         rng = rng if rng is not None else np.random.default_rng(0)
         first = self.ik(T_world_tcp, self.seed, tol=tol, restarts=0, max_iter=80)
-        best, best_d = (first, self._branch_distance(first.q)) if first.success else (first, math.inf)
+        best, best_d = (first, self.branch_distance(first.q)) if first.success else (first, math.inf)
         for _ in range(starts):
             r = self.ik(T_world_tcp, rng.uniform(self.lower, self.upper), tol=tol, restarts=0, max_iter=80)
             if r.success:
-                d = self._branch_distance(r.q)
+                d = self.branch_distance(r.q)
                 if d < best_d:
                     best, best_d = r, d
         return best
 
-    def _branch_distance(self, q: Array) -> float:
+    def branch_distance(self, q: Array) -> float:
+        """How far ``q (nq,)`` is from the nominal seed's branch: the summed joint differences (rad),
+        full turns wrapped."""
         d = np.asarray(q, dtype=float) - self.seed
         return float(np.sum(np.abs(np.arctan2(np.sin(d), np.cos(d)))))
 

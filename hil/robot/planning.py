@@ -132,6 +132,47 @@ def plan_path(
     return plan
 
 
+_BRANCH_STARTS = 48  # fixed-seed uniform IK starts that look for a start pose's other joint solutions
+_SAME_BRANCH_RAD = 1e-2  # two solutions this close (every joint, turns wrapped) are one branch
+
+
+def start_branches(
+    kin: Any, path: ObjectPath, ep: ExecuteParams, q_known: ArrayLike | None = None
+) -> list[Array]:
+    """The joint solutions ``(nq,)`` of the TCP pose ``path``'s plan starts at (the approach from
+    below the pick-up) on other IK branches than ``q_known``'s (default: the solution nearest the
+    nominal seed, the branch a plan without a start takes): elbow up or down, the wrist flipped.
+
+    A 6R arm with a spherical wrist reaches most poses on up to eight branches; which one the links
+    keep off the scene with is a matter of the task (near the pick-up stand, the nominal elbow-down
+    branch can bring links 3-5 into it where the elbow-up one does not). Found by IK from
+    ``_BRANCH_STARTS`` fixed-seed uniform starts within the limits; a solution counts once per
+    branch (joints turned by 360 deg are the same branch: the planner tries those itself). Sorted
+    nearest the nominal seed first; deterministic.
+    """
+    T0 = _tcp_waypoints(path, ep)[0][0]
+    tol = ep.robot.ik_tolerance_m
+    if q_known is None:
+        q_known = kin.ik_global(T0, tol=tol).q
+    rng = np.random.default_rng(0)
+    found = [np.asarray(q_known, dtype=float)]
+    for _ in range(_BRANCH_STARTS):
+        r = kin.ik(T0, rng.uniform(kin.lower, kin.upper), tol=tol, restarts=0, max_iter=80)
+        if (
+            r.success
+            and kin.within_limits(r.q)
+            and all(_wrapped_gap(r.q, q) > _SAME_BRANCH_RAD for q in found)
+        ):
+            found.append(np.asarray(r.q, dtype=float))
+    return sorted(found[1:], key=kin.branch_distance)
+
+
+def _wrapped_gap(a: Array, b: Array) -> float:
+    """The largest joint difference (rad) of ``a`` and ``b``, full turns wrapped."""
+    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    return float(np.max(np.abs(np.arctan2(np.sin(d), np.cos(d)))))
+
+
 def _tcp_waypoints(path: ObjectPath, ep: ExecuteParams) -> tuple[Array, Array, int]:
     """The TCP path ``(m, 4, 4)`` and its times ``(m,)`` s: the approach from ``execute.approach_m``
     below the pick-up, the object path, the retract as far down; plus the approach's sample count."""

@@ -30,7 +30,7 @@ from hil.robot.object_path import (
     rollout_path,
     stand_pose,
 )
-from hil.robot.planning import cached_kinematics, plan_path
+from hil.robot.planning import cached_kinematics, plan_path, start_branches
 from hil.robot.sim import CeilingScene
 from hil.task import Task
 
@@ -195,56 +195,91 @@ def draw_path(
 
 
 def choose_strategy(policy: Any, task: Task, ep: ExecuteParams, tp: TrajectoryParams) -> dict[str, Any]:
-    """Pick the demonstrated strategy to execute at ``task``. A strategy passes when its mean rollout
-    (from the nominal pick-up) the robot can plan (IK on one branch, within the limits), its tile
-    clears the grid in transit and its links stay 1 cm from the grid and the pick-up stand
-    (kinematic checks). Of those that pass, the one whose sampled trials the robot's checks accept
-    most often on their first sample (``execute.strategy_samples`` of them, :func:`_first_accepted`;
-    ties to the more demonstrated, and one accepting all of them ends the search); with
-    ``strategy_samples`` 0, the most demonstrated that passes. If none passes, the one with the
-    largest smallest margin.
+    """Pick the demonstrated strategy to execute at ``task``, and the IK branch its trials start on.
 
-    Returns ``{strategy, strategies (demos per strategy), q_start, checks: [{strategy, plan,
-    clearance_m, robot_clearance_m, q_start[, samples_accepted]}]}`` (``q_start``: the chosen plan's
-    start joints, from which every trial's IK starts).
+    A strategy passes when its mean rollout (from the nominal pick-up) the robot can plan (IK on one
+    branch, within the limits), its tile clears the grid in transit and its links stay 1 cm from the
+    grid and the pick-up stand (kinematic checks). First every strategy is checked on the branch
+    nearest the nominal seed. Of those that pass, the one whose sampled trials the robot's checks
+    accept most often on their first sample (``execute.strategy_samples`` of them,
+    :func:`_first_accepted`; ties to the more demonstrated, and one accepting all of them ends the
+    search); with ``strategy_samples`` 0 (or one strategy), the most demonstrated that passes. When
+    none passes there, the same search runs over the start's other IK branches
+    (:func:`hil.robot.planning.start_branches`: elbow up, the wrist flipped), strategy by strategy;
+    near the pick-up stand the nominal branch can bring the forearm into it where another does not.
+    If nothing passes, the nominal-branch strategy with the largest smallest margin.
+
+    Returns ``{strategy, strategies (demos per strategy), q_start, branch, checks: [{strategy,
+    branch, plan, clearance_m, robot_clearance_m, q_start[, samples_accepted]}]}`` (``q_start``: the
+    chosen plan's start joints, from which every trial's IK starts; ``branch`` 0 is the nominal one,
+    k the k-th other branch of the start pose).
     """
     counts = policy.strategies
     checks: list[dict[str, Any]] = []
     pickup = stand_pose(ep, task)
     kin = cached_kinematics(ep.robot)
-    best: dict[str, Any] | None = None
-    with CeilingScene(task, ep.robot, pickup) as scene:
-        for way in range(len(counts)):
-            path = control_path(_policy_path(policy, task, pickup, ep.seed, way, sample=False), ep, tp)
-            plan = plan_path(kin, path, ep, np.random.default_rng(ep.seed))
-            clearance = transit_clearance(path, task, ep.robot, scene=scene)
-            robot_clear = math.nan
-            if plan.reason is None:
-                robot_clear = scene.arm_clearance(plan.q[:: max(1, len(plan.q) // 400)])[0]
-            check: dict[str, Any] = {
-                "strategy": way,
-                "plan": plan.reason or "ok",
-                "clearance_m": clearance,
-                "robot_clearance_m": robot_clear,
-                # The start joints of this plan: trials of this strategy (a few mm and a latent
-                # sample away) start their IK from them, on the same branch and wrist turn.
-                "q_start": plan.q[0].tolist() if plan.reason is None else None,
-            }
-            checks.append(check)
-            ok = plan.reason is None and clearance >= 0.0 and robot_clear >= _ROBOT_MARGIN_M
-            if not ok and len(counts) > 1:
+    paths: dict[int, ObjectPath] = {}
+
+    def check(way: int, branch: int, q0: Array | None) -> dict[str, Any] | None:
+        """The check of strategy ``way`` planned from ``q0`` (None: the nominal branch); None when
+        it does not pass."""
+        if way not in paths:
+            paths[way] = control_path(_policy_path(policy, task, pickup, ep.seed, way, sample=False), ep, tp)
+        path = paths[way]
+        plan = plan_path(kin, path, ep, np.random.default_rng(ep.seed), q0)
+        clearance = transit_clearance(path, task, ep.robot, scene=scene)
+        robot_clear = math.nan
+        if plan.reason is None:
+            robot_clear = scene.arm_clearance(plan.q[:: max(1, len(plan.q) // 400)])[0]
+        c: dict[str, Any] = {
+            "strategy": way,
+            "branch": branch,
+            "plan": plan.reason or "ok",
+            "clearance_m": clearance,
+            "robot_clearance_m": robot_clear,
+            # The start joints of this plan: trials of this strategy (a few mm and a latent
+            # sample away) start their IK from them, on the same branch and wrist turn.
+            "q_start": plan.q[0].tolist() if plan.reason is None else None,
+        }
+        checks.append(c)
+        ok = plan.reason is None and clearance >= 0.0 and robot_clear >= _ROBOT_MARGIN_M
+        return c if ok else None
+
+    def search(candidates: Any) -> dict[str, Any] | None:
+        best: dict[str, Any] | None = None
+        for way, branch, q0 in candidates:
+            c = check(way, branch, q0)
+            if c is None:
                 continue
             if ep.strategy_samples == 0 or len(counts) == 1:
-                best = check
+                return c
+            c["samples_accepted"] = _first_accepted(policy, task, ep, tp, way, c["q_start"])
+            if best is None or c["samples_accepted"] > best["samples_accepted"]:
+                best = c
+            if c["samples_accepted"] == ep.strategy_samples:
                 break
-            check["samples_accepted"] = _first_accepted(policy, task, ep, tp, way, check["q_start"])
-            if best is None or check["samples_accepted"] > best["samples_accepted"]:
-                best = check
-            if check["samples_accepted"] == ep.strategy_samples:
-                break
+        return best
+
+    def other_branches() -> Any:
+        for way in range(len(counts)):
+            known = next((c["q_start"] for c in checks if c["strategy"] == way and c["q_start"]), None)
+            for k, q0 in enumerate(start_branches(kin, paths[way], ep, known), 1):
+                yield way, k, q0
+
+    with CeilingScene(task, ep.robot, pickup) as scene:
+        best = search((way, 0, None) for way in range(len(counts)))
+        nominal = list(checks)
+        if best is None:
+            best = search(other_branches())
     if best is None:
-        best = max(checks, key=_strategy_margin)
-    return {"strategy": best["strategy"], "strategies": counts, "checks": checks, "q_start": best["q_start"]}
+        best = max(nominal, key=_strategy_margin)
+    return {
+        "strategy": best["strategy"],
+        "strategies": counts,
+        "checks": checks,
+        "q_start": best["q_start"],
+        "branch": best["branch"],
+    }
 
 
 STRATEGY_SEED = 104_729  # added to execute.seed: the choice's sampled trials are no trial's or forecast's
