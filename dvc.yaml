@@ -425,6 +425,7 @@ stages:
     - hil/robot/motion.py
     - hil/robot/object_path.py
     - hil/robot/planning.py
+    - hil/robot/outcome.py
     - hil/robot/sim.py
     - hil/robot/sources.py
     - hil/robot/trials.py
@@ -534,6 +535,7 @@ stages:
     - hil/robot/motion.py
     - hil/robot/object_path.py
     - hil/robot/planning.py
+    - hil/robot/outcome.py
     - hil/robot/sim.py
     - hil/robots/kuka_kr120
     - hil/task.py

@@ -15,8 +15,8 @@ from hil.geometry import pose_to_matrix, quat_to_matrix
 from hil.robot.clearance import clear_grid, transit_clearance
 from hil.robot.execute import EXECUTION_FILE, execute_run, replay_admissible
 from hil.robot.object_path import ObjectPath, final_approach, offset_after_pickup, retarget_start
+from hil.robot.outcome import FAILURE_REASONS
 from hil.robot.planning import _turned_starts, cached_kinematics, plan_path
-from hil.robot.sim import FAILURE_REASONS
 from hil.robot.sources import replay_source
 from hil.robot.trials import TrialRecord, summarize, trial_specs, wilson_interval
 from hil.task import ORIGINAL_LOCATION, Task

@@ -12,16 +12,16 @@ from hil.geometry import make_transform, matrix_to_pose, pose_to_matrix
 from hil.robot.execute import replay_admissible
 from hil.robot.kinematics import Kinematics
 from hil.robot.object_path import ObjectPath
-from hil.robot.planning import plan_path
-from hil.robot.sim import (
+from hil.robot.outcome import (
     MISPLACED,
     ROBOT_COLLISION,
     TILE_JAMMED,
     UNREACHABLE,
-    CeilingScene,
     failure_reason,
     score_placement,
 )
+from hil.robot.planning import plan_path
+from hil.robot.sim import CeilingScene
 from hil.robot.sources import replay_source
 from hil.robot.trials import run_trial, trial_specs
 from hil.task import NEW_LOCATION, ORIGINAL_LOCATION, Task

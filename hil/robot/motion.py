@@ -82,7 +82,7 @@ class ExecutedMotion:
 
     def execute_in(self, scene: Any, snapshots: dict[int, Any] | None = None) -> Any:
         """Run the recorded joints in ``scene`` (a :class:`hil.robot.sim.CeilingScene`) with the
-        trial's grasp, lowering and release; returns its :class:`hil.robot.sim.SimResult`."""
+        trial's grasp, lowering and release; returns its :class:`hil.robot.outcome.SimResult`."""
         return scene.execute(
             self.q,
             self.t,

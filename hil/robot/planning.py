@@ -11,7 +11,7 @@ interpolated TCP poses (a fast wrist swing becomes a continuous motion, a branch
 jump); a path a joint limit blocks, or one that still jumps between branches (through the wrist
 singularity A4 and A6 may swing any way), is retried from the other joint solutions of its start
 pose.
-Failure reasons are the exact strings of :mod:`hil.robot.sim`.
+Failure reasons are the exact strings of :mod:`hil.robot.outcome`.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 from hil.config import ExecuteParams, RobotParams
 from hil.geometry import Array, matrix_to_quat, pose_to_matrix, quat_to_matrix, slerp
 from hil.robot.object_path import ObjectPath
-from hil.robot.sim import JOINT_LIMIT, UNREACHABLE
+from hil.robot.outcome import JOINT_LIMIT, UNREACHABLE
 
 _REFINE_ROUNDS = 3
 _MAX_FAILURES = 5  # a plan stops at this many failed waypoints (it fails either way)

@@ -6,7 +6,7 @@ pick-up pose, the policy's latent sample, a small calibration offset between the
 grid), smooths and resamples it (:func:`hil.robot.object_path.control_path`), keeps it clear of the
 grid (:func:`hil.robot.clearance.clear_grid`), aligns the final descent, solves IK along it with the
 robot's approach and retract (:func:`hil.robot.planning.plan_path`), executes it in the pybullet
-scene and scores it (:mod:`hil.robot.sim`; failure reasons are its exact strings).
+scene and scores it (:mod:`hil.robot.outcome`; failure reasons are its exact strings).
 
 A :class:`TrialSpec` is plain data plus frozen params sections, so it pickles into spawned worker
 processes; a trial is deterministic in its spec (the same spec gives the same :class:`TrialRecord`,
@@ -31,15 +31,9 @@ from hil.geometry import Array, matrix_to_pose, pose_to_matrix
 from hil.robot.clearance import clear_grid
 from hil.robot.motion import site_task as site_task
 from hil.robot.object_path import ObjectPath, final_approach, stand_pose
+from hil.robot.outcome import FAILURE_REASONS, ROBOT_COLLISION, SimResult, failure_reason, score_placement
 from hil.robot.planning import Plan, cached_kinematics, plan_path
-from hil.robot.sim import (
-    FAILURE_REASONS,
-    ROBOT_COLLISION,
-    CeilingScene,
-    SimResult,
-    failure_reason,
-    score_placement,
-)
+from hil.robot.sim import CeilingScene
 from hil.robot.sources import PolicyDraws, draw_path
 from hil.task import Task
 
