@@ -283,8 +283,7 @@ class Kinematics:
     def branch_distance(self, q: Array) -> float:
         """How far ``q (nq,)`` is from the nominal seed's branch: the summed joint differences (rad),
         full turns wrapped."""
-        d = np.asarray(q, dtype=float) - self.seed
-        return float(np.sum(np.abs(np.arctan2(np.sin(d), np.cos(d)))))
+        return float(np.sum(np.abs(joint_gap(q, self.seed))))
 
     def _dls(
         self,
@@ -482,6 +481,13 @@ class Kinematics:
         stretched = need > dt
         dt_new = np.maximum(dt, need)
         return np.concatenate([[t[0]], t[0] + np.cumsum(dt_new)]), int(stretched.sum())
+
+
+def joint_gap(a: Array, b: Array) -> Array:
+    """Joint differences ``a - b`` ``(nq,)`` rad, each wrapped to (-pi, pi]: how far two
+    configurations are apart on the same branch, full turns ignored."""
+    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    return cast(Array, np.arctan2(np.sin(d), np.cos(d)))
 
 
 def _wrap(a: float) -> float:

@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from hil.config import ExecuteParams, RobotParams
 from hil.geometry import Array, matrix_to_quat, pose_to_matrix, quat_to_matrix, slerp
+from hil.robot.kinematics import joint_gap
 from hil.robot.object_path import ObjectPath
 from hil.robot.outcome import JOINT_LIMIT, UNREACHABLE
 
@@ -161,16 +162,10 @@ def start_branches(
         if (
             r.success
             and kin.within_limits(r.q)
-            and all(_wrapped_gap(r.q, q) > _SAME_BRANCH_RAD for q in found)
+            and all(np.abs(joint_gap(r.q, q)).max() > _SAME_BRANCH_RAD for q in found)
         ):
             found.append(np.asarray(r.q, dtype=float))
     return sorted(found[1:], key=kin.branch_distance)
-
-
-def _wrapped_gap(a: Array, b: Array) -> float:
-    """The largest joint difference (rad) of ``a`` and ``b``, full turns wrapped."""
-    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
-    return float(np.max(np.abs(np.arctan2(np.sin(d), np.cos(d)))))
 
 
 def _tcp_waypoints(path: ObjectPath, ep: ExecuteParams) -> tuple[Array, Array, int]:
